@@ -1,0 +1,1 @@
+"""mp-rbfn inference service: contracts, registry and transports (no torch, no casadi)."""

@@ -1,0 +1,136 @@
+"""The sampling grid (paper Section III-A) and sound necessary conditions that skip unreachable points.
+
+Every screen here is a *relaxation* of the OCP: it drops coupling between constraints, so a point it
+rejects violates a constraint of every trajectory, and the OCP could not solve it either. Where the
+OCP's discretisation (constraints at nodes only, Heun steps) could admit slightly more than the
+continuous bound, a margin is added; ``tests/training/test_domain.py`` checks on a sample that no
+point the OCP solves is ever skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.contract import HORIZON_S, VEHICLE, SamplingGrid, VehicleParams, r_max, r_min
+
+HEADING_MARGIN_REL = 0.15  # relative slack on the heading-change bound (node-only constraints)
+HEADING_MARGIN_ABS_RAD = 0.05
+_FINE_STEPS = 600  # time steps for integrating the heading bound over the 3 s horizon
+
+
+@dataclass(frozen=True)
+class TaskGrid:
+    """The candidate endpoints of one (v0, delta0) task, as an integer lattice.
+
+    ``ix``, ``iy``, ``itheta`` index xf = ix * xf_step, yf = iy * yf_step, thetaf = thetaf_values[itheta].
+    ``candidate`` [n_x, n_y, n_theta] marks the grid points inside the annulus (the domain);
+    ``admissible`` the subset that passes the necessary conditions.
+    """
+
+    v0: float
+    delta0: float
+    ix: np.ndarray
+    iy: np.ndarray
+    thetaf: np.ndarray
+    xf_step: float
+    yf_step: float
+    candidate: np.ndarray
+    admissible: np.ndarray
+
+    def query(self, i: int, j: int, k: int) -> np.ndarray:
+        """The query [v0, delta0, xf, yf, thetaf] at lattice position (i, j, k)."""
+        return np.array(
+            [self.v0, self.delta0, self.ix[i] * self.xf_step, self.iy[j] * self.yf_step, self.thetaf[k]]
+        )
+
+
+def initial_state_admissible(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> bool:
+    """The g-g ellipse at node 0 with the best free a(0) = 0: v0^2 tan|delta0| / l <= a_max_lat.
+
+    Both v0 and delta0 are fixed by the query, so this is exact, not a relaxation.
+    """
+    lateral = v0**2 * np.tan(abs(delta0)) / vehicle.wheelbase_m
+    return bool(lateral <= vehicle.a_max_lat_m_s2 * (1.0 + 1e-9))
+
+
+def speed_envelope(v0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on v(t) [m/s]: full braking below, full power-limited acceleration above.
+
+    Upper: dv/dt <= a_max min(1, v_s / v), capped at v_max (solved in closed form piecewise).
+    """
+    lo = np.maximum(vehicle.v_min_m_s, v0 + vehicle.a_min_m_s2 * t)
+    a_max, v_s = vehicle.a_max_long_m_s2, vehicle.v_switch_m_s
+    # Below v_s: v = v0 + a_max t. Above: d(v^2)/dt = 2 a_max v_s, so v = sqrt(v1^2 + 2 a_max v_s (t - t1)).
+    t_switch = max(0.0, (v_s - v0) / a_max)
+    v_at_switch = max(v0, v_s)
+    hi = np.where(
+        t <= t_switch,
+        v0 + a_max * t,
+        np.sqrt(v_at_switch**2 + 2.0 * a_max * v_s * np.maximum(t - t_switch, 0.0)),
+    )
+    return lo, np.minimum(hi, vehicle.v_max_m_s)
+
+
+def steering_envelope(delta0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on delta(t) [rad]: rate-limited from delta0, and able to return to 0 at T (delta(T) = 0)."""
+    rate, d_max = vehicle.v_delta_max_rad_s, vehicle.delta_max_rad
+    back = rate * (HORIZON_S - t)
+    hi = np.minimum.reduce([np.full_like(t, d_max), delta0 + rate * t, back])
+    lo = np.maximum.reduce([np.full_like(t, -d_max), delta0 - rate * t, -back])
+    return lo, hi
+
+
+def _max_yaw_rate(delta_hi: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
+    """Upper bound of theta_dot = v tan(delta) / l over delta <= delta_hi, v in [v_lo, v_hi], with the
+    lateral limit v^2 tan(delta) / l <= a_max_lat [rad/s]."""
+    l_wb, a_lat = vehicle.wheelbase_m, vehicle.a_max_lat_m_s2
+    tan_hi = np.tan(delta_hi)
+    # delta_hi >= 0: min(v tan / l, a_lat / v) peaks at v* = sqrt(a_lat l / tan); clamp v* to the range.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_star = np.sqrt(a_lat * l_wb / np.where(tan_hi > 0, tan_hi, np.inf))
+    v_best = np.clip(v_star, v_lo, v_hi)
+    positive = np.minimum(v_best * tan_hi / l_wb, a_lat / np.maximum(v_best, 1e-9))
+    # delta_hi < 0: theta_dot <= v tan(delta_hi) / l < 0, least negative at the lowest speed.
+    negative = v_lo * tan_hi / l_wb
+    return np.where(tan_hi >= 0, positive, negative)
+
+
+def heading_bounds(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
+    """Relaxed reachable interval of theta(T) [rad], margins included."""
+    t = np.linspace(0.0, HORIZON_S, _FINE_STEPS + 1)
+    v_lo, v_hi = speed_envelope(v0, t, vehicle)
+    d_lo, d_hi = steering_envelope(delta0, t, vehicle)
+    rate_hi = _max_yaw_rate(d_hi, v_lo, v_hi, vehicle)
+    rate_lo = -_max_yaw_rate(-d_lo, v_lo, v_hi, vehicle)  # mirror: turning right is turning left of -delta
+    theta_hi = float(np.trapezoid(rate_hi, t))
+    theta_lo = float(np.trapezoid(rate_lo, t))
+    margin_hi = HEADING_MARGIN_REL * abs(theta_hi) + HEADING_MARGIN_ABS_RAD
+    margin_lo = HEADING_MARGIN_REL * abs(theta_lo) + HEADING_MARGIN_ABS_RAD
+    return theta_lo - margin_lo, theta_hi + margin_hi
+
+
+def task_grid(v0: float, delta0: float, grid: SamplingGrid, vehicle: VehicleParams = VEHICLE) -> TaskGrid:
+    """All grid endpoints of one (v0, delta0) inside the reachable annulus, and the admissible ones."""
+    r_lo, r_hi = float(r_min(v0, vehicle)), float(r_max(v0, vehicle))
+    n_x = int(np.floor(r_hi / grid.xf_step + 1e-9))
+    n_y = int(np.floor(r_hi / grid.yf_step + 1e-9))
+    ix = np.arange(-n_x, n_x + 1)
+    iy = np.arange(-n_y, n_y + 1)
+    thetaf = grid.thetaf_values()
+    xf = ix[:, None] * grid.xf_step
+    yf = iy[None, :] * grid.yf_step
+    radius = np.hypot(xf, yf)
+    in_annulus = (radius >= r_lo - 1e-9) & (radius <= r_hi + 1e-9)  # [n_x, n_y]
+    candidate = np.broadcast_to(in_annulus[:, :, None], (ix.size, iy.size, thetaf.size)).copy()
+    admissible = candidate.copy()
+    if not initial_state_admissible(v0, delta0, vehicle):
+        admissible[:] = False
+    else:
+        theta_lo, theta_hi = heading_bounds(v0, delta0, vehicle)
+        admissible &= ((thetaf >= theta_lo) & (thetaf <= theta_hi))[None, None, :]
+        if max(theta_hi, -theta_lo) < np.pi / 2:
+            # v >= 0 and |theta(t)| < pi/2 throughout (the bound holds at every t): x never decreases.
+            admissible &= (xf >= 0.0)[:, :, None]
+    return TaskGrid(float(v0), float(delta0), ix, iy, thetaf, grid.xf_step, grid.yf_step, candidate, admissible)
