@@ -20,6 +20,7 @@ Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import os
 import platform
@@ -32,6 +33,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import casadi as ca
 import numpy as np
@@ -172,6 +174,12 @@ class NaiveResult:
         return self.states[:, OCP_TO_SERVED]
 
 
+# training.ocp's helpers are annotated for SX but are generic CasADi expressions: they build MX too.
+_heun_step_mx = cast(Callable[..., ca.MX], heun_step)
+_stage_cost_mx = cast(Callable[..., ca.MX], stage_cost)
+_gg_ellipse_mx = cast(Callable[..., ca.MX], gg_ellipse)
+
+
 def naive_solve(query: np.ndarray, guess_states: np.ndarray, guess_controls: np.ndarray) -> NaiveResult:
     """Build and solve the SPEC OCP from scratch with ``casadi.Opti`` and IPOPT.
 
@@ -185,12 +193,12 @@ def naive_solve(query: np.ndarray, guess_states: np.ndarray, guess_controls: np.
     opti = ca.Opti()
     xs = opti.variable(NX, N_NODES)
     us = opti.variable(NU, N_INTERVALS)
-    cost: ca.MX = 0
+    cost = ca.MX(0)
     for k in range(N_INTERVALS):
-        opti.subject_to(xs[:, k + 1] == heun_step(xs[:, k], us[:, k], veh))
-        cost = cost + stage_cost(xs[:, k], us[:, k], veh)
+        opti.subject_to(xs[:, k + 1] == _heun_step_mx(xs[:, k], us[:, k], veh))
+        cost = cost + _stage_cost_mx(xs[:, k], us[:, k], veh)
     for k in range(N_NODES):
-        opti.subject_to(gg_ellipse(xs[:, k], veh) <= 1.0)
+        opti.subject_to(_gg_ellipse_mx(xs[:, k], veh) <= 1.0)
     opti.subject_to(opti.bounded(-veh.delta_max_rad, xs[IDELTA, :], veh.delta_max_rad))
     opti.subject_to(opti.bounded(veh.v_min_m_s, xs[IV, :], veh.v_max_m_s))
     opti.subject_to(xs[IA, :] >= veh.a_min_m_s2)
@@ -205,10 +213,9 @@ def naive_solve(query: np.ndarray, guess_states: np.ndarray, guess_controls: np.
     opti.set_initial(us, guess_controls.T)
     opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
     build_s = time.perf_counter() - t0
-    try:
+    # Not converged raises; the values below then come from opti.debug and the query counts as infeasible.
+    with contextlib.suppress(RuntimeError):
         opti.solve()
-    except RuntimeError:
-        pass  # not converged: the values below come from opti.debug and the query counts as infeasible
     total_s = time.perf_counter() - t0
     dbg = opti.debug
     stats = dbg.stats()
@@ -393,7 +400,7 @@ def machine_info() -> dict[str, str]:
         "nproc": nproc,
         "cpu": cpu,
         "python": platform.python_version(),
-        "casadi": ca.__version__,
+        "casadi": str(getattr(ca, "__version__", "unknown")),
         "numpy": np.__version__,
         "os": f"{platform.system()} {platform.release()} {platform.machine()}",
     }
@@ -409,7 +416,8 @@ def utc_date() -> str:
 def command_line(argv: Sequence[str]) -> str:
     exe = sys.executable
     rel = os.path.relpath(exe)
-    return shlex.join([rel if not rel.startswith("..") else exe, *argv])
+    script = os.path.relpath(sys.argv[0]) if sys.argv and sys.argv[0] else "benchmarks/bench_ocp.py"
+    return shlex.join([rel if not rel.startswith("..") else exe, script, *argv])
 
 
 def _fmt(value: float, digits: int = 2) -> str:
@@ -443,7 +451,8 @@ def render_report(
     lines: list[str] = [
         SECTION_HEADING,
         "",
-        f"- Command: `{command_line(argv)}`" + (" (quick mode: tiny sizes, figures not meaningful)" if args.quick else ""),
+        f"- Command: `{command_line(argv)}`"
+        + (" (quick mode: tiny sizes, figures not meaningful)" if args.quick else ""),
         f"- Date: {date}",
         f"- Machine: {machine['nproc']} CPUs ({machine['cpu']}), {machine['os']}; "
         f"Python {machine['python']}, CasADi {machine['casadi']}, NumPy {machine['numpy']}",
@@ -540,7 +549,8 @@ def render_report(
         f"| {_met(speedup['fatrop'] >= TARGET_SPEEDUP)} |",
         f"| >= {TARGET_MPS_PER_S:g} feasible MPs/s on 2 cores | {_fmt(tp.feasible_per_s, 1)} /s on {tp.workers} "
         f"workers | {_met(tp.feasible_per_s >= TARGET_MPS_PER_S and tp.workers <= 2)} |",
-        f"| whole grid < {TARGET_GRID_HOURS:g} h | {_fmt(tp.grid_hours, 1)} h | {_met(tp.grid_hours < TARGET_GRID_HOURS)} |",
+        f"| whole grid < {TARGET_GRID_HOURS:g} h | {_fmt(tp.grid_hours, 1)} h "
+        f"| {_met(tp.grid_hours < TARGET_GRID_HOURS)} |",
         "",
     ]
     return "\n".join(lines)

@@ -120,9 +120,7 @@ def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.nd
     if arr.ndim == 1 and arr.shape[0] == len(QUERY_FIELDS):
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != len(QUERY_FIELDS):
-        raise InvalidQueryError(
-            f"queries must have shape [N, 5] ({', '.join(QUERY_FIELDS)}), got {list(arr.shape)}"
-        )
+        raise InvalidQueryError(f"queries must have shape [N, 5] ({', '.join(QUERY_FIELDS)}), got {list(arr.shape)}")
     bad = ~np.isfinite(arr)
     if bad.any():
         row, col = map(int, np.argwhere(bad)[0])

@@ -46,44 +46,87 @@ Examples:
 
 
 def register(sub: Any) -> None:
-    solve = sub.add_parser("solve", help="solve the OCP for one query or a file of queries",
-                           description=SOLVE_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    solve.add_argument("query", nargs="*", type=float, metavar="Q",
-                       help="V0 DELTA0 XF YF THETAF (m/s, rad, m, m, rad)")
+    solve = sub.add_parser(
+        "solve",
+        help="solve the OCP for one query or a file of queries",
+        description=SOLVE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    solve.add_argument("query", nargs="*", type=float, metavar="Q", help="V0 DELTA0 XF YF THETAF (m/s, rad, m, m, rad)")
     solve.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5]")
     solve.add_argument("--out", type=Path, help="the .npz file to write (with --queries)")
     _add_solver_args(solve, default_max_iter=100)
     solve.add_argument("--json", action="store_true", help="print the single solution as JSON")
     solve.set_defaults(handler=run_solve)
 
-    gen = sub.add_parser("generate", help="generate a dataset over the sampling grid (resumable)",
-                         description=GENERATE_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    gen = sub.add_parser(
+        "generate",
+        help="generate a dataset over the sampling grid (resumable)",
+        description=GENERATE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     gen.add_argument("--out", type=Path, required=True, help="output directory (created; re-run to resume)")
-    gen.add_argument("--v0", nargs=2, type=float, metavar=("LO", "HI"), default=(0.0, 28.0),
-                     help="initial-speed range [m/s] (default: 0 28)")
-    gen.add_argument("--delta0", nargs=2, type=float, metavar=("LO", "HI"), default=(-1.0, 1.0),
-                     help="initial-steering range [rad] (default: -1 1)")
-    gen.add_argument("--thetaf", nargs=2, type=float, metavar=("LO", "HI"), default=(-1.6, 1.6),
-                     help="final-yaw range [rad] (default: -1.6 1.6)")
-    gen.add_argument("--fraction", type=float, default=1.0,
-                     help="random share of the (v0, delta0) tasks to run, in (0, 1] (default: 1)")
+    gen.add_argument(
+        "--v0",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=(0.0, 28.0),
+        help="initial-speed range [m/s] (default: 0 28)",
+    )
+    gen.add_argument(
+        "--delta0",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=(-1.0, 1.0),
+        help="initial-steering range [rad] (default: -1 1)",
+    )
+    gen.add_argument(
+        "--thetaf",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=(-1.6, 1.6),
+        help="final-yaw range [rad] (default: -1.6 1.6)",
+    )
+    gen.add_argument(
+        "--fraction",
+        type=float,
+        default=1.0,
+        help="random share of the (v0, delta0) tasks to run, in (0, 1] (default: 1)",
+    )
     gen.add_argument("--seed", type=int, default=0, help="seed of --fraction's draw (default: 0)")
-    gen.add_argument("--max-count", type=int, default=None,
-                     help="stop starting tasks once this many feasible MPs are stored")
-    gen.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                     help="a Dask scheduler (tcp://host:8786) to run the tasks on instead of local workers")
+    gen.add_argument(
+        "--max-count", type=int, default=None, help="stop starting tasks once this many feasible MPs are stored"
+    )
+    gen.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="a Dask scheduler (tcp://host:8786) to run the tasks on instead of local workers",
+    )
     _add_solver_args(gen, default_max_iter=35)
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(handler=run_generate)
 
 
 def _add_solver_args(parser: argparse.ArgumentParser, default_max_iter: int) -> None:
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="worker processes (default: all cores)")
-    parser.add_argument("--solver", choices=("fatrop", "ipopt"), default="fatrop",
-                        help="NLP solver (default: fatrop, the faster one; docs/benchmarks.md)")
-    parser.add_argument("--max-iter", type=int, default=default_max_iter,
-                        help=f"solver iteration cap; hitting it counts as infeasible (default: {default_max_iter})")
+    parser.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)"
+    )
+    parser.add_argument(
+        "--solver",
+        choices=("fatrop", "ipopt"),
+        default="fatrop",
+        help="NLP solver (default: fatrop, the faster one; docs/benchmarks.md)",
+    )
+    parser.add_argument(
+        "--max-iter",
+        type=int,
+        default=default_max_iter,
+        help=f"solver iteration cap; hitting it counts as infeasible (default: {default_max_iter})",
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -143,19 +186,20 @@ def _solve_file(args: argparse.Namespace) -> int:
         raise InvalidQueryError(f"--out must end in .npz, got {args.out}")
     workers = min(args.workers, len(queries))
     with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
-        result = solve_batch(queries, workers=workers, solver=args.solver, max_iter=args.max_iter,
-                             progress=bar.update)
-    from service.atomic import atomic_write_bytes
-
+        result = solve_batch(queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update)
     import io
+
+    from service.atomic import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez(buf, **result.as_npz_dict())  # type: ignore[arg-type]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(args.out, buf.getvalue())
     n_feas = int(result.feasible.sum())
-    print(f"{len(queries)} queries, {n_feas} feasible, {len(queries) - n_feas} infeasible; "
-          f"median solve {np.median(result.solve_time_s) * 1e3:.2f} ms; wrote {args.out}")
+    print(
+        f"{len(queries)} queries, {n_feas} feasible, {len(queries) - n_feas} infeasible; "
+        f"median solve {np.median(result.solve_time_s) * 1e3:.2f} ms; wrote {args.out}"
+    )
     return 0
 
 
@@ -185,13 +229,18 @@ def run_generate(args: argparse.Namespace) -> int:
         bar.set_postfix(feasible=counts.feasible, infeasible=counts.infeasible, mp_per_s=f"{rate:.0f}")
         bar.refresh()
 
-    summary = generate(args.out, settings, workers=args.workers, scheduler=args.scheduler,
-                       max_count=args.max_count, progress=progress)
+    summary = generate(
+        args.out, settings, workers=args.workers, scheduler=args.scheduler, max_count=args.max_count, progress=progress
+    )
     bar.close()
     c = summary.counts
     print(f"tasks: {summary.tasks_total} ({summary.tasks_done_before} already done, {summary.tasks_run} run now)")
-    print(f"grid points in domain: {c.candidates}  skipped: {c.skipped}  attempted: {c.attempted}  "
-          f"infeasible: {c.infeasible}  feasible: {c.feasible}")
-    print(f"this run: {summary.wall_time_s:.1f} s wall; content hash {summary.content_hash[:16]}; "
-          f"manifest {args.out / 'manifest.json'}")
+    print(
+        f"grid points in domain: {c.candidates}  skipped: {c.skipped}  attempted: {c.attempted}  "
+        f"infeasible: {c.infeasible}  feasible: {c.feasible}"
+    )
+    print(
+        f"this run: {summary.wall_time_s:.1f} s wall; content hash {summary.content_hash[:16]}; "
+        f"manifest {args.out / 'manifest.json'}"
+    )
     return 0

@@ -41,9 +41,7 @@ class TaskGrid:
 
     def query(self, i: int, j: int, k: int) -> np.ndarray:
         """The query [v0, delta0, xf, yf, thetaf] at lattice position (i, j, k)."""
-        return np.array(
-            [self.v0, self.delta0, self.ix[i] * self.xf_step, self.iy[j] * self.yf_step, self.thetaf[k]]
-        )
+        return np.array([self.v0, self.delta0, self.ix[i] * self.xf_step, self.iy[j] * self.yf_step, self.thetaf[k]])
 
 
 def initial_state_admissible(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> bool:

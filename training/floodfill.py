@@ -10,7 +10,6 @@ endpoints), so that a layer the flood does not reach through its neighbours is s
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 
@@ -142,4 +141,4 @@ def _drain(
                 queue.append((key, sol))
 
 
-assert N_NODES == _TIME_FRACTION.size
+assert _TIME_FRACTION.size == N_NODES

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
 from service.atomic import atomic_write_bytes, atomic_write_json
+from service.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
 from service.errors import MpRbfnError
 from training.domain import task_grid
 
@@ -151,7 +151,7 @@ def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
     grid.admissible[:, :, ~in_theta] = False
     result, attempted = flood_fill(_ocp_for(settings), grid)  # type: ignore[arg-type]
     n_feas = len(result.feasible_queries)
-    arrays = {
+    arrays: dict[str, np.ndarray] = {
         "queries": _stack(result.feasible_queries, (5,)).astype(np.float32),
         "trajectories": _stack(result.trajectories, (N_NODES, 5)).astype(np.float32),
         "accelerations": _stack(result.accelerations, (N_NODES,)).astype(np.float32),
@@ -263,9 +263,9 @@ def generate(
     run_counts = TaskCounts()
     if pending and (max_count is None or counts.feasible < max_count):
         with make_executor(workers, scheduler) as (executor, slots):
-            for name, payload, task_counts in _run_bounded(executor, pending, 2 * slots, lambda: (
-                max_count is not None and counts.feasible >= max_count
-            )):
+            for name, payload, task_counts in _run_bounded(
+                executor, pending, 2 * slots, lambda: max_count is not None and counts.feasible >= max_count
+            ):
                 tc = TaskCounts(**task_counts)  # type: ignore[arg-type]
                 _write_shard(out_dir, name, payload, tc)
                 counts.add(tc)
@@ -331,7 +331,11 @@ def write_manifest(out_dir: Path, settings: GeneratorSettings, counts: TaskCount
         "last_run_wall_time_s": run_wall_s,
         "shards": sorted(p.stem for p in (out_dir / SHARD_DIR).glob("shard-*.npz")),
         "content_hash": content_hash,
-        "versions": {"casadi": casadi.__version__, "numpy": np.__version__, "python": platform.python_version()},
+        "versions": {
+            "casadi": getattr(casadi, "__version__", "?"),
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
         "host": {"cpus": os.cpu_count(), "machine": platform.machine()},
     }
     atomic_write_json(out_dir / MANIFEST_FILE, manifest)

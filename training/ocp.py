@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -156,9 +156,7 @@ class JerkOptimalOcp:
         # g-g value is zero too; only its state bounds remain.
         w.append(xs[-1])
         self.n_w = int(sum(v.numel() for v in w))
-        self._g_is_dynamics = np.concatenate(
-            [np.r_[np.ones(NX, bool), np.zeros(1, bool)] for _ in range(N_INTERVALS)]
-        )
+        self._g_is_dynamics = np.concatenate([np.r_[np.ones(NX, bool), np.zeros(1, bool)] for _ in range(N_INTERVALS)])
         self.n_g = self._g_is_dynamics.size
         self._lbg = np.where(self._g_is_dynamics, 0.0, -np.inf)
         self._ubg = np.where(self._g_is_dynamics, 0.0, 1.0)
@@ -171,8 +169,8 @@ class JerkOptimalOcp:
         self.state_index = (np.arange(N_NODES)[:, None] * stride + np.arange(NX)[None, :]).astype(np.int64)
         self.control_index = (np.arange(N_INTERVALS)[:, None] * stride + NX + np.arange(NU)[None, :]).astype(np.int64)
 
-    def _solver_options(self, tol: float, warm: bool = False) -> dict[str, object]:
-        common: dict[str, object] = {"print_time": False, "error_on_fail": False}
+    def _solver_options(self, tol: float, warm: bool = False) -> dict[str, Any]:
+        common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
         if self.solver_name == "ipopt":
             return common | {
                 "ipopt": {
@@ -254,7 +252,7 @@ class JerkOptimalOcp:
         """Solve for one query [v0, delta0, xf, yf, thetaf]; warm-start from a neighbouring solution."""
         query = np.asarray(query, dtype=np.float64).reshape(5)
         lbx, ubx = self.bounds(query)
-        args: dict[str, object] = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
+        args: dict[str, Any] = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
         solver = self._solver
         if warm_start is not None:
             args["x0"] = np.clip(warm_start.primal, lbx, ubx)

@@ -34,8 +34,8 @@ def load_queries(path: Path) -> np.ndarray:
 def _load_csv(path: Path) -> np.ndarray:
     lines = [ln.split("#", 1)[0].strip() for ln in path.read_text().splitlines()]
     rows = [ln for ln in lines if ln]
-    if rows and any(ch.isalpha() for ch in rows[0].replace("nan", "").replace("inf", "")):
-        rows = rows[1:]  # header
+    if rows and not any(_is_number(c) for c in rows[0].split(",")):
+        rows = rows[1:]  # a header: no cell of it is a number
     if not rows:
         raise InvalidQueryError(f"{path}: no queries in file")
     out = []
@@ -48,3 +48,11 @@ def _load_csv(path: Path) -> np.ndarray:
         if len(cells) != 5:
             raise InvalidQueryError(f"{path}: data row {lineno} has {len(cells)} values, expected 5: {row!r}")
     return np.asarray(out)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

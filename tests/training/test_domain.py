@@ -53,7 +53,9 @@ def _rejected_probes(v0: float, delta0: float) -> list[np.ndarray]:
     return probes
 
 
-@pytest.mark.parametrize("v0, delta0", [(28.0, 0.0), (24.0, 0.05), (12.0, 0.2), (6.0, 0.9), (2.0, -1.0), (1.0, 0.5), (3.0, -0.8)])
+@pytest.mark.parametrize(
+    "v0, delta0", [(28.0, 0.0), (24.0, 0.05), (12.0, 0.2), (6.0, 0.9), (2.0, -1.0), (1.0, 0.5), (3.0, -0.8)]
+)
 def test_screened_out_points_are_infeasible(ocp: JerkOptimalOcp, v0: float, delta0: float) -> None:
     probes = _rejected_probes(v0, delta0)
     assert probes, "the sample must contain rejected points"
@@ -67,7 +69,7 @@ def test_heading_bound_is_wide_at_low_speed_and_narrow_at_high_speed() -> None:
     lo_fast, hi_fast = heading_bounds(28.0, 0.0)
     assert hi_slow > 1.6 and lo_slow < -1.6
     assert hi_fast < 1.6 and lo_fast > -1.6
-    lo_right, hi_right = heading_bounds(3.0, -0.8)
+    _, hi_right = heading_bounds(3.0, -0.8)
     assert hi_right < hi_slow  # starting with a right turn, less left turn is reachable
 
 

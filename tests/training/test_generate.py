@@ -110,4 +110,3 @@ def test_max_count_stops_early(tmp_path: Path) -> None:
     summary = generate(tmp_path, TINY, workers=1, max_count=1)
     # Tasks already handed to the pool (two per worker) finish; no new ones start.
     assert 1 <= summary.tasks_run <= 2 < summary.tasks_total and summary.counts.feasible >= 1
-

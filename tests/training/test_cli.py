@@ -1,0 +1,111 @@
+"""``mp-rbfn solve`` and ``mp-rbfn generate`` as a user runs them: real processes, real files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def mp_rbfn(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "mp_rbfn.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_help_explains_every_subcommand() -> None:
+    for cmd in ([], ["solve"], ["generate"]):
+        out = mp_rbfn(*cmd, "--help")
+        assert out.returncode == 0
+    assert "V0 DELTA0 XF YF THETAF" in mp_rbfn("solve", "--help").stdout
+    assert "resume" in mp_rbfn("generate", "--help").stdout
+
+
+def test_solve_one_query_prints_the_trajectory_as_json() -> None:
+    out = mp_rbfn("solve", "10", "0", "30", "0", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["feasible"] is True
+    traj = np.array(report["trajectory"])
+    assert traj.shape == (31, 5)
+    np.testing.assert_allclose(traj[:, 2], 10.0, atol=1e-6)  # v column
+
+
+def test_solve_reports_an_unreachable_query_as_infeasible() -> None:
+    out = mp_rbfn("solve", "28", "0", "3", "0", "0")
+    assert out.returncode == 1
+    assert "feasible=False" in out.stdout and "INFEASIBLE" in out.stderr
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".csv"])
+def test_solve_a_file_on_two_workers(tmp_path: Path, suffix: str) -> None:
+    queries = np.array([[10, 0, 30, 0, 0], [28, 0, 3, 0, 0], [8, 0.1, 21, 5, 0.64], [5, -0.2, 15, -3, -0.64]], float)
+    src = tmp_path / f"q{suffix}"
+    if suffix == ".npy":
+        np.save(src, queries)
+    else:
+        src.write_text("v0,delta0,xf,yf,thetaf\n" + "\n".join(",".join(map(str, q)) for q in queries) + "\n")
+    out_file = tmp_path / "result.npz"
+    out = mp_rbfn("solve", "--queries", str(src), "--out", str(out_file), "--workers", "2")
+    assert out.returncode == 0, out.stderr
+    with np.load(out_file) as data:
+        np.testing.assert_allclose(data["queries"], queries)
+        assert data["feasible"].tolist() == [True, False, True, True]
+        assert data["trajectories"].shape == (4, 31, 5) and data["trajectories"].dtype == np.float32
+        assert np.isnan(data["trajectories"][1]).all() and np.isfinite(data["trajectories"][[0, 2, 3]]).all()
+        np.testing.assert_allclose(data["trajectories"][:, -1, [0, 1, 4]][data["feasible"]], queries[[0, 2, 3], 2:],
+                                   atol=1e-4)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("1,2,3\n", "3 values, expected 5"),
+        ("10,0,30,0,abc\n", "not numeric"),
+        ("10,0,30,nan,0\n", "yf is nan"),
+        ("-1,0,30,0,0\n", "v0 = -1.0 m/s is negative"),
+        ("10,1.5,30,0,0\n", "steering limit"),
+        ("", "no queries"),
+    ],
+)
+def test_bad_query_files_get_a_clear_error(tmp_path: Path, content: str, message: str) -> None:
+    src = tmp_path / "bad.csv"
+    src.write_text(content)
+    out = mp_rbfn("solve", "--queries", str(src), "--out", str(tmp_path / "r.npz"))
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert not (tmp_path / "r.npz").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["solve", "1", "2"], "a query is 5 numbers"),
+        (["solve", "nan", "0", "30", "0", "0"], "v0 is nan"),
+        (["solve", "-3", "0", "30", "0", "0"], "negative"),
+        (["solve", "--queries", "missing.npy", "--out", "x.npz"], "no such file"),
+        (["generate", "--out", "x", "--v0", "-2", "3"], "v0_range"),
+        (["generate", "--out", "x", "--fraction", "1.5"], "fraction"),
+    ],
+)
+def test_bad_arguments_get_a_clear_error(tmp_path: Path, args: list[str], message: str) -> None:
+    out = subprocess.run([sys.executable, "-m", "mp_rbfn.cli", *args], capture_output=True, text=True, cwd=tmp_path,
+                         timeout=120)  # fmt: skip
+    assert out.returncode == 2
+    assert message in out.stderr
+
+
+def test_unknown_option_is_refused() -> None:
+    out = mp_rbfn("generate", "--out", "x", "--colour", "blue")
+    assert out.returncode == 2 and "unrecognized arguments: --colour" in out.stderr
+
+
+def test_generate_runs_a_small_slice_and_prints_a_summary(tmp_path: Path) -> None:
+    out = mp_rbfn("generate", "--out", str(tmp_path / "d"), "--v0", "3", "3", "--delta0", "0", "0",
+                  "--thetaf", "0", "0", "--workers", "1", "--no-progress")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "feasible:" in out.stdout and "content hash" in out.stdout
+    manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert manifest["counts"]["feasible"] > 0
