@@ -25,6 +25,7 @@ import datetime as dt
 import os
 import platform
 import re
+import resource
 import shlex
 import subprocess
 import sys
@@ -244,6 +245,7 @@ class MethodStats:
     name: str
     wall_s: list[float] = field(default_factory=list)  # per query, the full call
     solver_s: list[float] = field(default_factory=list)  # per query, the solver alone (where known)
+    cpu_s: list[float] = field(default_factory=list)  # per query, process CPU time of the full call
     feasible: list[bool] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
@@ -260,6 +262,10 @@ class MethodStats:
     def p90_ms(self) -> float:
         ms = self.feasible_wall_ms()
         return float(np.percentile(ms, 90)) if ms.size else float("nan")
+
+    def median_cpu_ms(self) -> float:
+        ms = [1e3 * s for s, f in zip(self.cpu_s, self.feasible, strict=True) if f]
+        return float(np.median(ms)) if ms else float("nan")
 
     def median_solver_ms(self) -> float:
         ms = [1e3 * s for s, f in zip(self.solver_s, self.feasible, strict=True) if f]
@@ -319,7 +325,9 @@ def time_solvers(queries: np.ndarray, max_iter: int, log: Callable[[str], None])
 
     naive_build: list[float] = []
     for i, query in enumerate(queries):
+        c0 = time.process_time()
         res = naive_solve(query, *guess(query))
+        naive.cpu_s.append(time.process_time() - c0)
         naive.wall_s.append(res.total_s)
         naive.solver_s.append(res.total_s - res.build_s)
         naive_build.append(res.build_s)
@@ -328,11 +336,12 @@ def time_solvers(queries: np.ndarray, max_iter: int, log: Callable[[str], None])
         naive.trajectories.append(res.trajectory())
         naive.costs.append(res.cost)
         for solver, ocp in ours.items():
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             sol = ocp.solve(query)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             st = results[solver]
             st.wall_s.append(wall)
+            st.cpu_s.append(cpu)
             st.solver_s.append(sol.solve_time_s)
             st.feasible.append(sol.feasible)
             st.iterations.append(sol.iterations)
@@ -357,10 +366,31 @@ class Throughput:
     attempted: int
     wall_s: float
     solve_s: float
+    worker_cpu_s: float  # user + system CPU time of the worker processes
+    load_before: tuple[float, float, float]  # os.getloadavg() before and after the run
+    load_after: tuple[float, float, float]
 
     @property
     def feasible_per_s(self) -> float:
         return self.feasible / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def cpu_utilisation(self) -> float:
+        """Share of the workers' wall-clock slots they spent on a CPU (< 1: waiting, e.g. for a busy core)."""
+        return self.worker_cpu_s / (self.wall_s * self.workers) if self.wall_s > 0 else float("nan")
+
+    @property
+    def feasible_per_cpu_s(self) -> float:
+        return self.feasible / self.worker_cpu_s if self.worker_cpu_s > 0 else float("nan")
+
+    @property
+    def dedicated_feasible_per_s(self) -> float:
+        """Estimate for `workers` dedicated cores: the CPU-time rate times the worker count."""
+        return self.feasible_per_cpu_s * self.workers
+
+    @property
+    def dedicated_grid_hours(self) -> float:
+        return GRID_FEASIBLE_MPS / self.dedicated_feasible_per_s / 3600.0
 
     @property
     def infeasible_per_feasible(self) -> float:
@@ -371,12 +401,31 @@ class Throughput:
         return GRID_FEASIBLE_MPS / self.feasible_per_s / 3600.0
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def measure_throughput(settings: GeneratorSettings, workers: int) -> Throughput:
+    """One generation run; the worker processes' CPU time is read from RUSAGE_CHILDREN after the pool exits."""
+    load_before = os.getloadavg()
+    cpu0 = _children_cpu_s()
     with tempfile.TemporaryDirectory(prefix="bench-ocp-") as tmp:
         summary: RunSummary = generate(Path(tmp) / "dataset", settings, workers=workers)
+    worker_cpu = _children_cpu_s() - cpu0
     c = summary.counts
     return Throughput(
-        settings, workers, summary.tasks_run, c.feasible, c.infeasible, c.attempted, summary.wall_time_s, c.solve_time_s
+        settings=settings,
+        workers=workers,
+        tasks=summary.tasks_run,
+        feasible=c.feasible,
+        infeasible=c.infeasible,
+        attempted=c.attempted,
+        wall_s=summary.wall_time_s,
+        solve_s=c.solve_time_s,
+        worker_cpu_s=worker_cpu,
+        load_before=load_before,
+        load_after=os.getloadavg(),
     )
 
 

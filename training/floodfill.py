@@ -19,7 +19,7 @@ from service.contract import HORIZON_S, N_NODES, TIME_GRID
 from training.domain import TaskGrid
 from training.ocp import ITHETA, IX, IY, JerkOptimalOcp, Solution
 
-_NEIGHBOURS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+_NEIGHBOURS = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
 _TIME_FRACTION = TIME_GRID / HORIZON_S  # [31], 0 .. 1
 
 
@@ -88,7 +88,7 @@ def flood_fill(ocp: JerkOptimalOcp, grid: TaskGrid, retry_cold: bool = True) -> 
     result = FloodResult()
     attempted = np.zeros_like(grid.admissible)
     feasible = np.zeros_like(grid.admissible)
-    shape = np.array(grid.admissible.shape)
+    shape = grid.admissible.shape
     # Layers in order of |thetaf|, small turns first: their seeds succeed most often.
     layer_order = np.argsort(np.abs(grid.thetaf), kind="stable")
     queue: deque[tuple[tuple[int, int, int], Solution | None]] = deque()
@@ -112,7 +112,7 @@ def _drain(
     queue: deque[tuple[tuple[int, int, int], Solution | None]],
     attempted: np.ndarray,
     feasible: np.ndarray,
-    shape: np.ndarray,
+    shape: tuple[int, ...],
     result: FloodResult,
     retry_cold: bool,
 ) -> None:
@@ -131,11 +131,11 @@ def _drain(
         if not sol.feasible:
             continue
         feasible[point] = True
-        for step in _NEIGHBOURS:
-            nb = np.asarray(point) + step
-            if np.any(nb < 0) or np.any(nb >= shape):
+        i, j, k = point
+        for di, dj, dk in _NEIGHBOURS:
+            key = (i + di, j + dj, k + dk)
+            if not (0 <= key[0] < shape[0] and 0 <= key[1] < shape[1] and 0 <= key[2] < shape[2]):
                 continue
-            key = (int(nb[0]), int(nb[1]), int(nb[2]))
             if grid.admissible[key] and not attempted[key]:
                 attempted[key] = True
                 queue.append((key, sol))

@@ -138,6 +138,11 @@ class JerkOptimalOcp:
         self.max_iter = max_iter
         self._build(tol)
         self._lbx_template, self._ubx_template = self._path_bounds()
+        first, last = self.state_index[0], self.state_index[-1]
+        self._fixed_index = np.array(
+            [first[IX], first[IY], first[ITHETA], first[IV], first[IDELTA],
+             last[IX], last[IY], last[ITHETA], last[IDELTA], last[IA]]
+        )  # fmt: skip
 
     # --- variables, dynamics, path constraints, cost -----------------------------------------
     def _build(self, tol: float) -> None:
@@ -207,18 +212,14 @@ class JerkOptimalOcp:
         return lbx, ubx
 
     def bounds(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Variable bounds for one query: path bounds plus the fixed boundary states."""
+        """Variable bounds for one query: path bounds plus the fixed boundary states (eqs. 9, 10)."""
         v0, delta0, xf, yf, thetaf = (float(q) for q in query)
         lbx, ubx = self._lbx_template.copy(), self._ubx_template.copy()
-        first, last = self.state_index[0], self.state_index[-1]
-        fixed = {
-            first[IX]: 0.0, first[IY]: 0.0, first[ITHETA]: 0.0, first[IV]: v0, first[IDELTA]: delta0,
-            last[IX]: xf, last[IY]: yf, last[ITHETA]: thetaf, last[IDELTA]: 0.0, last[IA]: 0.0,
-        }  # fmt: skip
-        idx = np.fromiter(fixed.keys(), dtype=np.int64)
-        val = np.fromiter(fixed.values(), dtype=np.float64)
-        lbx[idx] = val
-        ubx[idx] = val
+        # x(0) = y(0) = theta(0) = 0, v(0) = v0, delta(0) = delta0; x(T) = xf, y(T) = yf,
+        # theta(T) = thetaf, delta(T) = 0, a(T) = 0.
+        values = np.array([0.0, 0.0, 0.0, v0, delta0, xf, yf, thetaf, 0.0, 0.0])
+        lbx[self._fixed_index] = values
+        ubx[self._fixed_index] = values
         return lbx, ubx
 
     # --- initial guess --------------------------------------------------------------------------
