@@ -385,7 +385,8 @@ class Throughput:
 
     @property
     def dedicated_feasible_per_s(self) -> float:
-        """Estimate for `workers` dedicated cores: the CPU-time rate times the worker count."""
+        """Full-occupancy estimate: the CPU-time rate times the worker count, i.e. every worker busy on its own
+        core all the time (no waiting for a core, no idle tail once fewer tasks than workers remain)."""
         return self.feasible_per_cpu_s * self.workers
 
     @property
@@ -451,6 +452,7 @@ def machine_info() -> dict[str, str]:
         "python": platform.python_version(),
         "casadi": str(getattr(ca, "__version__", "unknown")),
         "numpy": np.__version__,
+        "load_start": f"{os.getloadavg()[0]:.2f}",
         "os": f"{platform.system()} {platform.release()} {platform.machine()}",
     }
 
@@ -505,7 +507,8 @@ def render_report(
         f"- Date: {date}",
         f"- Machine: {machine['nproc']} CPUs ({machine['cpu']}), {machine['os']}; "
         f"Python {machine['python']}, CasADi {machine['casadi']}, NumPy {machine['numpy']}",
-        "- Timings are wall-clock on a shared machine (another process may use a core at times), so they are noisy.",
+        "- Timings are wall-clock on a shared machine (another process may use a core at times), so they are noisy; "
+        f"1-min load average at the start {machine['load_start']}. CPU-time figures are given beside them.",
         "",
         "### Queries",
         "",
@@ -531,18 +534,20 @@ def render_report(
         "the three methods ran interleaved query by query. Trajectory differences are max |Δ| over the 31 x 5 "
         "served samples (m, m/s, rad), over the queries feasible in both.",
         "",
-        "| method | build (one-off) | median ms | p90 ms | solver-only median ms | median iters | feasible "
-        "| max abs Δ traj vs naive | median of per-query max Δ | max rel. cost Δ | speed ratio naive/ours |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| method | build (one-off) | median ms | p90 ms | CPU median ms | solver-only median ms | median iters "
+        "| feasible | max abs Δ traj vs naive | median of per-query max Δ | max rel. cost Δ | speed ratio naive/ours |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         f"| naive Opti + IPOPT | {1e3 * naive.build_s:.0f} ms per query (in the time) | {_fmt(naive.median_ms(), 1)} "
-        f"| {_fmt(naive.p90_ms(), 1)} | {_fmt(naive.median_solver_ms(), 1)} (nlpsol creation + IPOPT) "
+        f"| {_fmt(naive.p90_ms(), 1)} | {_fmt(naive.median_cpu_ms(), 1)} "
+        f"| {_fmt(naive.median_solver_ms(), 1)} (nlpsol creation + IPOPT) "
         f"| {np.median(naive.iterations):.0f} | {sum(naive.feasible)}/{n} | — | — | — | 1 |",
     ]
     for key, st in (("fatrop", fatrop), ("ipopt", ipopt)):
         c = comparisons[key]
         lines.append(
             f"| ours {key} | {st.build_s:.2f} s | {_fmt(st.median_ms())} | {_fmt(st.p90_ms())} "
-            f"| {_fmt(st.median_solver_ms())} | {np.median(st.iterations):.0f} | {sum(st.feasible)}/{n} "
+            f"| {_fmt(st.median_cpu_ms())} | {_fmt(st.median_solver_ms())} | {np.median(st.iterations):.0f} "
+            f"| {sum(st.feasible)}/{n} "
             f"| {c.max_abs_traj:.1e} | {c.median_max_abs_traj:.1e} | {c.max_rel_cost:.1e} | {speedup[key]:.1f}x |"
         )
     c_fi = comparisons["fatrop-vs-ipopt"]
@@ -583,10 +588,18 @@ def render_report(
         f"({_fmt(tp.feasible_per_s / tp.workers, 1)} per worker) |",
         f"| mean solver time per attempted solve (warm-started) | {_fmt(1e3 * tp.solve_s / max(tp.attempted, 1))} ms |",
         f"| projected whole grid ({GRID_FEASIBLE_MPS / 1e6:.1f} M feasible MPs) | {_fmt(tp.grid_hours, 1)} h |",
+        f"| worker CPU time (user + sys) | {tp.worker_cpu_s:.1f} s ({tp.cpu_utilisation:.0%} of {tp.workers} x wall) |",
+        f"| load average (1 min) before / after | {tp.load_before[0]:.2f} / {tp.load_after[0]:.2f} |",
+        f"| feasible MPs per worker CPU second | {_fmt(tp.feasible_per_cpu_s, 1)} |",
+        f"| full-occupancy estimate on {tp.workers} cores (CPU-time rate x {tp.workers}) "
+        f"| {_fmt(tp.dedicated_feasible_per_s, 1)} /s, whole grid {_fmt(tp.dedicated_grid_hours, 1)} h |",
         "",
         f"Projection assumption: the whole grid has about {GRID_FEASIBLE_MPS / 1e6:.1f} M feasible MPs (SPEC) and is "
         f"generated at this slice's rate of feasible MPs per second with the same {tp.workers} workers, i.e. the "
-        "infeasible-per-feasible ratio and the cost per solve of this slice hold over the grid.",
+        "infeasible-per-feasible ratio and the cost per solve of this slice hold over the grid. The full-occupancy "
+        "estimate removes the time the workers spent not computing: waiting for a core (other processes on this "
+        "machine) and idling in the slice's tail once fewer tasks than workers remain (negligible for the ~600 tasks "
+        "of the whole grid). CPU time itself still carries some contention (shared caches), so it is no upper bound.",
         "",
         "### Targets",
         "",
@@ -597,9 +610,12 @@ def render_report(
         f"| >= {TARGET_SPEEDUP:g}x faster than naive (ours fatrop, medians) | {_fmt(speedup['fatrop'], 1)}x "
         f"| {_met(speedup['fatrop'] >= TARGET_SPEEDUP)} |",
         f"| >= {TARGET_MPS_PER_S:g} feasible MPs/s on 2 cores | {_fmt(tp.feasible_per_s, 1)} /s on {tp.workers} "
-        f"workers | {_met(tp.feasible_per_s >= TARGET_MPS_PER_S and tp.workers <= 2)} |",
+        f"workers (full-occupancy estimate {_fmt(tp.dedicated_feasible_per_s, 1)} /s) "
+        f"| {_met(tp.feasible_per_s >= TARGET_MPS_PER_S and tp.workers <= 2)} "
+        f"(estimate: {_met(tp.dedicated_feasible_per_s >= TARGET_MPS_PER_S and tp.workers <= 2)}) |",
         f"| whole grid < {TARGET_GRID_HOURS:g} h | {_fmt(tp.grid_hours, 1)} h "
-        f"| {_met(tp.grid_hours < TARGET_GRID_HOURS)} |",
+        f"(full-occupancy estimate {_fmt(tp.dedicated_grid_hours, 1)} h) | {_met(tp.grid_hours < TARGET_GRID_HOURS)} "
+        f"(estimate: {_met(tp.dedicated_grid_hours < TARGET_GRID_HOURS)}) |",
         "",
     ]
     return "\n".join(lines)
@@ -698,11 +714,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     for key in ("naive", "fatrop", "ipopt"):
         st = results[key]
-        log(f"  {st.name}: median {st.median_ms():.2f} ms, p90 {st.p90_ms():.2f} ms, feasible {sum(st.feasible)}/{n}")
+        log(
+            f"  {st.name}: median {st.median_ms():.2f} ms (CPU {st.median_cpu_ms():.2f}), p90 {st.p90_ms():.2f} ms, "
+            f"feasible {sum(st.feasible)}/{n}"
+        )
     slice_settings = QUICK_SLICE if args.quick else FULL_SLICE
     log(f"[4/4] dataset throughput on {len(slice_settings.tasks())} tasks with {args.workers} workers ...")
     throughput = measure_throughput(slice_settings, args.workers)
-    log(f"  {throughput.feasible} feasible MPs in {throughput.wall_s:.1f} s = {throughput.feasible_per_s:.1f} /s")
+    log(
+        f"  {throughput.feasible} feasible MPs in {throughput.wall_s:.1f} s = {throughput.feasible_per_s:.1f} /s "
+        f"(workers on CPU {throughput.cpu_utilisation:.0%}; full-occupancy estimate "
+        f"{throughput.dedicated_feasible_per_s:.1f} /s)"
+    )
     report = render_report(args, argv, selection, results, comparisons, throughput, date, machine)
     print(report)
     if args.out_md is not None:

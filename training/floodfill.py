@@ -83,7 +83,7 @@ def seed_points(grid: TaskGrid, k: int) -> list[tuple[int, int, int]]:
     return seeds
 
 
-def flood_fill(ocp: JerkOptimalOcp, grid: TaskGrid, retry_cold: bool = True) -> tuple[FloodResult, np.ndarray]:
+def flood_fill(ocp: JerkOptimalOcp, grid: TaskGrid) -> tuple[FloodResult, np.ndarray]:
     """Solve the task; returns the result and the [n_x, n_y, n_theta] mask of attempted points."""
     result = FloodResult()
     attempted = np.zeros_like(grid.admissible)
@@ -100,7 +100,7 @@ def flood_fill(ocp: JerkOptimalOcp, grid: TaskGrid, retry_cold: bool = True) -> 
                 continue
             attempted[seed] = True
             queue.append((seed, None))
-            _drain(ocp, grid, queue, attempted, feasible, shape, result, retry_cold)
+            _drain(ocp, grid, queue, attempted, feasible, shape, result)
             if feasible[:, :, k].any():
                 break
     return result, attempted
@@ -114,19 +114,15 @@ def _drain(
     feasible: np.ndarray,
     shape: tuple[int, ...],
     result: FloodResult,
-    retry_cold: bool,
 ) -> None:
     """Breadth-first growth from the queued points until no feasible point has unvisited neighbours."""
     while queue:
         point, parent = queue.popleft()
         query = grid.query(*point)
         warm = shifted_warm_start(ocp, parent, query) if parent is not None else None
+        # No cold retry when a warm start fails: measured, it rescued 0.3% of the boundary points
+        # at twice the cost of every infeasible one (docs/benchmarks.md).
         sol = ocp.solve(query, warm_start=warm)
-        if retry_cold and not sol.feasible and warm is not None:
-            # A warm start far from the new optimum can stall; the cold guess decides.
-            cold = ocp.solve(query)
-            result.solve_time_s += sol.solve_time_s
-            sol = cold
         result.record(sol)
         if not sol.feasible:
             continue
