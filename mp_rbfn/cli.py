@@ -37,7 +37,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return int(args.handler(args) or 0)
-    except MpRbfnError as exc:
+    except (MpRbfnError, OSError) as exc:
+        # OSError: a path the user gave is a directory, unwritable, missing, ...
         print(f"mp-rbfn {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -121,6 +121,8 @@ def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.nd
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != len(QUERY_FIELDS):
         raise InvalidQueryError(f"queries must have shape [N, 5] ({', '.join(QUERY_FIELDS)}), got {list(arr.shape)}")
+    if arr.shape[0] == 0:
+        raise InvalidQueryError("no queries: the batch is empty")
     bad = ~np.isfinite(arr)
     if bad.any():
         row, col = map(int, np.argwhere(bad)[0])
@@ -129,6 +131,10 @@ def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.nd
     if negative.size:
         row = int(negative[0])
         raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s is negative (the vehicle drives forward)")
+    fast = np.nonzero(arr[:, 0] > vehicle.v_max_m_s)[0]
+    if fast.size:
+        row = int(fast[0])
+        raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s exceeds v_max = {vehicle.v_max_m_s} m/s")
     steer = np.nonzero(np.abs(arr[:, 1]) > vehicle.delta_max_rad)[0]
     if steer.size:
         row = int(steer[0])

@@ -88,6 +88,11 @@ class GeneratorSettings:
         v0s = [v for v in self.grid.v0_values() if self.v0_range[0] - 1e-9 <= v <= self.v0_range[1] + 1e-9]
         d0s = [d for d in self.grid.delta0_values() if self.delta0_range[0] - 1e-9 <= d <= self.delta0_range[1] + 1e-9]
         tasks = [Task(float(v), float(d), self) for v in v0s for d in d0s]
+        if not tasks:
+            raise GenerationError(
+                f"no grid values of v0 in {self.v0_range} and delta0 in {self.delta0_range} "
+                f"(grid steps {self.grid.v0_step} m/s and {self.grid.delta0_step} rad)"
+            )
         if self.fraction < 1.0:
             rng = np.random.default_rng(self.seed)
             keep = max(1, round(self.fraction * len(tasks)))
@@ -195,7 +200,10 @@ def make_executor(workers: int, scheduler: str | None) -> Iterator[tuple[cf.Exec
             slots = max(1, sum(client.nthreads().values()))
             yield client.get_executor(pure=False), slots
         return
-    with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+    # spawn, not fork: a forked worker would inherit the run's lock and keep it after a killed run.
+    import multiprocessing
+
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         yield pool, workers
 
 
@@ -222,9 +230,12 @@ def prepare_out_dir(out_dir: Path, settings: GeneratorSettings) -> set[str]:
     shard_dir = out_dir / SHARD_DIR
     shard_dir.mkdir(parents=True, exist_ok=True)
     settings_path = out_dir / SETTINGS_FILE
-    wanted = settings.to_json()
+    wanted = _identity(settings)
     if settings_path.exists():
-        have = json.loads(settings_path.read_text())
+        try:
+            have = json.loads(settings_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise GenerationError(f"{settings_path} is corrupt ({exc}); delete the directory to start over") from None
         if have != json.loads(json.dumps(wanted)):
             raise GenerationError(
                 f"{out_dir} holds a dataset generated with other settings ({settings_path}); "
@@ -235,6 +246,30 @@ def prepare_out_dir(out_dir: Path, settings: GeneratorSettings) -> set[str]:
     for stale in shard_dir.glob(".*.tmp"):
         stale.unlink()  # a temp file is a write that never completed; its task reruns
     return {p.stem for p in shard_dir.glob("shard-*.npz")}
+
+
+def _identity(settings: GeneratorSettings) -> dict[str, object]:
+    """What makes two runs' shards interchangeable: the settings, the shard format, the solver build."""
+    import casadi
+
+    return {
+        "settings": settings.to_json(),
+        "format_version": FORMAT_VERSION,
+        "casadi": getattr(casadi, "__version__", "?"),
+    }
+
+
+@contextmanager
+def _exclusive(out_dir: Path) -> Iterator[None]:
+    """One run per output directory: a second would delete the first's temp files and redo its tasks."""
+    import fcntl
+
+    with open(out_dir / ".lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise GenerationError(f"another mp-rbfn generate is running on {out_dir}") from None
+        yield
 
 
 def generate(
@@ -250,8 +285,22 @@ def generate(
     if workers < 1:
         raise GenerationError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir)
-    done = prepare_out_dir(out_dir, settings)
     tasks = settings.tasks()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out_dir):
+        return _generate_locked(out_dir, settings, tasks, workers, scheduler, max_count, progress)
+
+
+def _generate_locked(
+    out_dir: Path,
+    settings: GeneratorSettings,
+    tasks: list[Task],
+    workers: int,
+    scheduler: str | None,
+    max_count: int | None,
+    progress: Callable[[int, TaskCounts], None] | None,
+) -> RunSummary:
+    done = prepare_out_dir(out_dir, settings)
     pending = [t for t in tasks if t.name not in done]
     counts = TaskCounts()
     for name in sorted(done):
@@ -274,7 +323,8 @@ def generate(
                 if progress:
                     progress(finished, counts)
     wall = time.perf_counter() - t0
-    content_hash = write_manifest(out_dir, settings, counts, run_wall_s=wall)
+    complete = len(list((out_dir / SHARD_DIR).glob("shard-*.npz"))) == len(tasks)
+    content_hash = write_manifest(out_dir, settings, counts, run_wall_s=wall, complete=complete, max_count=max_count)
     return RunSummary(out_dir, counts, len(tasks), len(tasks) - len(pending), finished - (len(tasks) - len(pending)),
                       wall, content_hash)  # fmt: skip
 
@@ -317,7 +367,14 @@ def dataset_hash(out_dir: Path) -> str:
     return digest.hexdigest()
 
 
-def write_manifest(out_dir: Path, settings: GeneratorSettings, counts: TaskCounts, run_wall_s: float) -> str:
+def write_manifest(
+    out_dir: Path,
+    settings: GeneratorSettings,
+    counts: TaskCounts,
+    run_wall_s: float,
+    complete: bool = True,
+    max_count: int | None = None,
+) -> str:
     content_hash = dataset_hash(out_dir)
     import casadi
 
@@ -328,6 +385,9 @@ def write_manifest(out_dir: Path, settings: GeneratorSettings, counts: TaskCount
         "vehicle": VEHICLE.as_dict(),
         "state_order": list(STATE_ORDER),
         "counts": asdict(counts),
+        # False while tasks are missing (interrupted, or stopped by --max-count): resume to complete.
+        "complete": complete,
+        "max_count": max_count,
         "last_run_wall_time_s": run_wall_s,
         "shards": sorted(p.stem for p in (out_dir / SHARD_DIR).glob("shard-*.npz")),
         "content_hash": content_hash,

@@ -32,7 +32,11 @@ def load_queries(path: Path) -> np.ndarray:
 
 
 def _load_csv(path: Path) -> np.ndarray:
-    lines = [ln.split("#", 1)[0].strip() for ln in path.read_text().splitlines()]
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InvalidQueryError(f"{path}: not a text CSV file") from None
+    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
     rows = [ln for ln in lines if ln]
     if rows and not any(_is_number(c) for c in rows[0].split(",")):
         rows = rows[1:]  # a header: no cell of it is a number

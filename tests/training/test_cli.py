@@ -67,6 +67,7 @@ def test_solve_a_file_on_two_workers(tmp_path: Path, suffix: str) -> None:
         ("10,0,30,nan,0\n", "yf is nan"),
         ("-1,0,30,0,0\n", "v0 = -1.0 m/s is negative"),
         ("10,1.5,30,0,0\n", "steering limit"),
+        ("29,0,30,0,0\n", "exceeds v_max = 28.0 m/s"),
         ("", "no queries"),
     ],
 )
@@ -88,6 +89,8 @@ def test_bad_query_files_get_a_clear_error(tmp_path: Path, content: str, message
         (["solve", "--queries", "missing.npy", "--out", "x.npz"], "no such file"),
         (["generate", "--out", "x", "--v0", "-2", "3"], "v0_range"),
         (["generate", "--out", "x", "--fraction", "1.5"], "fraction"),
+        (["generate", "--out", "x", "--v0", "5.5", "5.7"], "no grid values of v0"),
+        (["solve", "10", "0", "30", "0", "0", "--queries", "q.npy"], "not both"),
     ],
 )
 def test_bad_arguments_get_a_clear_error(tmp_path: Path, args: list[str], message: str) -> None:
@@ -109,3 +112,20 @@ def test_generate_runs_a_small_slice_and_prints_a_summary(tmp_path: Path) -> Non
     assert "feasible:" in out.stdout and "content hash" in out.stdout
     manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
     assert manifest["counts"]["feasible"] > 0
+
+
+def test_unreadable_query_files_get_a_clear_error(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.npy"
+    np.save(empty, np.zeros((0, 5)))
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"\xff\xfe\x00\x81")
+    for src, message in ((empty, "empty"), (binary, "not a text CSV")):
+        out = mp_rbfn("solve", "--queries", str(src), "--out", str(tmp_path / "r.npz"))
+        assert out.returncode == 2 and message in out.stderr, out.stderr
+
+
+def test_an_output_path_that_is_a_file_gets_a_clear_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = mp_rbfn("generate", "--out", str(blocker), "--v0", "3", "3", "--delta0", "0", "0")
+    assert out.returncode == 2 and "error:" in out.stderr and "Traceback" not in out.stderr

@@ -27,6 +27,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_generation_writes_shards_and_an_honest_manifest(reference: Path) -> None:
     manifest = json.loads((reference / "manifest.json").read_text())
+    assert manifest["complete"] is True
     counts = manifest["counts"]
     assert len(manifest["shards"]) == 4  # v0 in {4, 5} x delta0 in {0, 0.1}
     assert counts["feasible"] > 100
@@ -78,6 +79,15 @@ def test_dask_local_cluster_gives_the_same_dataset(tmp_path: Path, reference: Pa
     assert summary.content_hash == dataset_hash(reference)
 
 
+def test_a_second_run_on_the_same_directory_is_refused(tmp_path: Path) -> None:
+    import fcntl
+
+    with open(tmp_path / ".lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(GenerationError, match="another mp-rbfn generate"):
+            generate(tmp_path, TINY, workers=1)
+
+
 def test_a_directory_of_other_settings_is_refused(reference: Path) -> None:
     other = GeneratorSettings(v0_range=(4.0, 4.0))
     with pytest.raises(GenerationError, match="other settings"):
@@ -110,3 +120,5 @@ def test_max_count_stops_early(tmp_path: Path) -> None:
     summary = generate(tmp_path, TINY, workers=1, max_count=1)
     # Tasks already handed to the pool (two per worker) finish; no new ones start.
     assert 1 <= summary.tasks_run <= 2 < summary.tasks_total and summary.counts.feasible >= 1
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["max_count"] == 1
