@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from service.contract import HORIZON_S, N_NODES, TIME_GRID
+from service.contract import HORIZON_S, TIME_GRID
 from training.domain import TaskGrid
 from training.ocp import ITHETA, IX, IY, JerkOptimalOcp, Solution
 
@@ -135,6 +135,3 @@ def _drain(
             if grid.admissible[key] and not attempted[key]:
                 attempted[key] = True
                 queue.append((key, sol))
-
-
-assert _TIME_FRACTION.size == N_NODES

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.atomic import atomic_write_bytes, atomic_write_json
+from service.atomic import atomic_write_bytes, atomic_write_json, npz_bytes
 from service.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
 from service.errors import MpRbfnError
 from training.domain import task_grid
@@ -172,19 +172,11 @@ def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
         solve_time_s=result.solve_time_s,
         wall_time_s=time.perf_counter() - t0,
     )
-    return task.name, _npz_bytes(arrays), asdict(counts)
+    return task.name, npz_bytes(arrays), asdict(counts)
 
 
 def _stack(items: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
     return np.stack(items) if items else np.zeros((0, *shape))
-
-
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)  # type: ignore[arg-type]
-    return buf.getvalue()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -229,11 +229,10 @@ class JerkOptimalOcp:
         v0, delta0, xf, yf, thetaf = (float(q) for q in query)
         s = np.linspace(0.0, 1.0, N_NODES)
         chord = max(np.hypot(xf, yf), 1e-3)
-        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+        h10 = s**3 - 2 * s**2 + s  # Hermite basis; the start point's term vanishes (origin)
         h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
         px = h10 * chord + h01 * xf + h11 * chord * np.cos(thetaf)
         py = h01 * yf + h11 * chord * np.sin(thetaf)
-        _ = h00  # start point is the origin
         length = float(np.sum(np.hypot(np.diff(px), np.diff(py))))
         t_end = (N_NODES - 1) * DT_S
         accel = 2.0 * (length - v0 * t_end) / t_end**2
