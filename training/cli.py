@@ -46,6 +46,13 @@ Examples:
 
 
 def register(sub: Any) -> None:
+    from training import cli_model
+
+    _register_data_commands(sub)
+    cli_model.register(sub)
+
+
+def _register_data_commands(sub: Any) -> None:
     solve = sub.add_parser(
         "solve",
         help="solve the OCP for one query or a file of queries",
@@ -94,9 +101,11 @@ def register(sub: Any) -> None:
         "--fraction",
         type=float,
         default=1.0,
-        help="random share of the (v0, delta0) tasks to run, in (0, 1] (default: 1)",
+        help="share of the admissible (v0, delta0) tasks of every v0, evenly spaced in delta0, in (0, 1] (default: 1)",
     )
-    gen.add_argument("--seed", type=int, default=0, help="seed of --fraction's draw (default: 0)")
+    gen.add_argument(
+        "--seed", type=int, default=0, help="seed of the start of --fraction's evenly spaced picks (default: 0)"
+    )
     gen.add_argument(
         "--max-count", type=int, default=None, help="stop starting tasks once this many feasible MPs are stored"
     )

@@ -31,7 +31,7 @@ import numpy as np
 from service.atomic import atomic_write_bytes, atomic_write_json, npz_bytes
 from service.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
 from service.errors import MpRbfnError
-from training.domain import task_grid
+from training.domain import initial_state_admissible, task_grid
 
 log = logging.getLogger(__name__)
 
@@ -94,11 +94,29 @@ class GeneratorSettings:
                 f"(grid steps {self.grid.v0_step} m/s and {self.grid.delta0_step} rad)"
             )
         if self.fraction < 1.0:
-            rng = np.random.default_rng(self.seed)
-            keep = max(1, round(self.fraction * len(tasks)))
-            chosen = np.sort(rng.choice(len(tasks), size=keep, replace=False))
-            tasks = [tasks[i] for i in chosen]
+            tasks = self._stratified_share(tasks)
         return sorted(tasks, key=lambda t: (-t.v0, abs(t.delta0), t.delta0))
+
+    def _stratified_share(self, tasks: list[Task]) -> list[Task]:
+        """``fraction`` of the admissible tasks of every v0, evenly spaced in delta0; each v0 keeps one at least.
+
+        Stratifying by v0 keeps the whole speed range in a partial dataset (at high speed only delta0 = 0
+        passes the g-g ellipse at t = 0, so a plain draw over all tasks would lose it), and systematic
+        sampling with a ``seed``-drawn start spreads the kept delta0 over the admissible range.
+        """
+        rng = np.random.default_rng(self.seed)
+        kept: list[Task] = []
+        for v0 in sorted({t.v0 for t in tasks}):
+            stratum = sorted(
+                (t for t in tasks if t.v0 == v0 and initial_state_admissible(t.v0, t.delta0)), key=lambda t: t.delta0
+            )
+            if not stratum:
+                continue
+            keep = max(1, round(self.fraction * len(stratum)))
+            stride = len(stratum) / keep
+            picks = ((rng.uniform() + np.arange(keep)) * stride).astype(int)
+            kept.extend(stratum[i] for i in picks)
+        return kept
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from training.domain import initial_state_admissible
 from training.generate import GenerationError, GeneratorSettings, dataset_hash, generate, load_dataset
 
 TINY = GeneratorSettings(v0_range=(4.0, 5.0), delta0_range=(0.0, 0.1), thetaf_range=(0.0, 0.16))
@@ -108,12 +109,17 @@ def test_bad_settings_get_a_clear_error(tmp_path: Path, settings: GeneratorSetti
         generate(tmp_path, settings, workers=1)
 
 
-def test_fraction_and_max_count_take_part_of_the_grid() -> None:
+def test_fraction_keeps_every_speed_and_spreads_delta0() -> None:
     full = GeneratorSettings().tasks()
-    part = GeneratorSettings(fraction=0.1, seed=3).tasks()
-    assert len(full) == 29 * 21 and len(part) == round(0.1 * len(full))
+    part = GeneratorSettings(fraction=0.2, seed=3).tasks()
+    assert len(full) == 29 * 21
     assert {t.name for t in part} <= {t.name for t in full}
-    assert [t.name for t in GeneratorSettings(fraction=0.1, seed=3).tasks()] == [t.name for t in part]
+    assert {t.v0 for t in part} == {t.v0 for t in full}  # stratified: no speed is lost
+    assert all(initial_state_admissible(t.v0, t.delta0) for t in part)
+    low = sorted(t.delta0 for t in part if t.v0 == 0.0)  # 21 admissible values -> 4 evenly spaced picks
+    assert len(low) == 4 and low[0] < -0.4 and low[-1] > 0.4 and min(np.diff(low)) >= 0.4
+    assert [t.name for t in GeneratorSettings(fraction=0.2, seed=3).tasks()] == [t.name for t in part]
+    assert [t.name for t in GeneratorSettings(fraction=0.2, seed=4).tasks()] != [t.name for t in part]
 
 
 def test_max_count_stops_early(tmp_path: Path) -> None:

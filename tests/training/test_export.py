@@ -1,0 +1,104 @@
+"""ONNX export: a valid graph with the SPEC's I/O, parity with PyTorch, and publishing a trained run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from service.registry import REQUIRED_MANIFEST_FIELDS, Registry
+from training.export import ExportError, check_parity, export_onnx, random_domain_queries
+from training.publish import publish_run
+from training.train import TrainResult, predict
+
+
+@pytest.fixture(scope="module")
+def onnx_bytes(trained_run: TrainResult) -> bytes:
+    return export_onnx(trained_run.model)
+
+
+def test_the_graph_has_the_spec_interface(onnx_bytes: bytes) -> None:
+    proto = onnx.load_from_string(onnx_bytes)
+    onnx.checker.check_model(proto, full_check=True)
+    assert max(op.version for op in proto.opset_import if op.domain in ("", "ai.onnx")) >= 17
+    (inp,), (out,) = proto.graph.input, proto.graph.output
+    assert inp.name == "queries" and out.name == "trajectories"
+    assert inp.type.tensor_type.elem_type == out.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    in_dims = [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim]
+    out_dims = [d.dim_param or d.dim_value for d in out.type.tensor_type.shape.dim]
+    assert isinstance(in_dims[0], str) and in_dims[1:] == [5]
+    assert isinstance(out_dims[0], str) and out_dims[1:] == [31, 5]
+
+
+@pytest.mark.parametrize("n", [1, 777])
+def test_any_batch_size_runs_and_matches_pytorch(onnx_bytes: bytes, trained_run: TrainResult, n: int) -> None:
+    queries = random_domain_queries(n, seed=n)
+    got = ort.InferenceSession(onnx_bytes).run(None, {"queries": queries})[0]
+    assert got.shape == (n, 31, 5) and got.dtype == np.float32
+    np.testing.assert_allclose(got, predict(trained_run.model, queries), atol=1e-4)
+
+
+def test_parity_on_ten_thousand_queries_and_a_broken_export_is_caught(
+    onnx_bytes: bytes, trained_run: TrainResult
+) -> None:
+    assert check_parity(trained_run.model, onnx_bytes) <= 1e-4
+    altered = type(trained_run.model)(trained_run.model.config)
+    altered.load_state_dict(trained_run.model.state_dict())
+    with torch.no_grad():
+        altered.head.bias.add_(1e-2)
+    with pytest.raises(ExportError, match="differ"):
+        check_parity(altered, onnx_bytes, n=100)
+
+
+def test_publish_writes_consecutive_verified_versions(trained_run: TrainResult, tmp_path: Path) -> None:
+    first = publish_run(trained_run.run_dir, tmp_path, "tiny")
+    second = publish_run(trained_run.run_dir, tmp_path, "tiny")
+    assert (first.version, second.version) == (1, 2)
+    manifest = Registry(tmp_path).load("tiny", 1).manifest
+    assert set(REQUIRED_MANIFEST_FIELDS) <= set(manifest)
+    assert manifest["metrics"]["test"]["position_m"] == pytest.approx(trained_run.metrics["position_m"])
+    assert manifest["training_data"]["size"] == trained_run.data_summary["size"]
+    assert manifest["architecture"]["boundary"] == "exact" and manifest["io"]["input"]["name"] == "queries"
+    assert manifest["library_versions"]["torch"] == torch.__version__
+    json.dumps(manifest)  # plain JSON all the way down
+
+
+def test_train_and_publish_from_the_command_line(tiny_dataset_dir: Path, tmp_path: Path) -> None:
+    run = [sys.executable, "-m", "mp_rbfn.cli"]
+    trained = subprocess.run(
+        [*run, "train", "--data", str(tiny_dataset_dir), "--out", str(tmp_path / "run"), "--latent", "16",
+         "--epochs", "1", "--no-progress", "--threads", "1"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stderr
+    assert "position_m" in trained.stdout and (tmp_path / "run" / "model.pt").exists()
+    published = subprocess.run(
+        [*run, "publish", str(tmp_path / "run"), "--models-dir", str(tmp_path / "models")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert published.returncode == 0, published.stderr
+    assert "published mp-rbfn version 1" in published.stdout
+    assert Registry(tmp_path / "models").versions("mp-rbfn") == [1]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["train", "--data", "/nonexistent", "--out", "x"], "holds no shards"),
+        (["train", "--data", ".", "--out", "x", "--epochs", "0"], "epochs must be >= 1"),
+        (["train", "--data", ".", "--out", "x", "--latent", "0"], "latent must be >= 1"),
+        (["publish", "/nonexistent"], "train to the end first"),
+    ],
+)
+def test_bad_arguments_get_a_clear_error(args: list[str], message: str, tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "mp_rbfn.cli", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path
+    )
+    assert done.returncode == 2 and message in done.stderr, done.stderr
