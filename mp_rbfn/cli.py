@@ -14,6 +14,7 @@ from service.errors import MpRbfnError
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from service import cli as service_cli
     from training import cli as training_cli
 
     parser = argparse.ArgumentParser(
@@ -25,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     training_cli.register(sub)
+    service_cli.register(sub)
     return parser
 
 

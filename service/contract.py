@@ -117,12 +117,12 @@ def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.nd
         arr = np.asarray(queries, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidQueryError(f"queries must be numbers, shape [N, 5]: {exc}") from None
+    if arr.size == 0:
+        raise InvalidQueryError("no queries: the batch is empty")
     if arr.ndim == 1 and arr.shape[0] == len(QUERY_FIELDS):
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != len(QUERY_FIELDS):
         raise InvalidQueryError(f"queries must have shape [N, 5] ({', '.join(QUERY_FIELDS)}), got {list(arr.shape)}")
-    if arr.shape[0] == 0:
-        raise InvalidQueryError("no queries: the batch is empty")
     bad = ~np.isfinite(arr)
     if bad.any():
         row, col = map(int, np.argwhere(bad)[0])

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from service.atomic import atomic_write_bytes, atomic_write_json, fsync_dir
-from service.errors import MpRbfnError
+from service.errors import CorruptModelError, ModelNotFoundError, MpRbfnError
 
 MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
@@ -35,12 +35,7 @@ REQUIRED_MANIFEST_FIELDS: tuple[str, ...] = (
 )  # fmt: skip
 
 
-class ModelNotFoundError(MpRbfnError, LookupError):
-    """No such model, or no such version of it."""
-
-
-class CorruptModelError(MpRbfnError):
-    """A version whose files are missing, unreadable, or do not match their checksum."""
+__all__ = ["CorruptModelError", "ModelNotFoundError", "ModelVersion", "Registry", "RegistryError", "publish"]
 
 
 class RegistryError(MpRbfnError):

@@ -187,8 +187,8 @@ def _solve_one(args: argparse.Namespace) -> int:
 def _solve_file(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from service.queries_io import load_queries
     from training.batch import solve_batch
-    from training.queries_io import load_queries
 
     queries = load_queries(args.queries)
     if args.out.suffix != ".npz":
