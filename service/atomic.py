@@ -19,6 +19,7 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o644)  # mkstemp creates 0600; published models must be readable by the server's user
         with os.fdopen(fd, "wb") as fh:
             fh.write(payload)
             fh.flush()

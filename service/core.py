@@ -202,6 +202,9 @@ class _RequestScope:
         metrics = self.core.metrics
         if exc is None:
             return
+        if isinstance(exc, asyncio.CancelledError):  # the client went away (deadline, cancel): not a bug
+            metrics.failures.labels(self.transport, "cancelled").inc()
+            return
         name = type(exc).__name__ if isinstance(exc, MpRbfnError) else "internal"
         metrics.failures.labels(self.transport, name).inc()
         if not isinstance(exc, MpRbfnError):

@@ -67,7 +67,7 @@ def to_global(trajectories: np.ndarray, origin: Pose) -> np.ndarray:
     """Trajectories [N, 31, 5] from the vehicle frame into the frame in which the vehicle is at ``origin``.
 
     Rotates (x, y) by theta and shifts them, adds theta to the heading; v and delta are frame-free.
-    Works in place on a float32 copy-free view when the input is writable, and returns it.
+    Works in place (the caller passes a writable array it owns) and returns it.
     """
     c, s = np.float32(np.cos(origin.theta)), np.float32(np.sin(origin.theta))
     x, y = trajectories[..., 0].copy(), trajectories[..., 1]

@@ -226,6 +226,12 @@ def create_app(core: InferenceCore) -> FastAPI:
     async def _domain_error(request: Request, exc: MpRbfnError) -> JSONResponse:
         return JSONResponse({"error": str(exc)}, status_code=exc.http_status)
 
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        # A bug, never the client's fault: logged with its traceback, answered as JSON, server keeps running.
+        log.error("internal error on %s %s", request.method, request.url.path, exc_info=exc)
+        return JSONResponse({"error": "internal server error (logged)"}, status_code=500)
+
     @app.exception_handler(RequestValidationError)
     async def _bad_request(request: Request, exc: RequestValidationError) -> JSONResponse:
         return JSONResponse({"error": _validation_message(exc.errors())}, status_code=400)

@@ -42,7 +42,7 @@ def _listen(host: str, port: int) -> socket.socket:
 
 
 async def run(settings: ServeSettings) -> int:
-    from service.grpc_server import start_grpc_server
+    from service.grpc_server import start_grpc_server, stop_grpc_server
 
     core = InferenceCore(settings)
     await core.start()
@@ -70,7 +70,7 @@ async def run(settings: ServeSettings) -> int:
     log.info("shutting down: no new requests, %.0f s for in-flight ones", settings.shutdown_grace_s)
     core.stopping = True
     http.should_exit = True
-    await asyncio.gather(http_task, grpc_server.stop(settings.shutdown_grace_s), return_exceptions=True)
+    await asyncio.gather(http_task, stop_grpc_server(grpc_server, settings.shutdown_grace_s), return_exceptions=True)
     await core.drain(settings.shutdown_grace_s)
     stopper.cancel()
     log.info("stopped")

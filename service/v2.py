@@ -73,6 +73,12 @@ def decode_input(name: str, datatype: str, shape: list[int], raw: bytes | None, 
     return values.reshape(shape).astype(np.float32, copy=False)
 
 
+def check_output_name(name: object) -> None:
+    """A requested output must be the model's one output."""
+    if name != OUTPUT_NAME:
+        raise MalformedRequestError(f"unknown output {name!r}; the model has {OUTPUT_NAME!r}")
+
+
 def parse_version(version: str | None) -> int | None:
     if version in (None, ""):
         return None
@@ -194,7 +200,6 @@ def _decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, 
     wants_binary = bool((header.get("parameters") or {}).get("binary_data_output", False))
     for out in header.get("outputs") or []:
         if isinstance(out, dict):
-            if out.get("name") != OUTPUT_NAME:
-                raise MalformedRequestError(f"unknown output {out.get('name')!r}; the model has {OUTPUT_NAME!r}")
+            check_output_name(out.get("name"))
             wants_binary = bool((out.get("parameters") or {}).get("binary_data", wants_binary))
     return queries, wants_binary

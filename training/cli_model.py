@@ -131,6 +131,9 @@ def run_train(args: argparse.Namespace) -> int:
     bar = tqdm(total=config.epochs, unit="epoch", desc="train", disable=True if args.no_progress else None)
 
     def progress(epoch: int, epochs: int, figures: dict[str, float]) -> None:
+        if bar.disable and not args.no_progress:  # not a terminal (a log file): one line per epoch
+            line = f"epoch {epoch}/{epochs}: loss {figures['train_loss']:.5f} val {figures['val_loss']:.5f} "
+            print(line + f"val position {figures['val_position_m']:.4f} m ({figures['seconds']:.1f} s)", flush=True)
         bar.n = epoch
         bar.set_postfix(loss=f"{figures['train_loss']:.4f}", val=f"{figures['val_loss']:.4f}",
                         pos_m=f"{figures['val_position_m']:.3f}")  # fmt: skip

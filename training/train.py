@@ -40,6 +40,7 @@ MODEL_FILE = "model.pt"
 HISTORY_FILE = "history.json"
 METRICS_FILE = "metrics.json"
 CURVE_FILE = "training_curve.png"
+PREDICTIONS_FILE = "predictions.png"
 _EVAL_CHUNK = 65_536
 
 
@@ -347,10 +348,26 @@ class Trainer:
                 "parameters": self.model.n_parameters(),
             },
         )
-        from training.train_plots import plot_training_curve
+        from training.train_plots import plot_predictions, plot_training_curve
 
         plot_training_curve(self.history, self.run_dir / CURVE_FILE, title=self.config.model.label)
+        pick = sample_rows(self.test.queries)
+        plot_predictions(
+            self.test.queries[pick], self.test.trajectories[pick], pred[pick], self.run_dir / PREDICTIONS_FILE,
+            title=f"{self.config.model.label}: held-out test MPs", label=self.config.model.label,
+        )  # fmt: skip
         return TrainResult(self.run_dir, self.model, metrics, self.history, self.elapsed_s, self.data_summary)
+
+
+def sample_rows(queries: np.ndarray, count: int = 6, seed: int = 0) -> np.ndarray:
+    """Rows to plot: spread over speeds and final yaws (one per speed sextile, the largest |thetaf| first)."""
+    rng = np.random.default_rng(seed)
+    order = np.argsort(queries[:, 0], kind="stable")
+    picks = []
+    for chunk in np.array_split(order, min(count, len(order))):
+        turning = chunk[np.abs(queries[chunk, 4]) >= np.quantile(np.abs(queries[chunk, 4]), 0.5)]
+        picks.append(int(rng.choice(turning if len(turning) else chunk)))
+    return np.array(picks, dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -329,7 +329,7 @@ def test_motion_primitives_messages(generated: list[Path]) -> None:
                            "origin": (5, msg), "strict": (6, b), "request_id": (7, s)},
         "Range": {"min": (1, d), "max": (2, d), "step": (3, d)},
         "GridRequest": {"model": (1, s), "version": (2, i64), "v0": (3, d), "delta0": (4, d), "xf": (5, msg),
-                        "yf": (6, msg), "thetaf": (7, msg), "in_domain_only": (8, b), "origin": (9, msg),
+                        "yf": (6, msg), "thetaf": (7, msg), "include_out_of_domain": (8, b), "origin": (9, msg),
                         "request_id": (10, s)},
         "PredictResponse": {"model": (1, s), "version": (2, i64), "n": (3, i64), "trajectories": (4, by),
                             "in_domain": (5, by), "request_id": (6, s), "queries": (7, by)},

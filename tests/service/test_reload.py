@@ -1,0 +1,163 @@
+"""Lifecycle against the real server: hot reload under load, failed loads, pinned versions, SIGTERM draining;
+and the dynamic batcher on its own."""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures as cf
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from service.inference import DynamicBatcher
+from service.registry import publish
+
+from .conftest import MODEL, publish_small, sample_queries, start_server
+
+MANIFEST = {
+    "architecture": {}, "time_grid_s": [], "state_order": [], "vehicle": {}, "ocp_weights": {}, "input_domain": {},
+    "training_data": {}, "metrics": {}, "training_time_s": 0.0, "library_versions": {},
+}  # fmt: skip
+
+
+def _hammer(url: str, stop: threading.Event, results: list[tuple[int, int | None]], version: int | None) -> None:
+    q = sample_queries(20).tolist()
+    with httpx.Client(base_url=url, timeout=30) as client:
+        while not stop.is_set():
+            body: dict[str, object] = {"queries": q}
+            if version is not None:
+                body["version"] = version
+            r = client.post("/v1/trajectories", json=body)
+            results.append((r.status_code, r.json().get("version")))
+
+
+def _wait_for(predicate: object, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+def test_a_new_version_is_picked_up_under_load_without_a_failed_request(tmp_path: Path) -> None:
+    publish_small(tmp_path, seed=1)
+    server = start_server(tmp_path)
+    try:
+        stop, results, pinned = threading.Event(), [], []
+        threads = [threading.Thread(target=_hammer, args=(server.http_url, stop, results, None)) for _ in range(4)]
+        threads.append(threading.Thread(target=_hammer, args=(server.http_url, stop, pinned, 1)))
+        for t in threads:
+            t.start()
+        _wait_for(lambda: len(results) > 50)
+        publish_small(tmp_path, seed=2)
+        _wait_for(lambda: results and results[-1][1] == 2)
+        time.sleep(0.3)
+        stop.set()
+        for t in threads:
+            t.join()
+        statuses = {s for s, _ in results + pinned}
+        assert statuses == {200}
+        versions = [v for _, v in results]
+        switch = versions.index(2)
+        assert set(versions[:switch]) == {1} and versions.count(2) >= 1
+        assert {v for _, v in pinned} == {1}  # a pinned version keeps answering
+        assert "loaded model mp-rbfn version 2" in server.log_text()
+    finally:
+        assert server.stop() == 0
+
+
+def test_a_version_that_fails_to_load_leaves_the_current_one_serving(tmp_path: Path) -> None:
+    publish_small(tmp_path, seed=1)
+    server = start_server(tmp_path)
+    try:
+        publish(tmp_path, MODEL, b"these bytes are not an ONNX graph", MANIFEST)  # checksum fine, graph not
+        _wait_for(lambda: "version 2 failed to load" in server.log_text())
+        r = httpx.post(f"{server.http_url}/v1/trajectories", json={"queries": [[10, 0, 30, 0, 0]]})
+        assert r.status_code == 200 and r.json()["version"] == 1
+        metrics = httpx.get(f"{server.http_url}/metrics").text
+        assert 'mprbfn_model_loads_total{model="mp-rbfn",outcome="failed",version="2"} 1.0' in metrics
+        v3 = publish_small(tmp_path, seed=3)
+        (tmp_path / MODEL / str(v3) / "model.onnx").write_bytes(b"corrupted after publishing")
+        _wait_for(lambda: "version 3 failed to load" in server.log_text())
+        assert "does not match the manifest" in server.log_text()
+        r = httpx.post(f"{server.http_url}/v1/trajectories", json={"queries": [[10, 0, 30, 0, 0]], "version": 3})
+        assert r.status_code == 404 and "no version 3" in r.json()["error"]
+        assert httpx.get(f"{server.http_url}/v2/health/ready").status_code == 200
+    finally:
+        assert server.stop() == 0
+
+
+def test_sigterm_finishes_in_flight_requests_and_exits_zero(tmp_path: Path) -> None:
+    publish_small(tmp_path, seed=1)
+    server = start_server(tmp_path)
+    q = sample_queries(40_000).tobytes()
+    sent_signal = threading.Event()
+    outcomes: list[tuple[int, bool]] = []
+
+    def big_request() -> None:
+        try:
+            binary = {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"}
+            r = httpx.post(f"{server.http_url}/v1/trajectories", content=q, timeout=60, headers=binary)
+            outcomes.append((r.status_code, sent_signal.is_set()))
+        except httpx.ConnectError:
+            outcomes.append((-1, sent_signal.is_set()))  # never accepted: fine after the signal
+
+    with cf.ThreadPoolExecutor(8) as pool:
+        futures = [pool.submit(big_request) for _ in range(8)]
+        time.sleep(0.15)
+        sent_signal.set()
+        server.proc.send_signal(15)
+        for f in futures:
+            f.result()
+    assert server.proc.wait(timeout=60) == 0
+    assert all(status == 200 for status, _ in outcomes if status != -1)
+    assert any(status == 200 and after for status, after in outcomes), outcomes  # finished after SIGTERM
+    assert "shutting down" in server.log_text() and "stopped" in server.log_text()
+
+
+# ----------------------------------------------------------------------------------------------
+def test_the_batcher_coalesces_concurrent_requests_and_splits_the_answers() -> None:
+    calls: list[int] = []
+
+    def run(batch: np.ndarray) -> np.ndarray:
+        calls.append(len(batch))
+        time.sleep(0.01)
+        return np.repeat(batch[:, None, :], 31, axis=1) * 2.0
+
+    async def scenario() -> list[np.ndarray]:
+        with cf.ThreadPoolExecutor(2) as pool:
+            batcher = DynamicBatcher(run, pool, runners=1, max_batch=1000, max_delay_s=0.0)
+            requests = [np.full((i + 1, 5), float(i), np.float32) for i in range(30)]
+            answers = await asyncio.gather(*(batcher.submit(r) for r in requests))
+            for r, a in zip(requests, answers, strict=True):
+                np.testing.assert_array_equal(a, np.repeat(r[:, None, :], 31, axis=1) * 2.0)
+            return answers
+
+    answers = asyncio.run(scenario())
+    assert len(answers) == 30 and sum(calls) == sum(range(1, 31))
+    assert len(calls) < 10  # 30 requests, one runner: the first goes alone, the rest wait and ride together
+
+
+def test_the_batcher_respects_its_batch_limit_and_survives_a_failing_run() -> None:
+    calls: list[int] = []
+
+    def run(batch: np.ndarray) -> np.ndarray:
+        calls.append(len(batch))
+        if (batch < 0).any():
+            raise RuntimeError("boom")
+        time.sleep(0.005)
+        return np.zeros((len(batch), 31, 5), np.float32)
+
+    async def scenario() -> list[object]:
+        with cf.ThreadPoolExecutor(2) as pool:
+            batcher = DynamicBatcher(run, pool, runners=1, max_batch=10, max_delay_s=0.0)
+            good = [batcher.submit(np.zeros((4, 5), np.float32)) for _ in range(9)]
+            bad = batcher.submit(np.full((1, 5), -1.0, np.float32))
+            return await asyncio.gather(*good, bad, return_exceptions=True)
+
+    results = asyncio.run(scenario())
+    assert max(calls) <= 10
+    assert isinstance(results[-1], RuntimeError)
+    assert sum(isinstance(r, np.ndarray) for r in results) >= 6  # only the batch holding the bad rows fails
