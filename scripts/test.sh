@@ -6,4 +6,5 @@ scripts/setup.sh
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
 .venv/bin/mypy
+.venv/bin/hadolint docker/*.Dockerfile
 .venv/bin/python -m pytest "$@"

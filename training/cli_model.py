@@ -36,6 +36,18 @@ model.onnx and manifest.json. Publishing is atomic and never overwrites a versio
 """
 
 
+EVALUATE_HELP = """\
+Train (or reuse, runs resume) every model of the paper's comparison with the same settings on the
+same seeded split, score them and the analytic quintic-polynomial MPs on the held-out test split,
+time all methods at 50 / 3 500 / 13 000 trajectories, and write a report with the paper's figures
+beside ours (Tables I-IV) and a Fig. 1-like plot.
+
+examples:
+  mp-rbfn evaluate --data data/full                 # the published figures (docs/results.md)
+  mp-rbfn evaluate --quick --out-md /tmp/r.md       # a smoke run on a tiny generated dataset
+"""
+
+
 def register(sub: Any) -> None:
     train = sub.add_parser(
         "train", help="train MP-RBFN on a dataset", description=TRAIN_HELP,
@@ -91,6 +103,21 @@ def register(sub: Any) -> None:
     )
     pub.add_argument("--name", default=DEFAULT_MODEL_NAME, help=f"model name (default: {DEFAULT_MODEL_NAME})")
     pub.set_defaults(handler=run_publish)
+
+    ev = sub.add_parser(
+        "evaluate", help="reproduce the paper's Tables I-IV and Fig. 1 on our data", description=EVALUATE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    ev.add_argument("--data", type=Path, help="a dataset directory (default with --quick: a tiny generated one)")
+    ev.add_argument("--quick", action="store_true", help="tiny dataset, 1 epoch, small models: a smoke run (CI)")
+    ev.add_argument("--runs-dir", type=Path, default=Path("runs/eval"), help="one run per model (default: %(default)s)")
+    ev.add_argument("--out-md", type=Path, default=Path("docs/results.md"), help="the report (default: %(default)s)")
+    ev.add_argument("--img-dir", type=Path, default=None, help="figures (default: <out-md dir>/img)")
+    ev.add_argument("--epochs", type=int, default=None, help="epochs per model (default: 60; quick: 1)")
+    ev.add_argument("--latent", type=int, default=None, help="latent / hidden units (default: 1024; quick: 32)")
+    ev.add_argument("--batch-size", type=int, default=256, help="minibatch size (default: 256)")
+    ev.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
+    ev.set_defaults(handler=run_evaluate)
 
 
 def train_config(args: argparse.Namespace) -> Any:
@@ -158,3 +185,52 @@ def run_publish(args: argparse.Namespace) -> int:
     parity = published.manifest["metrics"]["onnx_parity_max_abs"]
     print(f"published {published.name} version {published.version} at {published.path} (ONNX parity {parity:.1e})")
     return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+
+    import torch
+
+    from training.data import Dataset
+    from training.evaluate import EvalSettings, evaluate, plot_fan, report
+    from training.models import ModelConfig
+    from training.train import TrainConfig, TrainingError
+
+    if args.data is None and not args.quick:
+        raise TrainingError("give --data DIR (or --quick for a smoke run on a tiny generated dataset)")
+    torch.set_num_threads(args.threads)
+    epochs = args.epochs or (1 if args.quick else 60)
+    latent = args.latent or (32 if args.quick else 1024)
+    data_dir = args.data or _quick_dataset(args.runs_dir / "quick-data")
+    train = TrainConfig(model=ModelConfig(latent=latent), epochs=epochs, batch_size=args.batch_size)
+    train.validate()
+    settings = EvalSettings(train=train, quick=args.quick, timing_repeats=3 if args.quick else 30,
+                            ocp_solves=10 if args.quick else None)  # fmt: skip
+    data = Dataset.load(data_dir)
+    results = evaluate(data, settings, args.runs_dir)
+    img_dir = args.img_dir or args.out_md.parent / "img"
+    fan = img_dir / "fan_analytic_vs_mprbfn.png"
+    from training.train import load_model
+
+    plot_fan(data, load_model(args.runs_dir / "mp-rbfn-gaussian" / "model.pt"), fan)
+    import os as _os
+
+    rel = _os.path.relpath(fan, args.out_md.parent)
+    command = "mp-rbfn " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else "mp-rbfn evaluate"
+    args.out_md.parent.mkdir(parents=True, exist_ok=True)
+    args.out_md.write_text(report(results, command, {"fan": rel}))
+    from service.atomic import atomic_write_json
+
+    atomic_write_json(args.out_md.with_suffix(".json"), results)
+    print(f"wrote {args.out_md} and {args.out_md.with_suffix('.json')}; figure {fan}")
+    return 0
+
+
+def _quick_dataset(out: Path) -> Path:
+    from training.generate import GeneratorSettings, generate
+
+    tiny = GeneratorSettings(v0_range=(9.0, 10.0), delta0_range=(0.0, 0.1), thetaf_range=(-0.8, 0.8))
+    generate(out, tiny, workers=min(2, os.cpu_count() or 1))
+    return out
