@@ -79,7 +79,8 @@ TARGET_GRPC_RATIO = 2.0  # gRPC round trip of 13 000 <= 2x bare inference
 TARGET_STREAM_TPS = 100_000.0  # trajectories/s sustained over one gRPC stream
 
 _READY = re.compile(r"serving REST on http://([\d.]+):(\d+) and gRPC on ([\d.]+):(\d+)")
-_TRAINING_PATTERN = "mp-rbfn train"
+# Background jobs that load the CPUs (pgrep -f, extended regex): training, and its siblings evaluate / generate.
+_BUSY_PATTERN = "mp-rbfn (train|evaluate|generate)"
 
 
 @dataclass(frozen=True)
@@ -159,9 +160,9 @@ def _pass(ok: bool) -> str:
 
 
 def training_jobs() -> list[str]:
-    """Command lines of running training jobs (``pgrep -f "mp-rbfn train"``)."""
+    """Command lines of running background jobs (``pgrep -af _BUSY_PATTERN``)."""
     try:
-        out = subprocess.run(["pgrep", "-af", _TRAINING_PATTERN], capture_output=True, text=True).stdout
+        out = subprocess.run(["pgrep", "-af", _BUSY_PATTERN], capture_output=True, text=True).stdout
     except OSError:
         return []
     mine = str(os.getpid())
@@ -175,7 +176,9 @@ def wait_for_idle(max_minutes: float, poll_s: float = 30.0) -> tuple[bool, float
         waited = (time.monotonic() - start) / 60
         if waited >= max_minutes:
             return False, waited
-        log(f"  training job(s) running ({len(training_jobs())}); waited {waited:.1f} min, polling every {poll_s:g} s")
+        log(
+            f"  background job(s) running ({len(training_jobs())}); waited {waited:.1f} min, polling every {poll_s:g} s"
+        )
         time.sleep(poll_s)
     return True, (time.monotonic() - start) / 60
 
@@ -317,6 +320,8 @@ class Bare:
     op_profile: list[tuple[str, float]]  # (op type, mean ms per run) at the largest size, SERVER_THREADS
     profile_total_ms: float
     latent: int  # hidden units of the served model
+    one_query_ms: dict[int, float]  # threads -> ort median for 1 query: the fixed cost of a call
+    spinning: dict[bool, tuple[float, float]]  # allow_spinning -> (run p50 ms, CPU ms per call), calls 5 ms apart
 
     @property
     def gflop(self) -> float:
@@ -420,7 +425,46 @@ def measure_bare(onnx_bytes: bytes, manifest: dict[str, Any], queries: dict[int,
     torch.set_num_threads(SERVER_THREADS)
     runs = 20 if budget is FULL else 3
     profile, total = ort_op_profile(onnx_bytes, big, SERVER_THREADS, runs)
-    return Bare(times, parity, weights, profile, total, int(manifest["architecture"]["latent"]))
+    one = queries[min(queries)][:1]
+    one_query = {
+        t: pct(repeat(functools.partial(_ort_run, sessions[t], one), budget.bare_s / 2, 50, budget.max_reps), 50)
+        for t in THREADS
+    }
+    spinning = {spin: measure_spinning(onnx_bytes, queries[min(queries)], spin, 100 if budget is FULL else 20)
+                for spin in (True, False)}  # fmt: skip
+    latent = int(manifest["architecture"]["latent"])
+    return Bare(times, parity, weights, profile, total, latent, one_query, spinning)
+
+
+SPIN_GAP_S = 0.005
+
+
+def measure_spinning(onnx_bytes: bytes, q: np.ndarray, allow: bool, calls: int) -> tuple[float, float]:
+    """(run p50 ms, process CPU ms per call) of SERVER_THREADS-thread calls made SPIN_GAP_S apart, with
+    onnxruntime's ``session.intra_op.allow_spinning`` on (the default, as ``make_session`` leaves it) or off."""
+    import onnxruntime as ort
+
+    if allow:
+        session = make_session(onnx_bytes, SERVER_THREADS)
+    else:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = SERVER_THREADS
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        session = ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
+    for _ in range(5):
+        _ort_run(session, q)
+    runs = np.empty(calls)
+    cpu0 = time.process_time()
+    for i in range(calls):
+        start = time.perf_counter()
+        _ort_run(session, q)
+        runs[i] = time.perf_counter() - start
+        time.sleep(SPIN_GAP_S)
+    cpu = time.process_time() - cpu0
+    time.sleep(0.2)
+    return pct(runs, 50), 1e3 * cpu / calls
 
 
 # ----------------------------------------------------------------------------------------------
@@ -950,7 +994,8 @@ def targets(res: Results) -> list[Target]:
             Target(
                 "grpc",
                 f"gRPC round trip of {big:,} <= {TARGET_GRPC_RATIO:g}x bare inference: {key}",
-                f"p50 {p50:.2f} ms = {ratio:.2f}x bare ({bare_big:.2f} ms)",
+                f"p50 {p50:.2f} ms = {ratio:.2f}x bare ({bare_big:.2f} ms; the server's own onnxruntime call in these "
+                f"requests: {res.e2e[(key, big)].inference_mean_ms:.2f} ms mean)",
                 ratio <= TARGET_GRPC_RATIO,
             )
         )
@@ -991,6 +1036,36 @@ def batching_verdict(res: Results) -> list[str]:
     return lines
 
 
+def load_notes(res: Results) -> list[str]:
+    """A measured remark where throughput falls as concurrency rises (what the CPU columns show)."""
+    out: list[str] = []
+    lo, hi = CONCURRENCY[-2], CONCURRENCY[-1]
+    for name in dict.fromkeys(name for name, _, _ in res.load):
+        a, b = res.load[(name, lo, False)], res.load[(name, hi, False)]
+        if b.tps < 0.8 * a.tps:
+
+            def per(x: Load, cpu: float) -> float:
+                return 1e3 * cpu / max(x.total_requests, 1)
+
+            cpu = {
+                "server": (per(a, a.server_cpu_s), per(b, b.server_cpu_s)),
+                "client": (per(a, a.client_cpu_s), per(b, b.client_cpu_s)),
+            }
+            rising = [side for side, (x, y) in cpu.items() if y > 1.25 * x]
+            why = (
+                f"more connections cost more CPU per request in the {' and the '.join(rising)}"
+                if rising
+                else "CPU per request does not explain it"
+            )
+            out.append(
+                f"- {name}: throughput at concurrency {hi} is {b.tps / a.tps:.2f}x that at {lo} (batching off; p99 "
+                f"{pct(b.latencies, 99):.0f} ms); CPU per request "
+                + ", ".join(f"{side} {x:.2f} -> {y:.2f} ms" for side, (x, y) in cpu.items())
+                + f": {why} (not a target here; not investigated further)."
+            )
+    return out
+
+
 def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, ctx: Context) -> str:
     b = res.bare
     big = max(SIZES)
@@ -1004,8 +1079,8 @@ def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, c
         f"- Date: {ctx.date}; the run took {ctx.wall_s / 60:.1f} min",
         f"- Machine: {m['nproc']} CPUs ({m['cpu']}), {m['os']}",
         f"- Libraries: {m['versions']}",
-        f"- Load: 1-min load average {ctx.load_start} at the start, {ctx.load_end} at the end; background training "
-        f'jobs (`pgrep -f "{_TRAINING_PATTERN}"`) '
+        f"- Load: 1-min load average {ctx.load_start} at the start, {ctx.load_end} at the end; background "
+        f'jobs (`pgrep -f "{_BUSY_PATTERN}"`) '
         + (
             f"**were running** ({len(ctx.jobs_start)} at the start, {len(ctx.jobs_end)} at the end, after waiting "
             f"{ctx.waited_min:.0f} min): the figures are taken on a busy machine"
@@ -1050,6 +1125,19 @@ def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, c
             f"{b.gflop / (b.median('ort', SERVER_THREADS, big) / 1e3):.0f} GFLOP/s achieved on {SERVER_THREADS} "
             "threads."
         )
+    lines.append(
+        "Fixed cost of a call (ort, 1 query): "
+        + ", ".join(f"{b.one_query_ms[t]:.3f} ms on {t} thread{'s' if t > 1 else ''}" for t in THREADS)
+        + "."
+    )
+    (run_on, cpu_on), (run_off, cpu_off) = b.spinning[True], b.spinning[False]
+    lines.append(
+        f"Thread spinning: {SERVER_THREADS}-thread sessions, {min(SIZES)}-query calls {SPIN_GAP_S * 1e3:g} ms apart "
+        f"(a server answering a request every few ms): with the server's session options (`make_session`; "
+        f"onnxruntime's default `session.intra_op.allow_spinning=1`) a call takes {run_on:.3f} ms (p50) and costs "
+        f"{cpu_on:.2f} ms of process CPU; with `allow_spinning=0` {run_off:.3f} ms and {cpu_off:.2f} ms CPU. "
+        "The difference is the second intra-op thread busy-waiting for work between calls."
+    )
     lines += [
         "",
         "### End-to-end latency (sequential requests, one at a time)",
@@ -1127,7 +1215,7 @@ def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, c
                     f"| {_ms(1e3 * x.server_cpu_s / max(x.total_requests, 1))} "
                     f"| {_ms(1e3 * x.client_cpu_s / max(x.total_requests, 1))} | {ratio} |"
                 )
-    lines += ["", "Dynamic batching (trajectories/s with / without):", "", *batching_verdict(res)]
+    lines += ["", "Dynamic batching (trajectories/s with / without):", "", *batching_verdict(res), *load_notes(res)]
     s = res.stream
     bare_tps = STREAM_N / (b.median("ort", SERVER_THREADS, STREAM_N) / 1e3) if STREAM_N in SIZES else float("nan")
     lines += [
@@ -1169,22 +1257,31 @@ def limits_notes(res: Results) -> list[str]:
     if "bare-large" in missed:
         o1, o2 = b.median("ort", 1, big), b.median("ort", 2, big)
         prof_total = sum(ms for _, ms in b.op_profile) or float("nan")
+        matmul = sum(ms for op, ms in b.op_profile if op in ("Gemm", "MatMul"))
+        elementwise = [(op, ms) for op, ms in b.op_profile if op not in ("Gemm", "MatMul")]
         notes.append(
             f"- **Bare inference of {big:,}**: {o2:.1f} ms on 2 threads, {o1:.1f} ms on 1 ({o1 / o2:.2f}x from the "
-            "second thread). It is arithmetic: "
-            + ", ".join(f"{op} {ms:.1f} ms ({ms / prof_total:.0%})" for op, ms in b.op_profile[:3])
-            + f" of the kernel time per run; {b.gflop:.1f} GFLOP per call run at "
-            f"{b.gflop / (o2 / 1e3):.0f} GFLOP/s. PyTorch eager is {b.median('torch', 2, big) / o2:.1f}x slower on "
-            "the same 2 threads, so the engine is not the limit; the paper's 31.4 ms used 16 cores. On 2 cores the "
-            "target needs less arithmetic per query (fewer latent units, lower-precision weights), not serving changes."
+            f"second thread). In onnxruntime's profile the two matrix products (MatMul 5 -> {b.latent}, Gemm "
+            f"{b.latent} -> {TRAJ_FLOATS}) take {matmul / prof_total:.0%} of the kernel time and the element-wise "
+            f"kernels {1 - matmul / prof_total:.0%} ("
+            + ", ".join(f"{op} {ms:.1f} ms" for op, ms in elementwise[:4])
+            + f"): the exported graph runs the RBF layer as separate passes over the [{big:,}, {b.latent}] float32 "
+            f"latent tensor ({big * b.latent * 4 / 1e6:.0f} MB each, far beyond the caches: z - c, x exp(log_eps), "
+            f"squared, negated, exp, - phi_mean). Overall {b.gflop:.1f} GFLOP per call at {b.gflop / (o2 / 1e3):.0f} "
+            f"GFLOP/s. PyTorch eager is {b.median('torch', 2, big) / o2:.1f}x slower on the same 2 threads, so the "
+            "engine is not the limit, and the paper's 31.4 ms used 16 cores. On 2 cores the target needs less work "
+            "per query in the model graph (fewer passes over the latent tensor, e.g. widths folded into the latent "
+            "weights at export, or fewer latent units), not serving changes."
         )
     if "bare-small" in missed:
         o1, o2 = b.median("ort", 1, small), b.median("ort", 2, small)
+        c1, c2 = b.one_query_ms[1], b.one_query_ms[2]
         notes.append(
-            f"- **Bare inference of {small}**: {o2:.3f} ms on 2 threads, {o1:.3f} ms on 1. The arithmetic is "
-            f"{b.gflop * small / big * 1e3:.0f} MFLOP (well under 0.1 ms at the large-batch rate); the rest is the "
-            "fixed cost of one `InferenceSession.run` over the ~60-node graph (and, with 2 threads, handing work to "
-            "the second thread), i.e. per-call overhead, not compute."
+            f"- **Bare inference of {small}**: {o2:.3f} ms on 2 threads, {o1:.3f} ms on 1. A call with one query "
+            f"already takes {c2:.3f} ms on 2 threads ({c1:.3f} ms on 1): that fixed cost of `InferenceSession.run` "
+            f"over the ~60-node graph is {c2 / o2:.0%} of the {small}-query call; the {small} queries' own work "
+            f"({b.gflop * small / big * 1e3:.0f} MFLOP) is the remaining {o2 - c2:.3f} ms. Meeting 0.15 ms needs a "
+            "cheaper graph (fewer kernels per call), not more threads."
         )
     if "rest" in missed:
         e = res.e2e
@@ -1200,11 +1297,13 @@ def limits_notes(res: Results) -> list[str]:
             )
         text = (
             f"- **REST p50 for {small} trajectories**. Split per request: " + "; ".join(parts) + ". The time is "
-            f"outside the core and mostly not CPU: a trivial `GET /v1/models` takes {floor:.2f} ms p50 too."
+            f"outside the core: a trivial `GET /v1/models` takes {floor:.2f} ms p50 too."
         )
         nd = (f"rest-binary{NODELAY_SUFFIX}", small)
         if nd in e:
             nd_floor = pct(res.floors[f"REST GET /v1/models{NODELAY_SUFFIX}"], 50)
+            x = e[nd]
+            nd_mean = float(np.mean(x.rtt)) * 1e3
             text += (
                 " The cause is Nagle's algorithm on the server's accepted sockets: `service.server._listen` creates "
                 "the listening socket as `socket.socket(family, SOCK_STREAM)` (proto 0), and asyncio only sets "
@@ -1217,7 +1316,11 @@ def limits_notes(res: Results) -> list[str]:
                     for k in ("rest-binary", "rest-client", "rest-json")
                 )
                 + " p50. Larger answers (JSON of 50 trajectories is ~83 KB) are not delayed, which is why REST JSON "
-                "looks faster than raw at this size."
+                f"looks faster than raw at this size on the shipped server. With the fix, rest-binary's mean "
+                f"{nd_mean:.2f} ms is server core {x.core_mean_ms:.2f} ms (inference {x.inference_mean_ms:.2f}) + "
+                f"{nd_mean - x.core_mean_ms:.2f} ms in the HTTP stacks (uvicorn on the asyncio loop with the "
+                "pure-Python h11 parser, Starlette/FastAPI routing, httpx), against "
+                f"{pct(res.floors['grpc-unary, 1 query'], 50):.2f} ms for a 1-query gRPC unary call."
             )
         notes.append(text)
     if "grpc" in missed:
@@ -1291,7 +1394,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         default=0.0,
         metavar="MIN",
         help=f"first wait up to MIN minutes (polling every 30 s) for background jobs matching "
-        f"'{_TRAINING_PATTERN}' to finish; the report says whether any ran",
+        f"'{_BUSY_PATTERN}' to finish; the report says whether any ran",
     )
     parser.add_argument(
         "--no-nodelay-experiment",
@@ -1340,7 +1443,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.chdir(REPO)
     waited = 0.0
     if args.wait_idle_min > 0:
-        log(f"[0/5] waiting up to {args.wait_idle_min:g} min for background training jobs ...")
+        log(f"[0/5] waiting up to {args.wait_idle_min:g} min for background jobs ({_BUSY_PATTERN}) ...")
         idle, waited = wait_for_idle(args.wait_idle_min)
         log("  idle" if idle else "  still busy: measuring anyway (the report says so)")
     jobs_start, load_start = training_jobs(), f"{os.getloadavg()[0]:.2f}"

@@ -14,6 +14,7 @@ from service.errors import MpRbfnError
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from planner import cli as planner_cli
     from service import cli as service_cli
     from training import cli as training_cli
 
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     training_cli.register(sub)
     service_cli.register(sub)
+    planner_cli.register(sub)
     return parser
 
 

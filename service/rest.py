@@ -163,17 +163,28 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
         return Response(body, media_type=JSON, headers=headers)
     if media == RAW:
         # [queries float32 N x 5 (grid only)] [trajectories float32 N x 31 x 5] [in_domain uint8 N]
-        parts = [result.trajectories.astype("<f4", copy=False).tobytes(), result.in_domain.astype(np.uint8).tobytes()]
+        parts = [result.trajectories, result.in_domain.view(np.uint8)]
         if with_queries:
-            parts.insert(0, result.queries.astype("<f4", copy=False).tobytes())
+            parts.insert(0, result.queries)
         headers["X-Layout"] = ("queries," if with_queries else "") + "trajectories,in_domain"
-        return Response(b"".join(parts), media_type=RAW, headers=headers)
+        return Response(_concat_bytes(parts), media_type=RAW, headers=headers)
     if media == NPY:
         buf = io.BytesIO()
         np.save(buf, result.trajectories)
         return Response(buf.getvalue(), media_type=media, headers=headers)
     arrays = {"trajectories": result.trajectories, "in_domain": result.in_domain, "queries": result.queries}
     return Response(npz_bytes(arrays), media_type=media, headers=headers)
+
+
+def _concat_bytes(arrays: list[np.ndarray]) -> memoryview:
+    """Little-endian bytes of the arrays back to back, with one copy of each (no tobytes + join)."""
+    out = bytearray(sum(a.nbytes for a in arrays))
+    offset = 0
+    for a in arrays:
+        view = np.frombuffer(out, dtype=a.dtype.newbyteorder("<"), count=a.size, offset=offset)
+        view[:] = a.reshape(-1)
+        offset += a.nbytes
+    return memoryview(out)  # Starlette sends a memoryview as it is
 
 
 # ----------------------------------------------------------------------------------------------

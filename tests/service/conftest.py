@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import os
-import re
-import signal
-import subprocess
-import sys
-import threading
-import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from service.launch import ServerProcess as Server
+from service.launch import start_server
+
+__all__ = ["MODEL", "Server", "publish_small", "sample_queries", "small_model_onnx", "start_server"]
+
 MODEL = "mp-rbfn"
-_READY = re.compile(r"serving REST on http://([\d.]+):(\d+) and gRPC on ([\d.]+):(\d+)")
 
 
 def small_model_onnx(seed: int) -> bytes:
@@ -45,48 +41,6 @@ def publish_small(models_dir: Path, seed: int, name: str = MODEL) -> int:
         "library_versions": {}, "input_domain": {"rule": "spec-annulus-v1"},
     }  # fmt: skip
     return publish(models_dir, name, small_model_onnx(seed), manifest).version
-
-
-@dataclass
-class Server:
-    proc: subprocess.Popen[str]
-    http_url: str
-    grpc_target: str
-    log: list[str] = field(default_factory=list)
-
-    def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        return self.proc.wait(timeout=timeout)
-
-    def log_text(self) -> str:
-        return "".join(self.log)
-
-
-def start_server(models_dir: Path, *extra: str) -> Server:
-    cmd = [sys.executable, "-m", "mp_rbfn.cli", "serve", "--models-dir", str(models_dir), "--host", "127.0.0.1",
-           "--http-port", "0", "--grpc-port", "0", "--threads", "1", "--poll-interval-s", "0.2", *extra]  # fmt: skip
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
-    lines: list[str] = []
-    found: list[re.Match[str]] = []
-
-    def pump() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            lines.append(line)
-            if not found and (m := _READY.search(line)):
-                found.append(m)
-
-    threading.Thread(target=pump, daemon=True).start()
-    deadline = time.monotonic() + 60
-    while not found:
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("server did not start:\n" + "".join(lines))
-        time.sleep(0.05)
-    m = found[0]
-    return Server(proc, f"http://{m[1]}:{m[2]}", f"{m[3]}:{m[4]}", lines)
 
 
 @pytest.fixture(scope="session")

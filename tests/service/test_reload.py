@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
+import signal
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 
 from service.inference import DynamicBatcher
 from service.registry import publish
@@ -92,29 +95,36 @@ def test_a_version_that_fails_to_load_leaves_the_current_one_serving(tmp_path: P
 def test_sigterm_finishes_in_flight_requests_and_exits_zero(tmp_path: Path) -> None:
     publish_small(tmp_path, seed=1)
     server = start_server(tmp_path)
-    q = sample_queries(40_000).tobytes()
-    sent_signal = threading.Event()
-    outcomes: list[tuple[int, bool]] = []
+    q = sample_queries(20_000).tobytes()
+    half_sent, signal_sent = threading.Event(), threading.Event()
+    outcome: list[int] = []
 
-    def big_request() -> None:
-        try:
-            binary = {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"}
-            r = httpx.post(f"{server.http_url}/v1/trajectories", content=q, timeout=60, headers=binary)
-            outcomes.append((r.status_code, sent_signal.is_set()))
-        except httpx.ConnectError:
-            outcomes.append((-1, sent_signal.is_set()))  # never accepted: fine after the signal
+    def body() -> Iterator[bytes]:
+        # Half the body, then wait for SIGTERM: the request is certainly in flight when the signal arrives.
+        yield q[: len(q) // 2]
+        half_sent.set()
+        assert signal_sent.wait(timeout=30)
+        time.sleep(0.2)
+        yield q[len(q) // 2 :]
 
-    with cf.ThreadPoolExecutor(8) as pool:
-        futures = [pool.submit(big_request) for _ in range(8)]
-        time.sleep(0.15)
-        sent_signal.set()
-        server.proc.send_signal(15)
-        for f in futures:
-            f.result()
+    def in_flight_request() -> None:
+        binary = {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
+                  "Content-Length": str(len(q))}  # fmt: skip
+        r = httpx.post(f"{server.http_url}/v1/trajectories", content=body(), timeout=60, headers=binary)
+        outcome.append(r.status_code)
+        assert len(r.content) == 20_000 * (31 * 5 * 4 + 1)
+
+    worker = threading.Thread(target=in_flight_request)
+    worker.start()
+    assert half_sent.wait(timeout=30)
+    server.proc.send_signal(signal.SIGTERM)
+    signal_sent.set()
+    worker.join(timeout=60)
+    assert outcome == [200]
     assert server.proc.wait(timeout=60) == 0
-    assert all(status == 200 for status, _ in outcomes if status != -1)
-    assert any(status == 200 and after for status, after in outcomes), outcomes  # finished after SIGTERM
     assert "shutting down" in server.log_text() and "stopped" in server.log_text()
+    with pytest.raises(httpx.ConnectError):  # and it accepts nothing new
+        httpx.get(f"{server.http_url}/v2/health/live", timeout=5)
 
 
 # ----------------------------------------------------------------------------------------------

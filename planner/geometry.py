@@ -1,0 +1,214 @@
+"""Vectorised geometry for the planner: a polyline reference path (projection: arc length, signed
+lateral offset, tangent heading, a curvature-limited speed) and vehicle footprints (a 4.5 m x 1.8 m
+rectangle, approximated by three discs for collision checks, exact for distances).
+
+All poses are of the rear axle (the frame of the served trajectories); the footprint's centre lies
+``rear_axle_to_centre_m`` ahead of it along the heading.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_CHUNK_ELEMENTS = 2_000_000  # points x segments per broadcast block in Polyline.project
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Angles into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Of points ``[...]`` onto a polyline: arc length ``s`` [m] of the foot point, signed lateral offset ``d``
+    [m] (left of the travel direction positive), ``heading`` [rad] of the segment there, its ``segment`` index."""
+
+    s: np.ndarray
+    d: np.ndarray
+    heading: np.ndarray
+    segment: np.ndarray
+
+
+@dataclass(frozen=True)
+class Polyline:
+    """A reference path through ``vertices`` [V, 2] (V >= 2), travelled from the first to the last vertex."""
+
+    vertices: np.ndarray
+    s: np.ndarray = field(init=False, repr=False)  # [V] arc length at each vertex
+    headings: np.ndarray = field(init=False, repr=False)  # [V-1] heading of each segment
+    curvature: np.ndarray = field(init=False, repr=False)  # [V] |heading change| / mean adjacent length
+
+    def __post_init__(self) -> None:
+        v = np.asarray(self.vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 2:
+            raise ValueError(f"a polyline needs vertices of shape [V >= 2, 2], got {list(v.shape)}")
+        seg = np.diff(v, axis=0)
+        length = np.hypot(seg[:, 0], seg[:, 1])
+        if np.any(length <= 0):
+            raise ValueError("a polyline's consecutive vertices must differ")
+        headings = np.arctan2(seg[:, 1], seg[:, 0])
+        turn = np.abs(wrap_angle(np.diff(headings)))
+        curvature = np.zeros(len(v))
+        curvature[1:-1] = turn / (0.5 * (length[:-1] + length[1:]))
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "s", np.concatenate([[0.0], np.cumsum(length)]))
+        object.__setattr__(self, "headings", headings)
+        object.__setattr__(self, "curvature", curvature)
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def project(self, points: np.ndarray) -> Projection:
+        """Nearest foot points of ``points`` [..., 2] on the polyline (exact, every segment, in blocks)."""
+        p = np.asarray(points, dtype=np.float64)
+        shape = p.shape[:-1]
+        flat = p.reshape(-1, 2)
+        a = self.vertices[:-1]  # [S, 2]
+        ab = np.diff(self.vertices, axis=0)
+        seg_len = np.diff(self.s)
+        u = ab / seg_len[:, None]
+        n_seg = len(a)
+        best = np.full(len(flat), np.inf)
+        best_seg = np.zeros(len(flat), dtype=np.int64)
+        best_t = np.zeros(len(flat))
+        block = max(1, _CHUNK_ELEMENTS // max(1, len(flat)))
+        for j0 in range(0, n_seg, block):
+            j = slice(j0, min(n_seg, j0 + block))
+            rx = flat[:, None, 0] - a[None, j, 0]  # [M, B]
+            ry = flat[:, None, 1] - a[None, j, 1]
+            t = np.clip(rx * u[None, j, 0] + ry * u[None, j, 1], 0.0, seg_len[None, j])  # along the segment [m]
+            ex, ey = rx - t * u[None, j, 0], ry - t * u[None, j, 1]
+            dist2 = ex * ex + ey * ey
+            k = np.argmin(dist2, axis=1)
+            rows = np.arange(len(flat))
+            d2 = dist2[rows, k]
+            better = d2 < best
+            best[better] = d2[better]
+            best_seg[better] = k[better] + j0
+            best_t[better] = t[rows, k][better]
+        ax, ay = a[best_seg, 0], a[best_seg, 1]
+        ux, uy = u[best_seg, 0], u[best_seg, 1]
+        cross = ux * (flat[:, 1] - ay) - uy * (flat[:, 0] - ax)  # left of the segment: positive
+        d = np.sqrt(best) * np.where(cross < 0, -1.0, 1.0)
+        s = self.s[best_seg] + best_t
+        return Projection(
+            s.reshape(shape), d.reshape(shape), self.headings[best_seg].reshape(shape), best_seg.reshape(shape)
+        )
+
+    def speed_limit(self, s: np.ndarray, v_max: float, a_lat_m_s2: float) -> np.ndarray:
+        """min(v_max, sqrt(a_lat / curvature)) at arc lengths ``s``, linear between vertices."""
+        with np.errstate(divide="ignore"):
+            v_vertex = np.minimum(v_max, np.sqrt(a_lat_m_s2 / self.curvature))
+        return np.interp(s, self.s, v_vertex)
+
+    def point_at(self, s: float) -> tuple[float, float, float]:
+        """(x, y, heading) at arc length ``s`` (clipped to the path)."""
+        s = float(np.clip(s, 0.0, self.length))
+        j = int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.headings) - 1))
+        h = float(self.headings[j])
+        x, y = self.vertices[j] + (s - self.s[j]) * np.array([np.cos(h), np.sin(h)])
+        return float(x), float(y), h
+
+    def offset(self, d: float) -> np.ndarray:
+        """The vertices shifted ``d`` to the left (for drawing road edges), [V, 2]."""
+        normals = np.stack([-np.sin(self.headings), np.cos(self.headings)], axis=1)
+        vertex_normals = np.concatenate([normals[:1], normals[:-1] + normals[1:], normals[-1:]])
+        vertex_normals /= np.linalg.norm(vertex_normals, axis=1, keepdims=True)
+        # the miter: keep the offset distance d from both adjacent segments
+        cos_half = np.einsum("ij,ij->i", vertex_normals, np.concatenate([normals, normals[-1:]]))
+        out: np.ndarray = self.vertices + d * vertex_normals / np.maximum(cos_half, 0.2)[:, None]
+        return out
+
+
+def straight_path(start: tuple[float, float], end: tuple[float, float]) -> Polyline:
+    return Polyline(np.array([start, end], dtype=np.float64))
+
+
+def left_turn_path(approach_m: float, radius_m: float, exit_m: float, step_deg: float = 5.0) -> Polyline:
+    """Along +x from (0, 0) for ``approach_m``, a 90 degree left arc of ``radius_m``, then along +y for ``exit_m``."""
+    angles = np.deg2rad(np.arange(0.0, 90.0 + 1e-9, step_deg))
+    arc = np.stack([approach_m + radius_m * np.sin(angles), radius_m * (1.0 - np.cos(angles))], axis=1)
+    end = arc[-1] + np.array([0.0, exit_m])
+    return Polyline(np.vstack([[0.0, 0.0], arc, end]))
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """A vehicle's rectangle and its disc approximation (discs of equal radius covering the rectangle)."""
+
+    length_m: float = 4.5
+    width_m: float = 1.8
+    rear_axle_to_centre_m: float = 1.3  # wheelbase / 2: equal overhangs of 0.95 m
+    n_discs: int = 3
+
+    @property
+    def disc_offsets(self) -> np.ndarray:
+        """Disc centres along the heading, from the rear axle [m]: the rectangle cut into n equal squares-ish."""
+        piece = self.length_m / self.n_discs
+        return self.rear_axle_to_centre_m - self.length_m / 2 + piece * (np.arange(self.n_discs) + 0.5)
+
+    @property
+    def disc_radius(self) -> float:
+        """Each disc covers its piece of the rectangle: half the piece's diagonal."""
+        return float(np.hypot(self.length_m / self.n_discs / 2, self.width_m / 2))
+
+    def discs(self, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Disc centres [..., n_discs, 2] of rear-axle poses [...]."""
+        off = self.disc_offsets
+        c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
+        return np.stack([np.asarray(x)[..., None] + off * c, np.asarray(y)[..., None] + off * s], axis=-1)
+
+    def corners(self, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """Rectangle corners [..., 4, 2] (counter-clockwise from rear right) of rear-axle poses [...]."""
+        back = self.rear_axle_to_centre_m - self.length_m / 2
+        front = back + self.length_m
+        half = self.width_m / 2
+        lx = np.array([back, front, front, back])
+        ly = np.array([-half, -half, half, half])
+        c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
+        px = np.asarray(x)[..., None] + lx * c - ly * s
+        py = np.asarray(y)[..., None] + lx * s + ly * c
+        return np.stack([px, py], axis=-1)
+
+
+def disc_clearance(a: np.ndarray, b: np.ndarray, radius_a: float, radius_b: float) -> np.ndarray:
+    """Smallest gap between two disc sets a [..., Da, 2] and b [..., Db, 2] (broadcast): min centre distance
+    minus both radii [m]; <= 0 means the discs overlap."""
+    diff = a[..., :, None, :] - b[..., None, :, :]
+    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
+    out: np.ndarray = dist.min(axis=(-2, -1)) - radius_a - radius_b
+    return out
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip(np.einsum("...k,...k->...", p - a, ab) / np.einsum("...k,...k->...", ab, ab), 0.0, 1.0)
+    e = p - (a + t[..., None] * ab)
+    out: np.ndarray = np.sqrt(np.einsum("...k,...k->...", e, e))
+    return out
+
+
+def _separated(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+    """Separating-axis test of convex quadrilaterals pa, pb [..., 4, 2]: True where they do not overlap."""
+    separated = np.zeros(pa.shape[:-2], dtype=bool)
+    for poly in (pa, pb):
+        edges = np.roll(poly, -1, axis=-2) - poly
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # [..., 4, 2]
+        proj_a = np.einsum("...ek,...vk->...ev", normals, pa)
+        proj_b = np.einsum("...ek,...vk->...ev", normals, pb)
+        gap = (proj_a.min(-1) > proj_b.max(-1)) | (proj_b.min(-1) > proj_a.max(-1))
+        separated |= gap.any(-1)
+    return separated
+
+
+def rectangle_distance(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+    """Exact distance between rectangles (corners [..., 4, 2], e.g. ``Footprint.corners``); 0 where they overlap."""
+    ea, eb = np.roll(pa, -1, axis=-2), np.roll(pb, -1, axis=-2)
+    d_ab = _point_segment_distance(pa[..., :, None, :], pb[..., None, :, :], eb[..., None, :, :])  # [..., 4, 4]
+    d_ba = _point_segment_distance(pb[..., :, None, :], pa[..., None, :, :], ea[..., None, :, :])
+    dist = np.minimum(d_ab.min(axis=(-2, -1)), d_ba.min(axis=(-2, -1)))
+    out: np.ndarray = np.where(_separated(pa, pb), dist, 0.0)
+    return out
