@@ -218,7 +218,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     import os as _os
 
     rel = _os.path.relpath(fan, args.out_md.parent)
-    command = "mp-rbfn " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 1 else "mp-rbfn evaluate"
+    command = "mp-rbfn " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     args.out_md.parent.mkdir(parents=True, exist_ok=True)
     args.out_md.write_text(report(results, command, {"fan": rel}))
     from service.atomic import atomic_write_json

@@ -251,7 +251,15 @@ def report(results: dict[str, Any], command: str, fig_paths: dict[str, str]) -> 
         vals = " | ".join(_f(r[f"position_m_yaw_{y:.1f}"], 3) for y in YAW_BINS_RAD)
         lines.append(f"| {m[e.key]['label']} | {vals} | {ptxt} |")
     rejected = ", ".join(f"{k} {v:.0%}" for k, v in sorted(a["rejected_by"].items(), key=lambda kv: -kv[1]))
-    lines += ["", f"Analytic MPs rejected by check (share of the test split): {rejected}.", ""]
+    lines += [
+        "",
+        f"Analytic MPs rejected by check (share of the test split): {rejected}. The analytic MP is the issue's "
+        "variant (zero terminal lateral speed and acceleration, terminal speed from the OCP, zero initial "
+        "acceleration) checked against the OCP's own limits, including the 0.4 rad/s steering rate and the "
+        "10 m/s^3 jerk: these two reject most of it, hence a lower valid share than the paper's 47 %; it cannot "
+        "end at a final yaw other than 0, hence its error grows with |thetaf| as in the paper.",
+        "",
+    ]
     t = results["timing"]
     extrap = " (extrapolated from a sample of solves)" if t.get("ocp_extrapolated") else ""
     lines += [
