@@ -32,6 +32,7 @@ COPY protos/ protos/
 COPY mp_rbfn/ mp_rbfn/
 COPY service/ service/
 COPY training/ training/
+COPY planner/ planner/
 RUN pip wheel --no-cache-dir --no-deps --build-constraint constraints.txt --wheel-dir /tmp/wheels . \
     && pip install --no-cache-dir --no-deps /tmp/wheels/mp_rbfn-*.whl \
     && python -I -c "import service.grpc_gen.mprbfn.v1.motion_primitives_pb2_grpc, service.server" \

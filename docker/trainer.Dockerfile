@@ -37,6 +37,7 @@ COPY protos/ protos/
 COPY mp_rbfn/ mp_rbfn/
 COPY service/ service/
 COPY training/ training/
+COPY planner/ planner/
 RUN pip wheel --no-cache-dir --no-deps --build-constraint constraints.txt --wheel-dir /tmp/wheels . \
     && pip install --no-cache-dir --no-deps /tmp/wheels/mp_rbfn-*.whl \
     && python -I -c "import casadi, distributed, onnx, onnxruntime, torch, training.generate, training.publish" \

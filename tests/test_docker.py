@@ -29,7 +29,7 @@ SERVER_DOCKERFILE = DOCKER / "server.Dockerfile"
 TRAINER_DOCKERFILE = DOCKER / "trainer.Dockerfile"
 DOCKERFILES = [SERVER_DOCKERFILE, TRAINER_DOCKERFILE]
 HEAVY = {"torch", "casadi"}
-FIRST_PARTY = {"service", "training", "mp_rbfn"}
+FIRST_PARTY = {"service", "training", "mp_rbfn", "planner"}
 PROFILES: dict[str, list[str]] = {
     "server": [],
     "trainer": ["train"],
@@ -654,3 +654,16 @@ def test_dockerignore_keeps_what_the_images_copy_and_drops_the_rest() -> None:
             if not leftovers.fullmatch(rel):
                 assert not dockerignore_excludes(rel, patterns), f"{rel}: copied, yet .dockerignore drops it"
     assert {"models/", "protos/"} <= copied
+
+
+@pytest.mark.parametrize("dockerfile", ["server.Dockerfile", "trainer.Dockerfile"])
+def test_every_package_of_the_project_is_copied_into_the_image(dockerfile: str) -> None:
+    """mp_rbfn/cli.py imports every package's CLI, so an image without one cannot even print --help."""
+    import tomllib
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    packages = {p.rstrip("*") for p in include}
+    text = (ROOT / "docker" / dockerfile).read_text()
+    assert packages == FIRST_PARTY
+    for package in packages:
+        assert f"COPY {package}/ {package}/" in text, f"{dockerfile} does not copy {package}/"
