@@ -209,9 +209,10 @@ class Server:
 
 
 # The experiment server: ``mp-rbfn serve`` with TCP_NODELAY set on its REST listening socket (Linux copies it
-# to the accepted connections). service.server._listen creates the socket with proto 0, and asyncio only sets
-# TCP_NODELAY itself on sockets whose proto is IPPROTO_TCP; this patch is applied here, in the benchmark's
-# launcher, so that the effect can be measured against the server as shipped.
+# to the accepted connections), whatever service.server._listen does. asyncio only sets TCP_NODELAY itself on
+# sockets whose proto is IPPROTO_TCP, and a socket made as socket.socket(family, SOCK_STREAM) has proto 0 (the
+# server shipped so until commit 52e9a56); the patch lives in this launcher, so the server as shipped is measured
+# beside it.
 _NODELAY_LAUNCHER = """
 import socket, sys
 import service.server as server
@@ -322,6 +323,7 @@ class Bare:
     latent: int  # hidden units of the served model
     one_query_ms: dict[int, float]  # threads -> ort median for 1 query: the fixed cost of a call
     spinning: dict[bool, tuple[float, float]]  # allow_spinning -> (run p50 ms, CPU ms per call), calls 5 ms apart
+    server_spins: bool  # what make_session sets
 
     @property
     def gflop(self) -> float:
@@ -433,26 +435,34 @@ def measure_bare(onnx_bytes: bytes, manifest: dict[str, Any], queries: dict[int,
     spinning = {spin: measure_spinning(onnx_bytes, queries[min(queries)], spin, 100 if budget is FULL else 20)
                 for spin in (True, False)}  # fmt: skip
     latent = int(manifest["architecture"]["latent"])
-    return Bare(times, parity, weights, profile, total, latent, one_query, spinning)
+    return Bare(times, parity, weights, profile, total, latent, one_query, spinning, server_spins(onnx_bytes))
 
 
 SPIN_GAP_S = 0.005
+SPIN_KEY = "session.intra_op.allow_spinning"
+
+
+def server_spins(onnx_bytes: bytes) -> bool:
+    """Whether sessions from the service's ``make_session`` let idle intra-op threads busy-wait."""
+    options = make_session(onnx_bytes, SERVER_THREADS).get_session_options()
+    try:
+        return bool(options.get_session_config_entry(SPIN_KEY) != "0")
+    except RuntimeError:  # not set: onnxruntime's default, spinning allowed
+        return True
 
 
 def measure_spinning(onnx_bytes: bytes, q: np.ndarray, allow: bool, calls: int) -> tuple[float, float]:
     """(run p50 ms, process CPU ms per call) of SERVER_THREADS-thread calls made SPIN_GAP_S apart, with
-    onnxruntime's ``session.intra_op.allow_spinning`` on (the default, as ``make_session`` leaves it) or off."""
+    onnxruntime's ``session.intra_op.allow_spinning`` on (onnxruntime's default) or off; otherwise the options of
+    ``make_session``."""
     import onnxruntime as ort
 
-    if allow:
-        session = make_session(onnx_bytes, SERVER_THREADS)
-    else:
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = SERVER_THREADS
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        session = ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = SERVER_THREADS
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry(SPIN_KEY, "1" if allow else "0")
+    session = ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
     for _ in range(5):
         _ort_run(session, q)
     runs = np.empty(calls)
@@ -1133,10 +1143,11 @@ def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, c
     (run_on, cpu_on), (run_off, cpu_off) = b.spinning[True], b.spinning[False]
     lines.append(
         f"Thread spinning: {SERVER_THREADS}-thread sessions, {min(SIZES)}-query calls {SPIN_GAP_S * 1e3:g} ms apart "
-        f"(a server answering a request every few ms): with the server's session options (`make_session`; "
-        f"onnxruntime's default `session.intra_op.allow_spinning=1`) a call takes {run_on:.3f} ms (p50) and costs "
-        f"{cpu_on:.2f} ms of process CPU; with `allow_spinning=0` {run_off:.3f} ms and {cpu_off:.2f} ms CPU. "
-        "The difference is the second intra-op thread busy-waiting for work between calls."
+        f"(a server answering a request every few ms): with `{SPIN_KEY}=1` (onnxruntime's default) a call takes "
+        f"{run_on:.3f} ms (p50) and costs {cpu_on:.2f} ms of process CPU; with `{SPIN_KEY}=0` {run_off:.3f} ms and "
+        f"{cpu_off:.2f} ms CPU. The difference is the second intra-op thread busy-waiting for work between calls. "
+        f"The service's `make_session` (as imported by this run) {'allows' if b.server_spins else 'disables'} "
+        "spinning."
     )
     lines += [
         "",
@@ -1296,31 +1307,44 @@ def limits_notes(res: Results) -> list[str]:
                 f"{x.client_cpu_ms:.2f} ms"
             )
         text = (
-            f"- **REST p50 for {small} trajectories**. Split per request: " + "; ".join(parts) + ". The time is "
-            f"outside the core: a trivial `GET /v1/models` takes {floor:.2f} ms p50 too."
+            f"- **REST p50 for {small} trajectories**. Split per request: " + "; ".join(parts) + ". A trivial "
+            f"`GET /v1/models` takes {floor:.2f} ms p50 on the same server."
         )
         nd = (f"rest-binary{NODELAY_SUFFIX}", small)
         if nd in e:
             nd_floor = pct(res.floors[f"REST GET /v1/models{NODELAY_SUFFIX}"], 50)
             x = e[nd]
             nd_mean = float(np.mean(x.rtt)) * 1e3
-            text += (
-                " The cause is Nagle's algorithm on the server's accepted sockets: `service.server._listen` creates "
-                "the listening socket as `socket.socket(family, SOCK_STREAM)` (proto 0), and asyncio only sets "
-                "TCP_NODELAY on sockets whose proto is IPPROTO_TCP, so uvicorn's two writes per response (headers, "
-                "then body) leave the body waiting for the client's delayed ACK (~40 ms) whenever it is smaller than "
-                "one loopback segment (~64 KB). The same server with TCP_NODELAY set on that socket (this script's "
-                f"launcher) answers `GET /v1/models` in {nd_floor:.2f} ms and the {small}-query requests in "
-                + ", ".join(
-                    f"{pct(e[(k + NODELAY_SUFFIX, small)].rtt, 50):.2f} ms ({k})"
-                    for k in ("rest-binary", "rest-client", "rest-json")
+            nd_p50 = ", ".join(
+                f"{pct(e[(k + NODELAY_SUFFIX, small)].rtt, 50):.2f} ms ({k})"
+                for k in ("rest-binary", "rest-client", "rest-json")
+            )
+            if floor > 10 and floor > 5 * nd_floor:
+                text += (
+                    " The cause is Nagle's algorithm on the server's accepted sockets: the shipped "
+                    "`service.server._listen` creates the listening socket as `socket.socket(family, SOCK_STREAM)` "
+                    "(proto 0), and asyncio only sets TCP_NODELAY on sockets whose proto is IPPROTO_TCP, so "
+                    "uvicorn's two writes per response (headers, then body) leave the body waiting for the client's "
+                    "delayed ACK (~40 ms) whenever it is smaller than one loopback segment (~64 KB). The same server "
+                    f"with TCP_NODELAY set on that socket (this script's launcher) answers `GET /v1/models` in "
+                    f"{nd_floor:.2f} ms and the {small}-query requests in {nd_p50} p50. Larger answers (JSON of 50 "
+                    "trajectories is ~83 KB) are not delayed, which is why REST JSON looks faster than raw at this "
+                    "size on the shipped server."
                 )
-                + " p50. Larger answers (JSON of 50 trajectories is ~83 KB) are not delayed, which is why REST JSON "
-                f"looks faster than raw at this size on the shipped server. With the fix, rest-binary's mean "
-                f"{nd_mean:.2f} ms is server core {x.core_mean_ms:.2f} ms (inference {x.inference_mean_ms:.2f}) + "
-                f"{nd_mean - x.core_mean_ms:.2f} ms in the HTTP stacks (uvicorn on the asyncio loop with the "
-                "pure-Python h11 parser, Starlette/FastAPI routing, httpx), against "
-                f"{pct(res.floors['grpc-unary, 1 query'], 50):.2f} ms for a 1-query gRPC unary call."
+            else:
+                text = (
+                    f"- **REST p50 for {small} trajectories**. The shipped server's REST floor (`GET /v1/models` "
+                    f"{floor:.2f} ms p50) matches that of the TCP_NODELAY launcher ({nd_floor:.2f} ms), so no "
+                    f"delayed-ACK stall is left; {small}-query p50 with the launcher: {nd_p50}. Split per request: "
+                    + "; ".join(parts)
+                    + "."
+                )
+            text += (
+                f" With TCP_NODELAY, rest-binary's mean {nd_mean:.2f} ms is server core {x.core_mean_ms:.2f} ms "
+                f"(inference {x.inference_mean_ms:.2f}) + {nd_mean - x.core_mean_ms:.2f} ms in the HTTP stacks "
+                "(uvicorn on the asyncio loop with the pure-Python h11 parser, Starlette/FastAPI routing, httpx), "
+                f"against {pct(res.floors['grpc-unary, 1 query'], 50):.2f} ms for a 1-query gRPC unary call; JSON adds "
+                "the (de)serialisation in the table above."
             )
         notes.append(text)
     if "grpc" in missed:

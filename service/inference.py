@@ -30,9 +30,8 @@ def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
     options.intra_op_num_threads = intra_op_threads
     options.inter_op_num_threads = 1
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # No busy-waiting of idle intra-op threads between calls: on a 2-core server it burned ~5 ms of CPU per
-    # small request (that the HTTP/gRPC stacks need) for a 0.07 ms gain in latency (docs/benchmarks.md).
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # Intra-op threads keep onnxruntime's default busy-wait between calls: turning it off saves ~5 ms of CPU per
+    # small request but made 13 000-query calls ~20-60 % slower here (docs/benchmarks.md, "Service").
     return ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
 
 
