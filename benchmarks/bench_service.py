@@ -13,8 +13,8 @@ One run measures, on the same seeded in-domain queries (``training.export.random
    the server's own time (its ``/metrics`` histograms), server and client CPU time per request, plus the
    in-process cost of each (de)serialisation step and the round-trip floor of each protocol;
 3. throughput (trajectories/s, requests/s) of 50-query requests at concurrency 1 / 8 / 32, REST raw
-   (``httpx.AsyncClient``) and gRPC unary (``grpc.aio``), against a server with dynamic batching (the
-   default) and one started with ``--no-batching``, interleaved A-B-B-A;
+   (``httpx.AsyncClient``) and gRPC unary (``grpc.aio``), against a server with dynamic batching
+   (``--batching``) and one started with ``--no-batching`` (the default), interleaved A-B-B-A;
 4. sustained throughput of 13 000-query requests back to back over one gRPC stream;
 5. a markdown report with pass/fail against the targets, printed and optionally written into
    ``docs/benchmarks.md`` (its own section only).
@@ -1099,7 +1099,7 @@ def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, c
         ),
         f"- Model: `{MODEL_DIR}/{MODEL_NAME}/{MODEL_VERSION}/model.onnx`; PyTorch: {b.weights}. Queries: "
         f"`training.export.random_domain_queries(n, seed={args.seed})`, the same arrays everywhere. Servers: "
-        f"`mp-rbfn serve --threads {SERVER_THREADS}` (batching on, the default) and the same with `--no-batching`, "
+        f"`mp-rbfn serve --threads {SERVER_THREADS} --batching` and the same with `--no-batching` (the default), "
         "subprocesses on loopback; clients in this process on the same 2 cores (client CPU competes with the server).",
         "",
         "### Bare inference",
@@ -1445,7 +1445,7 @@ def servers(nodelay_experiment: bool) -> Iterator[dict[ServerKey, Server]]:
     started: dict[ServerKey, Server] = {}
     try:
         for nodelay in (False, True) if nodelay_experiment else (False,):
-            started[(True, nodelay)] = start_server(nodelay=nodelay)
+            started[(True, nodelay)] = start_server("--batching", nodelay=nodelay)
             started[(False, nodelay)] = start_server("--no-batching", nodelay=nodelay)
         yield started
     finally:

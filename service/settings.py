@@ -27,7 +27,8 @@ class ServeSettings(BaseSettings):
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: pick a free one)")
     threads: int = Field(max(1, os.cpu_count() or 1), ge=1, le=256, description="onnxruntime intra-op threads")
     runners: int = Field(1, ge=1, le=64, description="concurrent onnxruntime calls per model version")
-    batching: bool = Field(True, description="coalesce concurrent small requests into one onnxruntime call")
+    # Off by default: on 2 cores it gave no consistent gain for 50-query requests (docs/benchmarks.md, "Service").
+    batching: bool = Field(False, description="coalesce concurrent small requests into one onnxruntime call")
     max_batch_queries: int = Field(4096, ge=1, description="most queries per coalesced call")
     max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="hold an idle runner this long for more")
     max_queries: int = Field(100_000, ge=1, description="most queries in one request")
