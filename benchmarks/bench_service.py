@@ -42,7 +42,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Awaitable, Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -78,7 +77,6 @@ TARGET_REST_SMALL_MS = 2.0  # REST p50 for 50 trajectories
 TARGET_GRPC_RATIO = 2.0  # gRPC round trip of 13 000 <= 2x bare inference
 TARGET_STREAM_TPS = 100_000.0  # trajectories/s sustained over one gRPC stream
 
-_READY = re.compile(r"serving REST on http://([\d.]+):(\d+) and gRPC on ([\d.]+):(\d+)")
 # Background jobs that load the CPUs (pgrep -f, extended regex): training, and its siblings evaluate / generate.
 _BUSY_PATTERN = "mp-rbfn (train|evaluate|generate)"
 
@@ -228,46 +226,15 @@ sys.exit(main(sys.argv[1:]))
 
 
 def start_server(*extra: str, nodelay: bool = False) -> Server:
-    """``mp-rbfn serve`` on loopback, ports picked by the OS (as tests/service/conftest.py does);
-    ``nodelay``: through the launcher above."""
-    launcher = ["-c", _NODELAY_LAUNCHER] if nodelay else ["-m", "mp_rbfn.cli"]
-    cmd = [
-        sys.executable,
-        *launcher,
-        "serve",
-        "--models-dir",
-        str(MODEL_DIR),
-        "--host",
-        "127.0.0.1",
-        "--http-port",
-        "0",
-        "--grpc-port",
-        "0",
-        "--threads",
-        str(SERVER_THREADS),
-        *extra,
-    ]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
-    lines: list[str] = []
-    found: list[re.Match[str]] = []
+    """``mp-rbfn serve`` on loopback, ports picked by the OS (``service.launch``, as the tests do);
+    ``nodelay``: through the launcher above. The registry poll stays at the server's default 2 s."""
+    from service.launch import MP_RBFN
+    from service.launch import start_server as launch
 
-    def pump() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            lines.append(line)
-            if not found and (m := _READY.search(line)):
-                found.append(m)
-
-    threading.Thread(target=pump, daemon=True).start()
-    deadline = time.monotonic() + 60
-    while not found:
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("server did not start:\n" + "".join(lines))
-        time.sleep(0.05)
-    m = found[0]
-    return Server(proc, f"http://{m[1]}:{m[2]}", f"{m[3]}:{m[4]}", lines)
+    launcher = ("-c", _NODELAY_LAUNCHER) if nodelay else MP_RBFN
+    flags = ("--threads", str(SERVER_THREADS), "--poll-interval-s", "2.0", *extra)
+    started = launch(REPO / MODEL_DIR, *flags, launcher=launcher)
+    return Server(started.proc, started.http_url, started.grpc_target, started.log)
 
 
 Scrape = dict[tuple[str, frozenset[tuple[str, str]]], float]

@@ -21,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,12 +62,18 @@ class ServerProcess:
             self.proc.wait()
 
 
-def start_server(models_dir: Path, *flags: str, start_timeout_s: float = 60.0) -> ServerProcess:
+MP_RBFN = ("-m", "mp_rbfn.cli")  # how the interpreter runs the ``mp-rbfn`` command
+
+
+def start_server(
+    models_dir: Path, *flags: str, start_timeout_s: float = 60.0, launcher: Sequence[str] = MP_RBFN
+) -> ServerProcess:
     """``mp-rbfn serve --models-dir MODELS_DIR`` with ``DEFAULT_FLAGS`` and then ``flags``; returns once it listens.
 
+    ``launcher``: the interpreter arguments that run ``mp-rbfn`` (a benchmark passes ``-c`` with a patched entry).
     Raises RuntimeError with the server's log if it exits or does not listen within ``start_timeout_s``.
     """
-    cmd = [sys.executable, "-m", "mp_rbfn.cli", "serve", "--models-dir", str(models_dir), *DEFAULT_FLAGS, *flags]
+    cmd = [sys.executable, *launcher, "serve", "--models-dir", str(models_dir), *DEFAULT_FLAGS, *flags]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
     lines: list[str] = []
