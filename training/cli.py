@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from service.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID, SamplingGrid
+from service.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
 from service.errors import InvalidQueryError
 
 SOLVE_HELP = """\
@@ -96,6 +96,20 @@ def _register_data_commands(sub: Any) -> None:
         metavar=("LO", "HI"),
         default=(-1.6, 1.6),
         help="final-yaw range [rad] (default: -1.6 1.6)",
+    )
+    gen.add_argument(
+        "--preset",
+        choices=("paper", "continuous"),
+        default="paper",
+        help="paper: the SPEC grid (v0 step 1 m/s, delta0 step 0.1 rad, end poses on the 3 m x 1 m x 0.16 rad "
+        "lattice); continuous: v0 every ~0.5 m/s, --steering-count delta0 per speed spread over the "
+        "lateral-acceleration limit, every value jittered off the lattice (default: paper)",
+    )
+    gen.add_argument(
+        "--steering-count",
+        type=int,
+        default=15,
+        help="continuous preset: initial steering values per speed (default: 15)",
     )
     gen.add_argument(
         "--fraction",
@@ -218,10 +232,10 @@ def run_generate(args: argparse.Namespace) -> int:
 
     from training.generate import GeneratorSettings, TaskCounts, generate
 
-    settings = GeneratorSettings(
-        grid=SamplingGrid(), v0_range=tuple(args.v0), delta0_range=tuple(args.delta0),
+    settings = GeneratorSettings.for_preset(
+        args.preset, v0_range=tuple(args.v0), delta0_range=tuple(args.delta0),
         thetaf_range=tuple(args.thetaf), fraction=args.fraction, seed=args.seed,
-        solver=args.solver, max_iter=args.max_iter,
+        solver=args.solver, max_iter=args.max_iter, steering_count=args.steering_count,
     )  # fmt: skip
     settings.validate()
     if args.max_count is not None and args.max_count < 1:

@@ -38,10 +38,16 @@ class TaskGrid:
     yf_step: float
     candidate: np.ndarray
     admissible: np.ndarray
+    # [n_x, n_y, n_theta, 3] offsets (m, m, rad) added to each lattice point's (xf, yf, thetaf), or None:
+    # the `continuous` preset jitters every end pose inside its cell, so the data leave the lattice.
+    jitter: np.ndarray | None = None
 
     def query(self, i: int, j: int, k: int) -> np.ndarray:
         """The query [v0, delta0, xf, yf, thetaf] at lattice position (i, j, k)."""
-        return np.array([self.v0, self.delta0, self.ix[i] * self.xf_step, self.iy[j] * self.yf_step, self.thetaf[k]])
+        q = np.array([self.v0, self.delta0, self.ix[i] * self.xf_step, self.iy[j] * self.yf_step, self.thetaf[k]])
+        if self.jitter is not None:
+            q[2:5] += self.jitter[i, j, k]
+        return q
 
 
 def initial_state_admissible(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> bool:
@@ -109,26 +115,54 @@ def heading_bounds(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -
     return theta_lo - margin_lo, theta_hi + margin_hi
 
 
-def task_grid(v0: float, delta0: float, grid: SamplingGrid, vehicle: VehicleParams = VEHICLE) -> TaskGrid:
-    """All grid endpoints of one (v0, delta0) inside the reachable annulus, and the admissible ones."""
+def task_grid(
+    v0: float,
+    delta0: float,
+    grid: SamplingGrid,
+    vehicle: VehicleParams = VEHICLE,
+    jitter_seed: int | None = None,
+) -> TaskGrid:
+    """All grid endpoints of one (v0, delta0) inside the reachable annulus, and the admissible ones.
+
+    With ``jitter_seed`` every end pose is moved uniformly inside its lattice cell (+- half a step in
+    xf, yf and thetaf, drawn from the seed), and the annulus and heading screens judge the moved pose.
+    """
     r_lo, r_hi = float(r_min(v0, vehicle)), float(r_max(v0, vehicle))
     n_x = int(np.floor(r_hi / grid.xf_step + 1e-9))
     n_y = int(np.floor(r_hi / grid.yf_step + 1e-9))
     ix = np.arange(-n_x, n_x + 1)
     iy = np.arange(-n_y, n_y + 1)
     thetaf = grid.thetaf_values()
-    xf = ix[:, None] * grid.xf_step
-    yf = iy[None, :] * grid.yf_step
+    shape = (ix.size, iy.size, thetaf.size)
+    jitter = None
+    xf = np.broadcast_to(ix[:, None, None] * grid.xf_step, shape)  # [n_x, n_y, n_theta] m
+    yf = np.broadcast_to(iy[None, :, None] * grid.yf_step, shape)
+    th = np.broadcast_to(thetaf[None, None, :], shape)
+    if jitter_seed is not None:
+        steps = np.array([grid.xf_step, grid.yf_step, grid.thetaf_step])
+        jitter = np.random.default_rng(jitter_seed).uniform(-0.5, 0.5, (*shape, 3)) * steps
+        xf, yf, th = xf + jitter[..., 0], yf + jitter[..., 1], th + jitter[..., 2]
     radius = np.hypot(xf, yf)
-    in_annulus = (radius >= r_lo - 1e-9) & (radius <= r_hi + 1e-9)  # [n_x, n_y]
-    candidate = np.broadcast_to(in_annulus[:, :, None], (ix.size, iy.size, thetaf.size)).copy()
+    candidate = (radius >= r_lo - 1e-9) & (radius <= r_hi + 1e-9)
     admissible = candidate.copy()
     if not initial_state_admissible(v0, delta0, vehicle):
         admissible[:] = False
     else:
         theta_lo, theta_hi = heading_bounds(v0, delta0, vehicle)
-        admissible &= ((thetaf >= theta_lo) & (thetaf <= theta_hi))[None, None, :]
+        admissible &= (th >= theta_lo) & (th <= theta_hi)
         if max(theta_hi, -theta_lo) < np.pi / 2:
             # v >= 0 and |theta(t)| < pi/2 throughout (the bound holds at every t): x never decreases.
-            admissible &= (xf >= 0.0)[:, :, None]
-    return TaskGrid(float(v0), float(delta0), ix, iy, thetaf, grid.xf_step, grid.yf_step, candidate, admissible)
+            admissible &= xf >= 0.0
+    return TaskGrid(float(v0), float(delta0), ix, iy, thetaf, grid.xf_step, grid.yf_step, candidate, admissible, jitter)
+
+
+def steering_values(v0: float, n: int, vehicle: VehicleParams = VEHICLE, edge: float = 0.995) -> np.ndarray:
+    """``n`` initial steering angles [rad] at speed ``v0``, evenly spaced in lateral acceleration.
+
+    a_lat0 = v0^2 tan(delta0) / l_wb spans +-``edge`` a_max_lat (capped by |delta0| <= delta_max), so
+    every speed gets the same number of initial steering values inside its g-g limit.
+    """
+    tan_max = np.tan(vehicle.delta_max_rad)
+    if v0 > 0:
+        tan_max = min(tan_max, vehicle.a_max_lat_m_s2 * vehicle.wheelbase_m / v0**2)
+    return np.arctan(np.linspace(-1.0, 1.0, n) * edge * tan_max)

@@ -31,7 +31,7 @@ import numpy as np
 from service.atomic import atomic_write_bytes, atomic_write_json, npz_bytes
 from service.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
 from service.errors import MpRbfnError
-from training.domain import initial_state_admissible, task_grid
+from training.domain import initial_state_admissible, steering_values, task_grid
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,10 @@ SHARD_DIR = "shards"
 SETTINGS_FILE = "settings.json"
 MANIFEST_FILE = "manifest.json"
 FORMAT_VERSION = 1
+PRESETS = ("paper", "continuous")
+# The continuous preset: v0 every 0.5 m/s (each task jittered by up to +-0.25 m/s), this many initial
+# steering values per speed spread over the lateral-acceleration limit, end poses jittered in their cells.
+CONTINUOUS_V0_STEP_M_S = 0.5
 
 
 class GenerationError(MpRbfnError, ValueError):
@@ -57,8 +61,22 @@ class GeneratorSettings:
     seed: int = 0
     solver: str = "fatrop"
     max_iter: int = 35
+    preset: str = "paper"  # "paper": the SPEC grid; "continuous": see CONTINUOUS_V0_STEP_M_S
+    steering_count: int = 15  # continuous preset: initial steering values per speed
+
+    @staticmethod
+    def for_preset(preset: str, **overrides: object) -> GeneratorSettings:
+        """The settings of a named preset; ``overrides`` replace single fields."""
+        if preset not in PRESETS:
+            raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+        grid = SamplingGrid(v0_step=CONTINUOUS_V0_STEP_M_S) if preset == "continuous" else SamplingGrid()
+        return GeneratorSettings(grid=grid, preset=preset, **overrides)  # type: ignore[arg-type]
 
     def validate(self) -> None:
+        if self.preset not in PRESETS:
+            raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.steering_count < 2:
+            raise GenerationError(f"steering_count must be >= 2, got {self.steering_count}")
         for name in ("v0_range", "delta0_range", "thetaf_range"):
             lo, hi = getattr(self, name)
             if not (np.isfinite(lo) and np.isfinite(hi)) or lo > hi:
@@ -85,6 +103,8 @@ class GeneratorSettings:
 
     def tasks(self) -> list[Task]:
         """The (v0, delta0) tasks in scheduling order: largest first, for load balance."""
+        if self.preset == "continuous":
+            return self._continuous_tasks()
         v0s = [v for v in self.grid.v0_values() if self.v0_range[0] - 1e-9 <= v <= self.v0_range[1] + 1e-9]
         d0s = [d for d in self.grid.delta0_values() if self.delta0_range[0] - 1e-9 <= d <= self.delta0_range[1] + 1e-9]
         tasks = [Task(float(v), float(d), self) for v in v0s for d in d0s]
@@ -96,6 +116,36 @@ class GeneratorSettings:
         if self.fraction < 1.0:
             tasks = self._stratified_share(tasks)
         return sorted(tasks, key=lambda t: (-t.v0, abs(t.delta0), t.delta0))
+
+    def _continuous_tasks(self) -> list[Task]:
+        """Tasks off the paper grid: v0 near every 0.5 m/s, ``steering_count`` delta0 per speed.
+
+        Each task's v0 is jittered by up to half a step and its lateral acceleration a_lat0 by up to half
+        the spacing of its steering index, so the dataset covers v0 and delta0 continuously. The order is a
+        seeded shuffle: any prefix (an interrupted run, --max-count) is an even sample of the whole domain.
+        """
+        rng = np.random.default_rng([self.seed, 11])
+        n = self.steering_count
+        base = np.linspace(-1.0, 1.0, n)
+        tasks: list[Task] = []
+        for iv, v_grid in enumerate(self.grid.v0_values()):
+            jit_v, jit_d = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5, n)
+            v0 = float(np.clip(v_grid + jit_v * self.grid.v0_step, self.grid.v0_min, self.grid.v0_max))
+            if not self.v0_range[0] - 1e-9 <= v0 <= self.v0_range[1] + 1e-9:
+                continue
+            unit = np.clip(base + jit_d * (2.0 / (n - 1)), -1.0, 1.0)  # position in the a_lat0 range
+            edge = steering_values(v0, 2)[1]
+            for j in range(n):
+                d0 = float(np.arctan(unit[j] * np.tan(edge)))
+                if self.delta0_range[0] - 1e-9 <= d0 <= self.delta0_range[1] + 1e-9:
+                    tasks.append(Task(v0, d0, self, index=(iv, j)))
+        if not tasks:
+            raise GenerationError(f"no continuous tasks with v0 in {self.v0_range} and delta0 in {self.delta0_range}")
+        order = rng.permutation(len(tasks))
+        tasks = [tasks[i] for i in order]
+        if self.fraction < 1.0:
+            tasks = tasks[: max(1, round(self.fraction * len(tasks)))]
+        return tasks
 
     def _stratified_share(self, tasks: list[Task]) -> list[Task]:
         """``fraction`` of the admissible tasks of every v0, evenly spaced in delta0; each v0 keeps one at least.
@@ -124,11 +174,21 @@ class Task:
     v0: float
     delta0: float
     settings: GeneratorSettings
+    index: tuple[int, int] | None = None  # continuous preset: (v0 index, steering index)
 
     @property
     def name(self) -> str:
+        if self.index is not None:
+            return f"shard-c{self.index[0]:03d}-s{self.index[1]:02d}"
         # v0 in dm/s and delta0 in mrad: exact integers on the grid, so names never collide.
         return f"shard-v{round(self.v0 * 10):04d}-d{round(self.delta0 * 1000):+05d}"
+
+    @property
+    def jitter_seed(self) -> int | None:
+        """Seed of the end-pose jitter (continuous preset only), fixed by the settings' seed and the index."""
+        if self.index is None:
+            return None
+        return (self.settings.seed * 1_000_003 + self.index[0]) * 101 + self.index[1]
 
 
 @dataclass
@@ -168,7 +228,7 @@ def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
 
     t0 = time.perf_counter()
     settings = task.settings
-    grid = task_grid(task.v0, task.delta0, settings.grid)
+    grid = task_grid(task.v0, task.delta0, settings.grid, jitter_seed=task.jitter_seed)
     in_theta = (grid.thetaf >= settings.thetaf_range[0] - 1e-9) & (grid.thetaf <= settings.thetaf_range[1] + 1e-9)
     grid.candidate[:, :, ~in_theta] = False
     grid.admissible[:, :, ~in_theta] = False
