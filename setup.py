@@ -1,8 +1,8 @@
 """Build hooks (the metadata is in pyproject.toml): generate the gRPC modules from protos/ before packaging.
 
-build_py runs service/codegen.py into the source tree (so editable installs get the modules too) and,
+build_py runs mp_rbfn/service/grpc_gen/codegen.py into the source tree (so editable installs get the modules too) and,
 for wheels, copies the generated modules, which package discovery may not have seen, plus the .proto
-sources (as service/grpc_gen/protos/) into the build. sdist ships protos/ so a wheel can be built from it.
+sources (as mp_rbfn/service/grpc_gen/protos/) into the build. sdist ships protos/ so a wheel can be built from it.
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ ROOT = Path(__file__).resolve().parent
 
 
 def _codegen() -> ModuleType:
-    # Loaded by path: importing the `service` package could pull in dependencies the build lacks.
-    spec = importlib.util.spec_from_file_location("_mprbfn_codegen", ROOT / "service" / "codegen.py")
+    # Loaded by path: importing the package could pull in dependencies the build lacks.
+    spec = importlib.util.spec_from_file_location(
+        "_mprbfn_codegen", ROOT / "mp_rbfn" / "service" / "grpc_gen" / "codegen.py"
+    )
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
@@ -39,7 +41,8 @@ class BuildPyWithCodegen(build_py):
             return
         build_lib = Path(self.build_lib)
         extra = [(p, p.relative_to(ROOT)) for p in codegen.generated_files()]
-        extra += [(codegen.PROTO_ROOT / rel, Path("service/grpc_gen/protos") / rel) for rel in codegen.proto_sources()]
+        protos_in_wheel = Path("mp_rbfn/service/grpc_gen/protos")
+        extra += [(codegen.PROTO_ROOT / rel, protos_in_wheel / rel) for rel in codegen.proto_sources()]
         for src, rel in extra:
             dest = build_lib / rel
             dest.parent.mkdir(parents=True, exist_ok=True)

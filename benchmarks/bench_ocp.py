@@ -5,10 +5,10 @@ One run measures, side by side on this machine:
 1. a deterministic (seeded) set of N feasible queries spread over the SPEC sampling domain;
 2. a naive baseline that builds a fresh ``casadi.Opti`` per query and solves it with IPOPT, the way the
    paper's reference implementation did (it reported 2.4 s for 50 OCPs);
-3. our ``training.ocp.JerkOptimalOcp`` (built once) with fatrop and with IPOPT: time per solve, feasible
+3. our ``mp_rbfn.training.ocp.JerkOptimalOcp`` (built once) with fatrop and with IPOPT: time per solve, feasible
    count, the largest trajectory difference to the naive solution and the speed ratio naive / ours;
-4. dataset throughput of ``training.generate.generate`` on a fixed slice of the grid, and a projection of
-   the time to generate the whole grid;
+4. dataset throughput of ``mp_rbfn.training.dataset.generate.generate`` on a fixed slice of the grid, and a
+   projection of the time to generate the whole grid;
 5. a markdown report, printed and optionally written into ``docs/benchmarks.md``.
 
 Run from the repository root::
@@ -39,10 +39,10 @@ from typing import cast
 import casadi as ca
 import numpy as np
 
-from service.contract import N_NODES, OCP_TO_SERVED, VEHICLE, SamplingGrid, r_max, r_min
-from training.domain import heading_bounds
-from training.generate import GeneratorSettings, RunSummary, generate
-from training.ocp import (
+from mp_rbfn.kernel.contract import N_NODES, OCP_TO_SERVED, VEHICLE, SamplingGrid, r_max, r_min
+from mp_rbfn.training.dataset.domain import heading_bounds
+from mp_rbfn.training.dataset.generate import GeneratorSettings, RunSummary, generate
+from mp_rbfn.training.ocp import (
     DEFAULT_MAX_ITER,
     FEASIBILITY_TOL,
     IA,
@@ -104,7 +104,7 @@ def draw_query(rng: np.random.Generator, grid: SamplingGrid) -> np.ndarray | Non
 
     v0 is uniform over the grid; delta0 uniform over the values with an admissible initial lateral
     acceleration (v0^2 tan|delta0| / l <= a_max_lat); thetaf uniform over the grid values inside the
-    (relaxed, sound) reachable heading interval of ``training.domain.heading_bounds``; (xf, yf) the end
+    (relaxed, sound) reachable heading interval of ``mp_rbfn.training.dataset.domain.heading_bounds``; (xf, yf) the end
     of a circular arc turning by thetaf with a length uniform in [r_min, r_max], jittered and snapped to
     the 3 m x 1 m grid. Returns None when the snapped point falls outside the annulus.
     """
@@ -175,7 +175,7 @@ class NaiveResult:
         return self.states[:, OCP_TO_SERVED]
 
 
-# training.ocp's helpers are annotated for SX but are generic CasADi expressions: they build MX too.
+# mp_rbfn.training.ocp's helpers are annotated for SX but are generic CasADi expressions: they build MX too.
 _heun_step_mx = cast(Callable[..., ca.MX], heun_step)
 _stage_cost_mx = cast(Callable[..., ca.MX], stage_cost)
 _gg_ellipse_mx = cast(Callable[..., ca.MX], gg_ellipse)
@@ -184,7 +184,7 @@ _gg_ellipse_mx = cast(Callable[..., ca.MX], gg_ellipse)
 def naive_solve(query: np.ndarray, guess_states: np.ndarray, guess_controls: np.ndarray) -> NaiveResult:
     """Build and solve the SPEC OCP from scratch with ``casadi.Opti`` and IPOPT.
 
-    The same model as ``training.ocp`` (its symbolic helpers work on Opti's MX as well): states [6, 31],
+    The same model as ``mp_rbfn.training.ocp`` (its symbolic helpers work on Opti's MX as well): states [6, 31],
     controls [2, 30], Heun steps, every bound and the g-g ellipse at every node as Opti constraints,
     boundary conditions as equality constraints. ``guess_*`` is the initial guess ([31, 6], [30, 2]).
     """
@@ -516,7 +516,8 @@ def render_report(
         f"(fatrop, max_iter {SELECTION_MAX_ITER}, cold start; {n / max(selection.draws, 1):.0%} feasible; "
         f"{selection.rejected_outside} draws outside the annulus and {selection.duplicates} duplicates redrawn "
         f"unsolved; {selection.wall_s:.1f} s). Draw: v0 uniform on the grid, delta0 uniform over the admissible "
-        "initial steering, thetaf uniform over the grid values inside `training.domain.heading_bounds`, (xf, yf) "
+        "initial steering, thetaf uniform over the grid values inside "
+        "`mp_rbfn.training.dataset.domain.heading_bounds`, (xf, yf) "
         "a jittered circular-arc end point of length uniform in [r_min, r_max], snapped to the 3 m x 1 m grid.",
         "",
         f"Spread: v0 {q[:, 0].min():g}..{q[:, 0].max():g} m/s ({np.unique(q[:, 0]).size} distinct values), "
@@ -575,7 +576,8 @@ def render_report(
         "",
         "### Dataset generation throughput",
         "",
-        f"`training.generate.generate` on the slice v0 {_range(s.v0_range)} m/s, delta0 {_range(s.delta0_range)} rad, "
+        f"`mp_rbfn.training.dataset.generate.generate` on the slice v0 {_range(s.v0_range)} m/s, "
+        f"delta0 {_range(s.delta0_range)} rad, "
         f"thetaf {_range(s.thetaf_range)} rad ({tp.tasks} tasks, solver {s.solver}, max_iter {s.max_iter}), "
         f"{tp.workers} worker processes, into a temporary directory.",
         "",

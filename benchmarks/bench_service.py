@@ -1,6 +1,6 @@
 """Benchmark of the serving stack (README "Serving"): bare inference, end-to-end latency, throughput.
 
-One run measures, on the same seeded in-domain queries (``training.export.random_domain_queries``):
+One run measures, on the same seeded in-domain queries (``mp_rbfn.training.learning.export.random_domain_queries``):
 
 1. bare inference of the default model (models/mp-rbfn/1) at 50 / 3 500 / 13 000 trajectories (the
    paper's Table IV sizes): onnxruntime (intra-op threads 1 and 2) against PyTorch eager
@@ -50,9 +50,9 @@ from typing import Any
 
 import numpy as np
 
-from service.contract import N_NODES, STATE_ORDER, validate_queries
-from service.geometry import InputDomain
-from service.inference import INPUT_NAME, OUTPUT_NAME, make_session
+from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER, validate_queries
+from mp_rbfn.service.core.geometry import InputDomain
+from mp_rbfn.service.core.sessions import INPUT_NAME, OUTPUT_NAME, make_session
 
 REPO = Path(__file__).resolve().parent.parent
 SECTION_HEADING = "## Service"
@@ -207,13 +207,13 @@ class Server:
 
 
 # The experiment server: ``mp-rbfn serve`` with TCP_NODELAY set on its REST listening socket (Linux copies it
-# to the accepted connections), whatever service.server._listen does. asyncio only sets TCP_NODELAY itself on
+# to the accepted connections), whatever mp_rbfn.service.server._listen does. asyncio only sets TCP_NODELAY itself on
 # sockets whose proto is IPPROTO_TCP, and a socket made as socket.socket(family, SOCK_STREAM) has proto 0 (the
 # server shipped so until commit 52e9a56); the patch lives in this launcher, so the server as shipped is measured
 # beside it.
 _NODELAY_LAUNCHER = """
 import socket, sys
-import service.server as server
+import mp_rbfn.service.server as server
 _listen = server._listen
 def listen_nodelay(host, port):
     sock = _listen(host, port)
@@ -226,10 +226,10 @@ sys.exit(main(sys.argv[1:]))
 
 
 def start_server(*extra: str, nodelay: bool = False) -> Server:
-    """``mp-rbfn serve`` on loopback, ports picked by the OS (``service.launch``, as the tests do);
+    """``mp-rbfn serve`` on loopback, ports picked by the OS (``mp_rbfn.service.launch``, as the tests do);
     ``nodelay``: through the launcher above. The registry poll stays at the server's default 2 s."""
-    from service.launch import MP_RBFN
-    from service.launch import start_server as launch
+    from mp_rbfn.service.launch import MP_RBFN
+    from mp_rbfn.service.launch import start_server as launch
 
     launcher = ("-c", _NODELAY_LAUNCHER) if nodelay else MP_RBFN
     flags = ("--threads", str(SERVER_THREADS), "--poll-interval-s", "2.0", *extra)
@@ -307,8 +307,8 @@ def load_torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
     """The trained PyTorch weights of the served model, or a same-shape model with random weights."""
     import torch
 
-    from training.models import ModelConfig, TrajectoryModel
-    from training.train import load_model
+    from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
+    from mp_rbfn.training.learning.train import load_model
 
     path = REPO / TORCH_WEIGHTS
     if path.exists():
@@ -483,8 +483,8 @@ def _rest_json_call(http: Any, q: np.ndarray) -> np.ndarray:
 def _clients(server: Server) -> tuple[dict[str, Callable[[np.ndarray], np.ndarray]], Callable[[], None]]:
     import httpx
 
-    from service.client import RestClient
-    from service.grpc_client import GrpcClient
+    from mp_rbfn.service.clients.grpc_client import GrpcClient
+    from mp_rbfn.service.clients.rest_client import RestClient
 
     http = httpx.Client(base_url=server.http_url, timeout=60)
     rest_default = RestClient(server.http_url, timeout_s=60)
@@ -580,11 +580,18 @@ def _serialisation_steps(q: np.ndarray, traj: np.ndarray, domain: InputDomain) -
     """Each (de)serialisation step of the transports for queries q and their trajectories, as a call."""
     import orjson
 
-    from service.core import Prediction
-    from service.grpc_client import predict_request, trajectories_of
-    from service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
-    from service.grpc_server import _prediction, _queries
-    from service.rest import JSON, RAW, TrajectoriesBody, decode_queries, encode_prediction, parse_body
+    from mp_rbfn.service.clients.grpc_client import predict_request, trajectories_of
+    from mp_rbfn.service.core.dataplane import Prediction
+    from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
+    from mp_rbfn.service.transports.grpc_server import _prediction, _queries
+    from mp_rbfn.service.transports.rest import (
+        JSON,
+        RAW,
+        TrajectoriesBody,
+        decode_queries,
+        encode_prediction,
+        parse_body,
+    )
 
     n = len(q)
     pred = Prediction(MODEL_NAME, MODEL_VERSION, q, traj, domain.contains(q))
@@ -731,8 +738,8 @@ async def _grpc_load(
 ) -> tuple[int, float, np.ndarray, int]:
     import grpc
 
-    from service.grpc_client import channel_options, predict_request, trajectories_of
-    from service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
+    from mp_rbfn.service.clients.grpc_client import channel_options, predict_request, trajectories_of
+    from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
     request = predict_request(q)
     async with grpc.aio.insecure_channel(target, options=channel_options()) as channel:
@@ -831,7 +838,7 @@ class Sustained:
 def measure_stream(server: Server, q: np.ndarray, duration_s: float) -> Sustained:
     import httpx
 
-    from service.grpc_client import GrpcClient
+    from mp_rbfn.service.clients.grpc_client import GrpcClient
 
     with httpx.Client(base_url=server.http_url, timeout=60) as http, GrpcClient(server.grpc_target, 60) as client:
         with client.stream() as stream:
@@ -1065,7 +1072,8 @@ def render_report(args: argparse.Namespace, argv: Sequence[str], res: Results, c
             else f"none at the start or the end (waited {ctx.waited_min:.1f} min for them to finish)"
         ),
         f"- Model: `{MODEL_DIR}/{MODEL_NAME}/{MODEL_VERSION}/model.onnx`; PyTorch: {b.weights}. Queries: "
-        f"`training.export.random_domain_queries(n, seed={args.seed})`, the same arrays everywhere. Servers: "
+        f"`mp_rbfn.training.learning.export.random_domain_queries(n, seed={args.seed})`, the same arrays "
+        "everywhere. Servers: "
         f"`mp-rbfn serve --threads {SERVER_THREADS} --batching` and the same with `--no-batching` (the default), "
         "subprocesses on loopback; clients in this process on the same 2 cores (client CPU competes with the server).",
         "",
@@ -1289,7 +1297,8 @@ def limits_notes(res: Results) -> list[str]:
             if floor > 10 and floor > 5 * nd_floor:
                 text += (
                     " The cause is Nagle's algorithm on the server's accepted sockets: the shipped "
-                    "`service.server._listen` creates the listening socket as `socket.socket(family, SOCK_STREAM)` "
+                    "`mp_rbfn.service.server._listen` creates the listening socket as "
+                    "`socket.socket(family, SOCK_STREAM)` "
                     "(proto 0), and asyncio only sets TCP_NODELAY on sockets whose proto is IPPROTO_TCP, so "
                     "uvicorn's two writes per response (headers, then body) leave the body waiting for the client's "
                     "delayed ACK (~40 ms) whenever it is smaller than one loopback segment (~64 KB). The same server "
@@ -1392,7 +1401,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         dest="nodelay_experiment",
         action="store_false",
         help="skip the REST runs against servers whose listening socket gets TCP_NODELAY from this script's "
-        "launcher (an experiment on service.server._listen; the shipped server is always measured)",
+        "launcher (an experiment on mp_rbfn.service.server._listen; the shipped server is always measured)",
     )
     parser.add_argument(
         "--out-md",
@@ -1444,7 +1453,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     onnx_bytes = (MODEL_DIR / MODEL_NAME / str(MODEL_VERSION) / "model.onnx").read_bytes()
     manifest = json.loads((MODEL_DIR / MODEL_NAME / str(MODEL_VERSION) / "manifest.json").read_text())
-    from training.export import random_domain_queries
+    from mp_rbfn.training.learning.export import random_domain_queries
 
     queries = {n: random_domain_queries(n, args.seed) for n in SIZES}
     reference_session = make_session(onnx_bytes, SERVER_THREADS)

@@ -83,7 +83,7 @@ services:
         && mp-rbfn train --data /work/data/ds --out /work/data/run --epochs 60 --batch-size 256
         && mp-rbfn publish /work/data/run --models-dir /srv/models
 
-  # A Dask cluster from the trainer image (the workers import training.generate and casadi):
+  # A Dask cluster from the trainer image (the workers import mp_rbfn.training.dataset.generate and casadi):
   #   docker compose -f docker/docker-compose.yml --profile distributed up -d --scale dask-worker=4 dask-worker
   dask-scheduler:
     <<: *trainer-image

@@ -6,7 +6,7 @@
 #   docker run --rm -p 8000:8000 -p 50051:50051 mp-rbfn-server                 # flags may follow: --threads 2
 #   docker run --rm -p 8000:8000 -p 50051:50051 -v "$PWD/models:/srv/models:ro" mp-rbfn-server   # your registry
 #
-# Every `mp-rbfn serve` flag is also an environment variable MPRBFN_<FLAG> (service/settings.py).
+# Every `mp-rbfn serve` flag is also an environment variable MPRBFN_<FLAG> (mp_rbfn/service/settings.py).
 
 # ---- builder: a virtual environment with the serve dependencies and the project's wheel ----
 FROM python:3.11-slim-bookworm AS builder
@@ -25,17 +25,14 @@ COPY docker/requirements.py /tmp/requirements.py
 RUN python /tmp/requirements.py serve > /tmp/requirements.txt \
     && pip install --no-cache-dir -c constraints.txt -r /tmp/requirements.txt
 
-# The project: setup.py's build_py generates service/grpc_gen from protos/ (grpcio-tools, a build requirement)
+# The project: setup.py's build_py generates mp_rbfn/service/grpc_gen from protos/ (grpcio-tools, a build requirement)
 # and puts the generated modules into the wheel; its dependencies are installed above, hence --no-deps.
 COPY setup.py README.md ./
 COPY protos/ protos/
 COPY mp_rbfn/ mp_rbfn/
-COPY service/ service/
-COPY training/ training/
-COPY planner/ planner/
 RUN pip wheel --no-cache-dir --no-deps --build-constraint constraints.txt --wheel-dir /tmp/wheels . \
     && pip install --no-cache-dir --no-deps /tmp/wheels/mp_rbfn-*.whl \
-    && python -I -c "import service.grpc_gen.mprbfn.v1.motion_primitives_pb2_grpc, service.server" \
+    && python -I -c "import mp_rbfn.service.grpc_gen.mprbfn.v1.motion_primitives_pb2_grpc, mp_rbfn.service.server" \
     && python -I -c "import importlib.util as u, sys; bad = [m for m in ('torch', 'casadi') if u.find_spec(m)]; sys.exit(f'the server image must not have {bad}' if bad else None)" \
     && mp-rbfn serve --help > /dev/null
 

@@ -31,16 +31,13 @@ COPY docker/requirements.py /tmp/requirements.py
 RUN python /tmp/requirements.py serve train > /tmp/requirements.txt \
     && pip install --no-cache-dir -c constraints.txt -r /tmp/requirements.txt
 
-# The project (setup.py generates service/grpc_gen from protos/ into the wheel); dependencies are above.
+# The project (setup.py generates mp_rbfn/service/grpc_gen from protos/ into the wheel); dependencies are above.
 COPY setup.py README.md ./
 COPY protos/ protos/
 COPY mp_rbfn/ mp_rbfn/
-COPY service/ service/
-COPY training/ training/
-COPY planner/ planner/
 RUN pip wheel --no-cache-dir --no-deps --build-constraint constraints.txt --wheel-dir /tmp/wheels . \
     && pip install --no-cache-dir --no-deps /tmp/wheels/mp_rbfn-*.whl \
-    && python -I -c "import casadi, distributed, onnx, onnxruntime, torch, training.generate, training.publish" \
+    && python -I -c "import casadi, distributed, onnx, onnxruntime, torch, mp_rbfn.training.dataset.generate, mp_rbfn.training.learning.publish" \
     && python -I -c "import torch, sys; sys.exit(None if torch.version.cuda is None else 'not the CPU build')" \
     && mp-rbfn train --help > /dev/null
 

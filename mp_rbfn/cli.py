@@ -10,13 +10,13 @@ import sys
 from collections.abc import Sequence
 
 from mp_rbfn import __version__
-from service.errors import MpRbfnError
+from mp_rbfn.kernel.errors import MpRbfnError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from planner import cli as planner_cli
-    from service import cli as service_cli
-    from training import cli as training_cli
+    from mp_rbfn.planner import cli as planner_cli
+    from mp_rbfn.service import cli as service_cli
+    from mp_rbfn.training import cli as training_cli
 
     parser = argparse.ArgumentParser(
         prog="mp-rbfn",

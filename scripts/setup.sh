@@ -7,4 +7,4 @@ EXTRAS="${MPRBFN_EXTRAS:-serve,train,dev}"
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -c constraints.txt -e ".[${EXTRAS}]"
-if .venv/bin/python -c "import grpc_tools" 2>/dev/null; then .venv/bin/python -m service.codegen; fi  # gRPC modules
+if .venv/bin/python -c "import grpc_tools" 2>/dev/null; then .venv/bin/python -m mp_rbfn.service.grpc_gen; fi  # gRPC modules

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 import yaml
 
-from service.settings import ServeSettings
+from mp_rbfn.service.settings import ServeSettings
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
@@ -573,7 +573,7 @@ def is_source(path: Path) -> bool:
     rel = path.relative_to(ROOT)
     if "__pycache__" in rel.parts or any(part.endswith(".egg-info") for part in rel.parts):
         return False
-    return "grpc_gen" not in rel.parts or rel.as_posix() == "service/grpc_gen/__init__.py"
+    return "grpc_gen" not in rel.parts or rel.as_posix() == "mp_rbfn/service/grpc_gen/__init__.py"
 
 
 def hand_written(directory: str) -> list[Path]:
@@ -637,7 +637,7 @@ def test_dockerignore_keeps_what_the_images_copy_and_drops_the_rest() -> None:
     patterns = [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")]
     for dropped in (".venv/bin/python", ".git/HEAD", "data/full/manifest.json", "runs/default/model.pt",
                     "service/__pycache__/core.cpython-311.pyc", ".mypy_cache/x", ".pytest_cache/x", ".ruff_cache/x",
-                    "service/grpc_gen/inference/grpc_service_pb2.py", "service/grpc_gen/_pool.py",
+                    "mp_rbfn/service/grpc_gen/inference/grpc_service_pb2.py", "mp_rbfn/service/grpc_gen/_pool.py",
                     "mp_rbfn.egg-info/PKG-INFO", "models/mp-rbfn/.publish.lock"):  # fmt: skip
         assert dockerignore_excludes(dropped, patterns), f"{dropped} would be in the build context"
     copied: set[str] = set()

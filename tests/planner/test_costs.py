@@ -5,11 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.costs import CostWeights, evaluate, heading_residual, kinematics_ok
-from planner.geometry import Footprint, Polyline, disc_clearance, left_turn_path, rectangle_distance, straight_path
-from planner.planner import _aligned, clamp_state, remainder
-from planner.scenarios import EgoState, Obstacle, Scenario
-from service.contract import TIME_GRID
+from mp_rbfn.kernel.contract import TIME_GRID
+from mp_rbfn.planner.costs import CostWeights, evaluate, heading_residual, kinematics_ok
+from mp_rbfn.planner.geometry import (
+    Footprint,
+    Polyline,
+    disc_clearance,
+    left_turn_path,
+    rectangle_distance,
+    straight_path,
+)
+from mp_rbfn.planner.planner import _aligned, clamp_state, remainder
+from mp_rbfn.planner.scenarios import EgoState, Obstacle, Scenario
 
 L_PATH = Polyline(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]))  # 10 m along +x, then 10 m along +y
 

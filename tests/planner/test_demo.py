@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from mp_rbfn.cli import main
-from planner import demo
-from planner.demo import DemoResult
-from service.launch import ServerProcess, start_server
-from service.settings import REPO_MODELS_DIR
+from mp_rbfn.planner import demo
+from mp_rbfn.planner.demo import DemoResult
+from mp_rbfn.service.launch import ServerProcess, start_server
+from mp_rbfn.service.settings import REPO_MODELS_DIR
 
 pytestmark = pytest.mark.skipif(
     not (REPO_MODELS_DIR / "mp-rbfn" / "1" / "model.onnx").exists(), reason="the default model is not in models/"
@@ -71,7 +71,7 @@ def test_rest_gives_the_same_path_as_grpc(server: ServerProcess) -> None:
 def test_figures_are_written(overtake: DemoResult, tmp_path: Path) -> None:
     from PIL import Image
 
-    from planner import plots
+    from mp_rbfn.planner import plots
 
     png = plots.plot_still(overtake, tmp_path / "overtake.png")
     gif = plots.plot_animation(overtake, tmp_path / "overtake.gif")
@@ -95,7 +95,7 @@ def test_cli_prints_the_summary_and_exits_1_when_not_completed(
 
 def test_the_planner_imports_neither_torch_nor_casadi_nor_training() -> None:
     code = (
-        "import sys, planner.demo, planner.plots, planner.cli, planner.costs; "
+        "import sys, mp_rbfn.planner.demo, mp_rbfn.planner.plots, mp_rbfn.planner.cli, mp_rbfn.planner.costs; "
         "bad = [m for m in ('torch', 'casadi', 'training') if m in sys.modules]; "
         "assert not bad, bad"
     )

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.launch import ServerProcess as Server
-from service.launch import start_server
+from mp_rbfn.service.launch import ServerProcess as Server
+from mp_rbfn.service.launch import start_server
 
 __all__ = ["MODEL", "Server", "publish_small", "sample_queries", "small_model_onnx", "start_server"]
 
@@ -20,8 +20,8 @@ def small_model_onnx(seed: int) -> bytes:
     """A 16-unit exact-boundary MP-RBFN with seeded random weights, exported to ONNX (no data needed)."""
     import torch
 
-    from training.export import export_onnx
-    from training.models import ModelConfig, TrajectoryModel
+    from mp_rbfn.training.learning.export import export_onnx
+    from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
 
     torch.manual_seed(seed)
     model = TrajectoryModel(ModelConfig(latent=16))
@@ -33,7 +33,7 @@ def small_model_onnx(seed: int) -> bytes:
 
 
 def publish_small(models_dir: Path, seed: int, name: str = MODEL) -> int:
-    from service.registry import publish
+    from mp_rbfn.service.registry import publish
 
     manifest = {
         "architecture": {"architecture": "mp-rbfn", "latent": 16}, "time_grid_s": [], "state_order": [],
@@ -72,6 +72,6 @@ def reference(models_dir: Path) -> object:
 
 
 def sample_queries(n: int, seed: int = 0) -> np.ndarray:
-    from training.export import random_domain_queries
+    from mp_rbfn.training.learning.export import random_domain_queries
 
     return random_domain_queries(n, seed)

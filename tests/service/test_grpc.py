@@ -19,12 +19,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
-from service.client import ServiceError
-from service.geometry import InputDomain
-from service.grpc_client import GrpcClient, channel_options, predict_request
-from service.grpc_gen.inference import grpc_service_pb2 as v2pb
-from service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
-from service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
+from mp_rbfn.service.clients.grpc_client import GrpcClient, channel_options, predict_request
+from mp_rbfn.service.clients.rest_client import ServiceError
+from mp_rbfn.service.core.geometry import InputDomain
+from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
+from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
+from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
 from .conftest import MODEL, Server, publish_small, sample_queries, start_server
 

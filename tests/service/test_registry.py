@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from service.registry import (
+from mp_rbfn.service.registry import (
     CorruptModelError,
     ModelNotFoundError,
     Registry,
@@ -125,6 +125,9 @@ def test_the_default_model_in_the_repository_is_valid() -> None:
 
 
 def test_the_registry_imports_neither_torch_nor_casadi() -> None:
-    code = "import sys, service.registry, service.contract; print(sorted({'torch', 'casadi'} & set(sys.modules)))"
+    code = (
+        "import sys, mp_rbfn.service.registry, mp_rbfn.kernel.contract; "
+        "print(sorted({'torch', 'casadi'} & set(sys.modules)))"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"

@@ -15,8 +15,8 @@ import httpx
 import numpy as np
 import pytest
 
-from service.inference import DynamicBatcher
-from service.registry import publish
+from mp_rbfn.service.core.sessions import DynamicBatcher
+from mp_rbfn.service.registry import publish
 
 from .conftest import MODEL, publish_small, sample_queries, start_server
 

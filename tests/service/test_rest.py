@@ -12,8 +12,8 @@ import numpy as np
 import orjson
 import pytest
 
-from service.client import RestClient, ServiceError
-from service.geometry import InputDomain
+from mp_rbfn.service.clients.rest_client import RestClient, ServiceError
+from mp_rbfn.service.core.geometry import InputDomain
 
 from .conftest import MODEL, Server, sample_queries
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from training.data import Dataset
-from training.generate import GeneratorSettings, generate
-from training.models import ModelConfig
-from training.train import TrainConfig, Trainer, TrainResult
+from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+from mp_rbfn.training.learning.data import Dataset
+from mp_rbfn.training.learning.models import ModelConfig
+from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainResult
 
 # Two speeds, two initial steering angles, three final yaws: about 1 000 feasible MPs in a few seconds.
 TINY_DATA = GeneratorSettings(v0_range=(9.0, 10.0), delta0_range=(0.0, 0.1), thetaf_range=(-0.16, 0.16))

@@ -8,8 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from service.contract import HORIZON_S, TIME_GRID, VEHICLE
-from training.analytic import (
+from mp_rbfn.kernel.contract import HORIZON_S, TIME_GRID, VEHICLE
+from mp_rbfn.training.learning.data import Dataset
+from mp_rbfn.training.learning.metrics import trajectory_errors
+from mp_rbfn.training.paper.analytic import (
     CHECK_NAMES,
     V_EPS_M_S,
     analytic_primitives,
@@ -18,8 +20,6 @@ from training.analytic import (
     rejection_counts,
     yaw_rate_limit,
 )
-from training.data import Dataset
-from training.metrics import trajectory_errors
 
 P = np.polynomial.polynomial
 L = VEHICLE.wheelbase_m

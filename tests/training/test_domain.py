@@ -10,10 +10,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from service.contract import SamplingGrid, r_max, r_min
-from training.domain import heading_bounds, initial_state_admissible, task_grid
-from training.floodfill import flood_fill, seed_points
-from training.ocp import JerkOptimalOcp
+from mp_rbfn.kernel.contract import SamplingGrid, r_max, r_min
+from mp_rbfn.training.dataset.domain import heading_bounds, initial_state_admissible, task_grid
+from mp_rbfn.training.dataset.floodfill import flood_fill, seed_points
+from mp_rbfn.training.ocp import JerkOptimalOcp
 
 GRID = SamplingGrid()
 

@@ -13,10 +13,10 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from service.registry import REQUIRED_MANIFEST_FIELDS, Registry
-from training.export import ExportError, check_parity, export_onnx, random_domain_queries
-from training.publish import publish_run
-from training.train import TrainResult, predict
+from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
+from mp_rbfn.training.learning.export import ExportError, check_parity, export_onnx, random_domain_queries
+from mp_rbfn.training.learning.publish import publish_run
+from mp_rbfn.training.learning.train import TrainResult, predict
 
 
 @pytest.fixture(scope="module")

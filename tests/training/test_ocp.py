@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.contract import DT_S, VEHICLE
-from training.ocp import JerkOptimalOcp, Solution
+from mp_rbfn.kernel.contract import DT_S, VEHICLE
+from mp_rbfn.training.ocp import JerkOptimalOcp, Solution
 
 TOL = 1e-6
 QUERIES = [
@@ -100,7 +100,7 @@ def test_ipopt_and_fatrop_find_the_same_solution(fatrop: JerkOptimalOcp, ipopt: 
 
 
 def test_warm_start_from_a_neighbour_reaches_the_same_solution(fatrop: JerkOptimalOcp) -> None:
-    from training.floodfill import shifted_warm_start
+    from mp_rbfn.training.dataset.floodfill import shifted_warm_start
 
     neighbour = fatrop.solve(np.array([15.0, 0.0, 45.0, 3.0, 0.16]))
     query = np.array([15.0, 0.0, 48.0, 3.0, 0.16])

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from training.plots import plot_flood_layer
+from mp_rbfn.training.learning.plots import plot_flood_layer
 
 
 def test_flood_layer_plot_is_written_with_its_counts(tmp_path: Path) -> None:

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from service.contract import TIME_GRID
-from training.data import Dataset, mirror_groups, mirrored, split
-from training.metrics import trajectory_errors
-from training.models import ModelConfig, TrajectoryModel
-from training.ocp import JerkOptimalOcp
-from training.train import TrainConfig, Trainer, TrainingError, TrainResult, predict
+from mp_rbfn.kernel.contract import TIME_GRID
+from mp_rbfn.training.learning.data import Dataset, mirror_groups, mirrored, split
+from mp_rbfn.training.learning.metrics import trajectory_errors
+from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
+from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainingError, TrainResult, predict
+from mp_rbfn.training.ocp import JerkOptimalOcp
 
 from .conftest import SMALL_MODEL
 

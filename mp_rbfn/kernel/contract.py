@@ -1,0 +1,144 @@
+"""The contracts every part of mp-rbfn agrees on (``SPEC.md``): frame, time grid, state orders,
+vehicle parameters and the sampling domain.
+
+Lives in ``service/`` so that the inference side can use it without torch or casadi;
+``training/`` imports it, never the other way round.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+# A query q = (v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad]), vehicle frame at t = 0.
+QUERY_FIELDS: tuple[str, ...] = ("v0", "delta0", "xf", "yf", "thetaf")
+# Served trajectory sample order (paper eq. 15): [x, y, v, delta, theta].
+STATE_ORDER: tuple[str, ...] = ("x", "y", "v", "delta", "theta")
+# OCP state order (SPEC): [x, y, delta, v, theta, a]; controls [j_long, v_delta].
+OCP_STATE_ORDER: tuple[str, ...] = ("x", "y", "delta", "v", "theta", "a")
+OCP_CONTROL_ORDER: tuple[str, ...] = ("j_long", "v_delta")
+
+HORIZON_S = 3.0
+N_NODES = 31  # samples at t = 0.0, 0.1, ..., 3.0 s
+DT_S = HORIZON_S / (N_NODES - 1)
+TIME_GRID: np.ndarray = np.linspace(0.0, HORIZON_S, N_NODES)
+
+# Columns of the OCP state vector that make up a served trajectory, in STATE_ORDER.
+OCP_TO_SERVED: tuple[int, ...] = tuple(OCP_STATE_ORDER.index(s) for s in STATE_ORDER)
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Kinematic single-track model of a BMW 320i (paper Table V) and the OCP's bounds."""
+
+    wheelbase_m: float = 2.6
+    delta_max_rad: float = 1.0
+    v_delta_max_rad_s: float = 0.4
+    v_max_m_s: float = 28.0
+    v_min_m_s: float = 0.0
+    a_max_long_m_s2: float = 11.5
+    a_min_m_s2: float = -11.5
+    a_max_lat_m_s2: float = 4.9
+    v_switch_m_s: float = 7.4
+    j_long_max_m_s3: float = 10.0
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+VEHICLE = VehicleParams()
+
+# Cost weights (SPEC): both jerks normalised by the same 10 m/s^3.
+JERK_NORMALISATION_M_S3 = 10.0
+
+
+@dataclass(frozen=True)
+class SamplingGrid:
+    """The paper's sampling grid (Section III-A); all steps and ranges in SI units."""
+
+    v0_min: float = 0.0
+    v0_max: float = 28.0
+    v0_step: float = 1.0
+    delta0_min: float = -1.0
+    delta0_max: float = 1.0
+    delta0_step: float = 0.1
+    thetaf_min: float = -1.6
+    thetaf_max: float = 1.6
+    thetaf_step: float = 0.16
+    xf_step: float = 3.0
+    yf_step: float = 1.0
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    def v0_values(self) -> np.ndarray:
+        return _inclusive_range(self.v0_min, self.v0_max, self.v0_step)
+
+    def delta0_values(self) -> np.ndarray:
+        return _inclusive_range(self.delta0_min, self.delta0_max, self.delta0_step)
+
+    def thetaf_values(self) -> np.ndarray:
+        return _inclusive_range(self.thetaf_min, self.thetaf_max, self.thetaf_step)
+
+
+def _inclusive_range(lo: float, hi: float, step: float) -> np.ndarray:
+    """lo, lo + step, ..., hi, computed from integer counts so that no float drift adds or drops a point."""
+    n = int(np.floor((hi - lo) / step + 1e-9)) + 1
+    return np.round(lo + step * np.arange(n), 10)
+
+
+def r_min(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+    """Paper eq. 16: stopping distance at full braking, v0^2 / (2 |a_min|) [m]."""
+    v = np.asarray(v0, dtype=np.float64)
+    return v**2 / (2.0 * abs(vehicle.a_min_m_s2))
+
+
+def r_max(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE, horizon_s: float = HORIZON_S) -> np.ndarray:
+    """Paper eq. 17, capped by v_max: distance under constant a_long_bar(v0) for T seconds [m].
+
+    a_long_bar(v0) = a_max * min(1, v_s / v0) (eq. 3 for a >= 0). Once v reaches v_max the vehicle
+    cruises, so the distance is v0 t1 + a t1^2 / 2 + v_max (T - t1) with t1 = (v_max - v0) / a.
+    """
+    v = np.asarray(v0, dtype=np.float64)
+    a_bar = vehicle.a_max_long_m_s2 * np.minimum(1.0, vehicle.v_switch_m_s / np.maximum(v, 1e-9))
+    t1 = np.clip((vehicle.v_max_m_s - v) / a_bar, 0.0, horizon_s)
+    return v * t1 + 0.5 * a_bar * t1**2 + vehicle.v_max_m_s * (horizon_s - t1)
+
+
+def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+    """Check a batch of queries and return it as float64 [N, 5]; raise InvalidQueryError naming the problem.
+
+    A single query of shape [5] is accepted and returned as [1, 5].
+    """
+    from mp_rbfn.kernel.errors import InvalidQueryError
+
+    try:
+        arr = np.asarray(queries, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidQueryError(f"queries must be numbers, shape [N, 5]: {exc}") from None
+    if arr.size == 0:
+        raise InvalidQueryError("no queries: the batch is empty")
+    if arr.ndim == 1 and arr.shape[0] == len(QUERY_FIELDS):
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != len(QUERY_FIELDS):
+        raise InvalidQueryError(f"queries must have shape [N, 5] ({', '.join(QUERY_FIELDS)}), got {list(arr.shape)}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        row, col = map(int, np.argwhere(bad)[0])
+        raise InvalidQueryError(f"query {row}: {QUERY_FIELDS[col]} is {arr[row, col]} (must be finite)")
+    negative = np.nonzero(arr[:, 0] < 0)[0]
+    if negative.size:
+        row = int(negative[0])
+        raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s is negative (the vehicle drives forward)")
+    fast = np.nonzero(arr[:, 0] > vehicle.v_max_m_s)[0]
+    if fast.size:
+        row = int(fast[0])
+        raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s exceeds v_max = {vehicle.v_max_m_s} m/s")
+    steer = np.nonzero(np.abs(arr[:, 1]) > vehicle.delta_max_rad)[0]
+    if steer.size:
+        row = int(steer[0])
+        raise InvalidQueryError(
+            f"query {row}: |delta0| = {abs(arr[row, 1])} rad exceeds the steering limit {vehicle.delta_max_rad} rad"
+        )
+    return arr

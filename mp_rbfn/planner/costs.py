@@ -1,0 +1,222 @@
+"""Costs and hard checks of candidate trajectories, vectorised over all candidates ``[N, 31, 5]``
+(STATE_ORDER ``[x, y, v, delta, theta]``, the global frame).
+
+Hard checks (a failing candidate is rejected):
+
+- kinematics: |delta| <= 1 rad and v^2 tan|delta| / wheelbase <= 4.9 m/s^2 * 1.05 at every sample, v >= 0,
+  and the heading follows the steering: each 0.1 s heading change within RESIDUAL_LIMIT_RAD of what
+  theta' = v tan(delta) / wheelbase gives (``heading_residual``). A safety net against model extrapolation:
+  OCP solutions keep all of these; the default model breaks them mostly where it was not trained (at speeds
+  above ~11 m/s the paper's grid holds only delta0 = 0, so every query with delta0 != 0 there extrapolates);
+- collision: no disc of the ego's footprint overlaps a disc of another vehicle's footprint at any sample,
+  the others predicted at constant velocity;
+- road: every corner of the footprint stays within the scenario's drivable band at every sample (or, if
+  the ego is already over an edge, gets no further over it).
+
+Costs (each a weight of ``CostWeights`` times a term; the planner picks the smallest sum):
+
+- ``velocity``: mean over samples of (v - v_ref)^2, v_ref the desired speed, capped in curves;
+- ``lateral``: mean over samples of d^2, d the rear axle's lateral offset from the reference path;
+- ``lateral_end``: d^2 at the last sample;
+- ``heading``: mean over samples of (theta - path tangent)^2;
+- ``proximity``: mean over samples of exp(-clearance / proximity_scale_m), the disc clearance to the nearest
+  other vehicle;
+- ``lateral_acceleration``: mean over samples of (v^2 tan(delta) / wheelbase)^2 (comfort).
+
+The checks run cheapest first and each only on the candidates that passed the ones before, so the exact
+footprint-on-road projection runs on the survivors only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import DT_S, TIME_GRID, VEHICLE
+from mp_rbfn.planner.geometry import disc_clearance, wrap_angle
+from mp_rbfn.planner.scenarios import A_LAT_LIMIT_M_S2, DELTA_LIMIT_RAD, Scenario
+
+X, Y, V, DELTA, THETA = range(5)  # STATE_ORDER
+REJECTIONS = ("kinematics", "collision", "road")
+# The heading may depart from theta' = v tan(delta) / L by this much per 0.1 s (kinematics_ok).
+RESIDUAL_LIMIT_RAD = 0.01
+FALLBACK_PENALTY = 100.0  # cost per unit of kinematic excess when nothing is feasible
+TERMS = ("velocity", "lateral", "lateral_end", "heading", "proximity", "lateral_acceleration")
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of the cost terms (see the module docstring); units per (m/s)^2, m^2, m^2, rad^2, 1, (m/s^2)^2.
+
+    The defaults trade a lane change (lateral offsets of 3.5 m: ~7) against following a vehicle at half the
+    desired speed (~100): overtaking wins; the proximity term (up to 50 when touching) keeps a margin.
+    """
+
+    velocity: float = 1.0
+    lateral: float = 0.3
+    lateral_end: float = 0.3
+    heading: float = 30.0
+    proximity: float = 50.0
+    proximity_scale_m: float = 1.5
+    lateral_acceleration: float = 0.1
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+@dataclass
+class Evaluation:
+    """Per candidate: ``total`` cost (inf where rejected), each weighted term (NaN where not computed), the
+    first hard check it failed (``rejected_by``: -1 none, else an index into REJECTIONS), the smallest disc
+    clearance to the other vehicles (inf: none or not computed) and ``relaxed``: for the candidates that fail
+    only the kinematic check, their cost plus FALLBACK_PENALTY times their ``kinematic_excess`` (computed
+    only when no candidate passes everything; else inf)."""
+
+    total: np.ndarray
+    terms: dict[str, np.ndarray]
+    rejected_by: np.ndarray
+    clearance: np.ndarray
+    relaxed: np.ndarray
+
+    @property
+    def feasible(self) -> np.ndarray:
+        out: np.ndarray = self.rejected_by < 0
+        return out
+
+    def counts(self) -> dict[str, int]:
+        return {name: int(np.sum(self.rejected_by == i)) for i, name in enumerate(REJECTIONS)}
+
+
+def lateral_acceleration(v: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """v^2 tan(delta) / wheelbase [m/s^2] (signed)."""
+    out: np.ndarray = v**2 * np.tan(delta) / VEHICLE.wheelbase_m
+    return out
+
+
+def heading_residual(traj: np.ndarray) -> np.ndarray:
+    """[N, 30] how far each 0.1 s heading change departs from the kinematic model the OCP integrates,
+    theta' = v tan(delta) / wheelbase (trapezoidal rule) [rad]. OCP solutions give ~1e-5 rad; the default
+    model's predictions ~0.005 rad where it was trained and 0.01-0.04 rad where it extrapolates."""
+    v, delta, theta = (traj[..., i].astype(np.float64) for i in (V, DELTA, THETA))
+    rate = v * np.tan(np.clip(delta, -1.5, 1.5)) / VEHICLE.wheelbase_m
+    out: np.ndarray = np.diff(theta, axis=-1) - 0.5 * DT_S * (rate[..., 1:] + rate[..., :-1])
+    return out
+
+
+def kinematics_ok(traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMIT_RAD) -> np.ndarray:
+    """[N] True where |delta| <= 1 rad, |a_lat| <= 4.9 * 1.05 m/s^2, v >= 0 at every sample and the heading
+    follows the steering (``heading_residual`` within ``residual_limit_rad`` per 0.1 s)."""
+    return kinematic_excess(traj, residual_limit_rad) <= 0.0
+
+
+def kinematic_excess(traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMIT_RAD) -> np.ndarray:
+    """[N] by how much a candidate breaks the kinematic limits: the largest excess over all samples of |a_lat|
+    [m/s^2], plus those of |delta| [rad], of -v [m/s] and of the heading residual [rad, x 100]; <= 0 where it
+    keeps them all."""
+    v, delta = traj[..., V].astype(np.float64), traj[..., DELTA].astype(np.float64)
+    a = np.abs(lateral_acceleration(v, np.clip(delta, -1.5, 1.5))) - A_LAT_LIMIT_M_S2
+    r = np.abs(heading_residual(traj)) - residual_limit_rad
+    out: np.ndarray = (
+        np.maximum(a, 0.0).max(axis=-1)
+        + np.maximum(np.abs(delta) - DELTA_LIMIT_RAD - 1e-6, 0.0).max(axis=-1)
+        + np.maximum(-v - 1e-3, 0.0).max(axis=-1)
+        + 100.0 * np.maximum(r, 0.0).max(axis=-1)
+    )
+    return out
+
+
+def obstacle_discs(scenario: Scenario, t0: float) -> list[tuple[np.ndarray, float]]:
+    """Per other vehicle: its disc centres [31, n_discs, 2] over the horizon from ``t0`` and their radius."""
+    out = []
+    for ob in scenario.obstacles:
+        pose = ob.predict(t0 + TIME_GRID)
+        out.append((ob.footprint.discs(pose[:, 0], pose[:, 1], pose[:, 2]), ob.footprint.disc_radius))
+    return out
+
+
+def evaluate(
+    traj: np.ndarray,
+    scenario: Scenario,
+    t0: float,
+    weights: CostWeights,
+    residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
+) -> Evaluation:
+    """Check and score candidates ``traj`` [N, 31, 5] (global frame) at scenario time ``t0``."""
+    n = len(traj)
+    ev = Evaluation(
+        total=np.full(n, np.inf), terms={name: np.full(n, np.nan) for name in TERMS},
+        rejected_by=np.full(n, -1, dtype=np.int8), clearance=np.full(n, np.inf), relaxed=np.full(n, np.inf),
+    )  # fmt: skip
+    kinematic = kinematics_ok(traj, residual_limit_rad)
+    ev.rejected_by[~kinematic] = 0
+    obstacles = obstacle_discs(scenario, t0)
+    alive, cost = _check_and_score(traj, np.nonzero(kinematic)[0], scenario, weights, obstacles, ev)
+    ev.total[alive] = cost
+    if alive.size == 0:  # nothing passes: score the kinematic violators too, for the planner's fallback
+        rejected = np.nonzero(~kinematic)[0]
+        scratch = Evaluation(ev.total.copy(), {k: v.copy() for k, v in ev.terms.items()},
+                             np.full(n, -1, dtype=np.int8), ev.clearance.copy(), ev.relaxed)  # fmt: skip
+        alive, cost = _check_and_score(traj, rejected, scenario, weights, obstacles, scratch)
+        ev.relaxed[alive] = cost + FALLBACK_PENALTY * kinematic_excess(traj[alive], residual_limit_rad)
+        ev.clearance[rejected] = scratch.clearance[rejected]
+    return ev
+
+
+def _check_and_score(
+    traj: np.ndarray,
+    alive: np.ndarray,
+    scenario: Scenario,
+    weights: CostWeights,
+    obstacles: list[tuple[np.ndarray, float]],
+    ev: Evaluation,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Collision and road checks, then the costs, of candidates ``alive``; fills ``ev`` (rejections, clearance,
+    terms) and returns the survivors and their total cost."""
+    ego = scenario.ego_footprint
+    lo, hi = scenario.road
+    proximity = np.zeros(alive.size)
+    if obstacles and alive.size:
+        tr = traj[alive].astype(np.float64)
+        mine = ego.discs(tr[..., X], tr[..., Y], tr[..., THETA])  # [n, 31, D, 2]
+        gaps = np.min([disc_clearance(mine, centres[None], ego.disc_radius, r) for centres, r in obstacles], axis=0)
+        hit = (gaps <= 0).any(axis=1)
+        ev.clearance[alive] = gaps.min(axis=1)
+        ev.rejected_by[alive[hit]] = 1
+        proximity = np.exp(-np.maximum(gaps, 0.0) / weights.proximity_scale_m).mean(axis=1)[~hit]
+        alive = alive[~hit]
+
+    # road, cheap first: the rear axle at the last sample must lie in the band ...
+    if alive.size:
+        end = scenario.reference.project(traj[alive, -1, :2])
+        inside = (end.d >= lo) & (end.d <= hi)
+        ev.rejected_by[alive[~inside]] = 2
+        alive, proximity = alive[inside], proximity[inside]
+    # ... then every footprint corner at every sample (exact projection onto the reference)
+    if alive.size:
+        tr = traj[alive].astype(np.float64)
+        cd = scenario.reference.project(ego.corners(tr[..., X], tr[..., Y], tr[..., THETA])).d  # [n, 31, 4]
+        excess = np.maximum(lo - cd, cd - hi).max(axis=2)  # how far off the band [n, 31]
+        inside = (excess <= np.maximum(excess[:, :1], 0.0) + 1e-6).all(axis=1)
+        ev.rejected_by[alive[~inside]] = 2
+        alive, proximity = alive[inside], proximity[inside]
+    if alive.size == 0:
+        return alive, np.zeros(0)
+
+    tr = traj[alive].astype(np.float64)
+    axle = scenario.reference.project(tr[..., :2])  # [n, 31]
+    v_ref = scenario.reference.speed_limit(axle.s, scenario.desired_speed_m_s, scenario.curve_a_lat_m_s2)
+    w = weights
+    parts = {
+        "velocity": w.velocity * np.mean((tr[..., V] - v_ref) ** 2, axis=1),
+        "lateral": w.lateral * np.mean(axle.d**2, axis=1),
+        "lateral_end": w.lateral_end * axle.d[:, -1] ** 2,
+        "heading": w.heading * np.mean(wrap_angle(tr[..., THETA] - axle.heading) ** 2, axis=1),
+        "proximity": w.proximity * proximity,
+        "lateral_acceleration": w.lateral_acceleration
+        * np.mean(lateral_acceleration(tr[..., V], tr[..., DELTA]) ** 2, axis=1),
+    }
+    for name, value in parts.items():
+        ev.terms[name][alive] = value
+    total: np.ndarray = np.sum(list(parts.values()), axis=0)
+    return alive, total

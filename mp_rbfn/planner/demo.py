@@ -1,0 +1,209 @@
+"""Run a scenario closed loop against a running server and summarise it.
+
+``run("overtake", "grpc", "127.0.0.1:50051", steps=110)`` -> ``DemoResult`` with the executed ego states,
+the obstacles' states, the plan of every step (chosen trajectory, a sample of the candidate fan),
+per-step latencies split into service time and scoring time, and the summary figures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights, lateral_acceleration
+from mp_rbfn.planner.geometry import rectangle_distance
+from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
+from mp_rbfn.planner.scenarios import SCENARIOS, Scenario
+
+FAN_SAMPLE = 48  # candidates kept per step for the figures
+
+
+@dataclass
+class DemoResult:
+    scenario: Scenario
+    transport: str
+    times: np.ndarray  # [K+1] s
+    ego: np.ndarray  # [K+1, 5] executed states, STATE_ORDER [x, y, v, delta, theta]
+    obstacles: np.ndarray  # [K+1, n_obs, 3] poses (x, y, theta)
+    chosen: np.ndarray  # [K, 31, 5] the plan executed at each step (global frame)
+    fans: np.ndarray  # [K, FAN_SAMPLE, 31, 2] a sample of each step's candidates (x, y); NaN-padded
+    fan_feasible: np.ndarray  # [K, FAN_SAMPLE] bool
+    n_candidates: np.ndarray  # [K]
+    n_feasible: np.ndarray  # [K]
+    rejections: dict[str, int]  # totals over all steps
+    service_s: np.ndarray  # [K] request round trips
+    scoring_s: np.ndarray  # [K] checks + costs + choice
+    fallback_steps: int  # steps at which no new candidate passed every check ...
+    fallback_kept_steps: int  # ... and of those, the ones at which the plan being executed went on
+    clamped_steps: int
+    kept_steps: int  # steps that went on with the plan being executed (no new candidate was better enough)
+    model: str = ""
+    version: int = 0
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    def summary_lines(self) -> list[str]:
+        s = self.summary
+        lines = [
+            f"scenario {self.scenario.name} over {s['steps']} steps ({s['duration_s']:.1f} s), "
+            f"model {self.model} v{self.version}, transport {self.transport}",
+            f"maneuver completed: {'yes' if s['completed'] else 'NO'} ({s['reason']})",
+            "min distance to the obstacle (footprint to footprint): "
+            + ("n/a (no obstacle)" if s["min_distance_m"] is None else f"{s['min_distance_m']:.2f} m"),
+            f"max lateral acceleration: {s['max_lat_acc_m_s2']:.2f} m/s^2",
+            f"candidates per step: median {s['candidates_median']:.0f}, feasible median {s['feasible_median']:.0f}; "
+            f"new plan adopted at {s['steps'] - s['kept_steps']} of {s['steps']} steps",
+            f"latency p50 / p99 [ms]: service {s['service_ms_p50']:.1f} / {s['service_ms_p99']:.1f}, "
+            f"scoring {s['scoring_ms_p50']:.1f} / {s['scoring_ms_p99']:.1f}, "
+            f"total {s['total_ms_p50']:.1f} / {s['total_ms_p99']:.1f}",
+        ]
+        if self.fallback_steps or self.clamped_steps:
+            lines.append(
+                f"steps without a feasible new candidate: {self.fallback_steps} (the plan being executed went on at "
+                f"{self.fallback_kept_steps}); clamped states: {self.clamped_steps}"
+            )
+        return lines
+
+
+@contextlib.contextmanager
+def open_source(transport: str, address: str) -> Iterator[CandidateSource]:
+    """``grpc``: one long-lived PredictStream to HOST:PORT; ``rest``: a RestClient on the URL."""
+    if transport == "grpc":
+        from mp_rbfn.service.clients.grpc_client import GrpcClient
+
+        with GrpcClient(address) as client, client.stream() as stream:
+            yield stream
+    elif transport == "rest":
+        from mp_rbfn.service.clients.rest_client import RestClient
+
+        with RestClient(address) as rest:
+            yield rest
+    else:
+        raise ValueError(f"unknown transport {transport!r} (grpc or rest)")
+
+
+def run(
+    scenario: str | Scenario,
+    client_kind: str,
+    target: str,
+    steps: int,
+    weights: CostWeights | None = None,
+    seed: int = 0,
+    commit_margin: float | None = 0.1,
+    residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
+    commit_steps: int = 30,
+) -> DemoResult:
+    """Drive ``scenario`` for ``steps`` planning steps of 0.1 s against the server at ``target``
+    (``client_kind`` ``grpc``: HOST:PORT, ``rest``: a URL). ``commit_margin``: see ``Planner``."""
+    sc = SCENARIOS[scenario]() if isinstance(scenario, str) else scenario
+    rng = np.random.default_rng(seed)
+    state = sc.start
+    ego, chosen, fans, fan_ok = [state.as_array()], [], [], []
+    n_cand, n_feas, service_s, scoring_s = [], [], [], []
+    rejections = dict.fromkeys(REJECTIONS, 0)
+    fallback = fallback_kept = clamped = kept = 0
+    model, version = "", 0
+    with open_source(client_kind, target) as source:
+        planner = Planner(
+            sc, source, weights, commit_margin=commit_margin, commit_steps=commit_steps,
+            residual_limit_rad=residual_limit_rad,
+        )  # fmt: skip
+        for k in range(steps):
+            step, state, was_clamped = planner.step(state, k * STEP_S)
+            ego.append(state.as_array())
+            chosen.append(step.executed)
+            traj, feasible = step.candidates.trajectories, step.evaluation.feasible
+            pick = _fan_sample(rng, feasible)
+            fan = np.full((FAN_SAMPLE, traj.shape[1], 2), np.nan)
+            fan[: len(pick)] = traj[pick, :, :2]
+            ok = np.zeros(FAN_SAMPLE, dtype=bool)
+            ok[: len(pick)] = feasible[pick]
+            fans.append(fan)
+            fan_ok.append(ok)
+            n_cand.append(len(traj))
+            n_feas.append(int(feasible.sum()))
+            for name, count in step.evaluation.counts().items():
+                rejections[name] += count
+            service_s.append(step.service_s)
+            scoring_s.append(step.scoring_s)
+            fallback += step.fallback
+            fallback_kept += step.fallback and step.kept
+            kept += step.kept
+            clamped += was_clamped
+            model, version = step.candidates.model, step.candidates.version
+    times = STEP_S * np.arange(steps + 1)
+    obstacles = (
+        np.stack([ob.predict(times) for ob in sc.obstacles], axis=1) if sc.obstacles else np.zeros((steps + 1, 0, 3))
+    )
+    result = DemoResult(
+        scenario=sc, transport=client_kind, times=times, ego=np.array(ego), obstacles=obstacles,
+        chosen=np.array(chosen), fans=np.array(fans), fan_feasible=np.array(fan_ok), n_candidates=np.array(n_cand),
+        n_feasible=np.array(n_feas), rejections=rejections, service_s=np.array(service_s),
+        scoring_s=np.array(scoring_s), fallback_steps=fallback, fallback_kept_steps=fallback_kept,
+        clamped_steps=clamped, kept_steps=kept, model=model, version=version,
+    )  # fmt: skip
+    result.summary = summarise(result)
+    return result
+
+
+def _fan_sample(rng: np.random.Generator, feasible: np.ndarray) -> np.ndarray:
+    """Up to FAN_SAMPLE candidate indices for the figures: two thirds feasible ones (if there are), the rest
+    rejected ones."""
+    good, bad = np.nonzero(feasible)[0], np.nonzero(~feasible)[0]
+    n_good = min(len(good), 2 * FAN_SAMPLE // 3)
+    n_bad = min(len(bad), FAN_SAMPLE - n_good)
+    return np.concatenate([rng.choice(good, n_good, replace=False), rng.choice(bad, n_bad, replace=False)])
+
+
+def min_obstacle_distance(result: DemoResult) -> np.ndarray:
+    """[K+1] exact footprint-to-footprint distance from the ego to the nearest obstacle (inf: none)."""
+    sc, e = result.scenario, result.ego
+    if not sc.obstacles:
+        return np.full(len(e), np.inf)
+    mine = sc.ego_footprint.corners(e[:, 0], e[:, 1], e[:, 4])
+    dists = []
+    for i, ob in enumerate(sc.obstacles):
+        pose = result.obstacles[:, i]
+        dists.append(rectangle_distance(mine, ob.footprint.corners(pose[:, 0], pose[:, 1], pose[:, 2])))
+    out: np.ndarray = np.min(dists, axis=0)
+    return out
+
+
+def summarise(result: DemoResult) -> dict[str, Any]:
+    dist = min_obstacle_distance(result)
+    collided = bool(np.any(dist <= 0.0))
+    done, reason = result.scenario.completed(result.ego, result.obstacles, collided)
+    a_lat = np.abs(lateral_acceleration(result.ego[:, 2], result.ego[:, 3]))
+    total = result.service_s + result.scoring_s
+
+    def ms(x: np.ndarray, q: float) -> float:
+        return float(np.percentile(x, q) * 1e3) if len(x) else float("nan")
+
+    return {
+        "scenario": result.scenario.name,
+        "transport": result.transport,
+        "steps": len(result.service_s),
+        "duration_s": float(result.times[-1]),
+        "completed": done,
+        "reason": reason,
+        "collision": collided,
+        "min_distance_m": None if not result.scenario.obstacles else float(dist.min()),
+        "max_lat_acc_m_s2": float(a_lat.max()),
+        "final_state": dict(zip(("x", "y", "v", "delta", "theta"), map(float, result.ego[-1]), strict=True)),
+        "candidates_median": float(np.median(result.n_candidates)),
+        "feasible_median": float(np.median(result.n_feasible)),
+        "rejections": result.rejections,
+        "fallback_steps": result.fallback_steps,
+        "fallback_kept_steps": result.fallback_kept_steps,
+        "clamped_steps": result.clamped_steps,
+        "kept_steps": result.kept_steps,
+        "service_ms_p50": ms(result.service_s, 50),
+        "service_ms_p99": ms(result.service_s, 99),
+        "scoring_ms_p50": ms(result.scoring_s, 50),
+        "scoring_ms_p99": ms(result.scoring_s, 99),
+        "total_ms_p50": ms(total, 50),
+        "total_ms_p99": ms(total, 99),
+    }

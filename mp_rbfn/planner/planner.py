@@ -1,0 +1,192 @@
+"""The receding-horizon sampling planner, a client of the mp-rbfn service.
+
+Each step (0.1 s): ask the service for the candidate set at the current (v0, delta0) -- a grid of end
+poses around the current speed, in the model's domain, returned in the global frame (the current pose
+as ``origin``) -- check and score every candidate (``mp_rbfn.planner.costs``), execute the best one for one step
+(the new state is its sample at t = 0.1 s), and repeat.
+
+"The best" includes the plan being executed: its remainder (from the current sample on, continued
+straight for the part of the horizon it no longer covers) is checked and scored like the new candidates,
+and kept while it is feasible and no new candidate beats it by more than ``commit_margin`` (hysteresis),
+for at most ``commit_steps`` steps. Without it the executed path is the chain of every new plan's first
+0.1 s, which carries the model's error at t = 0.1 s into every state (see the README's planner section).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import DT_S, VEHICLE
+from mp_rbfn.planner.costs import RESIDUAL_LIMIT_RAD, CostWeights, Evaluation, evaluate
+from mp_rbfn.planner.geometry import wrap_angle
+from mp_rbfn.planner.scenarios import EgoState, Scenario
+from mp_rbfn.service.clients.rest_client import Trajectories
+
+Triple = tuple[float, float, float]
+STEP_S = DT_S  # the replanning period equals the model's sample spacing: execute one sample per step
+
+
+class CandidateSource(Protocol):
+    """What the planner needs of a client: ``RestClient.grid`` and ``PredictStream.grid`` both fit."""
+
+    def grid(
+        self,
+        v0: float,
+        delta0: float = 0.0,
+        xf: Triple | None = None,
+        yf: Triple | None = None,
+        thetaf: Triple | None = None,
+        in_domain_only: bool = True,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Triple | None = None,
+    ) -> Trajectories: ...
+
+
+@dataclass
+class PlanStep:
+    """One planning step: the request, the candidates (global frame), their evaluation and the choice."""
+
+    t: float
+    state: EgoState
+    candidates: Trajectories
+    evaluation: Evaluation
+    chosen: int  # the best new candidate
+    fallback: bool  # no new candidate passed the hard checks: the least-bad one is ``chosen``
+    kept: bool  # the plan being executed was kept (``executed`` is its remainder), not ``chosen``
+    executed: np.ndarray  # [31, 5] the trajectory whose sample at t = 0.1 s is the next state
+    service_s: float  # the request's round trip (client side, decoding included)
+    scoring_s: float  # checks, costs and the choice
+
+
+def domain_steering_limit(v: float) -> float:
+    """The largest |delta0| the model's domain accepts at speed v (the g-g ellipse at t = 0)."""
+    if v <= 1e-6:
+        return VEHICLE.delta_max_rad
+    return float(min(VEHICLE.delta_max_rad, np.arctan(VEHICLE.a_max_lat_m_s2 * VEHICLE.wheelbase_m / v**2)))
+
+
+def clamp_state(state: EgoState) -> tuple[EgoState, bool]:
+    """Keep the state inside what the model accepts: 0 <= v <= v_max, |delta| within the steering limit and
+    the g-g ellipse at t = 0 (a candidate may end a step up to 5 % over it). Returns (state, clamped?)."""
+    v = float(np.clip(state.v, 0.0, VEHICLE.v_max_m_s))
+    limit = domain_steering_limit(v) * (1 - 1e-4)
+    delta = float(np.clip(state.delta, -limit, limit))
+    clamped = v != state.v or delta != state.delta
+    return EgoState(state.x, state.y, float(state.theta), v, delta), clamped
+
+
+def state_after_one_step(trajectory: np.ndarray) -> EgoState:
+    """The trajectory's sample at t = 0.1 s (STATE_ORDER [x, y, v, delta, theta])."""
+    x, y, v, delta, theta = (float(c) for c in trajectory[1])
+    return EgoState(x, y, theta, v, delta)
+
+
+def remainder(traj: np.ndarray, j: int) -> np.ndarray:
+    """A plan ``traj`` [31, 5] after j executed steps, as a 3 s trajectory from now: its samples j..30, then on
+    straight at the final speed with delta = 0 (every plan ends with delta = 0)."""
+    index = j + np.arange(len(traj))
+    out = traj[np.minimum(index, len(traj) - 1)].astype(np.float64)
+    last = out[-1].copy()
+    run = np.maximum(index - (len(traj) - 1), 0) * STEP_S * last[2]
+    out[:, 0] += run * np.cos(last[4])
+    out[:, 1] += run * np.sin(last[4])
+    out[index >= len(traj) - 1, 3] = 0.0
+    return out
+
+
+class Planner:
+    """``Planner(scenario, source).step(state, t)`` -> (PlanStep, next state, clamped?).
+
+    ``commit_margin`` [cost units] and ``commit_steps``: keep the plan being executed while it stays
+    feasible and no new candidate is cheaper by more than the margin, for at most that many steps
+    (``commit_margin=None``: always execute the best new candidate).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        source: CandidateSource,
+        weights: CostWeights | None = None,
+        commit_margin: float | None = 0.1,
+        commit_steps: int = 30,
+        residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
+    ) -> None:
+        self.residual_limit_rad = residual_limit_rad
+        self.scenario = scenario
+        self.source = source
+        self.weights = weights or CostWeights()
+        self.commit_margin = commit_margin
+        self.commit_steps = commit_steps
+        self._plan: np.ndarray | None = None  # the plan being executed (global frame) ...
+        self._age = 0  # ... and how many steps of it have been executed
+
+    def ranges(self, state: EgoState) -> tuple[Triple, Triple, Triple]:
+        """The (xf, yf, thetaf) ranges for ``state`` (vehicle frame). With ``GridRanges.align`` the yf and thetaf
+        lattices are shifted (by less than half a step) so that one grid point lies on the reference path,
+        with its heading, at the middle of the xf range: the grid is in the vehicle frame, so otherwise no
+        candidate need end on the lane centre."""
+        r = self.scenario.ranges
+        xf = r.xf(state.v)
+        if not r.align:
+            return xf, r.yf, r.thetaf
+        s_now = float(self.scenario.reference.project(np.array([state.x, state.y])).s)
+        px, py, heading = self.scenario.reference.point_at(s_now + 0.5 * (xf[0] + xf[1]))
+        c, s = np.cos(state.theta), np.sin(state.theta)
+        y_rel = -s * (px - state.x) + c * (py - state.y)
+        theta_rel = float(wrap_angle(heading - state.theta))
+        return xf, _aligned(r.yf, y_rel), _aligned(r.thetaf, theta_rel)
+
+    def request(self, state: EgoState) -> Trajectories:
+        xf, yf, thetaf = self.ranges(state)
+        return self.source.grid(
+            v0=state.v, delta0=state.delta, xf=xf, yf=yf, thetaf=thetaf, in_domain_only=True,
+            origin=(state.x, state.y, state.theta),
+        )  # fmt: skip
+
+    def step(self, state: EgoState, t: float) -> tuple[PlanStep, EgoState, bool]:
+        started = time.perf_counter()
+        candidates = self.request(state)
+        received = time.perf_counter()
+        evaluation = evaluate(candidates.trajectories, self.scenario, t, self.weights, self.residual_limit_rad)
+        fallback = not evaluation.feasible.any()
+        chosen = _least_bad(evaluation) if fallback else int(np.argmin(evaluation.total))
+        kept = False
+        executed = np.asarray(candidates.trajectories[chosen], dtype=np.float64)
+        if self.commit_margin is not None and self._plan is not None and self._age < self.commit_steps:
+            current = remainder(self._plan, self._age)
+            score = evaluate(current[None], self.scenario, t, self.weights, self.residual_limit_rad)
+            best = float(evaluation.total[chosen])
+            if score.feasible[0] and (fallback or float(score.total[0]) <= best + self.commit_margin):
+                kept, executed = True, current
+        if kept:
+            self._age += 1
+        else:
+            self._plan, self._age = executed, 1
+        done = time.perf_counter()
+        step = PlanStep(t, state, candidates, evaluation, chosen, fallback, kept, executed, received - started,
+                        done - received)  # fmt: skip
+        nxt, clamped = clamp_state(state_after_one_step(executed))
+        return step, nxt, clamped
+
+
+def _aligned(r: Triple, value: float) -> Triple:
+    """The range r = (min, max, step) shifted by less than half a step so that ``value`` is on its lattice."""
+    lo, hi, step = r
+    shift = (value - lo) % step
+    if shift > step / 2:
+        shift -= step
+    return (lo + shift, hi + shift, step)
+
+
+def _least_bad(evaluation: Evaluation) -> int:
+    """Nothing passed every check: of the candidates that only break the kinematic limits (they stay on the road
+    and hit nobody), the one that breaks them least (``Evaluation.relaxed``), else the one with the largest
+    clearance to the other vehicles."""
+    if np.isfinite(evaluation.relaxed).any():
+        return int(np.argmin(evaluation.relaxed))
+    return int(np.argmax(evaluation.clearance))

@@ -1,0 +1,242 @@
+"""The gRPC client of the domain API (``mprbfn.v1.MotionPrimitives``), returning numpy arrays.
+
+``with GrpcClient("localhost:50051") as c: c.predict(q).trajectories`` for one-off requests, and for a
+planner that replans in a loop, one long-lived bidirectional stream::
+
+    with GrpcClient(target) as client, client.stream() as stream:
+        for step in ...:
+            candidates = stream.grid(v0, delta0)
+
+An error answer raises ``ServiceError(code_name, message)`` (e.g. ``"INVALID_ARGUMENT"``); on a stream it
+leaves the stream usable for the next request.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+from collections.abc import Iterator
+from typing import Any
+
+import grpc
+import numpy as np
+
+from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories
+from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
+from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
+
+Triple = tuple[float, float, float]
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # the server's default receive limit (max_body_mb)
+_CODE_NAMES = {code.value[0]: code.name for code in grpc.StatusCode}
+
+
+def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, int]]:
+    """The server's limits mirrored: send what it receives at most, receive any size (large answers)."""
+    return [("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", -1)]
+
+
+# ----------------------------------------------------------------------------------------------
+# Messages
+# ----------------------------------------------------------------------------------------------
+def _pose(origin: Triple | None) -> mppb.Pose | None:
+    return None if origin is None else mppb.Pose(x=origin[0], y=origin[1], theta=origin[2])
+
+
+def _range(r: Triple | None) -> mppb.Range | None:
+    return None if r is None else mppb.Range(min=r[0], max=r[1], step=r[2])
+
+
+def predict_request(
+    queries: Any,
+    model: str | None = None,
+    version: int | None = None,
+    origin: Triple | None = None,
+    strict: bool | None = None,
+    request_id: str = "",
+) -> mppb.PredictRequest:
+    q = np.ascontiguousarray(queries, dtype="<f4")
+    if q.ndim == 1 and q.size == len(QUERY_FIELDS):
+        q = q[None, :]  # one query
+    request = mppb.PredictRequest(
+        model=model or "", version=version or 0, queries=q.tobytes(), n=q.shape[0] if q.ndim else 0,
+        origin=_pose(origin), request_id=request_id,
+    )  # fmt: skip
+    if strict is not None:  # unset: the server's default
+        request.strict = strict
+    return request
+
+
+def grid_request(
+    v0: float,
+    delta0: float = 0.0,
+    xf: Triple | None = None,
+    yf: Triple | None = None,
+    thetaf: Triple | None = None,
+    in_domain_only: bool = True,
+    model: str | None = None,
+    version: int | None = None,
+    origin: Triple | None = None,
+    request_id: str = "",
+) -> mppb.GridRequest:
+    return mppb.GridRequest(
+        model=model or "", version=version or 0, v0=v0, delta0=delta0, xf=_range(xf), yf=_range(yf),
+        thetaf=_range(thetaf), include_out_of_domain=not in_domain_only, origin=_pose(origin), request_id=request_id,
+    )  # fmt: skip
+
+
+def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Trajectories:
+    n = int(response.n)
+    trajectories = np.frombuffer(response.trajectories, dtype="<f4").reshape(n, N_NODES, len(STATE_ORDER))
+    in_domain = np.frombuffer(response.in_domain, dtype=np.uint8).astype(bool)
+    queries = np.frombuffer(response.queries, dtype="<f4").reshape(n, len(QUERY_FIELDS)) if with_queries else None
+    return Trajectories(response.model, int(response.version), trajectories, in_domain, queries)
+
+
+def _error(exc: grpc.RpcError) -> ServiceError:
+    return ServiceError(exc.code().name, exc.details() or "")
+
+
+# ----------------------------------------------------------------------------------------------
+# The client
+# ----------------------------------------------------------------------------------------------
+class GrpcClient:
+    """The domain API over one channel; ``timeout_s`` is the deadline of each unary call."""
+
+    def __init__(
+        self,
+        target: str = "localhost:50051",
+        timeout_s: float = 30.0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+    ) -> None:
+        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
+        self._stub = mpgrpc.MotionPrimitivesStub(self._channel)
+        self.timeout_s = timeout_s
+
+    def __enter__(self) -> GrpcClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def predict(
+        self,
+        queries: Any,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Triple | None = None,
+        strict: bool | None = None,
+    ) -> Trajectories:
+        request = predict_request(queries, model, version, origin, strict)
+        try:
+            return trajectories_of(self._stub.Predict(request, timeout=self.timeout_s), with_queries=False)
+        except grpc.RpcError as exc:
+            raise _error(exc) from None
+
+    def grid(
+        self,
+        v0: float,
+        delta0: float = 0.0,
+        xf: Triple | None = None,
+        yf: Triple | None = None,
+        thetaf: Triple | None = None,
+        in_domain_only: bool = True,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Triple | None = None,
+    ) -> Trajectories:
+        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin)
+        try:
+            return trajectories_of(self._stub.PredictGrid(request, timeout=self.timeout_s), with_queries=True)
+        except grpc.RpcError as exc:
+            raise _error(exc) from None
+
+    def stream(self, timeout_s: float | None = None) -> PredictStream:
+        """A streaming session (a context manager); ``timeout_s`` bounds the whole stream (default: none)."""
+        return PredictStream(self._stub, timeout_s)
+
+
+class PredictStream:
+    """One open ``PredictStream`` call: each ``predict`` / ``grid`` sends one request and waits for its answer.
+
+    One request is outstanding at a time (the methods block), so answers arrive in request order; the
+    request_id of each answer is still checked. Not thread-safe: one session per thread.
+    """
+
+    def __init__(self, stub: mpgrpc.MotionPrimitivesStub, timeout_s: float | None = None) -> None:
+        # grpc reads the request iterator on its own thread; a queue hands it one request at a time and
+        # None ends the request stream (the client's half-close).
+        self._requests: queue.Queue[mppb.StreamRequest | None] = queue.Queue()
+        self._responses: Iterator[mppb.StreamResponse] = stub.PredictStream(
+            iter(self._requests.get, None), timeout=timeout_s
+        )
+        self._ids = itertools.count(1)
+        self._closed = False
+
+    def __enter__(self) -> PredictStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def predict(
+        self,
+        queries: Any,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Triple | None = None,
+        strict: bool | None = None,
+    ) -> Trajectories:
+        request_id = str(next(self._ids))
+        message = predict_request(queries, model, version, origin, strict, request_id)
+        return self._send(mppb.StreamRequest(predict=message), request_id, with_queries=False)
+
+    def grid(
+        self,
+        v0: float,
+        delta0: float = 0.0,
+        xf: Triple | None = None,
+        yf: Triple | None = None,
+        thetaf: Triple | None = None,
+        in_domain_only: bool = True,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Triple | None = None,
+    ) -> Trajectories:
+        request_id = str(next(self._ids))
+        message = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, request_id)
+        return self._send(mppb.StreamRequest(grid=message), request_id, with_queries=True)
+
+    def _send(self, request: mppb.StreamRequest, request_id: str, with_queries: bool) -> Trajectories:
+        if self._closed:
+            raise ServiceError("CANCELLED", "the stream is closed; open a new one with GrpcClient.stream()")
+        self._requests.put(request)
+        try:
+            response = next(self._responses)
+        except StopIteration:
+            self._closed = True
+            raise ServiceError("UNAVAILABLE", "the server ended the stream") from None
+        except grpc.RpcError as exc:  # the call itself failed (server gone, deadline): the stream is over
+            self._closed = True
+            raise _error(exc) from None
+        if response.request_id != request_id:
+            raise ServiceError("INTERNAL", f"expected the answer to request {request_id}, got {response.request_id!r}")
+        if response.WhichOneof("kind") == "error":
+            code = _CODE_NAMES.get(response.error.code, str(response.error.code))
+            raise ServiceError(code, response.error.message)
+        return trajectories_of(response.result, with_queries)
+
+    def close(self) -> None:
+        """Half-close the request stream and wait for the server to end the call."""
+        if self._closed:
+            return
+        self._closed = True
+        self._requests.put(None)
+        try:
+            for _ in self._responses:
+                pass  # nothing is outstanding: the server ends the call right after our half-close
+        except grpc.RpcError:
+            pass

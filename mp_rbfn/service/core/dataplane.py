@@ -1,0 +1,211 @@
+"""The inference core: everything the transports share. REST routes and gRPC servicers only convert their
+wire format to these calls and back.
+
+``predict`` validates a batch, picks the model version, marks in-domain queries, runs the (batched)
+onnxruntime session and frames the result; ``predict_grid`` builds the planner's candidate grid first.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures as cf
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID, validate_queries
+from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError, MpRbfnError, ServerShuttingDownError
+from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
+from mp_rbfn.service.core.metrics import Metrics
+from mp_rbfn.service.core.sessions import DynamicBatcher, LoadedModel
+from mp_rbfn.service.core.store import ModelStore
+from mp_rbfn.service.settings import ServeSettings
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    model: str
+    version: int
+    queries: np.ndarray  # float32 [N, 5], as served (the grid's points for grid requests)
+    trajectories: np.ndarray  # float32 [N, 31, 5], SPEC state order, vehicle frame unless an origin was given
+    in_domain: np.ndarray  # bool [N]
+
+
+class InferenceCore:
+    def __init__(self, settings: ServeSettings, metrics: Metrics | None = None) -> None:
+        self.settings = settings
+        self.metrics = metrics or Metrics()
+        self.executor = cf.ThreadPoolExecutor(max_workers=settings.runners + 1, thread_name_prefix="ort")
+        self.store = ModelStore(settings.models_dir, settings.threads, self.metrics)
+        self.store.batcher_factory = self._make_batcher
+        self.stopping = False  # the transports stopped accepting: report not ready
+        self.draining = False  # the core refuses new work
+        self.in_flight = 0
+        self._watcher: asyncio.Task[None] | None = None
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self.executor, self.store.refresh)
+        self._watcher = asyncio.create_task(self.store.watch(self.settings.poll_interval_s, self.executor))
+
+    async def drain(self, grace_s: float) -> None:
+        """Refuse new work, wait up to ``grace_s`` for in-flight requests, stop the watcher."""
+        self.draining = True
+        deadline = time.monotonic() + grace_s
+        while self.in_flight and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        if self._watcher:
+            self._watcher.cancel()
+        self.executor.shutdown(wait=False)
+
+    @property
+    def ready(self) -> bool:
+        return not (self.stopping or self.draining) and bool(self.store.snapshot)
+
+    def _make_batcher(self, model: LoadedModel) -> DynamicBatcher | None:
+        if not self.settings.batching:
+            return None
+        labels = (model.name, str(model.version))
+
+        def on_batch(rows: int, seconds: float) -> None:
+            self.metrics.batch_size.labels(*labels).observe(rows)
+            self.metrics.inference_latency.labels(*labels).observe(seconds)
+
+        return DynamicBatcher(
+            model.run, self.executor, self.settings.runners, self.settings.max_batch_queries,
+            self.settings.max_queue_delay_ms / 1e3, on_batch,
+        )  # fmt: skip
+
+    # -- requests ---------------------------------------------------------------------------------
+    async def predict(
+        self,
+        queries: Any,
+        *,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Pose | None = None,
+        strict: bool | None = None,
+        transport: str = "core",
+    ) -> Prediction:
+        """Trajectories for a batch of queries [N, 5]; raises a domain error naming what is wrong."""
+        with self._request(transport) as scope:
+            loaded = self.store.get(model or self.settings.default_model, version)
+            batch = self._check(queries)
+            result = await self._run(loaded, batch, origin, self.settings.strict if strict is None else strict)
+            return scope.answered(result)
+
+    async def predict_grid(
+        self,
+        spec: GridSpec,
+        *,
+        model: str | None = None,
+        version: int | None = None,
+        origin: Pose | None = None,
+        transport: str = "core",
+    ) -> Prediction:
+        with self._request(transport) as scope:
+            loaded = self.store.get(model or self.settings.default_model, version)
+            validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
+            batch = spec.queries(loaded.domain, self.settings.max_queries)
+            if len(batch) == 0:
+                raise InvalidQueryError(
+                    f"the grid for v0={spec.v0}, delta0={spec.delta0} has no point in the model's domain"
+                )
+            self._check_size(len(batch))
+            return scope.answered(await self._run(loaded, batch, origin, strict=False))
+
+    def _check(self, queries: Any) -> np.ndarray:
+        if isinstance(queries, np.ndarray) and queries.ndim == 2:
+            self._check_size(len(queries))  # before any copy of a huge batch
+        batch = validate_queries(queries).astype(np.float32)
+        self._check_size(len(batch))
+        return batch
+
+    def _check_size(self, n: int) -> None:
+        if n > self.settings.max_queries:
+            raise BatchTooLargeError(f"{n} queries in one request; the limit is {self.settings.max_queries}")
+
+    async def _run(self, loaded: LoadedModel, batch: np.ndarray, origin: Pose | None, strict: bool) -> Prediction:
+        in_domain = loaded.domain.contains(batch)
+        if strict and not in_domain.all():
+            bad = np.nonzero(~in_domain)[0]
+            raise InvalidQueryError(
+                f"{bad.size} of {len(batch)} queries lie outside the input domain of {loaded.name} "
+                f"version {loaded.version} (first: query {int(bad[0])} = {batch[bad[0]].tolist()}); "
+                "send strict=false to get them anyway"
+            )
+        if loaded.batcher is not None:
+            out = await loaded.batcher.submit(batch)
+        else:
+            start = time.perf_counter()
+            out = await asyncio.get_running_loop().run_in_executor(self.executor, loaded.run, batch)
+            self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
+            self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
+        if origin is not None:
+            out = to_global(out if out.flags.writeable else out.copy(), origin)
+        labels = (loaded.name, str(loaded.version))
+        self.metrics.trajectories.labels(*labels).inc(len(batch))
+        self.metrics.request_size.labels(*labels).observe(len(batch))
+        return Prediction(loaded.name, loaded.version, batch, out, in_domain)
+
+    def _request(self, transport: str) -> _RequestScope:
+        if self.draining:
+            self.metrics.failures.labels(transport, "ServerShuttingDownError").inc()
+            raise ServerShuttingDownError("the server is shutting down; retry on another replica")
+        return _RequestScope(self, transport)
+
+    # -- descriptions -----------------------------------------------------------------------------
+    def describe_models(self) -> list[dict[str, Any]]:
+        snapshot = self.store.snapshot
+        return [
+            {"name": name, "versions": sorted(versions), "newest": max(versions)}
+            for name, versions in sorted(snapshot.items())
+        ]
+
+    def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
+        return self.store.get(name, version).manifest
+
+    @staticmethod
+    def contract() -> dict[str, Any]:
+        return {
+            "time": [round(float(t), 6) for t in TIME_GRID],
+            "states": list(STATE_ORDER),
+            "query_fields": list(QUERY_FIELDS),
+        }
+
+
+class _RequestScope:
+    """Counts a request in flight, times it, and counts its failure by error type."""
+
+    def __init__(self, core: InferenceCore, transport: str) -> None:
+        self.core, self.transport = core, transport
+
+    def __enter__(self) -> _RequestScope:
+        self.core.in_flight += 1
+        self.start = time.perf_counter()
+        return self
+
+    def answered(self, result: Prediction) -> Prediction:
+        labels = (result.model, str(result.version), self.transport)
+        self.core.metrics.requests.labels(*labels).inc()
+        self.core.metrics.latency.labels(*labels).observe(time.perf_counter() - self.start)
+        return result
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
+        self.core.in_flight -= 1
+        metrics = self.core.metrics
+        if exc is None:
+            return
+        if isinstance(exc, asyncio.CancelledError):  # the client went away (deadline, cancel): not a bug
+            metrics.failures.labels(self.transport, "cancelled").inc()
+            return
+        name = type(exc).__name__ if isinstance(exc, MpRbfnError) else "internal"
+        metrics.failures.labels(self.transport, name).inc()
+        if not isinstance(exc, MpRbfnError):
+            log.exception("internal error in a %s request", self.transport, exc_info=exc)

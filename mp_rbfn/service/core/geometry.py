@@ -1,0 +1,139 @@
+"""Vectorised geometry of queries and trajectories: the trained input domain, frames, and query grids."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import VEHICLE, SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
+
+_GRID = SamplingGrid()
+_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class InputDomain:
+    """The domain a model was trained on (manifest ``input_domain``, rule ``spec-annulus-v1``)."""
+
+    v0_m_s: tuple[float, float] = (0.0, VEHICLE.v_max_m_s)
+    delta0_rad: tuple[float, float] = (-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad)
+    thetaf_rad: tuple[float, float] = (_GRID.thetaf_min, _GRID.thetaf_max)
+    a_max_lat_m_s2: float = VEHICLE.a_max_lat_m_s2
+
+    @staticmethod
+    def from_manifest(domain: dict[str, Any]) -> InputDomain:
+        default = InputDomain()
+        return InputDomain(
+            v0_m_s=tuple(domain.get("v0_m_s", default.v0_m_s)),
+            delta0_rad=tuple(domain.get("delta0_rad", default.delta0_rad)),
+            thetaf_rad=tuple(domain.get("thetaf_rad", default.thetaf_rad)),
+            a_max_lat_m_s2=float(domain.get("a_max_lat_m_s2", default.a_max_lat_m_s2)),
+        )
+
+    def contains(self, queries: np.ndarray) -> np.ndarray:
+        """[N] bool for queries [N, 5]: speed, steering and final-yaw ranges, the g-g ellipse at t = 0,
+        and the reachable annulus r_min(v0) <= |(xf, yf)| <= r_max(v0) of paper eqs. 16-17."""
+        q = np.asarray(queries, dtype=np.float64)
+        v0, d0, xf, yf, thf = q.T
+        radius = np.hypot(xf, yf)
+        lateral = v0**2 * np.tan(np.minimum(np.abs(d0), 1.5)) / VEHICLE.wheelbase_m
+        return (
+            _within(v0, self.v0_m_s)
+            & _within(d0, self.delta0_rad)
+            & _within(thf, self.thetaf_rad)
+            & (lateral <= self.a_max_lat_m_s2 * (1 + _EPS))
+            & (radius >= r_min(v0) - _EPS)
+            & (radius <= r_max(v0) + _EPS)
+        )
+
+
+def _within(x: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
+    return (x >= bounds[0] - _EPS) & (x <= bounds[1] + _EPS)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A global pose of the vehicle frame's origin: x, y [m], theta [rad]."""
+
+    x: float
+    y: float
+    theta: float
+
+
+def to_global(trajectories: np.ndarray, origin: Pose) -> np.ndarray:
+    """Trajectories [N, 31, 5] from the vehicle frame into the frame in which the vehicle is at ``origin``.
+
+    Rotates (x, y) by theta and shifts them, adds theta to the heading; v and delta are frame-free.
+    Works in place (the caller passes a writable array it owns) and returns it.
+    """
+    c, s = np.float32(np.cos(origin.theta)), np.float32(np.sin(origin.theta))
+    x, y = trajectories[..., 0].copy(), trajectories[..., 1]
+    trajectories[..., 0] = origin.x + c * x - s * y
+    trajectories[..., 1] = origin.y + s * x + c * y
+    trajectories[..., 4] += np.float32(origin.theta)
+    return trajectories
+
+
+@dataclass(frozen=True)
+class Range:
+    """min, min + step, ..., up to max (inclusive within 1e-9 of a step)."""
+
+    min: float
+    max: float
+    step: float
+
+    def count(self, name: str) -> int:
+        if not (np.isfinite(self.min) and np.isfinite(self.max) and np.isfinite(self.step)):
+            raise InvalidQueryError(f"{name}: min, max and step must be finite")
+        if self.step <= 0 or self.max < self.min:
+            raise InvalidQueryError(
+                f"{name}: need step > 0 and max >= min, got {self.min}..{self.max} step {self.step}"
+            )
+        return int(np.floor((self.max - self.min) / self.step + 1e-9)) + 1
+
+    def values(self, name: str) -> np.ndarray:
+        return self.min + self.step * np.arange(self.count(name))
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The planner's candidate set: one start state and ranges of end poses (defaults: the paper's grid).
+
+    Unset ranges: xf from 0 to r_max(v0) in 3 m steps, yf over +-r_max(v0) in 1 m steps, thetaf over
+    -1.6..1.6 rad in 0.16 rad steps. ``in_domain_only`` (default) keeps only the points in the model's
+    input domain; the full rectangle at high speed holds ~100 000 points, mostly unreachable.
+    """
+
+    v0: float
+    delta0: float
+    xf: Range | None = None
+    yf: Range | None = None
+    thetaf: Range | None = None
+    in_domain_only: bool = True
+
+    def queries(self, domain: InputDomain, max_queries: int) -> np.ndarray:
+        reach = float(r_max(self.v0)) if np.isfinite(self.v0) else 0.0
+        ranges = {
+            "xf": self.xf or Range(0.0, reach, _GRID.xf_step),
+            "yf": self.yf or _symmetric(reach, _GRID.yf_step),
+            "thetaf": self.thetaf or Range(_GRID.thetaf_min, _GRID.thetaf_max, _GRID.thetaf_step),
+        }
+        total = int(np.prod([float(r.count(name)) for name, r in ranges.items()]))
+        if total > 50 * max_queries:  # counted before anything is allocated
+            raise BatchTooLargeError(f"the grid has {total} points; narrow the ranges (limit {max_queries} queries)")
+        xf, yf, thetaf = (r.values(name) for name, r in ranges.items())
+        gx, gy, gt = np.meshgrid(xf, yf, thetaf, indexing="ij")
+        q = np.empty((total, 5), dtype=np.float32)
+        q[:, 0], q[:, 1] = self.v0, self.delta0
+        q[:, 2], q[:, 3], q[:, 4] = gx.ravel(), gy.ravel(), gt.ravel()
+        if self.in_domain_only:
+            q = q[domain.contains(q)]
+        return q
+
+
+def _symmetric(reach: float, step: float) -> Range:
+    half = np.floor(reach / step) * step
+    return Range(-half, half, step)

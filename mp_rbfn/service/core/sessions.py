@@ -1,0 +1,159 @@
+"""onnxruntime sessions of loaded model versions, and the dynamic batcher that coalesces small requests."""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures as cf
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER
+from mp_rbfn.service.core.geometry import InputDomain
+from mp_rbfn.service.registry import ModelVersion
+
+log = logging.getLogger(__name__)
+
+INPUT_NAME = "queries"
+OUTPUT_NAME = "trajectories"
+_WARMUP_QUERY = np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], dtype=np.float32)
+
+
+def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = intra_op_threads
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Intra-op threads keep onnxruntime's default busy-wait between calls: turning it off saves ~5 ms of CPU per
+    # small request but made 13 000-query calls ~20-60 % slower here (docs/benchmarks.md, "Service").
+    return ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+@dataclass
+class LoadedModel:
+    """One verified, warmed-up version; immutable once built (swapping versions swaps these objects)."""
+
+    name: str
+    version: int
+    manifest: dict[str, Any]
+    session: Any
+    domain: InputDomain
+    batcher: DynamicBatcher | None = field(default=None, repr=False)
+
+    @staticmethod
+    def load(published: ModelVersion, intra_op_threads: int) -> LoadedModel:
+        """Build the session and run one query through it: a graph that cannot answer is not served."""
+        session = make_session(published.onnx_bytes, intra_op_threads)
+        names = ([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()])
+        if names != ([INPUT_NAME], [OUTPUT_NAME]):
+            raise ValueError(f"graph I/O is {names}, expected ([{INPUT_NAME!r}], [{OUTPUT_NAME!r}])")
+        out = session.run([OUTPUT_NAME], {INPUT_NAME: _WARMUP_QUERY})[0]
+        if out.shape != (1, N_NODES, len(STATE_ORDER)) or not np.isfinite(out).all():
+            raise ValueError(f"warm-up query gave shape {list(out.shape)} / non-finite values")
+        domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
+        return LoadedModel(published.name, published.version, published.manifest, session, domain)
+
+    def run(self, queries: np.ndarray) -> np.ndarray:
+        """float32 [N, 5] -> float32 [N, 31, 5] (blocking; onnxruntime releases the GIL)."""
+        out: np.ndarray = self.session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
+        return out
+
+
+class DynamicBatcher:
+    """Coalesces concurrent requests for one model version into fewer onnxruntime calls.
+
+    Opportunistic: a request that finds a free runner starts at once (no added latency when idle);
+    requests that arrive while all runners are busy wait, and the next free runner takes all of them
+    (up to ``max_batch`` queries) in one call. ``max_delay_s`` > 0 additionally holds an idle runner
+    that long for company. Requests of ``max_batch`` queries or more bypass the queue.
+    """
+
+    def __init__(
+        self,
+        run: Callable[[np.ndarray], np.ndarray],
+        executor: cf.Executor,
+        runners: int,
+        max_batch: int,
+        max_delay_s: float,
+        on_batch: Callable[[int, float], None] | None = None,
+    ) -> None:
+        self._run = run
+        self._executor = executor
+        self._free = runners
+        self._max_batch = max_batch
+        self._max_delay_s = max_delay_s
+        self._on_batch = on_batch
+        self._pending: list[tuple[np.ndarray, asyncio.Future[np.ndarray]]] = []
+        self._pending_rows = 0
+        self._timer: asyncio.TimerHandle | None = None
+
+    async def submit(self, queries: np.ndarray) -> np.ndarray:
+        loop = asyncio.get_running_loop()
+        if len(queries) >= self._max_batch:
+            return await loop.run_in_executor(self._executor, self._timed_run, queries)
+        future: asyncio.Future[np.ndarray] = loop.create_future()
+        self._pending.append((queries, future))
+        self._pending_rows += len(queries)
+        if self._free > 0 and (self._max_delay_s <= 0 or self._pending_rows >= self._max_batch):
+            self._dispatch(loop)
+        elif self._free > 0 and self._timer is None:
+            self._timer = loop.call_later(self._max_delay_s, self._dispatch, loop)
+        return await future
+
+    def _take(self) -> list[tuple[np.ndarray, asyncio.Future[np.ndarray]]]:
+        taken: list[tuple[np.ndarray, asyncio.Future[np.ndarray]]] = []
+        rows = 0
+        while self._pending and (not taken or rows + len(self._pending[0][0]) <= self._max_batch):
+            item = self._pending.pop(0)
+            rows += len(item[0])
+            taken.append(item)
+        self._pending_rows -= rows
+        return taken
+
+    def _dispatch(self, loop: asyncio.AbstractEventLoop) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._free <= 0 or not self._pending:
+            return
+        taken = [item for item in self._take() if not item[1].cancelled()]
+        if not taken:
+            self._dispatch(loop)
+            return
+        self._free -= 1
+        batch = taken[0][0] if len(taken) == 1 else np.concatenate([q for q, _ in taken])
+        job = loop.run_in_executor(self._executor, self._timed_run, batch)
+        job.add_done_callback(lambda done: self._finish(loop, taken, done))
+
+    def _finish(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        taken: list[tuple[np.ndarray, asyncio.Future[np.ndarray]]],
+        done: asyncio.Future[np.ndarray],
+    ) -> None:
+        self._free += 1
+        error = done.exception()
+        start = 0
+        for queries, future in taken:
+            end = start + len(queries)
+            if not future.done():  # a caller that went away (cancelled) gets nothing
+                if error is not None:
+                    future.set_exception(error)
+                else:
+                    future.set_result(done.result()[start:end])
+            start = end
+        if self._pending:
+            self._dispatch(loop)
+
+    def _timed_run(self, batch: np.ndarray) -> np.ndarray:
+        start = time.perf_counter()
+        out = self._run(batch)
+        if self._on_batch is not None:
+            self._on_batch(len(batch), time.perf_counter() - start)
+        return out

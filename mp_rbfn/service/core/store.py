@@ -1,0 +1,131 @@
+"""The loaded models: every version in the registry, reloaded in the background as versions appear.
+
+The served set is an immutable snapshot ``{name: {version: LoadedModel}}`` replaced in one assignment,
+so a request that picked a version keeps it to the end (its ``LoadedModel`` stays alive) while new
+requests see the new snapshot. A version that fails to load is logged, counted in the metrics and
+skipped until its files change; whatever was serving keeps serving.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures as cf
+import logging
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+from mp_rbfn.kernel.errors import CorruptModelError, ModelNotFoundError, ModelNotReadyError
+from mp_rbfn.service.core.metrics import Metrics
+from mp_rbfn.service.core.sessions import DynamicBatcher, LoadedModel
+from mp_rbfn.service.registry import MANIFEST_FILE, MODEL_FILE, Registry
+
+log = logging.getLogger(__name__)
+
+Snapshot = dict[str, dict[int, LoadedModel]]
+BatcherFactory = Callable[[LoadedModel], DynamicBatcher | None]
+
+
+class ModelStore:
+    def __init__(self, models_dir: Path, intra_op_threads: int, metrics: Metrics) -> None:
+        self.registry = Registry(models_dir)
+        self.intra_op_threads = intra_op_threads
+        self.metrics = metrics
+        self._snapshot: Snapshot = {}
+        self._failed: dict[tuple[str, int], tuple[float, ...]] = {}  # -> file stamps at the failed attempt
+        self._lock = threading.Lock()  # one refresh at a time
+        self.batcher_factory: BatcherFactory = lambda model: None
+
+    # -- reading ----------------------------------------------------------------------------------
+    @property
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def get(self, name: str, version: int | None = None) -> LoadedModel:
+        """The version to serve: ``version`` if given, else the newest loaded one."""
+        snapshot = self._snapshot
+        versions = snapshot.get(name)
+        if not versions:
+            if name in self.registry.model_names() and self.registry.versions(name):
+                raise ModelNotReadyError(f"model {name!r} has no loaded version (see the server log)")
+            known = ", ".join(sorted(snapshot)) or "none"
+            raise ModelNotFoundError(f"unknown model {name!r} (models: {known})")
+        if version is None:
+            return versions[max(versions)]
+        if version not in versions:
+            raise ModelNotFoundError(f"model {name!r} has no version {version} (versions: {sorted(versions)})")
+        return versions[version]
+
+    # -- loading ----------------------------------------------------------------------------------
+    def refresh(self) -> bool:
+        """Load new versions and drop vanished ones; True when the served set changed. Blocking."""
+        with self._lock:
+            current = self._snapshot
+            changed = False
+            new: Snapshot = {}
+            for name in self.registry.model_names():
+                on_disk = self.registry.versions(name)
+                loaded = dict(current.get(name, {}))
+                for version in list(loaded):
+                    if version not in on_disk:
+                        log.info("model %s version %d removed from the registry; unloaded", name, version)
+                        del loaded[version]
+                        changed = True
+                for version in on_disk:
+                    if version not in loaded and self._try_load(name, version, loaded):
+                        changed = True
+                if loaded:
+                    new[name] = loaded
+            changed |= set(new) != set(current)
+            if changed:
+                self._snapshot = new  # the atomic switch
+                for name, versions in new.items():
+                    self.metrics.loaded_versions.labels(name).set(len(versions))
+                    self.metrics.newest_version.labels(name).set(max(versions))
+                    log.info("serving %s versions %s (newest %d)", name, sorted(versions), max(versions))
+            return changed
+
+    def _try_load(self, name: str, version: int, into: dict[int, LoadedModel]) -> bool:
+        stamps = self._stamps(name, version)
+        if self._failed.get((name, version)) == stamps:
+            return False  # failed before and unchanged since: don't retry every poll
+        try:
+            published = self.registry.load(name, version)
+            model = LoadedModel.load(published, self.intra_op_threads)
+        except CorruptModelError as exc:
+            return self._load_failed(name, version, stamps, str(exc))
+        except Exception as exc:  # onnxruntime rejects the graph, warm-up fails, ...: never take the server down
+            return self._load_failed(name, version, stamps, f"{type(exc).__name__}: {exc}")
+        model.batcher = self.batcher_factory(model)
+        into[version] = model
+        self._failed.pop((name, version), None)
+        self.metrics.model_loads.labels(name, str(version), "loaded").inc()
+        log.info("loaded model %s version %d", name, version)
+        return True
+
+    def _load_failed(self, name: str, version: int, stamps: tuple[float, ...], reason: str) -> bool:
+        self._failed[(name, version)] = stamps
+        self.metrics.model_loads.labels(name, str(version), "failed").inc()
+        log.error("model %s version %d failed to load, not served: %s", name, version, reason)
+        return False
+
+    def _stamps(self, name: str, version: int) -> tuple[float, ...]:
+        path = self.registry.root / name / str(version)
+        out = []
+        for file in (MODEL_FILE, MANIFEST_FILE):
+            try:
+                st = (path / file).stat()
+                out += [st.st_mtime_ns, st.st_size]
+            except OSError:
+                out += [-1, -1]
+        return tuple(out)
+
+    async def watch(self, interval_s: float, executor: cf.Executor) -> None:
+        """Poll the registry every ``interval_s`` until cancelled; loads run off the event loop."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(interval_s)
+            try:
+                await loop.run_in_executor(executor, self.refresh)
+            except Exception:  # a transient filesystem error must not end the watcher
+                log.exception("registry refresh failed; retrying in %.1f s", interval_s)

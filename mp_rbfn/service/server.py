@@ -1,0 +1,85 @@
+"""``mp-rbfn serve``: REST (uvicorn) and gRPC in one asyncio process over one inference core.
+
+SIGTERM / SIGINT: both servers stop accepting, in-flight requests get ``shutdown_grace_s`` to finish,
+then the process exits 0. The line ``serving REST on http://H:P and gRPC on H:P`` is logged once both
+listen (ports chosen by the OS when configured as 0).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import socket
+from collections.abc import Generator
+
+import uvicorn
+
+from mp_rbfn.service.core.dataplane import InferenceCore
+from mp_rbfn.service.settings import ServeSettings
+from mp_rbfn.service.transports.rest import BodyLimit, create_app
+
+log = logging.getLogger(__name__)
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn without its own signal handling (it re-raises the signal after shutdown: exit code != 0)."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Generator[None, None, None]:
+        yield
+
+
+def _listen(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # Accepted sockets inherit TCP_NODELAY (Linux): without it a response sent in two writes (headers, body)
+    # waits for the client's delayed ACK, ~40 ms per small request (docs/benchmarks.md, "Service").
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.bind((host, port))
+    sock.listen(2048)
+    sock.setblocking(False)
+    return sock
+
+
+async def run(settings: ServeSettings) -> int:
+    from mp_rbfn.service.transports.grpc_server import start_grpc_server, stop_grpc_server
+
+    core = InferenceCore(settings)
+    await core.start()
+    if not core.store.snapshot:
+        log.warning("no model could be loaded from %s; waiting for one to be published", settings.models_dir)
+    app = BodyLimit(create_app(core), settings.max_body_bytes)
+    sock = _listen(settings.host, settings.http_port)
+    config = uvicorn.Config(
+        app, lifespan="off", access_log=False, log_config=None,
+        timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None, timeout_keep_alive=30,
+    )  # fmt: skip
+    http = _Uvicorn(config)
+    grpc_server, grpc_port = await start_grpc_server(core, settings)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    http_task = asyncio.create_task(http.serve(sockets=[sock]))
+    while not http.started and not http_task.done():
+        await asyncio.sleep(0.01)
+    http_port = sock.getsockname()[1]
+    log.info("serving REST on http://%s:%d and gRPC on %s:%d", settings.host, http_port, settings.host, grpc_port)
+    stopper = asyncio.create_task(stop.wait())
+    await asyncio.wait({http_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+    log.info("shutting down: no new requests, %.0f s for in-flight ones", settings.shutdown_grace_s)
+    core.stopping = True
+    http.should_exit = True
+    await asyncio.gather(http_task, stop_grpc_server(grpc_server, settings.shutdown_grace_s), return_exceptions=True)
+    await core.drain(settings.shutdown_grace_s)
+    stopper.cancel()
+    log.info("stopped")
+    return 0
+
+
+def main(settings: ServeSettings) -> int:
+    logging.getLogger().setLevel(settings.log_level.upper())
+    return asyncio.run(run(settings))

@@ -1,0 +1,61 @@
+"""The server's one typed settings object: defaults < environment (``MPRBFN_*``) < command-line flags.
+
+Validated once at start; a bad value stops the server with a message naming the setting.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, ValidationError, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from mp_rbfn.kernel.errors import SettingsError
+
+REPO_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+
+
+class ServeSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="MPRBFN_", extra="forbid")
+
+    models_dir: Path = Field(REPO_MODELS_DIR, description="the model registry: <dir>/<name>/<version>/")
+    default_model: str = Field("mp-rbfn", description="the model of requests that name none")
+    host: str = Field("0.0.0.0", description="interface to listen on (both servers)")
+    http_port: int = Field(8000, ge=0, le=65535, description="REST port (0: pick a free one)")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: pick a free one)")
+    threads: int = Field(max(1, os.cpu_count() or 1), ge=1, le=256, description="onnxruntime intra-op threads")
+    runners: int = Field(1, ge=1, le=64, description="concurrent onnxruntime calls per model version")
+    # Off by default: on 2 cores it gave no consistent gain for 50-query requests (docs/benchmarks.md, "Service").
+    batching: bool = Field(False, description="coalesce concurrent small requests into one onnxruntime call")
+    max_batch_queries: int = Field(4096, ge=1, description="most queries per coalesced call")
+    max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="hold an idle runner this long for more")
+    max_queries: int = Field(100_000, ge=1, description="most queries in one request")
+    max_body_mb: float = Field(64.0, gt=0.0, description="largest request body [MiB] (REST and gRPC)")
+    strict: bool = Field(False, description="reject queries outside the model's input domain by default")
+    poll_interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="registry scan period for new versions")
+    shutdown_grace_s: float = Field(30.0, ge=0.0, description="time in-flight requests get after SIGTERM")
+    log_level: str = Field("info", pattern="^(debug|info|warning|error)$", description="log level")
+
+    @model_validator(mode="after")
+    def _distinct_ports(self) -> ServeSettings:
+        if self.http_port and self.http_port == self.grpc_port:
+            raise ValueError(f"http_port and grpc_port are both {self.http_port}")
+        return self
+
+    @property
+    def max_body_bytes(self) -> int:
+        return int(self.max_body_mb * 1024 * 1024)
+
+    @staticmethod
+    def load(**overrides: Any) -> ServeSettings:
+        """Environment plus the given overrides (flags); ``None`` overrides are ignored."""
+        given = {k: v for k, v in overrides.items() if v is not None}
+        try:
+            return ServeSettings(**given)
+        except ValidationError as exc:
+            problems = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
+            )
+            raise SettingsError(f"invalid server settings: {problems}") from None

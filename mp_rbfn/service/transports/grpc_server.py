@@ -1,0 +1,418 @@
+"""gRPC transport (grpc.aio): the Open Inference Protocol v2 (``inference.GRPCInferenceService``), the domain
+API (``mprbfn.v1.MotionPrimitives``), ``grpc.health.v1.Health`` and server reflection, on one port.
+
+The servicers only convert protobuf messages to ``InferenceCore`` calls and back. Every error becomes a
+gRPC status in one place, ``status_of``: a domain error carries its code (``MpRbfnError.grpc_code``);
+anything else is a bug, logged with its traceback and answered INTERNAL, never a crashed server.
+
+The handlers take the request as raw bytes and parse it themselves: grpc's own deserialization answers
+a body that is not a valid message with UNKNOWN, and in a stream would end the stream. Parsed here, it is
+INVALID_ARGUMENT naming the message type, and inside a stream one error response.
+
+Streams answer their requests one at a time, in order: a planner sends one request per replanning step
+and waits for it, so nothing is gained by running them concurrently, and the order is the simplest
+contract for the client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import weakref
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, TypeVar
+
+import grpc
+import numpy as np
+from google.protobuf.message import DecodeError, Message
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection, reflection_pb2
+
+from mp_rbfn.kernel.contract import QUERY_FIELDS
+from mp_rbfn.kernel.errors import (
+    InvalidQueryError,
+    MalformedRequestError,
+    ModelNotFoundError,
+    ModelNotReadyError,
+    MpRbfnError,
+)
+from mp_rbfn.service.core.dataplane import InferenceCore, Prediction
+from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
+from mp_rbfn.service.core.v2 import (
+    INPUT_NAME,
+    OUTPUT_NAME,
+    check_output_name,
+    decode_input,
+    model_metadata,
+    parse_version,
+    server_metadata,
+)
+from mp_rbfn.service.grpc_gen._pool import POOL, add_file
+from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
+from mp_rbfn.service.grpc_gen.inference import model_config_pb2 as configpb
+from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
+from mp_rbfn.service.settings import ServeSettings
+
+log = logging.getLogger(__name__)
+
+INFERENCE_SERVICE: str = v2pb.DESCRIPTOR.services_by_name["GRPCInferenceService"].full_name
+MOTION_SERVICE: str = mppb.DESCRIPTOR.services_by_name["MotionPrimitives"].full_name
+HEALTH_SERVICE: str = health.SERVICE_NAME
+REFLECTION_SERVICE: str = reflection.SERVICE_NAME
+SERVICES = (INFERENCE_SERVICE, MOTION_SERVICE, HEALTH_SERVICE, REFLECTION_SERVICE)
+
+_HEALTH_POLL_S = 0.5  # readiness changes when a model loads or the server drains; a health poll is cheap
+_QUERY_BYTES = len(QUERY_FIELDS) * 4
+
+M = TypeVar("M", bound=Message)
+
+
+# ----------------------------------------------------------------------------------------------
+# Errors and parsing: the one mapping to gRPC status codes
+# ----------------------------------------------------------------------------------------------
+def status_of(exc: BaseException) -> tuple[grpc.StatusCode, str]:
+    """The gRPC status and message for an exception raised while answering a request."""
+    if isinstance(exc, MpRbfnError):
+        return grpc.StatusCode[exc.grpc_code], str(exc)
+    # Must never happen: every client mistake is a domain error. Log it for the bug report, keep serving.
+    log.error("internal error answering a gRPC request", exc_info=exc)
+    return grpc.StatusCode.INTERNAL, f"internal server error ({type(exc).__name__}); see the server log"
+
+
+def parse(message_type: type[M], data: bytes) -> M:
+    message = message_type()
+    try:
+        message.ParseFromString(data)
+    except DecodeError:
+        raise MalformedRequestError(
+            f"the request ({len(data)} bytes) is not a valid {message_type.DESCRIPTOR.full_name} message"
+        ) from None
+    return message
+
+
+def _serialize(message: Message) -> bytes:
+    return message.SerializeToString()
+
+
+def _f32(array: np.ndarray) -> bytes:
+    return array.astype("<f4", copy=False).tobytes()
+
+
+Unary = Callable[[Any], Awaitable[Message]]
+Answer = Callable[[bytes], Awaitable[Message]]
+
+
+def _unary(message_type: type[Message], behavior: Unary) -> grpc.RpcMethodHandler:
+    """A unary handler: parse, delegate, and turn any exception into the call's status."""
+
+    async def handle(data: bytes, context: grpc.aio.ServicerContext) -> Message:
+        try:
+            return await behavior(parse(message_type, data))
+        except Exception as exc:
+            code, message = status_of(exc)
+        await context.abort(code, message)
+        raise AssertionError("unreachable: abort raises")
+
+    return grpc.unary_unary_rpc_method_handler(handle, response_serializer=_serialize)
+
+
+def _stream(answer: Answer) -> grpc.RpcMethodHandler:
+    """A bidirectional handler: one answer per request, in order. ``answer`` turns failures into an error
+    message of its protocol, so a bad request never ends the stream."""
+
+    async def handle(requests: AsyncIterator[bytes], context: grpc.aio.ServicerContext) -> AsyncIterator[Message]:
+        async for data in requests:
+            yield await answer(data)
+
+    return grpc.stream_stream_rpc_method_handler(handle, response_serializer=_serialize)
+
+
+# ----------------------------------------------------------------------------------------------
+# inference.GRPCInferenceService (KServe v2 / Triton)
+# ----------------------------------------------------------------------------------------------
+class InferenceServicer:
+    def __init__(self, core: InferenceCore) -> None:
+        self.core = core
+
+    def handlers(self) -> dict[str, grpc.RpcMethodHandler]:
+        return {
+            "ServerLive": _unary(v2pb.ServerLiveRequest, self.server_live),
+            "ServerReady": _unary(v2pb.ServerReadyRequest, self.server_ready),
+            "ModelReady": _unary(v2pb.ModelReadyRequest, self.model_ready),
+            "ServerMetadata": _unary(v2pb.ServerMetadataRequest, self.server_metadata),
+            "ModelMetadata": _unary(v2pb.ModelMetadataRequest, self.model_metadata),
+            "ModelConfig": _unary(v2pb.ModelConfigRequest, self.model_config),
+            "ModelInfer": _unary(v2pb.ModelInferRequest, self.model_infer),
+            "ModelStreamInfer": _stream(self.stream_answer),
+        }
+
+    async def server_live(self, request: v2pb.ServerLiveRequest) -> v2pb.ServerLiveResponse:
+        return v2pb.ServerLiveResponse(live=True)
+
+    async def server_ready(self, request: v2pb.ServerReadyRequest) -> v2pb.ServerReadyResponse:
+        return v2pb.ServerReadyResponse(ready=self.core.ready)
+
+    async def model_ready(self, request: v2pb.ModelReadyRequest) -> v2pb.ModelReadyResponse:
+        # Triton answers an unknown model with ready = false, not an error (tritonclient relies on it).
+        try:
+            self.core.store.get(request.name, parse_version(request.version))
+        except (ModelNotFoundError, ModelNotReadyError):
+            return v2pb.ModelReadyResponse(ready=False)
+        return v2pb.ModelReadyResponse(ready=True)
+
+    async def server_metadata(self, request: v2pb.ServerMetadataRequest) -> v2pb.ServerMetadataResponse:
+        return v2pb.ServerMetadataResponse(**server_metadata())
+
+    async def model_metadata(self, request: v2pb.ModelMetadataRequest) -> v2pb.ModelMetadataResponse:
+        meta = model_metadata(self.core, request.name, parse_version(request.version))
+        tensor = v2pb.ModelMetadataResponse.TensorMetadata
+        return v2pb.ModelMetadataResponse(
+            name=meta["name"], versions=meta["versions"], platform=meta["platform"],
+            inputs=[tensor(**t) for t in meta["inputs"]], outputs=[tensor(**t) for t in meta["outputs"]],
+        )  # fmt: skip
+
+    async def model_config(self, request: v2pb.ModelConfigRequest) -> v2pb.ModelConfigResponse:
+        """A minimal configuration: enough for clients that read the tensor names, types and dims."""
+        meta = model_metadata(self.core, request.name, parse_version(request.version))
+        (inp,), (out,) = meta["inputs"], meta["outputs"]
+        config = configpb.ModelConfig(
+            name=meta["name"], platform=meta["platform"], backend="onnxruntime", max_batch_size=0,
+            input=[configpb.ModelInput(name=inp["name"], data_type=configpb.TYPE_FP32, dims=inp["shape"])],
+            output=[configpb.ModelOutput(name=out["name"], data_type=configpb.TYPE_FP32, dims=out["shape"])],
+        )  # fmt: skip
+        return v2pb.ModelConfigResponse(config=config)
+
+    async def model_infer(self, request: v2pb.ModelInferRequest) -> v2pb.ModelInferResponse:
+        version = parse_version(request.model_version)
+        self.core.store.get(request.model_name, version)  # an unknown model is NOT_FOUND whatever the body
+        queries = _infer_queries(request)
+        for output in request.outputs:
+            check_output_name(output.name)
+        result = await self.core.predict(
+            queries, model=request.model_name, version=version, strict=_strict(request), transport="grpc-v2"
+        )
+        out = result.trajectories
+        tensor = v2pb.ModelInferResponse.InferOutputTensor(name=OUTPUT_NAME, datatype="FP32", shape=out.shape)
+        return v2pb.ModelInferResponse(
+            model_name=result.model, model_version=str(result.version), id=request.id, outputs=[tensor],
+            raw_output_contents=[_f32(out)],
+        )  # fmt: skip
+
+    async def stream_answer(self, data: bytes) -> v2pb.ModelStreamInferResponse:
+        """As Triton does: a failed request is a response with ``error_message``; the stream stays open."""
+        request_id = ""
+        try:
+            request = parse(v2pb.ModelInferRequest, data)
+            request_id = request.id
+            return v2pb.ModelStreamInferResponse(infer_response=await self.model_infer(request))
+        except Exception as exc:
+            _, message = status_of(exc)
+        # The id is not read by tritonclient on errors, but lets other clients match the error to its request.
+        return v2pb.ModelStreamInferResponse(
+            error_message=message, infer_response=v2pb.ModelInferResponse(id=request_id)
+        )
+
+
+def _infer_queries(request: v2pb.ModelInferRequest) -> np.ndarray:
+    """The one input tensor, from ``raw_input_contents`` or the typed ``contents``, as float32 [N, 5]."""
+    if len(request.inputs) != 1:
+        raise MalformedRequestError(f"the model takes exactly one input ({INPUT_NAME!r}), got {len(request.inputs)}")
+    tensor = request.inputs[0]
+    raw: bytes | None = None
+    data: Any = None
+    if request.raw_input_contents:
+        if len(request.raw_input_contents) != 1:
+            raise MalformedRequestError(
+                f"raw_input_contents holds {len(request.raw_input_contents)} buffers for 1 input"
+            )
+        raw = request.raw_input_contents[0]
+    else:
+        contents = tensor.contents.fp64_contents if tensor.datatype == "FP64" else tensor.contents.fp32_contents
+        data = np.asarray(contents, dtype=np.float64)
+    return decode_input(tensor.name, tensor.datatype, list(tensor.shape), raw, data)
+
+
+def _strict(request: v2pb.ModelInferRequest) -> bool | None:
+    """The optional ``strict`` request parameter (bool): reject queries outside the training domain."""
+    if "strict" not in request.parameters:
+        return None
+    param = request.parameters["strict"]
+    if param.WhichOneof("parameter_choice") != "bool_param":
+        raise MalformedRequestError("parameter 'strict' must be a bool")
+    return bool(param.bool_param)
+
+
+# ----------------------------------------------------------------------------------------------
+# mprbfn.v1.MotionPrimitives (the domain API)
+# ----------------------------------------------------------------------------------------------
+class MotionPrimitivesServicer:
+    def __init__(self, core: InferenceCore) -> None:
+        self.core = core
+
+    def handlers(self) -> dict[str, grpc.RpcMethodHandler]:
+        return {
+            "Predict": _unary(mppb.PredictRequest, self.predict),
+            "PredictGrid": _unary(mppb.GridRequest, self.predict_grid),
+            "PredictStream": _stream(self.stream_answer),
+        }
+
+    async def predict(self, request: mppb.PredictRequest) -> mppb.PredictResponse:
+        result = await self.core.predict(
+            _queries(request), model=request.model or None, version=_version(request.version),
+            origin=_origin(request), strict=request.strict if request.HasField("strict") else None, transport="grpc",
+        )  # fmt: skip
+        return _prediction(result, request.request_id, with_queries=False)
+
+    async def predict_grid(self, request: mppb.GridRequest) -> mppb.PredictResponse:
+        spec = GridSpec(
+            request.v0, request.delta0, _range(request, "xf"), _range(request, "yf"), _range(request, "thetaf"),
+            not request.include_out_of_domain,
+        )  # fmt: skip
+        result = await self.core.predict_grid(
+            spec, model=request.model or None, version=_version(request.version), origin=_origin(request),
+            transport="grpc",
+        )  # fmt: skip
+        return _prediction(result, request.request_id, with_queries=True)
+
+    async def stream_answer(self, data: bytes) -> mppb.StreamResponse:
+        request_id = ""
+        try:
+            request = parse(mppb.StreamRequest, data)
+            kind = request.WhichOneof("kind")
+            if kind == "predict":
+                request_id = request.predict.request_id
+                return mppb.StreamResponse(result=await self.predict(request.predict), request_id=request_id)
+            if kind == "grid":
+                request_id = request.grid.request_id
+                return mppb.StreamResponse(result=await self.predict_grid(request.grid), request_id=request_id)
+            raise MalformedRequestError("a StreamRequest must set one of predict or grid")
+        except Exception as exc:
+            code, message = status_of(exc)
+        error = mppb.Error(code=code.value[0], message=message)
+        return mppb.StreamResponse(error=error, request_id=request_id)
+
+
+def _queries(request: mppb.PredictRequest) -> np.ndarray:
+    """float32 [n, 5] from the raw bytes; ``n`` and the byte count must agree."""
+    n, size = request.n, len(request.queries)
+    if n < 0 or size != n * _QUERY_BYTES:
+        raise MalformedRequestError(
+            f"n = {n} queries need {max(n, 0) * _QUERY_BYTES} bytes (float32 [n, 5], {_QUERY_BYTES} bytes a query), "
+            f"but queries holds {size} bytes"
+        )
+    return np.frombuffer(request.queries, dtype="<f4").reshape(n, len(QUERY_FIELDS))
+
+
+def _version(version: int) -> int | None:
+    if version < 0:
+        raise MalformedRequestError(f"version must be a positive integer or 0 (the newest), got {version}")
+    return version or None
+
+
+def _origin(request: mppb.PredictRequest | mppb.GridRequest) -> Pose | None:
+    if not request.HasField("origin"):
+        return None
+    pose = request.origin
+    if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
+        raise InvalidQueryError(f"origin ({pose.x}, {pose.y}, {pose.theta}) must be finite")
+    return Pose(pose.x, pose.y, pose.theta)
+
+
+def _range(request: mppb.GridRequest, field: str) -> Range | None:
+    if not request.HasField(field):
+        return None  # unset: the paper's sampling grid
+    r = getattr(request, field)
+    return Range(r.min, r.max, r.step)
+
+
+def _prediction(result: Prediction, request_id: str, with_queries: bool) -> mppb.PredictResponse:
+    return mppb.PredictResponse(
+        model=result.model, version=result.version, n=len(result.trajectories),
+        trajectories=_f32(result.trajectories), in_domain=result.in_domain.astype(np.uint8).tobytes(),
+        request_id=request_id, queries=_f32(result.queries) if with_queries else b"",
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------
+# Health and the server
+# ----------------------------------------------------------------------------------------------
+class HealthReporter:
+    """grpc.health.v1.Health following ``core.ready``, for "" and each inference service: SERVING while a
+    model is loaded and the server is not stopping; NOT_SERVING for good once ``shutdown`` is called."""
+
+    SERVING = health_pb2.HealthCheckResponse.SERVING
+    NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
+
+    def __init__(self, core: InferenceCore, services: tuple[str, ...]) -> None:
+        self.core = core
+        self.names = ("", *services)
+        self.servicer = health.aio.HealthServicer()
+        self._status: int | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    async def start(self) -> None:
+        await self.sync()
+        self._task = asyncio.create_task(self._follow())
+
+    async def sync(self) -> None:
+        status = self.SERVING if self.core.ready else self.NOT_SERVING
+        if status != self._status:
+            self._status = status
+            for name in self.names:
+                await self.servicer.set(name, status)
+
+    async def _follow(self) -> None:
+        # Polled: a model published later makes the server ready; the core has no event for it.
+        while True:
+            await asyncio.sleep(_HEALTH_POLL_S)
+            await self.sync()
+
+    async def shutdown(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+        await self.servicer.enter_graceful_shutdown()
+
+
+_HEALTH: weakref.WeakKeyDictionary[Any, HealthReporter] = weakref.WeakKeyDictionary()
+
+
+async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tuple[grpc.aio.Server, int]:
+    """Serve all four services on settings.host:settings.grpc_port; returns the server and the bound port."""
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", settings.max_body_bytes),
+            ("grpc.max_send_message_length", -1),  # a 100 000-query answer is 62 MB: never refuse our own reply
+            ("grpc.so_reuseport", 0),  # a port already in use is an error, not a second server sharing it
+        ]
+    )
+    server.add_generic_rpc_handlers(
+        (
+            grpc.method_handlers_generic_handler(INFERENCE_SERVICE, InferenceServicer(core).handlers()),
+            grpc.method_handlers_generic_handler(MOTION_SERVICE, MotionPrimitivesServicer(core).handlers()),
+        )
+    )
+    reporter = HealthReporter(core, (INFERENCE_SERVICE, MOTION_SERVICE))
+    health_pb2_grpc.add_HealthServicer_to_server(reporter.servicer, server)
+    # Reflection reads our private pool (see grpc_gen/codegen.py); health and reflection live in the default
+    # pool, so copy them over to have every listed service describable.
+    add_file(health_pb2.DESCRIPTOR)
+    add_file(reflection_pb2.DESCRIPTOR)
+    reflection.enable_server_reflection(SERVICES, server, pool=POOL)
+    address = f"{settings.host}:{settings.grpc_port}"
+    try:
+        port = server.add_insecure_port(address)
+    except RuntimeError as exc:
+        raise OSError(f"cannot listen for gRPC on {address}: {exc}") from None
+    await reporter.start()  # before the first call: the stock servicer starts out reporting "" SERVING
+    await server.start()
+    _HEALTH[server] = reporter
+    return server, port
+
+
+async def stop_grpc_server(server: grpc.aio.Server, grace_s: float) -> None:
+    """Report NOT_SERVING first (health watchers hear it), then stop: in-flight calls get ``grace_s``."""
+    reporter = _HEALTH.pop(server, None)
+    if reporter is not None:
+        await reporter.shutdown()
+    await server.stop(grace_s)

@@ -1,0 +1,269 @@
+"""``mp-rbfn solve`` and ``mp-rbfn generate``: argument parsing and output only; the work is elsewhere."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
+from mp_rbfn.kernel.errors import InvalidQueryError
+
+SOLVE_HELP = """\
+Solve the paper's jerk-minimal OCP (SPEC) for one query or a file of queries.
+
+One query:   mp-rbfn solve V0 DELTA0 XF YF THETAF
+             prints the 31 samples [t, x, y, v, delta, theta] and the solver's report.
+A file:      mp-rbfn solve --queries Q.npy|Q.csv --out RESULT.npz [--workers K]
+             Q has shape [N, 5] in the order v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad]
+             (CSV: one query a line, optional header). RESULT.npz holds queries [N,5],
+             feasible [N] bool, trajectories [N,31,5] ([x, y, v, delta, theta], NaN where
+             infeasible), status, iterations, solve_time_s and constraint_violation.
+A solve is feasible when the solver reports success and the returned point violates no
+constraint by more than 1e-6.
+"""
+
+GENERATE_HELP = """\
+Generate a dataset of OCP motion primitives over the paper's sampling grid (SPEC).
+
+The grid is split into one task per (v0, delta0); each task grows its feasible set outward
+from solved points, warm-starting every solve from a solved neighbour, after necessary
+conditions have removed points no trajectory can reach. Each finished task is written
+atomically as OUT/shards/shard-*.npz; run the same command again to resume an interrupted
+run (finished shards are kept, nothing is recomputed). OUT/manifest.json records the
+settings, counts, timing and a content hash.
+
+Examples:
+  mp-rbfn generate --out data/full --workers 2                  # the whole grid (hours)
+  mp-rbfn generate --out data/quick --v0 5 8 --fraction 0.2     # a small slice
+  mp-rbfn generate --out data/dask --scheduler tcp://host:8786  # on a Dask cluster
+"""
+
+
+def register(sub: Any) -> None:
+    from mp_rbfn.training import cli_model
+
+    _register_data_commands(sub)
+    cli_model.register(sub)
+
+
+def _register_data_commands(sub: Any) -> None:
+    solve = sub.add_parser(
+        "solve",
+        help="solve the OCP for one query or a file of queries",
+        description=SOLVE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    solve.add_argument("query", nargs="*", type=float, metavar="Q", help="V0 DELTA0 XF YF THETAF (m/s, rad, m, m, rad)")
+    solve.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5]")
+    solve.add_argument("--out", type=Path, help="the .npz file to write (with --queries)")
+    _add_solver_args(solve, default_max_iter=100)
+    solve.add_argument("--json", action="store_true", help="print the single solution as JSON")
+    solve.set_defaults(handler=run_solve)
+
+    gen = sub.add_parser(
+        "generate",
+        help="generate a dataset over the sampling grid (resumable)",
+        description=GENERATE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    gen.add_argument("--out", type=Path, required=True, help="output directory (created; re-run to resume)")
+    gen.add_argument(
+        "--v0",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=(0.0, 28.0),
+        help="initial-speed range [m/s] (default: 0 28)",
+    )
+    gen.add_argument(
+        "--delta0",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=(-1.0, 1.0),
+        help="initial-steering range [rad] (default: -1 1)",
+    )
+    gen.add_argument(
+        "--thetaf",
+        nargs=2,
+        type=float,
+        metavar=("LO", "HI"),
+        default=(-1.6, 1.6),
+        help="final-yaw range [rad] (default: -1.6 1.6)",
+    )
+    gen.add_argument(
+        "--preset",
+        choices=("paper", "continuous"),
+        default="paper",
+        help="paper: the SPEC grid (v0 step 1 m/s, delta0 step 0.1 rad, end poses on the 3 m x 1 m x 0.16 rad "
+        "lattice); continuous: v0 every ~0.5 m/s, --steering-count delta0 per speed spread over the "
+        "lateral-acceleration limit, every value jittered off the lattice (default: paper)",
+    )
+    gen.add_argument(
+        "--steering-count",
+        type=int,
+        default=15,
+        help="continuous preset: initial steering values per speed (default: 15)",
+    )
+    gen.add_argument(
+        "--fraction",
+        type=float,
+        default=1.0,
+        help="share of the admissible (v0, delta0) tasks of every v0, evenly spaced in delta0, in (0, 1] (default: 1)",
+    )
+    gen.add_argument(
+        "--seed", type=int, default=0, help="seed of the start of --fraction's evenly spaced picks (default: 0)"
+    )
+    gen.add_argument(
+        "--max-count", type=int, default=None, help="stop starting tasks once this many feasible MPs are stored"
+    )
+    gen.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="a Dask scheduler (tcp://host:8786) to run the tasks on instead of local workers",
+    )
+    _add_solver_args(gen, default_max_iter=35)
+    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    gen.set_defaults(handler=run_generate)
+
+
+def _add_solver_args(parser: argparse.ArgumentParser, default_max_iter: int) -> None:
+    parser.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)"
+    )
+    parser.add_argument(
+        "--solver",
+        choices=("fatrop", "ipopt"),
+        default="fatrop",
+        help="NLP solver (default: fatrop, the faster one; docs/benchmarks.md)",
+    )
+    parser.add_argument(
+        "--max-iter",
+        type=int,
+        default=default_max_iter,
+        help=f"solver iteration cap; hitting it counts as infeasible (default: {default_max_iter})",
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+def run_solve(args: argparse.Namespace) -> int:
+    if args.workers < 1:
+        raise InvalidQueryError(f"--workers must be >= 1, got {args.workers}")
+    if args.queries is not None:
+        if args.query:
+            raise InvalidQueryError("give either a query on the command line or --queries FILE, not both")
+        if args.out is None:
+            raise InvalidQueryError("--queries needs --out FILE.npz")
+        return _solve_file(args)
+    if len(args.query) != 5:
+        raise InvalidQueryError(
+            f"a query is 5 numbers ({' '.join(f.upper() for f in QUERY_FIELDS)}), got {len(args.query)}"
+        )
+    return _solve_one(args)
+
+
+def _solve_one(args: argparse.Namespace) -> int:
+    from mp_rbfn.kernel.contract import validate_queries
+    from mp_rbfn.training.ocp import JerkOptimalOcp
+
+    query = validate_queries(args.query)[0]
+    sol = JerkOptimalOcp(args.solver, max_iter=args.max_iter).solve(query)
+    report = {
+        "query": dict(zip(QUERY_FIELDS, query.tolist(), strict=True)),
+        "feasible": sol.feasible, "status": sol.status, "iterations": sol.iterations,
+        "solve_time_ms": round(sol.solve_time_s * 1e3, 3), "constraint_violation": sol.constraint_violation,
+        "cost": sol.cost,
+    }  # fmt: skip
+    if args.json:
+        report["time"] = TIME_GRID.tolist()
+        report["states"] = list(STATE_ORDER)
+        report["trajectory"] = sol.trajectory().tolist() if sol.feasible else None
+        print(json.dumps(report, indent=2))
+        return 0 if sol.feasible else 1
+    print(f"{'t':>5} " + " ".join(f"{s:>9}" for s in STATE_ORDER) + f" {'a':>9} {'j_long':>9} {'v_delta':>9}")
+    traj = sol.trajectory()
+    for k, t in enumerate(TIME_GRID):
+        extra = (sol.states[k, 5], *sol.controls[k])
+        print(f"{t:5.1f} " + " ".join(f"{v:9.4f}" for v in (*traj[k], *extra)))
+    print(" ".join(f"{k}={v}" for k, v in report.items() if k != "query"))
+    if not sol.feasible:
+        print("INFEASIBLE: the trajectory above is the solver's last iterate, not a valid primitive", file=sys.stderr)
+    return 0 if sol.feasible else 1
+
+
+def _solve_file(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mp_rbfn.kernel.queries_io import load_queries
+    from mp_rbfn.training.dataset.batch import solve_batch
+
+    queries = load_queries(args.queries)
+    if args.out.suffix != ".npz":
+        raise InvalidQueryError(f"--out must end in .npz, got {args.out}")
+    workers = min(args.workers, len(queries))
+    with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
+        result = solve_batch(queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update)
+    import io
+
+    from mp_rbfn.kernel.atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.savez(buf, **result.as_npz_dict())  # type: ignore[arg-type]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(args.out, buf.getvalue())
+    n_feas = int(result.feasible.sum())
+    print(
+        f"{len(queries)} queries, {n_feas} feasible, {len(queries) - n_feas} infeasible; "
+        f"median solve {np.median(result.solve_time_s) * 1e3:.2f} ms; wrote {args.out}"
+    )
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+def run_generate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mp_rbfn.training.dataset.generate import GeneratorSettings, TaskCounts, generate
+
+    settings = GeneratorSettings.for_preset(
+        args.preset, v0_range=tuple(args.v0), delta0_range=tuple(args.delta0),
+        thetaf_range=tuple(args.thetaf), fraction=args.fraction, seed=args.seed,
+        solver=args.solver, max_iter=args.max_iter, steering_count=args.steering_count,
+    )  # fmt: skip
+    settings.validate()
+    if args.max_count is not None and args.max_count < 1:
+        raise InvalidQueryError(f"--max-count must be >= 1, got {args.max_count}")
+    n_tasks = len(settings.tasks())
+    bar = tqdm(total=n_tasks, unit="task", desc="generate", disable=True if args.no_progress else None)
+    start_feasible: list[int] = []
+
+    def progress(finished: int, counts: TaskCounts) -> None:
+        if not start_feasible:
+            start_feasible.append(counts.feasible)
+        bar.n = finished
+        rate = (counts.feasible - start_feasible[0]) / max(bar.format_dict["elapsed"], 1e-9)
+        bar.set_postfix(feasible=counts.feasible, infeasible=counts.infeasible, mp_per_s=f"{rate:.0f}")
+        bar.refresh()
+
+    summary = generate(
+        args.out, settings, workers=args.workers, scheduler=args.scheduler, max_count=args.max_count, progress=progress
+    )
+    bar.close()
+    c = summary.counts
+    print(f"tasks: {summary.tasks_total} ({summary.tasks_done_before} already done, {summary.tasks_run} run now)")
+    print(
+        f"grid points in domain: {c.candidates}  skipped: {c.skipped}  attempted: {c.attempted}  "
+        f"infeasible: {c.infeasible}  feasible: {c.feasible}"
+    )
+    print(
+        f"this run: {summary.wall_time_s:.1f} s wall; content hash {summary.content_hash[:16]}; "
+        f"manifest {args.out / 'manifest.json'}"
+    )
+    return 0

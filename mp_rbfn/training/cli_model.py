@@ -1,0 +1,236 @@
+"""``mp-rbfn train`` and ``mp-rbfn publish``: argument parsing and reporting; the work is in train/publish."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+from mp_rbfn.service.registry import DEFAULT_MODEL_NAME
+
+REPO_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+
+TRAIN_HELP = """\
+Train MP-RBFN (or one of the paper's comparison models) on a generated dataset.
+
+The dataset is split 70/30 into train and test with --seed; a validation part of the training
+split (--val-fraction) picks the best epoch, the test split is only used once, at the end.
+The training split is doubled with its mirror images (y -> -y) unless --no-mirror.
+
+--head lstsq (default): the output layer is solved by least squares after every epoch and Adam
+trains the hidden layers; --head adam: Adam on all parameters, as in the paper.
+
+OUT holds checkpoint.pt (after every epoch; run the same command again to resume), model.pt
+(the best epoch), history.json, metrics.json (test split) and training_curve.png.
+
+examples:
+  mp-rbfn train --data data/default --out runs/mp-rbfn-exact
+  mp-rbfn train --data data/default --out runs/mlp-tanh --arch mlp-tanh --boundary none --head adam
+"""
+
+PUBLISH_HELP = """\
+Export a trained run to ONNX, check it against PyTorch on 10 000 random in-domain queries
+(max abs difference <= 1e-4), and publish it as the next version MODELS_DIR/NAME/<n>/ with
+model.onnx and manifest.json. Publishing is atomic and never overwrites a version.
+"""
+
+
+EVALUATE_HELP = """\
+Train (or reuse, runs resume) every model of the paper's comparison with the same settings on the
+same seeded split, score them and the analytic quintic-polynomial MPs on the held-out test split,
+time all methods at 50 / 3 500 / 13 000 trajectories, and write a report with the paper's figures
+beside ours (Tables I-IV) and a Fig. 1-like plot.
+
+examples:
+  mp-rbfn evaluate --data data/full                 # the published figures (docs/results.md)
+  mp-rbfn evaluate --quick --out-md /tmp/r.md       # a smoke run on a tiny generated dataset
+"""
+
+
+def register(sub: Any) -> None:
+    train = sub.add_parser(
+        "train", help="train MP-RBFN on a dataset", description=TRAIN_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    train.add_argument("--data", type=Path, required=True, help="a dataset directory (mp-rbfn generate --out)")
+    train.add_argument("--out", type=Path, required=True, help="the run directory")
+    model = train.add_argument_group("model")
+    model.add_argument(
+        "--arch", choices=("mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid"), default="mp-rbfn",
+        help="mp-rbfn (eq. 14), rbfn (eq. 12), or an MLP with one hidden layer (default: mp-rbfn)",
+    )  # fmt: skip
+    model.add_argument(
+        "--boundary", choices=("none", "interp", "exact"), default="exact",
+        help="none: plain output; interp: eq. 14's interpolation branch; exact: boundary conditions met "
+        "by construction (default: exact)",
+    )  # fmt: skip
+    model.add_argument(
+        "--kernel", choices=("gaussian", "inverse_quadratic", "inverse_multiquadric"), default="gaussian",
+        help="RBF kernel (Table I; default: gaussian)",
+    )  # fmt: skip
+    model.add_argument("--latent", type=int, default=1024, help="latent / hidden units N = K (default: 1024)")
+    opt = train.add_argument_group("optimisation")
+    opt.add_argument("--head", choices=("lstsq", "adam"), default="lstsq", help="see above (default: lstsq)")
+    opt.add_argument("--epochs", type=int, default=40, help="epochs (default: 40)")
+    opt.add_argument("--batch-size", type=int, default=1024, help="minibatch size (default: 1024)")
+    opt.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default: 1e-3)")
+    opt.add_argument(
+        "--lr-schedule", choices=("cosine", "constant"), default="cosine",
+        help="cosine: decay to lr/20 over the run (default); constant: the paper's",
+    )  # fmt: skip
+    opt.add_argument("--ridge", type=float, default=1e-6, help="least-squares ridge, relative (default: 1e-6)")
+    opt.add_argument("--w-position", type=float, default=1.0, help="loss weight of the x, y MSE [1/m^2] (1)")
+    opt.add_argument("--w-velocity", type=float, default=1.0, help="loss weight of the v MSE [s^2/m^2] (1)")
+    opt.add_argument("--w-heading", type=float, default=100.0, help="loss weight of the theta MSE [1/rad^2] (100)")
+    opt.add_argument("--w-steering", type=float, default=100.0, help="loss weight of the delta MSE [1/rad^2] (100)")
+    data = train.add_argument_group("data")
+    data.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and batches (0)")
+    data.add_argument("--test-fraction", type=float, default=0.3, help="held-out test share (default: 0.3)")
+    data.add_argument("--val-fraction", type=float, default=0.1, help="validation share of train (default: 0.1)")
+    data.add_argument("--no-mirror", action="store_true", help="do not add the mirrored training MPs")
+    train.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(handler=run_train)
+
+    pub = sub.add_parser(
+        "publish", help="export a trained run to ONNX and publish it as a new model version",
+        description=PUBLISH_HELP, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    pub.add_argument("run", type=Path, help="a run directory of mp-rbfn train")
+    pub.add_argument(
+        "--models-dir", type=Path, default=REPO_MODELS_DIR, help=f"the registry (default: {REPO_MODELS_DIR})"
+    )
+    pub.add_argument("--name", default=DEFAULT_MODEL_NAME, help=f"model name (default: {DEFAULT_MODEL_NAME})")
+    pub.set_defaults(handler=run_publish)
+
+    ev = sub.add_parser(
+        "evaluate", help="reproduce the paper's Tables I-IV and Fig. 1 on our data", description=EVALUATE_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    ev.add_argument("--data", type=Path, help="a dataset directory (default with --quick: a tiny generated one)")
+    ev.add_argument("--quick", action="store_true", help="tiny dataset, 1 epoch, small models: a smoke run (CI)")
+    ev.add_argument("--runs-dir", type=Path, default=Path("runs/eval"), help="one run per model (default: %(default)s)")
+    ev.add_argument("--out-md", type=Path, default=Path("docs/results.md"), help="the report (default: %(default)s)")
+    ev.add_argument("--img-dir", type=Path, default=None, help="figures (default: <out-md dir>/img)")
+    ev.add_argument("--epochs", type=int, default=None, help="epochs per model (default: 60; quick: 1)")
+    ev.add_argument("--latent", type=int, default=None, help="latent / hidden units (default: 1024; quick: 32)")
+    ev.add_argument("--batch-size", type=int, default=256, help="minibatch size (default: 256)")
+    ev.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
+    ev.set_defaults(handler=run_evaluate)
+
+
+def train_config(args: argparse.Namespace) -> Any:
+    from mp_rbfn.training.learning.models import ModelConfig
+    from mp_rbfn.training.learning.train import LossWeights, TrainConfig
+
+    return TrainConfig(
+        model=ModelConfig(architecture=args.arch, boundary=args.boundary, kernel=args.kernel, latent=args.latent),
+        weights=LossWeights(args.w_position, args.w_velocity, args.w_heading, args.w_steering),
+        head=args.head, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        lr_schedule=args.lr_schedule, ridge=args.ridge, mirror=not args.no_mirror,
+        test_fraction=args.test_fraction, val_fraction=args.val_fraction, seed=args.seed,
+    )  # fmt: skip
+
+
+def run_train(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from mp_rbfn.training.learning.data import Dataset, dataset_info
+    from mp_rbfn.training.learning.metrics import PAPER_TARGETS
+    from mp_rbfn.training.learning.train import Trainer, TrainingError
+
+    if args.threads < 1:
+        raise TrainingError(f"--threads must be >= 1, got {args.threads}")
+    config = train_config(args)
+    try:
+        config.validate()
+    except ValueError as exc:
+        raise TrainingError(str(exc)) from None
+    torch.set_num_threads(args.threads)
+    data = Dataset.load(args.data)
+    trainer = Trainer(data, config, args.out, data_info=dataset_info(args.data))
+    print(
+        f"{config.model.label}: {trainer.model.n_parameters()} parameters; {len(data)} MPs -> "
+        f"train {len(trainer.train)} (with mirrored), validation {len(trainer.val)}, test {len(trainer.test)}"
+    )
+    bar = tqdm(total=config.epochs, unit="epoch", desc="train", disable=True if args.no_progress else None)
+
+    def progress(epoch: int, epochs: int, figures: dict[str, float]) -> None:
+        if bar.disable and not args.no_progress:  # not a terminal (a log file): one line per epoch
+            line = f"epoch {epoch}/{epochs}: loss {figures['train_loss']:.5f} val {figures['val_loss']:.5f} "
+            print(line + f"val position {figures['val_position_m']:.4f} m ({figures['seconds']:.1f} s)", flush=True)
+        bar.n = epoch
+        bar.set_postfix(loss=f"{figures['train_loss']:.4f}", val=f"{figures['val_loss']:.4f}",
+                        pos_m=f"{figures['val_position_m']:.3f}")  # fmt: skip
+        bar.refresh()
+
+    result = trainer.run(progress=progress)
+    bar.close()
+    m = result.metrics
+    print(f"best epoch {m['best_epoch']} of {config.epochs}; {result.train_time_s:.0f} s training")
+    print(f"test split ({m['n']} MPs)      ours     paper target")
+    for key, target in PAPER_TARGETS.items():
+        flag = "ok" if m[key] <= target else "MISSED"
+        print(f"  {key:<22} {m[key]:8.4f}  {target:8.2f}  {flag}")
+    print(f"wrote {args.out}/ (model.pt, metrics.json, history.json, training_curve.png)")
+    return 0
+
+
+def run_publish(args: argparse.Namespace) -> int:
+    from mp_rbfn.training.learning.publish import publish_run
+
+    published = publish_run(args.run, args.models_dir, args.name)
+    parity = published.manifest["metrics"]["onnx_parity_max_abs"]
+    print(f"published {published.name} version {published.version} at {published.path} (ONNX parity {parity:.1e})")
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+
+    import torch
+
+    from mp_rbfn.training.learning.data import Dataset
+    from mp_rbfn.training.learning.models import ModelConfig
+    from mp_rbfn.training.learning.train import TrainConfig, TrainingError
+    from mp_rbfn.training.paper.evaluate import EvalSettings, evaluate, plot_fan, report
+
+    if args.data is None and not args.quick:
+        raise TrainingError("give --data DIR (or --quick for a smoke run on a tiny generated dataset)")
+    torch.set_num_threads(args.threads)
+    epochs = args.epochs or (1 if args.quick else 60)
+    latent = args.latent or (32 if args.quick else 1024)
+    data_dir = args.data or _quick_dataset(args.runs_dir / "quick-data")
+    train = TrainConfig(model=ModelConfig(latent=latent), epochs=epochs, batch_size=args.batch_size)
+    train.validate()
+    settings = EvalSettings(train=train, quick=args.quick, timing_repeats=3 if args.quick else 30,
+                            ocp_solves=10 if args.quick else None)  # fmt: skip
+    data = Dataset.load(data_dir)
+    results = evaluate(data, settings, args.runs_dir)
+    img_dir = args.img_dir or args.out_md.parent / "img"
+    fan = img_dir / "fan_analytic_vs_mprbfn.png"
+    from mp_rbfn.training.learning.train import load_model
+
+    plot_fan(data, load_model(args.runs_dir / "mp-rbfn-gaussian" / "model.pt"), fan)
+    import os as _os
+
+    rel = _os.path.relpath(fan, args.out_md.parent)
+    command = "mp-rbfn " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    args.out_md.parent.mkdir(parents=True, exist_ok=True)
+    args.out_md.write_text(report(results, command, {"fan": rel}))
+    from mp_rbfn.kernel.atomic import atomic_write_json
+
+    atomic_write_json(args.out_md.with_suffix(".json"), results)
+    print(f"wrote {args.out_md} and {args.out_md.with_suffix('.json')}; figure {fan}")
+    return 0
+
+
+def _quick_dataset(out: Path) -> Path:
+    from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+
+    tiny = GeneratorSettings(v0_range=(9.0, 10.0), delta0_range=(0.0, 0.1), thetaf_range=(-0.8, 0.8))
+    generate(out, tiny, workers=min(2, os.cpu_count() or 1))
+    return out

@@ -1,0 +1,93 @@
+"""Solving many independent queries on worker processes, each with its own OCP built once."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import N_NODES
+
+_WORKER_OCP: object | None = None
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """queries [N, 5], feasible [N], trajectories [N, 31, 5] (NaN where infeasible), and per-solve stats."""
+
+    queries: np.ndarray
+    feasible: np.ndarray
+    trajectories: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    solve_time_s: np.ndarray
+    constraint_violation: np.ndarray
+
+    def as_npz_dict(self) -> dict[str, np.ndarray]:
+        return {
+            "queries": self.queries.astype(np.float32),
+            "feasible": self.feasible,
+            "trajectories": self.trajectories.astype(np.float32),
+            "status": self.status,
+            "iterations": self.iterations,
+            "solve_time_s": self.solve_time_s,
+            "constraint_violation": self.constraint_violation,
+        }
+
+
+def _init_worker(solver: str, max_iter: int) -> None:
+    global _WORKER_OCP
+    from mp_rbfn.training.ocp import JerkOptimalOcp
+
+    _WORKER_OCP = JerkOptimalOcp(solver, max_iter=max_iter)  # type: ignore[arg-type]
+
+
+def _solve_chunk(chunk: np.ndarray) -> list[tuple[bool, np.ndarray, str, int, float, float]]:
+    from mp_rbfn.training.ocp import JerkOptimalOcp
+
+    ocp = _WORKER_OCP
+    assert isinstance(ocp, JerkOptimalOcp)
+    out = []
+    for q in chunk:
+        s = ocp.solve(q)
+        out.append((s.feasible, s.trajectory(), s.status, s.iterations, s.solve_time_s, s.constraint_violation))
+    return out
+
+
+def solve_batch(
+    queries: np.ndarray,
+    workers: int = 1,
+    solver: str = "fatrop",
+    max_iter: int = 100,
+    progress: Callable[[int], None] | None = None,
+) -> BatchResult:
+    """Cold-start solve of every query (independent of order and of the number of workers)."""
+    n = len(queries)
+    chunks = np.array_split(queries, max(1, min(n, workers * 8)))
+    rows: list[tuple[bool, np.ndarray, str, int, float, float]] = []
+    if workers == 1:
+        _init_worker(solver, max_iter)
+        for chunk in chunks:
+            rows += _solve_chunk(chunk)
+            if progress:
+                progress(len(chunk))
+    else:
+        with cf.ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(solver, max_iter)) as pool:
+            for chunk, part in zip(chunks, pool.map(_solve_chunk, chunks), strict=True):
+                rows += part
+                if progress:
+                    progress(len(chunk))
+    feasible = np.array([r[0] for r in rows], dtype=bool)
+    traj = np.stack([r[1] for r in rows]) if rows else np.zeros((0, N_NODES, 5))
+    traj[~feasible] = np.nan
+    return BatchResult(
+        queries=queries,
+        feasible=feasible,
+        trajectories=traj,
+        status=np.array([r[2] for r in rows], dtype=str),
+        iterations=np.array([r[3] for r in rows], dtype=np.int32),
+        solve_time_s=np.array([r[4] for r in rows]),
+        constraint_violation=np.array([r[5] for r in rows]),
+    )

@@ -1,0 +1,211 @@
+"""The sampling grid (paper Section III-A) and sound necessary conditions that skip unreachable points.
+
+Every screen here is a *relaxation* of the OCP: it drops coupling between constraints, so a point it
+rejects violates a constraint of every trajectory, and the OCP could not solve it either. Where the
+OCP's discretisation (constraints at nodes only, Heun steps) could admit slightly more than the
+continuous bound, a margin is added; ``tests/training/test_domain.py`` checks on a sample that no
+point the OCP solves is ever skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import HORIZON_S, VEHICLE, SamplingGrid, VehicleParams, r_max, r_min
+
+HEADING_MARGIN_REL = 0.15  # relative slack on the heading-change bound (node-only constraints)
+HEADING_MARGIN_ABS_RAD = 0.05
+_FINE_STEPS = 600  # time steps for integrating the heading bound over the 3 s horizon
+
+
+@dataclass(frozen=True)
+class TaskGrid:
+    """The candidate endpoints of one (v0, delta0) task, as an integer lattice.
+
+    ``ix``, ``iy``, ``itheta`` index xf = ix * xf_step, yf = iy * yf_step, thetaf = thetaf_values[itheta].
+    ``candidate`` [n_x, n_y, n_theta] marks the grid points inside the annulus (the domain);
+    ``admissible`` the subset that passes the necessary conditions.
+    """
+
+    v0: float
+    delta0: float
+    ix: np.ndarray
+    iy: np.ndarray
+    thetaf: np.ndarray
+    xf_step: float
+    yf_step: float
+    candidate: np.ndarray
+    admissible: np.ndarray
+    # [n_x, n_y, n_theta, 3] offsets (m, m, rad) added to each lattice point's (xf, yf, thetaf), or None:
+    # the `continuous` preset jitters every end pose inside its cell, so the data leave the lattice.
+    jitter: np.ndarray | None = None
+
+    def query(self, i: int, j: int, k: int) -> np.ndarray:
+        """The query [v0, delta0, xf, yf, thetaf] at lattice position (i, j, k)."""
+        q = np.array([self.v0, self.delta0, self.ix[i] * self.xf_step, self.iy[j] * self.yf_step, self.thetaf[k]])
+        if self.jitter is not None:
+            q[2:5] += self.jitter[i, j, k]
+        return q
+
+
+def initial_state_admissible(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> bool:
+    """The g-g ellipse at node 0 with the best free a(0) = 0: v0^2 tan|delta0| / l <= a_max_lat.
+
+    Both v0 and delta0 are fixed by the query, so this is exact, not a relaxation.
+    """
+    lateral = v0**2 * np.tan(abs(delta0)) / vehicle.wheelbase_m
+    return bool(lateral <= vehicle.a_max_lat_m_s2 * (1.0 + 1e-9))
+
+
+def speed_envelope(v0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on v(t) [m/s]: full braking below, full power-limited acceleration above.
+
+    Upper: dv/dt <= a_max min(1, v_s / v), capped at v_max (solved in closed form piecewise).
+    """
+    lo = np.maximum(vehicle.v_min_m_s, v0 + vehicle.a_min_m_s2 * t)
+    a_max, v_s = vehicle.a_max_long_m_s2, vehicle.v_switch_m_s
+    # Below v_s: v = v0 + a_max t. Above: d(v^2)/dt = 2 a_max v_s, so v = sqrt(v1^2 + 2 a_max v_s (t - t1)).
+    t_switch = max(0.0, (v_s - v0) / a_max)
+    v_at_switch = max(v0, v_s)
+    hi = np.where(
+        t <= t_switch,
+        v0 + a_max * t,
+        np.sqrt(v_at_switch**2 + 2.0 * a_max * v_s * np.maximum(t - t_switch, 0.0)),
+    )
+    return lo, np.minimum(hi, vehicle.v_max_m_s)
+
+
+def steering_envelope(delta0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on delta(t) [rad]: rate-limited from delta0, and able to return to 0 at T (delta(T) = 0)."""
+    rate, d_max = vehicle.v_delta_max_rad_s, vehicle.delta_max_rad
+    back = rate * (HORIZON_S - t)
+    hi = np.minimum.reduce([np.full_like(t, d_max), delta0 + rate * t, back])
+    lo = np.maximum.reduce([np.full_like(t, -d_max), delta0 - rate * t, -back])
+    return lo, hi
+
+
+def _max_yaw_rate(delta_hi: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
+    """Upper bound of theta_dot = v tan(delta) / l over delta <= delta_hi, v in [v_lo, v_hi], with the
+    lateral limit v^2 tan(delta) / l <= a_max_lat [rad/s]."""
+    l_wb, a_lat = vehicle.wheelbase_m, vehicle.a_max_lat_m_s2
+    tan_hi = np.tan(delta_hi)
+    # delta_hi >= 0: min(v tan / l, a_lat / v) peaks at v* = sqrt(a_lat l / tan); clamp v* to the range.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_star = np.sqrt(a_lat * l_wb / np.where(tan_hi > 0, tan_hi, np.inf))
+    v_best = np.clip(v_star, v_lo, v_hi)
+    positive = np.minimum(v_best * tan_hi / l_wb, a_lat / np.maximum(v_best, 1e-9))
+    # delta_hi < 0: theta_dot <= v tan(delta_hi) / l < 0, least negative at the lowest speed.
+    negative = v_lo * tan_hi / l_wb
+    return np.where(tan_hi >= 0, positive, negative)
+
+
+def heading_bounds(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
+    """Relaxed reachable interval of theta(T) [rad], margins included."""
+    t = np.linspace(0.0, HORIZON_S, _FINE_STEPS + 1)
+    v_lo, v_hi = speed_envelope(v0, t, vehicle)
+    d_lo, d_hi = steering_envelope(delta0, t, vehicle)
+    rate_hi = _max_yaw_rate(d_hi, v_lo, v_hi, vehicle)
+    rate_lo = -_max_yaw_rate(-d_lo, v_lo, v_hi, vehicle)  # mirror: turning right is turning left of -delta
+    theta_hi = float(np.trapezoid(rate_hi, t))
+    theta_lo = float(np.trapezoid(rate_lo, t))
+    margin_hi = HEADING_MARGIN_REL * abs(theta_hi) + HEADING_MARGIN_ABS_RAD
+    margin_lo = HEADING_MARGIN_REL * abs(theta_lo) + HEADING_MARGIN_ABS_RAD
+    return theta_lo - margin_lo, theta_hi + margin_hi
+
+
+def heading_envelope(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
+    """Relaxed interval that holds theta(t) for EVERY t in [0, T] [rad], margins included.
+
+    The running extremes of the integrated yaw-rate bounds (``heading_bounds`` gives them at T only).
+    """
+    t = np.linspace(0.0, HORIZON_S, _FINE_STEPS + 1)
+    v_lo, v_hi = speed_envelope(v0, t, vehicle)
+    d_lo, d_hi = steering_envelope(delta0, t, vehicle)
+    dt = np.diff(t)
+    rate_hi = _max_yaw_rate(d_hi, v_lo, v_hi, vehicle)
+    rate_lo = -_max_yaw_rate(-d_lo, v_lo, v_hi, vehicle)
+    cum_hi = np.concatenate([[0.0], np.cumsum(0.5 * (rate_hi[1:] + rate_hi[:-1]) * dt)])
+    cum_lo = np.concatenate([[0.0], np.cumsum(0.5 * (rate_lo[1:] + rate_lo[:-1]) * dt)])
+    hi, lo = float(cum_hi.max()), float(cum_lo.min())
+    return lo - (HEADING_MARGIN_REL * abs(lo) + HEADING_MARGIN_ABS_RAD), hi + (
+        HEADING_MARGIN_REL * abs(hi) + HEADING_MARGIN_ABS_RAD
+    )
+
+
+def end_pose_admissible(queries: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+    """Sound necessary conditions for a batch of queries [N, 5] -> [N] bool.
+
+    The g-g ellipse at t = 0, the annulus, thetaf inside the heading bounds at T, and the end point's
+    bearing inside the cone of headings the path can take: p(T) = integral of v [cos theta, sin theta] dt
+    with theta(t) in [lo, hi] for all t, so atan2(yf, xf) lies in [lo, hi] whenever hi - lo < pi.
+    """
+    out = np.zeros(len(queries), dtype=bool)
+    for n, (v0, delta0, xf, yf, thetaf) in enumerate(np.asarray(queries, dtype=np.float64)):
+        radius = np.hypot(xf, yf)
+        if not initial_state_admissible(v0, delta0, vehicle):
+            continue
+        if not float(r_min(v0, vehicle)) - 1e-9 <= radius <= float(r_max(v0, vehicle)) + 1e-9:
+            continue
+        th_lo, th_hi = heading_bounds(v0, delta0, vehicle)
+        if not th_lo <= thetaf <= th_hi:
+            continue
+        lo, hi = heading_envelope(v0, delta0, vehicle)
+        if hi - lo < np.pi and radius > 1e-6 and not lo <= np.arctan2(yf, xf) <= hi:
+            continue
+        out[n] = True
+    return out
+
+
+def task_grid(
+    v0: float,
+    delta0: float,
+    grid: SamplingGrid,
+    vehicle: VehicleParams = VEHICLE,
+    jitter_seed: int | None = None,
+) -> TaskGrid:
+    """All grid endpoints of one (v0, delta0) inside the reachable annulus, and the admissible ones.
+
+    With ``jitter_seed`` every end pose is moved uniformly inside its lattice cell (+- half a step in
+    xf, yf and thetaf, drawn from the seed), and the annulus and heading screens judge the moved pose.
+    """
+    r_lo, r_hi = float(r_min(v0, vehicle)), float(r_max(v0, vehicle))
+    n_x = int(np.floor(r_hi / grid.xf_step + 1e-9))
+    n_y = int(np.floor(r_hi / grid.yf_step + 1e-9))
+    ix = np.arange(-n_x, n_x + 1)
+    iy = np.arange(-n_y, n_y + 1)
+    thetaf = grid.thetaf_values()
+    shape = (ix.size, iy.size, thetaf.size)
+    jitter = None
+    xf = np.broadcast_to(ix[:, None, None] * grid.xf_step, shape)  # [n_x, n_y, n_theta] m
+    yf = np.broadcast_to(iy[None, :, None] * grid.yf_step, shape)
+    th = np.broadcast_to(thetaf[None, None, :], shape)
+    if jitter_seed is not None:
+        steps = np.array([grid.xf_step, grid.yf_step, grid.thetaf_step])
+        jitter = np.random.default_rng(jitter_seed).uniform(-0.5, 0.5, (*shape, 3)) * steps
+        xf, yf, th = xf + jitter[..., 0], yf + jitter[..., 1], th + jitter[..., 2]
+    radius = np.hypot(xf, yf)
+    candidate = (radius >= r_lo - 1e-9) & (radius <= r_hi + 1e-9)
+    admissible = candidate.copy()
+    if not initial_state_admissible(v0, delta0, vehicle):
+        admissible[:] = False
+    else:
+        theta_lo, theta_hi = heading_bounds(v0, delta0, vehicle)
+        admissible &= (th >= theta_lo) & (th <= theta_hi)
+        if max(theta_hi, -theta_lo) < np.pi / 2:
+            # v >= 0 and |theta(t)| < pi/2 throughout (the bound holds at every t): x never decreases.
+            admissible &= xf >= 0.0
+    return TaskGrid(float(v0), float(delta0), ix, iy, thetaf, grid.xf_step, grid.yf_step, candidate, admissible, jitter)
+
+
+def steering_values(v0: float, n: int, vehicle: VehicleParams = VEHICLE, edge: float = 0.995) -> np.ndarray:
+    """``n`` initial steering angles [rad] at speed ``v0``, evenly spaced in lateral acceleration.
+
+    a_lat0 = v0^2 tan(delta0) / l_wb spans +-``edge`` a_max_lat (capped by |delta0| <= delta_max), so
+    every speed gets the same number of initial steering values inside its g-g limit.
+    """
+    tan_max = np.tan(vehicle.delta_max_rad)
+    if v0 > 0:
+        tan_max = min(tan_max, vehicle.a_max_lat_m_s2 * vehicle.wheelbase_m / v0**2)
+    return np.arctan(np.linspace(-1.0, 1.0, n) * edge * tan_max)

@@ -1,0 +1,484 @@
+"""Dataset generation over the SPEC sampling grid: tasks, workers, atomic shards, resume, manifest.
+
+One task is one (v0, delta0) pair: a flood fill over its (xf, yf, thetaf) lattice
+(``mp_rbfn.training.dataset.floodfill``). Each finished task becomes one shard ``shards/shard-VVV-DDD.npz``, written
+by the coordinating process with write + fsync + rename, so a shard on disk is always complete. A
+run started again on the same directory skips every task whose shard exists: nothing finished is
+recomputed and, because a task's result depends only on its settings, the resumed dataset equals an
+uninterrupted one (the manifest's content hash says so).
+
+Workers are local processes (``concurrent.futures.ProcessPoolExecutor``) or a Dask cluster
+(``distributed.Client(...).get_executor()``): both are ``concurrent.futures.Executor``s, so the same
+code drives them.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json, npz_bytes
+from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
+from mp_rbfn.kernel.errors import MpRbfnError
+from mp_rbfn.training.dataset.domain import initial_state_admissible, steering_values, task_grid
+
+log = logging.getLogger(__name__)
+
+SHARD_DIR = "shards"
+SETTINGS_FILE = "settings.json"
+MANIFEST_FILE = "manifest.json"
+FORMAT_VERSION = 1
+PRESETS = ("paper", "continuous")
+# The continuous preset: v0 every 0.5 m/s (each task jittered by up to +-0.25 m/s), this many initial
+# steering values per speed spread over the lateral-acceleration limit, end poses jittered in their cells.
+CONTINUOUS_V0_STEP_M_S = 0.5
+
+
+class GenerationError(MpRbfnError, ValueError):
+    """Bad generator settings or an output directory that belongs to another run."""
+
+
+@dataclass(frozen=True)
+class GeneratorSettings:
+    """Everything that determines the dataset's content (and so its hash)."""
+
+    grid: SamplingGrid = field(default_factory=SamplingGrid)
+    v0_range: tuple[float, float] = (0.0, 28.0)
+    delta0_range: tuple[float, float] = (-1.0, 1.0)
+    thetaf_range: tuple[float, float] = (-1.6, 1.6)
+    fraction: float = 1.0  # share of the (v0, delta0) tasks, drawn with `seed`
+    seed: int = 0
+    solver: str = "fatrop"
+    max_iter: int = 35
+    preset: str = "paper"  # "paper": the SPEC grid; "continuous": see CONTINUOUS_V0_STEP_M_S
+    steering_count: int = 15  # continuous preset: initial steering values per speed
+
+    @staticmethod
+    def for_preset(preset: str, **overrides: object) -> GeneratorSettings:
+        """The settings of a named preset; ``overrides`` replace single fields."""
+        if preset not in PRESETS:
+            raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+        grid = SamplingGrid(v0_step=CONTINUOUS_V0_STEP_M_S) if preset == "continuous" else SamplingGrid()
+        return GeneratorSettings(grid=grid, preset=preset, **overrides)  # type: ignore[arg-type]
+
+    def validate(self) -> None:
+        if self.preset not in PRESETS:
+            raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.steering_count < 2:
+            raise GenerationError(f"steering_count must be >= 2, got {self.steering_count}")
+        for name in ("v0_range", "delta0_range", "thetaf_range"):
+            lo, hi = getattr(self, name)
+            if not (np.isfinite(lo) and np.isfinite(hi)) or lo > hi:
+                raise GenerationError(f"{name}: need finite LO <= HI, got {lo} {hi}")
+        if self.v0_range[0] < 0:
+            raise GenerationError(f"v0_range: velocities are >= 0 m/s, got {self.v0_range[0]}")
+        if not 0.0 < self.fraction <= 1.0:
+            raise GenerationError(f"fraction must be in (0, 1], got {self.fraction}")
+        if self.solver not in ("fatrop", "ipopt"):
+            raise GenerationError(f"solver must be fatrop or ipopt, got {self.solver!r}")
+        if self.max_iter < 1:
+            raise GenerationError(f"max_iter must be >= 1, got {self.max_iter}")
+
+    def to_json(self) -> dict[str, object]:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(data: dict[str, object]) -> GeneratorSettings:
+        raw = dict(data)
+        raw["grid"] = SamplingGrid(**raw["grid"])  # type: ignore[arg-type]
+        for key in ("v0_range", "delta0_range", "thetaf_range"):
+            raw[key] = tuple(raw[key])  # type: ignore[arg-type]
+        return GeneratorSettings(**raw)  # type: ignore[arg-type]
+
+    def tasks(self) -> list[Task]:
+        """The (v0, delta0) tasks in scheduling order: largest first, for load balance."""
+        if self.preset == "continuous":
+            return self._continuous_tasks()
+        v0s = [v for v in self.grid.v0_values() if self.v0_range[0] - 1e-9 <= v <= self.v0_range[1] + 1e-9]
+        d0s = [d for d in self.grid.delta0_values() if self.delta0_range[0] - 1e-9 <= d <= self.delta0_range[1] + 1e-9]
+        tasks = [Task(float(v), float(d), self) for v in v0s for d in d0s]
+        if not tasks:
+            raise GenerationError(
+                f"no grid values of v0 in {self.v0_range} and delta0 in {self.delta0_range} "
+                f"(grid steps {self.grid.v0_step} m/s and {self.grid.delta0_step} rad)"
+            )
+        if self.fraction < 1.0:
+            tasks = self._stratified_share(tasks)
+        return sorted(tasks, key=lambda t: (-t.v0, abs(t.delta0), t.delta0))
+
+    def _continuous_tasks(self) -> list[Task]:
+        """Tasks off the paper grid: v0 near every 0.5 m/s, ``steering_count`` delta0 per speed.
+
+        Each task's v0 is jittered by up to half a step and its lateral acceleration a_lat0 by up to half
+        the spacing of its steering index, so the dataset covers v0 and delta0 continuously. The order is a
+        seeded shuffle: any prefix (an interrupted run, --max-count) is an even sample of the whole domain.
+        """
+        rng = np.random.default_rng([self.seed, 11])
+        n = self.steering_count
+        base = np.linspace(-1.0, 1.0, n)
+        tasks: list[Task] = []
+        for iv, v_grid in enumerate(self.grid.v0_values()):
+            jit_v, jit_d = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5, n)
+            v0 = float(np.clip(v_grid + jit_v * self.grid.v0_step, self.grid.v0_min, self.grid.v0_max))
+            if not self.v0_range[0] - 1e-9 <= v0 <= self.v0_range[1] + 1e-9:
+                continue
+            unit = np.clip(base + jit_d * (2.0 / (n - 1)), -1.0, 1.0)  # position in the a_lat0 range
+            edge = steering_values(v0, 2)[1]
+            for j in range(n):
+                d0 = float(np.arctan(unit[j] * np.tan(edge)))
+                if self.delta0_range[0] - 1e-9 <= d0 <= self.delta0_range[1] + 1e-9:
+                    tasks.append(Task(v0, d0, self, index=(iv, j)))
+        if not tasks:
+            raise GenerationError(f"no continuous tasks with v0 in {self.v0_range} and delta0 in {self.delta0_range}")
+        order = rng.permutation(len(tasks))
+        tasks = [tasks[i] for i in order]
+        if self.fraction < 1.0:
+            tasks = tasks[: max(1, round(self.fraction * len(tasks)))]
+        return tasks
+
+    def _stratified_share(self, tasks: list[Task]) -> list[Task]:
+        """``fraction`` of the admissible tasks of every v0, evenly spaced in delta0; each v0 keeps one at least.
+
+        Stratifying by v0 keeps the whole speed range in a partial dataset (at high speed only delta0 = 0
+        passes the g-g ellipse at t = 0, so a plain draw over all tasks would lose it), and systematic
+        sampling with a ``seed``-drawn start spreads the kept delta0 over the admissible range.
+        """
+        rng = np.random.default_rng(self.seed)
+        kept: list[Task] = []
+        for v0 in sorted({t.v0 for t in tasks}):
+            stratum = sorted(
+                (t for t in tasks if t.v0 == v0 and initial_state_admissible(t.v0, t.delta0)), key=lambda t: t.delta0
+            )
+            if not stratum:
+                continue
+            keep = max(1, round(self.fraction * len(stratum)))
+            stride = len(stratum) / keep
+            picks = ((rng.uniform() + np.arange(keep)) * stride).astype(int)
+            kept.extend(stratum[i] for i in picks)
+        return kept
+
+
+@dataclass(frozen=True)
+class Task:
+    v0: float
+    delta0: float
+    settings: GeneratorSettings
+    index: tuple[int, int] | None = None  # continuous preset: (v0 index, steering index)
+
+    @property
+    def name(self) -> str:
+        if self.index is not None:
+            return f"shard-c{self.index[0]:03d}-s{self.index[1]:02d}"
+        # v0 in dm/s and delta0 in mrad: exact integers on the grid, so names never collide.
+        return f"shard-v{round(self.v0 * 10):04d}-d{round(self.delta0 * 1000):+05d}"
+
+    @property
+    def jitter_seed(self) -> int | None:
+        """Seed of the end-pose jitter (continuous preset only), fixed by the settings' seed and the index."""
+        if self.index is None:
+            return None
+        return (self.settings.seed * 1_000_003 + self.index[0]) * 101 + self.index[1]
+
+
+@dataclass
+class TaskCounts:
+    candidates: int = 0  # grid points of the task inside the annulus (restricted to thetaf_range)
+    skipped: int = 0  # rejected by a necessary condition or never reached by the flood
+    attempted: int = 0
+    infeasible: int = 0
+    feasible: int = 0
+    solve_time_s: float = 0.0
+    wall_time_s: float = 0.0
+
+    def add(self, other: TaskCounts) -> None:
+        for key, value in asdict(other).items():
+            setattr(self, key, getattr(self, key) + value)
+
+
+# ----------------------------------------------------------------------------------------------
+# Worker side
+# ----------------------------------------------------------------------------------------------
+_OCP_CACHE: dict[tuple[str, int], object] = {}
+
+
+def _ocp_for(settings: GeneratorSettings) -> object:
+    """One OCP per worker process and solver configuration: built once, reused for every task."""
+    from mp_rbfn.training.ocp import JerkOptimalOcp
+
+    key = (settings.solver, settings.max_iter)
+    if key not in _OCP_CACHE:
+        _OCP_CACHE[key] = JerkOptimalOcp(settings.solver, max_iter=settings.max_iter)  # type: ignore[arg-type]
+    return _OCP_CACHE[key]
+
+
+def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
+    """Solve one task; returns (shard name, .npz bytes, counts). Runs in a worker."""
+    from mp_rbfn.training.dataset.floodfill import flood_fill
+
+    t0 = time.perf_counter()
+    settings = task.settings
+    grid = task_grid(task.v0, task.delta0, settings.grid, jitter_seed=task.jitter_seed)
+    in_theta = (grid.thetaf >= settings.thetaf_range[0] - 1e-9) & (grid.thetaf <= settings.thetaf_range[1] + 1e-9)
+    grid.candidate[:, :, ~in_theta] = False
+    grid.admissible[:, :, ~in_theta] = False
+    result, attempted = flood_fill(_ocp_for(settings), grid)  # type: ignore[arg-type]
+    n_feas = len(result.feasible_queries)
+    arrays: dict[str, np.ndarray] = {
+        "queries": _stack(result.feasible_queries, (5,)).astype(np.float32),
+        "trajectories": _stack(result.trajectories, (N_NODES, 5)).astype(np.float32),
+        "accelerations": _stack(result.accelerations, (N_NODES,)).astype(np.float32),
+        "costs": np.asarray(result.costs, dtype=np.float64),
+        "infeasible_queries": _stack(result.infeasible_queries, (5,)).astype(np.float32),
+    }
+    counts = TaskCounts(
+        candidates=int(grid.candidate.sum()),
+        skipped=int(grid.candidate.sum() - (attempted & grid.candidate).sum()),
+        attempted=int(attempted.sum()),
+        infeasible=len(result.infeasible_queries),
+        feasible=n_feas,
+        solve_time_s=result.solve_time_s,
+        wall_time_s=time.perf_counter() - t0,
+    )
+    return task.name, npz_bytes(arrays), asdict(counts)
+
+
+def _stack(items: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    return np.stack(items) if items else np.zeros((0, *shape))
+
+
+# ----------------------------------------------------------------------------------------------
+# Coordinator side
+# ----------------------------------------------------------------------------------------------
+@contextmanager
+def make_executor(workers: int, scheduler: str | None) -> Iterator[tuple[cf.Executor, int]]:
+    """A local process pool, or a Dask cluster's executor; yields (executor, parallel slots)."""
+    if scheduler is not None:
+        from distributed import Client
+
+        with Client(scheduler) as client:
+            slots = max(1, sum(client.nthreads().values()))
+            yield client.get_executor(pure=False), slots
+        return
+    # spawn, not fork: a forked worker would inherit the run's lock and keep it after a killed run.
+    import multiprocessing
+
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield pool, workers
+
+
+@dataclass
+class RunSummary:
+    out_dir: Path
+    counts: TaskCounts
+    tasks_total: int
+    tasks_done_before: int
+    tasks_run: int
+    wall_time_s: float
+    content_hash: str
+
+    @property
+    def feasible_per_s(self) -> float:
+        return self.counts.feasible / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+
+def prepare_out_dir(out_dir: Path, settings: GeneratorSettings) -> set[str]:
+    """Create or re-open the output directory; returns the shard names already finished.
+
+    Refuses a directory generated with other settings, so two datasets are never mixed.
+    """
+    shard_dir = out_dir / SHARD_DIR
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    settings_path = out_dir / SETTINGS_FILE
+    wanted = _identity(settings)
+    if settings_path.exists():
+        try:
+            have = json.loads(settings_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise GenerationError(f"{settings_path} is corrupt ({exc}); delete the directory to start over") from None
+        if have != json.loads(json.dumps(wanted)):
+            raise GenerationError(
+                f"{out_dir} holds a dataset generated with other settings ({settings_path}); "
+                "use another --out directory or delete this one"
+            )
+    else:
+        atomic_write_json(settings_path, wanted)
+    for stale in shard_dir.glob(".*.tmp"):
+        stale.unlink()  # a temp file is a write that never completed; its task reruns
+    return {p.stem for p in shard_dir.glob("shard-*.npz")}
+
+
+def _identity(settings: GeneratorSettings) -> dict[str, object]:
+    """What makes two runs' shards interchangeable: the settings, the shard format, the solver build."""
+    import casadi
+
+    return {
+        "settings": settings.to_json(),
+        "format_version": FORMAT_VERSION,
+        "casadi": getattr(casadi, "__version__", "?"),
+    }
+
+
+@contextmanager
+def _exclusive(out_dir: Path) -> Iterator[None]:
+    """One run per output directory: a second would delete the first's temp files and redo its tasks."""
+    import fcntl
+
+    with open(out_dir / ".lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise GenerationError(f"another mp-rbfn generate is running on {out_dir}") from None
+        yield
+
+
+def generate(
+    out_dir: Path,
+    settings: GeneratorSettings,
+    workers: int = 1,
+    scheduler: str | None = None,
+    max_count: int | None = None,
+    progress: Callable[[int, TaskCounts], None] | None = None,
+) -> RunSummary:
+    """Run (or resume) a generation; ``progress(tasks_finished, counts)`` is called after each task."""
+    settings.validate()
+    if workers < 1:
+        raise GenerationError(f"workers must be >= 1, got {workers}")
+    out_dir = Path(out_dir)
+    tasks = settings.tasks()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out_dir):
+        return _generate_locked(out_dir, settings, tasks, workers, scheduler, max_count, progress)
+
+
+def _generate_locked(
+    out_dir: Path,
+    settings: GeneratorSettings,
+    tasks: list[Task],
+    workers: int,
+    scheduler: str | None,
+    max_count: int | None,
+    progress: Callable[[int, TaskCounts], None] | None,
+) -> RunSummary:
+    done = prepare_out_dir(out_dir, settings)
+    pending = [t for t in tasks if t.name not in done]
+    counts = TaskCounts()
+    for name in sorted(done):
+        counts.add(_read_counts(out_dir, name))
+    t0 = time.perf_counter()
+    finished = len(tasks) - len(pending)
+    if progress:
+        progress(finished, counts)
+    run_counts = TaskCounts()
+    if pending and (max_count is None or counts.feasible < max_count):
+        with make_executor(workers, scheduler) as (executor, slots):
+            for name, payload, task_counts in _run_bounded(
+                executor, pending, 2 * slots, lambda: max_count is not None and counts.feasible >= max_count
+            ):
+                tc = TaskCounts(**task_counts)  # type: ignore[arg-type]
+                _write_shard(out_dir, name, payload, tc)
+                counts.add(tc)
+                run_counts.add(tc)
+                finished += 1
+                if progress:
+                    progress(finished, counts)
+    wall = time.perf_counter() - t0
+    complete = len(list((out_dir / SHARD_DIR).glob("shard-*.npz"))) == len(tasks)
+    content_hash = write_manifest(out_dir, settings, counts, run_wall_s=wall, complete=complete, max_count=max_count)
+    return RunSummary(out_dir, counts, len(tasks), len(tasks) - len(pending), finished - (len(tasks) - len(pending)),
+                      wall, content_hash)  # fmt: skip
+
+
+def _run_bounded(
+    executor: cf.Executor, tasks: list[Task], in_flight: int, stop: Callable[[], bool]
+) -> Iterator[tuple[str, bytes, dict[str, float]]]:
+    """Submit tasks keeping at most ``in_flight`` outstanding; stop submitting once ``stop()``."""
+    queue = list(reversed(tasks))
+    running: set[cf.Future[tuple[str, bytes, dict[str, float]]]] = set()
+    while queue or running:
+        while queue and len(running) < in_flight and not stop():
+            running.add(executor.submit(run_task, queue.pop()))
+        if not running:
+            break
+        done, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+        for fut in done:
+            yield fut.result()
+
+
+def _write_shard(out_dir: Path, name: str, payload: bytes, counts: TaskCounts) -> None:
+    # Counts go first: a shard without its counts file is never listed, so the two can't disagree.
+    atomic_write_json(out_dir / SHARD_DIR / f"{name}.json", asdict(counts))
+    atomic_write_bytes(out_dir / SHARD_DIR / f"{name}.npz", payload)
+
+
+def _read_counts(out_dir: Path, name: str) -> TaskCounts:
+    return TaskCounts(**json.loads((out_dir / SHARD_DIR / f"{name}.json").read_text()))
+
+
+def dataset_hash(out_dir: Path) -> str:
+    """sha256 over every shard's arrays in name order: equal for equal content, whatever the run."""
+    digest = hashlib.sha256()
+    for path in sorted((Path(out_dir) / SHARD_DIR).glob("shard-*.npz")):
+        digest.update(path.stem.encode())
+        with np.load(path) as data:
+            for key in sorted(data.files):
+                digest.update(key.encode())
+                digest.update(np.ascontiguousarray(data[key]).tobytes())
+    return digest.hexdigest()
+
+
+def write_manifest(
+    out_dir: Path,
+    settings: GeneratorSettings,
+    counts: TaskCounts,
+    run_wall_s: float,
+    complete: bool = True,
+    max_count: int | None = None,
+) -> str:
+    content_hash = dataset_hash(out_dir)
+    import casadi
+
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "settings": settings.to_json(),
+        "vehicle": VEHICLE.as_dict(),
+        "state_order": list(STATE_ORDER),
+        "counts": asdict(counts),
+        # False while tasks are missing (interrupted, or stopped by --max-count): resume to complete.
+        "complete": complete,
+        "max_count": max_count,
+        "last_run_wall_time_s": run_wall_s,
+        "shards": sorted(p.stem for p in (out_dir / SHARD_DIR).glob("shard-*.npz")),
+        "content_hash": content_hash,
+        "versions": {
+            "casadi": getattr(casadi, "__version__", "?"),
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
+        "host": {"cpus": os.cpu_count(), "machine": platform.machine()},
+    }
+    atomic_write_json(out_dir / MANIFEST_FILE, manifest)
+    return content_hash
+
+
+def load_dataset(out_dir: Path) -> dict[str, np.ndarray]:
+    """Concatenate all shards: queries [N, 5], trajectories [N, 31, 5], accelerations [N, 31], ..."""
+    parts: dict[str, list[np.ndarray]] = {}
+    for path in sorted((Path(out_dir) / SHARD_DIR).glob("shard-*.npz")):
+        with np.load(path) as data:
+            for key in data.files:
+                parts.setdefault(key, []).append(data[key])
+    if not parts:
+        raise GenerationError(f"{out_dir} holds no shards")
+    return {key: np.concatenate(chunks) for key, chunks in parts.items()}

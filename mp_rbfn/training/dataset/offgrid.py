@@ -1,0 +1,81 @@
+"""The off-grid test set: OCP solutions of queries drawn at random over the continuous domain.
+
+Independent of the training generator (no lattice, no flood fill, no warm starts): every query is drawn
+from the distribution below and solved cold. Planners sample end poses along their path, so the end pose
+is drawn in path coordinates:
+
+- v0 ~ U[0, v_max] m/s;
+- delta0 such that the lateral acceleration v0^2 tan(delta0) / l_wb is uniform over +-a_max_lat (capped
+  by |delta0| <= delta_max at low speed);
+- thetaf ~ U[-1.6, 1.6] rad, the arc length s ~ U[r_min(v0), r_max(v0)] (paper eqs. 16-17), and a
+  lateral offset e ~ U[-0.15 s, 0.15 s] from the end of the circular arc of length s turning by thetaf.
+
+Queries that fail a sound necessary condition (``mp_rbfn.training.dataset.domain.end_pose_admissible``) are recorded as
+``screened`` (certainly infeasible) without a solve. The rest are solved with fatrop from its cold
+initial guess; feasible and infeasible queries are both kept, so the set also measures a feasibility
+classifier.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from mp_rbfn.kernel.atomic import atomic_write_bytes, npz_bytes
+from mp_rbfn.kernel.contract import VEHICLE, r_max, r_min
+from mp_rbfn.training.dataset.domain import end_pose_admissible, steering_values
+
+THETAF_RANGE_RAD = 1.6
+LATERAL_OFFSET_REL = 0.15  # e ~ U[-0.15 s, 0.15 s]
+TESTSET_MAX_ITER = 100  # cold solves: more iterations than generation's warm-started 35
+
+
+def sample_queries(n: int, seed: int) -> np.ndarray:
+    """``n`` queries [n, 5] (float64) from the off-grid distribution of the module docstring."""
+    rng = np.random.default_rng([seed, 2026])
+    v0 = rng.uniform(0.0, VEHICLE.v_max_m_s, n)
+    unit = rng.uniform(-1.0, 1.0, n)
+    tan_edge = np.tan([steering_values(v, 2, edge=1.0)[1] for v in v0])
+    delta0 = np.arctan(unit * tan_edge)
+    s = rng.uniform(r_min(v0), r_max(v0))  # [n] m
+    thetaf = rng.uniform(-THETAF_RANGE_RAD, THETAF_RANGE_RAD, n)
+    offset = rng.uniform(-LATERAL_OFFSET_REL, LATERAL_OFFSET_REL, n) * s
+    th = np.where(np.abs(thetaf) < 1e-9, 1e-9, thetaf)
+    arc_x, arc_y = s * np.sin(th) / th, s * (1.0 - np.cos(th)) / th
+    xf = arc_x - offset * np.sin(thetaf)
+    yf = arc_y + offset * np.cos(thetaf)
+    return np.stack([v0, delta0, xf, yf, thetaf], axis=1)
+
+
+def build_testset(
+    n_candidates: int,
+    seed: int = 0,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Draw, screen and solve ``n_candidates`` queries; returns the arrays of the test-set file."""
+    from mp_rbfn.training.dataset.batch import solve_batch
+
+    queries = sample_queries(n_candidates, seed)
+    admissible = end_pose_admissible(queries)
+    solved = solve_batch(queries[admissible], workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress)
+    feasible = solved.feasible
+    return {
+        "queries": solved.queries[feasible].astype(np.float32),  # [F, 5]
+        "trajectories": solved.trajectories[feasible].astype(np.float32),  # [F, 31, 5]
+        "infeasible_queries": solved.queries[~feasible].astype(np.float32),  # solved, no solution
+        "screened_queries": queries[~admissible].astype(np.float32),  # fail a necessary condition
+        "seed": np.array(seed),
+        "n_candidates": np.array(n_candidates),
+    }
+
+
+def write_testset(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    atomic_write_bytes(Path(path), npz_bytes(arrays, compressed=True))
+
+
+def load_testset(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as data:
+        return {key: data[key] for key in data.files}

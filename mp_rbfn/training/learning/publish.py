@@ -1,0 +1,114 @@
+"""``mp-rbfn publish``: a trained run -> ONNX (checked for parity) -> a new registry version with its manifest."""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import (
+    JERK_NORMALISATION_M_S3,
+    QUERY_FIELDS,
+    STATE_ORDER,
+    TIME_GRID,
+    VEHICLE,
+)
+from mp_rbfn.service.registry import ModelVersion, publish
+from mp_rbfn.training.learning.export import INPUT_NAME, OPSET, OUTPUT_NAME, check_parity, export_onnx
+from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
+from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, load_model
+
+log = logging.getLogger(__name__)
+
+# The SPEC domain rule the server evaluates for ``in_domain`` (service side, no torch).
+DOMAIN_RULE = "spec-annulus-v1"
+
+
+def input_domain(data: dict[str, Any]) -> dict[str, Any]:
+    """The domain the model was trained on: SPEC ranges and the annulus rule, and the data's extent."""
+    ranges = data.get("extent", {})
+    return {
+        "rule": DOMAIN_RULE,
+        "description": "0 <= v0 <= v_max; v0^2 tan|delta0| / wheelbase <= a_max_lat; "
+        "r_min(v0) <= hypot(xf, yf) <= r_max(v0) (paper eqs. 16-17, r_max capped by v_max); "
+        "thetaf within thetaf_rad",
+        "v0_m_s": [0.0, VEHICLE.v_max_m_s],
+        "delta0_rad": [-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad],
+        "thetaf_rad": [-1.6, 1.6],
+        "a_max_lat_m_s2": VEHICLE.a_max_lat_m_s2,
+        "data_extent": ranges,
+    }
+
+
+def library_versions() -> dict[str, str]:
+    import onnx
+    import onnxruntime
+    import torch
+
+    versions = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "onnx": onnx.__version__,
+        "onnxruntime": onnxruntime.__version__,
+    }
+    try:
+        import casadi
+
+        versions["casadi"] = str(getattr(casadi, "__version__", "?"))
+    except ImportError:  # publishing does not need the solver
+        pass
+    return versions
+
+
+def build_manifest(run: dict[str, Any], parity: float, n_parameters: int) -> dict[str, Any]:
+    config = run["config"]
+    metrics = run["test"]
+    return {
+        "architecture": {**config["model"], "parameters": n_parameters},
+        "training": {k: v for k, v in config.items() if k != "model"},
+        "io": {
+            "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(QUERY_FIELDS)]},
+            "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": ["N", len(TIME_GRID), len(STATE_ORDER)]},
+            "opset": OPSET,
+        },
+        "query_fields": list(QUERY_FIELDS),
+        "time_grid_s": [round(float(t), 6) for t in TIME_GRID],
+        "state_order": list(STATE_ORDER),
+        "vehicle": VEHICLE.as_dict(),
+        "ocp_weights": {
+            "cost": "sum over nodes of ((j_long / n)^2 + (j_lat / n)^2) * dt",
+            "j_long_normalisation_m_s3": JERK_NORMALISATION_M_S3,
+            "j_lat_normalisation_m_s3": JERK_NORMALISATION_M_S3,
+        },
+        "input_domain": input_domain(run["data"]),
+        "training_data": run["data"],
+        "metrics": {
+            "test": metrics,
+            "paper_targets": PAPER_TARGETS,
+            "targets_met": targets_met(metrics),
+            "onnx_parity_max_abs": parity,
+        },
+        "training_time_s": run["train_time_s"],
+        "library_versions": library_versions(),
+    }
+
+
+def publish_run(run_dir: Path, models_dir: Path, name: str) -> ModelVersion:
+    """Export the run's best model, check parity with PyTorch, publish as the next version of ``name``."""
+    run_dir = Path(run_dir)
+    try:
+        run = json.loads((run_dir / METRICS_FILE).read_text())
+    except FileNotFoundError:
+        raise TrainingError(f"{run_dir}: no {METRICS_FILE}; train to the end first (mp-rbfn train)") from None
+    model = load_model(run_dir / MODEL_FILE)
+    onnx_bytes = export_onnx(model)
+    parity = check_parity(model, onnx_bytes)
+    manifest = build_manifest(run, parity, model.n_parameters())
+    published = publish(models_dir, name, onnx_bytes, manifest)
+    log.info("published %s version %d at %s", name, published.version, published.path)
+    return published

@@ -1,0 +1,390 @@
+"""Training: least-squares output layer alternated with Adam on the hidden layers (or the paper's plain Adam).
+
+Why the hybrid: every model here is linear in its output layer (W, b: 155 x (K + 1) of its ~166k
+parameters). For fixed hidden features phi [B, K] the best W is a linear least-squares solve, exact in
+one step; Adam then only has to move the few thousand hidden parameters (Z, c, eps), and W is solved
+again after every epoch (variable projection). On 2 CPU cores this reaches in minutes what 2000 epochs
+of Adam on everything reach on a GPU. ``head="adam"`` trains all parameters with Adam as the paper does.
+
+A run directory holds ``checkpoint.pt`` (written atomically after every epoch: resume by running the
+same command again), ``model.pt`` (the best weights by validation loss), ``history.json``,
+``metrics.json`` (held-out test split) and ``training_curve.png``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
+from mp_rbfn.kernel.errors import MpRbfnError
+from mp_rbfn.training.learning.data import Dataset, extent, mirrored, split
+from mp_rbfn.training.learning.metrics import trajectory_errors
+from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel, head_column_fixed
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FILE = "checkpoint.pt"
+MODEL_FILE = "model.pt"
+HISTORY_FILE = "history.json"
+METRICS_FILE = "metrics.json"
+CURVE_FILE = "training_curve.png"
+PREDICTIONS_FILE = "predictions.png"
+_EVAL_CHUNK = 65_536
+
+
+class TrainingError(MpRbfnError):
+    """Bad training settings, an unusable dataset, or a run directory of another run."""
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the per-state MSEs [1/m^2, s^2/m^2, 1/rad^2, 1/rad^2].
+
+    Defaults balance the states' typical errors (position ~0.2 m, velocity ~0.2 m/s, angles ~0.02 rad):
+    angles get 100x so that 0.02 rad counts like 0.2 m.
+    """
+
+    position: float = 1.0
+    velocity: float = 1.0
+    heading: float = 100.0
+    steering: float = 100.0
+
+    def per_state(self) -> torch.Tensor:
+        # STATE_ORDER: x, y, v, delta, theta
+        return torch.tensor([self.position, self.position, self.velocity, self.steering, self.heading])
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    head: Literal["lstsq", "adam"] = "lstsq"
+    epochs: int = 40
+    batch_size: int = 1024
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.999)
+    lr_schedule: Literal["cosine", "constant"] = "cosine"  # cosine: lr -> lr / 20 over the run
+    lstsq_rows: int = 300_000  # training rows used for each least-squares solve of the head
+    ridge: float = 1e-6  # Tikhonov term relative to mean(diag(phi^T phi)); bounds |W| for float32 parity
+    mirror: bool = True
+    test_fraction: float = 0.3
+    val_fraction: float = 0.1
+    seed: int = 0
+
+    def validate(self) -> None:
+        self.model.validate()
+        if self.head not in ("lstsq", "adam"):
+            raise TrainingError(f"head must be lstsq or adam, got {self.head!r}")
+        for name in ("epochs", "batch_size", "lstsq_rows"):
+            if getattr(self, name) < 1:
+                raise TrainingError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise TrainingError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 < self.test_fraction < 1.0 or not 0.0 < self.val_fraction < 1.0:
+            raise TrainingError("test_fraction and val_fraction must lie in (0, 1)")
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(raw: dict[str, Any]) -> TrainConfig:
+        raw = dict(raw)
+        raw["model"] = ModelConfig(**raw["model"])
+        raw["weights"] = LossWeights(**raw["weights"])
+        raw["betas"] = tuple(raw["betas"])
+        return TrainConfig(**raw)
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    model: TrajectoryModel
+    metrics: dict[str, float]
+    history: list[dict[str, float]]
+    train_time_s: float
+    data_summary: dict[str, Any]
+
+
+ProgressFn = Callable[[int, int, dict[str, float]], None]  # (epoch, epochs, figures)
+
+
+# ----------------------------------------------------------------------------------------------
+def weighted_mse(pred: torch.Tensor, truth: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """sum_s w_s * mean over batch and time of (pred - truth)_s^2; position counts x and y together."""
+    return ((pred - truth) ** 2).mean(dim=(0, 1)).mul(weights).sum()
+
+
+@torch.no_grad()
+def predict(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
+    """[N, 5] -> [N, 31, 5] float64, in chunks."""
+    model.eval()
+    out = [model(torch.as_tensor(c, dtype=torch.float32)).double().numpy() for c in _chunks(queries)]
+    return np.concatenate(out) if out else np.zeros((0, 31, 5))
+
+
+def _chunks(a: np.ndarray, size: int = _EVAL_CHUNK) -> list[np.ndarray]:
+    return [a[i : i + size] for i in range(0, len(a), size)]
+
+
+@torch.no_grad()
+def solve_head(model: TrajectoryModel, q: torch.Tensor, y: torch.Tensor, ridge: float) -> None:
+    """Least-squares W, b of the head for the current features (float64 normal equations).
+
+    Columns fixed by the boundary conditions have no target; their weights are set to zero.
+    """
+    fixed = head_column_fixed(model)
+    k = model.head.in_features
+    model.phi_mean.add_(model.phi(q[:_EVAL_CHUNK]).mean(0))  # re-centre on the current features
+    gram = torch.zeros(k + 1, k + 1, dtype=torch.float64)
+    rhs = torch.zeros(k + 1, model.head.out_features, dtype=torch.float64)
+    for start in range(0, len(q), _EVAL_CHUNK):
+        qc, yc = q[start : start + _EVAL_CHUNK], y[start : start + _EVAL_CHUNK]
+        phi = torch.cat([model.phi(qc), torch.ones(len(qc), 1)], dim=1).double()
+        target = ((model.head_target(qc, yc) - model.out_mean) / model.out_scale).double()
+        target[:, fixed] = 0.0
+        gram += phi.T @ phi
+        rhs += phi.T @ target
+    reg = ridge * gram.diagonal().mean()
+    gram.diagonal().add_(reg)
+    solution = torch.linalg.solve(gram, rhs)  # [K + 1, 155]
+    solution[:, fixed] = 0.0
+    model.head.weight.copy_(solution[:k].T.float())
+    model.head.bias.copy_(solution[k].float())
+
+
+def data_hash(data: Dataset) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(data.queries, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(data.trajectories, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------
+class Trainer:
+    """One training run in ``run_dir``; ``run()`` resumes from the run's checkpoint when there is one."""
+
+    def __init__(self, data: Dataset, config: TrainConfig, run_dir: Path, data_info: dict[str, Any] | None = None):
+        config.validate()
+        if len(data) < 10:
+            raise TrainingError(f"the dataset holds {len(data)} MPs; training needs at least 10")
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.data = data
+        self.parts = split(data.queries, config.seed, config.test_fraction, config.val_fraction)
+        train = data.subset(self.parts.train)
+        self.train = mirrored(train) if config.mirror else train
+        self.val = data.subset(self.parts.val)
+        self.test = data.subset(self.parts.test)
+        self.data_summary = {
+            "size": len(data),
+            "train": len(self.parts.train),
+            "train_with_mirrored": len(self.train),
+            "validation": len(self.parts.val),
+            "test": len(self.parts.test),
+            "data_hash": data_hash(data),
+            "extent": extent(data.queries),
+            **(data_info or {}),
+        }
+        torch.manual_seed(config.seed)
+        self.model = TrajectoryModel(config.model)
+        self.q = torch.as_tensor(self.train.queries, dtype=torch.float32)
+        self.y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
+        self.weights = config.weights.per_state()
+        self.history: list[dict[str, float]] = []
+        self.best: dict[str, Any] = {"val_loss": math.inf, "epoch": -1, "state": None}
+        self.epoch = 0
+        self.elapsed_s = 0.0
+        self.model.fit_statistics(self.q, self.y, seed=config.seed)
+        params = (
+            self.model.features.parameters() if config.head == "lstsq" else self.model.parameters()
+        )  # the head's W is solved, not descended, in the hybrid
+        self.optimizer = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
+        steps = config.epochs
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda e: self._lr_factor(e, steps))
+        self.rng = torch.Generator().manual_seed(config.seed + 1)
+
+    def _lr_factor(self, epoch: int, epochs: int) -> float:
+        if self.config.lr_schedule == "constant":
+            return 1.0
+        floor = 1.0 / 20.0
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(epoch, epochs) / epochs))
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def _identity(self) -> dict[str, Any]:
+        return {"config": self.config.as_dict(), "data_hash": self.data_summary["data_hash"]}
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "identity": self._identity(),
+            "epoch": self.epoch,
+            "elapsed_s": self.elapsed_s,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": self.rng.get_state(),
+            "history": self.history,
+            "best": self.best,
+        }
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        atomic_write_bytes(self.run_dir / CHECKPOINT_FILE, buf.getvalue())
+
+    def try_resume(self) -> bool:
+        path = self.run_dir / CHECKPOINT_FILE
+        if not path.exists():
+            return False
+        try:
+            state = torch.load(path, weights_only=False)
+        except Exception as exc:  # a torn or foreign file: say so rather than train over it
+            raise TrainingError(f"{path} is unreadable ({exc}); delete it to start over") from None
+        if json.dumps(state.get("identity"), sort_keys=True) != json.dumps(self._identity(), sort_keys=True):
+            raise TrainingError(
+                f"{self.run_dir} holds a run with other settings or data; use another --out or delete it"
+            )
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.rng.set_state(state["rng"])
+        self.epoch, self.elapsed_s = state["epoch"], state["elapsed_s"]
+        self.history, self.best = state["history"], state["best"]
+        log.info("resumed %s at epoch %d of %d", self.run_dir, self.epoch, self.config.epochs)
+        return True
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self, progress: ProgressFn | None = None) -> TrainResult:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if not self.try_resume():
+            if self.config.head == "lstsq":
+                self._solve_head()
+            self._record(train_loss=float("nan"), seconds=0.0)
+            self.save_checkpoint()
+        while self.epoch < self.config.epochs:
+            t0 = time.perf_counter()
+            train_loss = self._epoch()
+            if self.config.head == "lstsq":
+                self._solve_head()
+            self.epoch += 1
+            self.elapsed_s += time.perf_counter() - t0
+            figures = self._record(train_loss, time.perf_counter() - t0)
+            self.save_checkpoint()
+            if progress:
+                progress(self.epoch, self.config.epochs, figures)
+        return self.finish()
+
+    def _epoch(self) -> float:
+        self.model.train()
+        order = torch.randperm(len(self.q), generator=self.rng)
+        total, count = 0.0, 0
+        for start in range(0, len(order), self.config.batch_size):
+            idx = order[start : start + self.config.batch_size]
+            loss = weighted_mse(self.model(self.q[idx]), self.y[idx], self.weights)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            total += loss.item() * len(idx)
+            count += len(idx)
+        self.scheduler.step()
+        return total / max(count, 1)
+
+    def _solve_head(self) -> None:
+        n = min(self.config.lstsq_rows, len(self.q))
+        rows = torch.randperm(len(self.q), generator=self.rng)[:n]
+        solve_head(self.model, self.q[rows], self.y[rows], self.config.ridge)
+
+    def _record(self, train_loss: float, seconds: float) -> dict[str, float]:
+        pred = predict(self.model, self.val.queries)
+        val_loss = float(
+            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.val.trajectories), self.weights.double())
+        )
+        errors = trajectory_errors(pred, self.val.trajectories, self.val.queries)
+        figures = {
+            "epoch": self.epoch,
+            "train_loss": train_loss,
+            "val_loss": val_loss,
+            "val_position_m": errors["position_m"],
+            "val_velocity_m_s": errors["velocity_m_s"],
+            "val_heading_rad": errors["heading_rad"],
+            "lr": self.optimizer.param_groups[0]["lr"],
+            "seconds": seconds,
+            "elapsed_s": self.elapsed_s,
+        }
+        self.history.append(figures)
+        if val_loss < self.best["val_loss"]:
+            state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+            self.best = {"val_loss": val_loss, "epoch": self.epoch, "state": state}
+        return figures
+
+    def finish(self) -> TrainResult:
+        """Best weights by validation loss, scored once on the test split; writes the run's files."""
+        self.model.load_state_dict(self.best["state"])
+        self.model.eval()
+        pred = predict(self.model, self.test.queries)
+        metrics = trajectory_errors(pred, self.test.trajectories, self.test.queries)
+        metrics["mse_weighted"] = float(
+            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.test.trajectories), self.weights.double())
+        )
+        metrics["best_epoch"] = self.best["epoch"]
+        save_model(self.run_dir / MODEL_FILE, self.model)
+        atomic_write_json(self.run_dir / HISTORY_FILE, self.history)
+        atomic_write_json(
+            self.run_dir / METRICS_FILE,
+            {
+                "test": metrics,
+                "config": self.config.as_dict(),
+                "data": self.data_summary,
+                "train_time_s": self.elapsed_s,
+                "parameters": self.model.n_parameters(),
+            },
+        )
+        from mp_rbfn.training.learning.train_plots import plot_predictions, plot_training_curve
+
+        plot_training_curve(self.history, self.run_dir / CURVE_FILE, title=self.config.model.label)
+        pick = sample_rows(self.test.queries)
+        plot_predictions(
+            self.test.queries[pick], self.test.trajectories[pick], pred[pick], self.run_dir / PREDICTIONS_FILE,
+            title=f"{self.config.model.label}: held-out test MPs", label=self.config.model.label,
+        )  # fmt: skip
+        return TrainResult(self.run_dir, self.model, metrics, self.history, self.elapsed_s, self.data_summary)
+
+
+def sample_rows(queries: np.ndarray, count: int = 6, seed: int = 0) -> np.ndarray:
+    """Rows to plot: spread over speeds and final yaws (one per speed sextile, the largest |thetaf| first)."""
+    rng = np.random.default_rng(seed)
+    order = np.argsort(queries[:, 0], kind="stable")
+    picks = []
+    for chunk in np.array_split(order, min(count, len(order))):
+        turning = chunk[np.abs(queries[chunk, 4]) >= np.quantile(np.abs(queries[chunk, 4]), 0.5)]
+        picks.append(int(rng.choice(turning if len(turning) else chunk)))
+    return np.array(picks, dtype=np.int64)
+
+
+# ----------------------------------------------------------------------------------------------
+def save_model(path: Path, model: TrajectoryModel) -> None:
+    buf = io.BytesIO()
+    torch.save({"config": model.config.as_dict(), "state": model.state_dict()}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_model(path: Path) -> TrajectoryModel:
+    try:
+        raw = torch.load(path, weights_only=True)
+    except FileNotFoundError:
+        raise TrainingError(f"{path}: no trained model there (run mp-rbfn train first)") from None
+    except Exception as exc:
+        raise TrainingError(f"{path}: not a model file ({exc})") from None
+    model = TrajectoryModel(ModelConfig(**raw["config"]))
+    model.load_state_dict(raw["state"])
+    model.eval()
+    return model
