@@ -50,9 +50,9 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER, validate_queries
+from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER, validate_queries
 from mp_rbfn.service.core.geometry import InputDomain
-from mp_rbfn.service.core.sessions import INPUT_NAME, OUTPUT_NAME, make_session
+from mp_rbfn.service.core.sessions import make_session
 
 REPO = Path(__file__).resolve().parent.parent
 SECTION_HEADING = "## Service"

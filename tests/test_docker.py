@@ -29,7 +29,7 @@ SERVER_DOCKERFILE = DOCKER / "server.Dockerfile"
 TRAINER_DOCKERFILE = DOCKER / "trainer.Dockerfile"
 DOCKERFILES = [SERVER_DOCKERFILE, TRAINER_DOCKERFILE]
 HEAVY = {"torch", "casadi"}
-FIRST_PARTY = {"service", "training", "mp_rbfn", "planner"}
+FIRST_PARTY = {"mp_rbfn"}
 PROFILES: dict[str, list[str]] = {
     "server": [],
     "trainer": ["train"],
@@ -438,7 +438,7 @@ def test_the_server_healthcheck_asks_for_readiness_on_the_default_port() -> None
     port = re.search(r"environ\.get\('MPRBFN_HTTP_PORT', '(\d+)'\)", cmd[2])
     assert url == f"http://127.0.0.1:{'%s' if port else HTTP_PORT}/v2/health/ready"
     assert port is None or int(port.group(1)) == HTTP_PORT
-    assert '"/v2/health/ready"' in (ROOT / "service" / "v2.py").read_text()
+    assert '"/v2/health/ready"' in (ROOT / "mp_rbfn" / "service" / "core" / "v2.py").read_text()
 
 
 def test_the_trainer_image() -> None:
@@ -483,7 +483,7 @@ def test_pip_installs_use_the_constraints_and_the_dependency_layer_comes_first(p
     position = {i.args.split()[0]: n for n, i in enumerate(builder) if i.keyword == "COPY"}
     deps = next(n for n, i in enumerate(builder) if i.keyword == "RUN" and "requirements.py" in i.args)
     wheel = next(n for n, i in enumerate(builder) if i.keyword == "RUN" and "pip wheel" in i.args)
-    assert position["pyproject.toml"] < deps < min(position[d] for d in ("service/", "training/", "mp_rbfn/")) < wheel
+    assert position["pyproject.toml"] < deps < position["mp_rbfn/"] < wheel
     wheel_cmd = next(w for w in shell_commands(path) if w[:2] == ["pip", "wheel"])
     assert "--no-deps" in wheel_cmd
     helper = next(i.args.split()[0] for i in builder if i.keyword == "COPY" and "requirements.py" in i.args)
@@ -573,7 +573,12 @@ def is_source(path: Path) -> bool:
     rel = path.relative_to(ROOT)
     if "__pycache__" in rel.parts or any(part.endswith(".egg-info") for part in rel.parts):
         return False
-    return "grpc_gen" not in rel.parts or rel.as_posix() == "mp_rbfn/service/grpc_gen/__init__.py"
+    return "grpc_gen" not in rel.parts or (
+        rel.parent.as_posix() == "mp_rbfn/service/grpc_gen" and rel.name in HAND_WRITTEN_GEN
+    )
+
+
+HAND_WRITTEN_GEN = {"__init__.py", "__main__.py", "codegen.py"}  # the rest of grpc_gen/ is protoc output
 
 
 def hand_written(directory: str) -> list[Path]:
@@ -591,14 +596,17 @@ def test_the_serve_extra_pulls_in_no_torch_or_casadi() -> None:
 def test_the_serve_extra_provides_every_module_the_server_image_imports() -> None:
     """What `mp-rbfn serve` / `predict` import (service/, mp_rbfn/, and the training CLI modules the parser
     loads) must come from the base dependencies and the serve extra, or the server image cannot start."""
-    modules = third_party_imports(hand_written("service") + hand_written("mp_rbfn"))
-    modules |= third_party_imports([ROOT / "training" / "cli.py", ROOT / "training" / "cli_model.py"], True)
+    server = [ROOT / "mp_rbfn" / "__init__.py", ROOT / "mp_rbfn" / "cli.py"]
+    modules = third_party_imports(hand_written("mp_rbfn/kernel") + hand_written("mp_rbfn/service") + server)
+    training_cli = [ROOT / "mp_rbfn" / "training" / "cli.py", ROOT / "mp_rbfn" / "training" / "cli_model.py"]
+    modules |= third_party_imports(training_cli, True)
     missing = missing_distributions(modules, closure(docker_requirements("serve")))
     assert not missing, f"imported by the server but not in pyproject.toml's dependencies or serve extra: {missing}"
 
 
 def test_the_trainer_extras_provide_every_module_the_trainer_image_imports() -> None:
-    modules = third_party_imports(hand_written("service") + hand_written("mp_rbfn") + hand_written("training"))
+    not_planner = [p for p in hand_written("mp_rbfn") if "planner" not in p.relative_to(ROOT).parts]
+    modules = third_party_imports(not_planner)
     missing = missing_distributions(modules, closure(docker_requirements("serve", "train")))
     assert not missing, f"imported but not in pyproject.toml's dependencies, serve or train extras: {missing}"
 

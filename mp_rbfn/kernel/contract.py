@@ -1,13 +1,14 @@
-"""The contracts every part of mp-rbfn agrees on (``SPEC.md``): frame, time grid, state orders,
-vehicle parameters and the sampling domain.
+"""The contracts every part of mp-rbfn agrees on (``docs/spec.md``): frame, time grid, state orders,
+vehicle parameters, the lateral-acceleration and g-g formulas, and the sampling domain.
 
-Lives in ``service/`` so that the inference side can use it without torch or casadi;
-``training/`` imports it, never the other way round.
+The kernel imports nothing else of the project (numpy only), so service, training and planner all
+import it and none of them depends on another for these facts.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +27,16 @@ TIME_GRID: np.ndarray = np.linspace(0.0, HORIZON_S, N_NODES)
 
 # Columns of the OCP state vector that make up a served trajectory, in STATE_ORDER.
 OCP_TO_SERVED: tuple[int, ...] = tuple(OCP_STATE_ORDER.index(s) for s in STATE_ORDER)
+
+# ONNX tensor names (SPEC "Model artifacts"): queries float32 [N, 5] -> trajectories float32 [N, 31, 5].
+INPUT_NAME = "queries"
+OUTPUT_NAME = "trajectories"
+# The repository's registry (a source checkout; installed servers pass --models-dir).
+REPO_MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+# The final-yaw range of the SPEC domain [rad].
+THETAF_RANGE_RAD: tuple[float, float] = (-1.6, 1.6)
+# fatrop / IPOPT iteration cap of warm-started dataset solves: feasible grid solves converge in <= 31.
+OCP_MAX_ITER = 35
 
 
 @dataclass(frozen=True)
@@ -63,8 +74,8 @@ class SamplingGrid:
     delta0_min: float = -1.0
     delta0_max: float = 1.0
     delta0_step: float = 0.1
-    thetaf_min: float = -1.6
-    thetaf_max: float = 1.6
+    thetaf_min: float = THETAF_RANGE_RAD[0]
+    thetaf_max: float = THETAF_RANGE_RAD[1]
     thetaf_step: float = 0.16
     xf_step: float = 3.0
     yf_step: float = 1.0
@@ -86,6 +97,33 @@ def _inclusive_range(lo: float, hi: float, step: float) -> np.ndarray:
     """lo, lo + step, ..., hi, computed from integer counts so that no float drift adds or drops a point."""
     n = int(np.floor((hi - lo) / step + 1e-9)) + 1
     return np.round(lo + step * np.arange(n), 10)
+
+
+def lateral_acceleration(
+    v: np.ndarray | float, delta: np.ndarray | float, vehicle: VehicleParams = VEHICLE
+) -> np.ndarray:
+    """a_lat = v^2 tan(delta) / l_wb [m/s^2] (signed), the kinematic single-track model's (paper eq. 4)."""
+    return np.asarray(v, dtype=np.float64) ** 2 * np.tan(delta) / vehicle.wheelbase_m
+
+
+def initial_steering_limit(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+    """The largest |delta0| [rad] the g-g ellipse admits at t = 0 (a(0) = 0 at best) and the steering bound.
+
+    v0^2 tan|delta0| / l_wb <= a_max_lat, capped by delta_max; delta_max at v0 = 0.
+    """
+    v = np.maximum(np.asarray(v0, dtype=np.float64), 1e-9)
+    return np.minimum(vehicle.delta_max_rad, np.arctan(vehicle.a_max_lat_m_s2 * vehicle.wheelbase_m / v**2))
+
+
+def initial_state_admissible(
+    v0: np.ndarray | float, delta0: np.ndarray | float, vehicle: VehicleParams = VEHICLE
+) -> np.ndarray:
+    """The g-g ellipse at node 0 with the best free a(0) = 0: |v0^2 tan(delta0) / l| <= a_max_lat (and |delta0|
+    within the steering bound). Exact, not a relaxation: both v0 and delta0 are fixed by the query."""
+    d = np.abs(np.asarray(delta0, dtype=np.float64))
+    steerable = d <= vehicle.delta_max_rad * (1.0 + 1e-9)
+    lateral = lateral_acceleration(v0, np.minimum(d, vehicle.delta_max_rad), vehicle)
+    return steerable & (lateral <= vehicle.a_max_lat_m_s2 * (1.0 + 1e-9))
 
 
 def r_min(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:

@@ -23,7 +23,7 @@ DEFAULT_STEPS = {"overtake": 120, "junction": 100}
 
 
 def register(sub: Any) -> None:
-    from mp_rbfn.service.settings import REPO_MODELS_DIR
+    from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 
     demo = sub.add_parser(
         "demo", help="run the sampling-planner demo (overtake, junction) against the service",

@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, TIME_GRID, VEHICLE
+from mp_rbfn.kernel.contract import DT_S, TIME_GRID, VEHICLE, lateral_acceleration
 from mp_rbfn.planner.geometry import disc_clearance, wrap_angle
 from mp_rbfn.planner.scenarios import A_LAT_LIMIT_M_S2, DELTA_LIMIT_RAD, Scenario
 
@@ -86,12 +86,6 @@ class Evaluation:
 
     def counts(self) -> dict[str, int]:
         return {name: int(np.sum(self.rejected_by == i)) for i, name in enumerate(REJECTIONS)}
-
-
-def lateral_acceleration(v: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """v^2 tan(delta) / wheelbase [m/s^2] (signed)."""
-    out: np.ndarray = v**2 * np.tan(delta) / VEHICLE.wheelbase_m
-    return out
 
 
 def heading_residual(traj: np.ndarray) -> np.ndarray:

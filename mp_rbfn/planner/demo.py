@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights, lateral_acceleration
+from mp_rbfn.kernel.contract import lateral_acceleration
+from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights
 from mp_rbfn.planner.geometry import rectangle_distance
 from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
 from mp_rbfn.planner.scenarios import SCENARIOS, Scenario

@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, VEHICLE
+from mp_rbfn.kernel.contract import DT_S, VEHICLE, initial_steering_limit
 from mp_rbfn.planner.costs import RESIDUAL_LIMIT_RAD, CostWeights, Evaluation, evaluate
 from mp_rbfn.planner.geometry import wrap_angle
 from mp_rbfn.planner.scenarios import EgoState, Scenario
@@ -65,9 +65,7 @@ class PlanStep:
 
 def domain_steering_limit(v: float) -> float:
     """The largest |delta0| the model's domain accepts at speed v (the g-g ellipse at t = 0)."""
-    if v <= 1e-6:
-        return VEHICLE.delta_max_rad
-    return float(min(VEHICLE.delta_max_rad, np.arctan(VEHICLE.a_max_lat_m_s2 * VEHICLE.wheelbase_m / v**2)))
+    return float(initial_steering_limit(v))
 
 
 def clamp_state(state: EgoState) -> tuple[EgoState, bool]:

@@ -12,9 +12,8 @@ from typing import Any
 from pydantic import Field, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.kernel.errors import SettingsError
-
-REPO_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 
 
 class ServeSettings(BaseSettings):

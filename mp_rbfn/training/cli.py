@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
+from mp_rbfn.kernel.contract import OCP_MAX_ITER, QUERY_FIELDS, STATE_ORDER, TIME_GRID
 from mp_rbfn.kernel.errors import InvalidQueryError
 
 SOLVE_HELP = """\
@@ -129,7 +129,7 @@ def _register_data_commands(sub: Any) -> None:
         metavar="ADDRESS",
         help="a Dask scheduler (tcp://host:8786) to run the tasks on instead of local workers",
     )
-    _add_solver_args(gen, default_max_iter=35)
+    _add_solver_args(gen, default_max_iter=OCP_MAX_ITER)
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(handler=run_generate)
 

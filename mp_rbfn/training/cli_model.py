@@ -7,9 +7,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME
-
-REPO_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 
 TRAIN_HELP = """\
 Train MP-RBFN (or one of the paper's comparison models) on a generated dataset.

@@ -23,6 +23,7 @@ from mp_rbfn.kernel.contract import (
     DT_S,
     JERK_NORMALISATION_M_S3,
     N_NODES,
+    OCP_MAX_ITER,
     OCP_TO_SERVED,
     VEHICLE,
     VehicleParams,
@@ -38,7 +39,7 @@ SolverName = Literal["ipopt", "fatrop"]
 FEASIBILITY_TOL = 1e-6  # SPEC: a solve is feasible only below this constraint violation
 WARM_MU_INIT = 1e-3  # barrier start for warm starts (measured best of 1e-1 .. 1e-6 on a grid task)
 # Feasible grid solves converge in <= 31 iterations (measured); infeasible ones run to this cap.
-DEFAULT_MAX_ITER = 35
+DEFAULT_MAX_ITER = OCP_MAX_ITER
 
 
 @dataclass(frozen=True)

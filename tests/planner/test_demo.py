@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from mp_rbfn.cli import main
+from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.planner import demo
 from mp_rbfn.planner.demo import DemoResult
 from mp_rbfn.service.launch import ServerProcess, start_server
-from mp_rbfn.service.settings import REPO_MODELS_DIR
 
 pytestmark = pytest.mark.skipif(
     not (REPO_MODELS_DIR / "mp-rbfn" / "1" / "model.onnx").exists(), reason="the default model is not in models/"

@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from mp_rbfn.kernel.contract import SamplingGrid, r_max, r_min
-from mp_rbfn.training.dataset.domain import heading_bounds, initial_state_admissible, task_grid
+from mp_rbfn.kernel.contract import SamplingGrid, initial_state_admissible, r_max, r_min
+from mp_rbfn.training.dataset.domain import heading_bounds, task_grid
 from mp_rbfn.training.dataset.floodfill import flood_fill, seed_points
 from mp_rbfn.training.ocp import JerkOptimalOcp
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mp_rbfn.training.dataset.domain import initial_state_admissible
+from mp_rbfn.kernel.contract import initial_state_admissible
 from mp_rbfn.training.dataset.generate import GenerationError, GeneratorSettings, dataset_hash, generate, load_dataset
 
 TINY = GeneratorSettings(v0_range=(4.0, 5.0), delta0_range=(0.0, 0.1), thetaf_range=(0.0, 0.16))

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import VEHICLE, SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.contract import VEHICLE, SamplingGrid, lateral_acceleration, r_max, r_min
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
 
 _GRID = SamplingGrid()
@@ -39,7 +39,7 @@ class InputDomain:
         q = np.asarray(queries, dtype=np.float64)
         v0, d0, xf, yf, thf = q.T
         radius = np.hypot(xf, yf)
-        lateral = v0**2 * np.tan(np.minimum(np.abs(d0), 1.5)) / VEHICLE.wheelbase_m
+        lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5))
         return (
             _within(v0, self.v0_m_s)
             & _within(d0, self.delta0_rad)

@@ -12,14 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER
+from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.registry import ModelVersion
 
 log = logging.getLogger(__name__)
 
-INPUT_NAME = "queries"
-OUTPUT_NAME = "trajectories"
 _WARMUP_QUERY = np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], dtype=np.float32)
 
 

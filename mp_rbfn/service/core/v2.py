@@ -15,7 +15,7 @@ import orjson
 from fastapi import Request, Response
 
 from mp_rbfn import __version__
-from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
 from mp_rbfn.kernel.errors import MalformedRequestError, ModelNotFoundError
 
 if TYPE_CHECKING:
@@ -23,8 +23,6 @@ if TYPE_CHECKING:
 
     from mp_rbfn.service.core.dataplane import InferenceCore
 
-INPUT_NAME = "queries"
-OUTPUT_NAME = "trajectories"
 PLATFORM = "onnxruntime_onnx"
 HEADER_LENGTH = "Inference-Header-Content-Length"
 _DTYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"), "FP16": np.dtype("<f2")}

@@ -13,7 +13,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import HORIZON_S, VEHICLE, SamplingGrid, VehicleParams, r_max, r_min
+from mp_rbfn.kernel.contract import (
+    HORIZON_S,
+    VEHICLE,
+    SamplingGrid,
+    VehicleParams,
+    initial_state_admissible,
+    initial_steering_limit,
+    r_max,
+    r_min,
+)
 
 HEADING_MARGIN_REL = 0.15  # relative slack on the heading-change bound (node-only constraints)
 HEADING_MARGIN_ABS_RAD = 0.05
@@ -48,15 +57,6 @@ class TaskGrid:
         if self.jitter is not None:
             q[2:5] += self.jitter[i, j, k]
         return q
-
-
-def initial_state_admissible(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> bool:
-    """The g-g ellipse at node 0 with the best free a(0) = 0: v0^2 tan|delta0| / l <= a_max_lat.
-
-    Both v0 and delta0 are fixed by the query, so this is exact, not a relaxation.
-    """
-    lateral = v0**2 * np.tan(abs(delta0)) / vehicle.wheelbase_m
-    return bool(lateral <= vehicle.a_max_lat_m_s2 * (1.0 + 1e-9))
 
 
 def speed_envelope(v0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +205,5 @@ def steering_values(v0: float, n: int, vehicle: VehicleParams = VEHICLE, edge: f
     a_lat0 = v0^2 tan(delta0) / l_wb spans +-``edge`` a_max_lat (capped by |delta0| <= delta_max), so
     every speed gets the same number of initial steering values inside its g-g limit.
     """
-    tan_max = np.tan(vehicle.delta_max_rad)
-    if v0 > 0:
-        tan_max = min(tan_max, vehicle.a_max_lat_m_s2 * vehicle.wheelbase_m / v0**2)
+    tan_max = np.tan(initial_steering_limit(v0, vehicle))
     return np.arctan(np.linspace(-1.0, 1.0, n) * edge * tan_max)

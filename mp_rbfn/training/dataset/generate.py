@@ -29,9 +29,17 @@ from pathlib import Path
 import numpy as np
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json, npz_bytes
-from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER, VEHICLE, SamplingGrid
+from mp_rbfn.kernel.contract import (
+    N_NODES,
+    OCP_MAX_ITER,
+    STATE_ORDER,
+    THETAF_RANGE_RAD,
+    VEHICLE,
+    SamplingGrid,
+    initial_state_admissible,
+)
 from mp_rbfn.kernel.errors import MpRbfnError
-from mp_rbfn.training.dataset.domain import initial_state_admissible, steering_values, task_grid
+from mp_rbfn.training.dataset.domain import steering_values, task_grid
 
 log = logging.getLogger(__name__)
 
@@ -56,11 +64,11 @@ class GeneratorSettings:
     grid: SamplingGrid = field(default_factory=SamplingGrid)
     v0_range: tuple[float, float] = (0.0, 28.0)
     delta0_range: tuple[float, float] = (-1.0, 1.0)
-    thetaf_range: tuple[float, float] = (-1.6, 1.6)
+    thetaf_range: tuple[float, float] = THETAF_RANGE_RAD
     fraction: float = 1.0  # share of the (v0, delta0) tasks, drawn with `seed`
     seed: int = 0
     solver: str = "fatrop"
-    max_iter: int = 35
+    max_iter: int = OCP_MAX_ITER
     preset: str = "paper"  # "paper": the SPEC grid; "continuous": see CONTINUOUS_V0_STEP_M_S
     steering_count: int = 15  # continuous preset: initial steering values per speed
 
@@ -134,7 +142,7 @@ class GeneratorSettings:
             if not self.v0_range[0] - 1e-9 <= v0 <= self.v0_range[1] + 1e-9:
                 continue
             unit = np.clip(base + jit_d * (2.0 / (n - 1)), -1.0, 1.0)  # position in the a_lat0 range
-            edge = steering_values(v0, 2)[1]
+            edge = steering_values(v0, 2)[1]  # the 0.995 edge of the a_lat0 range
             for j in range(n):
                 d0 = float(np.arctan(unit[j] * np.tan(edge)))
                 if self.delta0_range[0] - 1e-9 <= d0 <= self.delta0_range[1] + 1e-9:

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, npz_bytes
-from mp_rbfn.kernel.contract import VEHICLE, r_max, r_min
-from mp_rbfn.training.dataset.domain import end_pose_admissible, steering_values
+from mp_rbfn.kernel.contract import VEHICLE, initial_steering_limit, r_max, r_min
+from mp_rbfn.training.dataset.domain import end_pose_admissible
 
 THETAF_RANGE_RAD = 1.6
 LATERAL_OFFSET_REL = 0.15  # e ~ U[-0.15 s, 0.15 s]
@@ -37,7 +37,7 @@ def sample_queries(n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng([seed, 2026])
     v0 = rng.uniform(0.0, VEHICLE.v_max_m_s, n)
     unit = rng.uniform(-1.0, 1.0, n)
-    tan_edge = np.tan([steering_values(v, 2, edge=1.0)[1] for v in v0])
+    tan_edge = np.tan(initial_steering_limit(v0))
     delta0 = np.arctan(unit * tan_edge)
     s = rng.uniform(r_min(v0), r_max(v0))  # [n] m
     thetaf = rng.uniform(-THETAF_RANGE_RAD, THETAF_RANGE_RAD, n)

@@ -10,15 +10,23 @@ import warnings
 import numpy as np
 import torch
 
-from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.contract import (
+    INPUT_NAME,
+    N_NODES,
+    OUTPUT_NAME,
+    QUERY_FIELDS,
+    STATE_ORDER,
+    SamplingGrid,
+    initial_steering_limit,
+    r_max,
+    r_min,
+)
 from mp_rbfn.kernel.errors import MpRbfnError
 from mp_rbfn.training.learning.models import TrajectoryModel
 
 log = logging.getLogger(__name__)
 
 OPSET = 17
-INPUT_NAME = "queries"
-OUTPUT_NAME = "trajectories"
 PARITY_QUERIES = 10_000
 PARITY_TOLERANCE = 1e-4  # max abs difference in every state, SI units
 
@@ -63,7 +71,7 @@ def random_domain_queries(n: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     v0 = rng.uniform(grid.v0_min, grid.v0_max, n)
     # |delta0| up to the g-g limit at t = 0 (v0^2 tan(delta) / l <= a_lat) and the steering limit.
-    d_max = np.minimum(1.0, np.arctan(4.9 * 2.6 / np.maximum(v0, 1e-6) ** 2))
+    d_max = initial_steering_limit(v0)
     delta0 = rng.uniform(-1.0, 1.0, n) * d_max
     radius = rng.uniform(r_min(v0), r_max(v0))
     bearing = rng.uniform(-0.8, 0.8, n)

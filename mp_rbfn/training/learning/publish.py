@@ -14,6 +14,7 @@ from mp_rbfn.kernel.contract import (
     JERK_NORMALISATION_M_S3,
     QUERY_FIELDS,
     STATE_ORDER,
+    THETAF_RANGE_RAD,
     TIME_GRID,
     VEHICLE,
 )
@@ -38,7 +39,7 @@ def input_domain(data: dict[str, Any]) -> dict[str, Any]:
         "thetaf within thetaf_rad",
         "v0_m_s": [0.0, VEHICLE.v_max_m_s],
         "delta0_rad": [-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad],
-        "thetaf_rad": [-1.6, 1.6],
+        "thetaf_rad": list(THETAF_RANGE_RAD),
         "a_max_lat_m_s2": VEHICLE.a_max_lat_m_s2,
         "data_extent": ranges,
     }

@@ -73,7 +73,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, HORIZON_S, TIME_GRID, VEHICLE, VehicleParams
+from mp_rbfn.kernel.contract import DT_S, HORIZON_S, TIME_GRID, VEHICLE, VehicleParams, lateral_acceleration
 
 V_EPS_M_S = 1e-3  # below this speed the vehicle counts as standing (curvature, steering undefined)
 CHECK_TOL = 1e-6  # absolute slack on every bound, in the bound's unit
@@ -183,7 +183,6 @@ def _evaluate_block(
     """
     b = long_c.shape[0]
     m = TIME_GRID.size
-    lwb = vehicle.wheelbase_m
     traj[..., 0] = long_c @ _POS_BASIS
     traj[..., 1] = lat_c @ _POS_BASIS
     # One product for both axes: [3M, 6] @ [6, 2B]; rows (k - 1) M .. k M hold the k-th time derivative.
@@ -200,7 +199,7 @@ def _evaluate_block(
         inv_v[~moving] = 0.0
     a_lat = (s1 * d2 - d1 * s2) * inv_v  # v^2 kappa: the acceleration normal to the path
     yaw_rate = a_lat * inv_v  # v kappa
-    delta = np.arctan((lwb * yaw_rate) * inv_v)
+    delta = np.arctan((vehicle.wheelbase_m * yaw_rate) * inv_v)
     a_t = (s1 * s2 + d1 * d2) * inv_v  # dv/dt
     # j = da/dt = (s2^2 + d2^2 - a^2 + s1 s3 + d1 d3) / v, where s2^2 + d2^2 - a^2 = a_lat^2.
     jerk = (a_lat * a_lat + s1 * s3 + d1 * d3) * inv_v
@@ -281,7 +280,6 @@ def analytic_primitives(
         if vf.shape != (n,):
             raise ValueError(f"v_final must have shape [{n}], got {list(np.shape(v_final))}")
     v0, delta0, xf, yf, thetaf = q.T
-    lwb = vehicle.wheelbase_m
     zero = np.zeros(n)
 
     if match_heading:
@@ -289,7 +287,7 @@ def analytic_primitives(
     else:
         s_end_speed, d_end_speed = vf, zero
     long_c = quintic_coefficients(zero, v0, zero, xf, s_end_speed, zero)
-    lat_c = quintic_coefficients(zero, zero, v0 * v0 * np.tan(delta0) / lwb, yf, d_end_speed, zero)
+    lat_c = quintic_coefficients(zero, zero, lateral_acceleration(v0, delta0, vehicle), yf, d_end_speed, zero)
 
     traj = np.empty((n, TIME_GRID.size, 5))
     checks = {name: np.empty(n, dtype=bool) for name in CHECK_NAMES}

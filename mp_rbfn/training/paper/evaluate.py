@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from mp_rbfn.kernel.contract import INPUT_NAME
 from mp_rbfn.training.learning.data import Dataset, split
 from mp_rbfn.training.learning.metrics import YAW_BINS_RAD, trajectory_errors
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
@@ -138,7 +139,7 @@ def _torch_runner(model: TrajectoryModel) -> Callable[[np.ndarray], object]:
 
 
 def _ort_runner(session: Any) -> Callable[[np.ndarray], object]:
-    return lambda q: session.run(None, {"queries": q})
+    return lambda q: session.run(None, {INPUT_NAME: q})
 
 
 def time_methods(test: Dataset, models: dict[str, TrajectoryModel], settings: EvalSettings) -> dict[str, Any]:
