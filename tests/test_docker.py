@@ -438,7 +438,7 @@ def test_the_server_healthcheck_asks_for_readiness_on_the_default_port() -> None
     port = re.search(r"environ\.get\('MPRBFN_HTTP_PORT', '(\d+)'\)", cmd[2])
     assert url == f"http://127.0.0.1:{'%s' if port else HTTP_PORT}/v2/health/ready"
     assert port is None or int(port.group(1)) == HTTP_PORT
-    assert '"/v2/health/ready"' in (ROOT / "mp_rbfn" / "service" / "core" / "v2.py").read_text()
+    assert '"/v2/health/ready"' in (ROOT / "mp_rbfn" / "service" / "transports" / "rest_v2.py").read_text()
 
 
 def test_the_trainer_image() -> None:

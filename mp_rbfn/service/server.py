@@ -49,7 +49,7 @@ async def run(settings: ServeSettings) -> int:
 
     core = InferenceCore(settings)
     await core.start()
-    if not core.store.snapshot:
+    if not core.describe_models():
         log.warning("no model could be loaded from %s; waiting for one to be published", settings.models_dir)
     app = BodyLimit(create_app(core), settings.max_body_bytes)
     sock = _listen(settings.host, settings.http_port)

@@ -12,6 +12,7 @@ Control u = [j_long, v_delta]           (m/s^3, rad/s), zero-order hold over eac
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -293,6 +294,17 @@ class JerkOptimalOcp:
         viol_x = np.maximum(lbx - w, 0.0).max(initial=0.0), np.maximum(w - ubx, 0.0).max(initial=0.0)
         viol_g = np.maximum(self._lbg - g, 0.0).max(initial=0.0), np.maximum(g - self._ubg, 0.0).max(initial=0.0)
         return float(max(*viol_x, *viol_g))
+
+
+@functools.cache
+def cached_ocp(solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER) -> JerkOptimalOcp:
+    """The process's one OCP per solver configuration: built on first use (~0.3 s), reused by every solve.
+
+    Worker processes of dataset generation and batch solves share this cache instead of keeping their own.
+    """
+    if solver not in ("fatrop", "ipopt"):
+        raise ValueError(f"solver must be fatrop or ipopt, got {solver!r}")
+    return JerkOptimalOcp(solver, max_iter=max_iter)  # type: ignore[arg-type]
 
 
 def _status_text(stats: dict[str, object]) -> str:

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import initial_state_admissible
-from mp_rbfn.training.dataset.generate import GenerationError, GeneratorSettings, dataset_hash, generate, load_dataset
+from mp_rbfn.training.dataset.format import GenerationError, dataset_hash, load_dataset
+from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
 
 TINY = GeneratorSettings(v0_range=(4.0, 5.0), delta0_range=(0.0, 0.1), thetaf_range=(0.0, 0.16))
 

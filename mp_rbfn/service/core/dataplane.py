@@ -171,6 +171,23 @@ class InferenceCore:
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
         return self.store.get(name, version).manifest
 
+    def resolve(self, name: str, version: int | None = None) -> tuple[str, int]:
+        """(name, version) that a request for ``name`` (and ``version``, or the default) is served by.
+
+        Raises ModelNotFoundError / ModelNotReadyError: transports check readiness and names with this.
+        """
+        loaded = self.store.get(name, version)
+        return loaded.name, loaded.version
+
+    def versions(self, name: str) -> list[int]:
+        """The loaded versions of ``name``, ascending ([] for an unknown model)."""
+        return sorted(self.store.snapshot.get(name, {}))
+
+    def describe_model(self, name: str) -> dict[str, Any]:
+        """A model's versions, the version an unpinned request gets and that version's manifest."""
+        loaded = self.store.get(name)
+        return {"name": name, "versions": self.versions(name), "newest": loaded.version, "manifest": loaded.manifest}
+
     @staticmethod
     def contract() -> dict[str, Any]:
         return {

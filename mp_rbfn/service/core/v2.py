@@ -1,9 +1,11 @@
-"""The Open Inference Protocol v2 (KServe / Triton): shared tensor and metadata logic, and its REST routes.
+"""The Open Inference Protocol v2 (KServe / Triton): the transport-neutral tensor and metadata codec.
 
 Tensor names are the ONNX model's (``queries`` FP32 [N, 5] -> ``trajectories`` FP32 [N, 31, 5]), so the
 stock ``tritonclient`` works unchanged. The REST routes implement the binary tensor data extension: a
 request whose ``Inference-Header-Content-Length`` header is n carries an n-byte JSON header followed by
-the binary inputs; outputs asked for with ``binary_data`` come back the same way.
+the binary inputs; outputs asked for with ``binary_data`` come back the same way. The REST routes are in
+``transports/rest_v2.py``, the gRPC servicer in ``transports/grpc_server.py``; both use this codec, which
+imports no web framework.
 """
 
 from __future__ import annotations
@@ -12,15 +14,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import orjson
-from fastapi import Request, Response
 
 from mp_rbfn import __version__
 from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
 from mp_rbfn.kernel.errors import MalformedRequestError, ModelNotFoundError
 
 if TYPE_CHECKING:
-    from fastapi import FastAPI
-
     from mp_rbfn.service.core.dataplane import InferenceCore
 
 PLATFORM = "onnxruntime_onnx"
@@ -33,11 +32,11 @@ def server_metadata() -> dict[str, Any]:
 
 
 def model_metadata(core: InferenceCore, name: str, version: int | None) -> dict[str, Any]:
-    loaded = core.store.get(name, version)
-    versions = [str(v) for v in sorted(core.store.snapshot.get(name, {}))]
+    _, served = core.resolve(name, version)
+    versions = [str(v) for v in core.versions(name)]
     return {
         "name": name,
-        "versions": versions if version is None else [str(loaded.version)],
+        "versions": versions if version is None else [str(served)],
         "platform": PLATFORM,
         "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, len(QUERY_FIELDS)]}],
         "outputs": [{"name": OUTPUT_NAME, "datatype": "FP32", "shape": [-1, N_NODES, len(STATE_ORDER)]}],
@@ -85,79 +84,7 @@ def parse_version(version: str | None) -> int | None:
     return int(version)
 
 
-class V2Codec:
-    """The v2 REST routes over one core."""
-
-    def __init__(self, core: InferenceCore) -> None:
-        self.core = core
-
-    def register(self, app: FastAPI) -> None:
-        core = self.core
-
-        @app.get("/v2/health/live", summary="v2: the server process is up")
-        async def live() -> Response:
-            return Response(status_code=200)
-
-        @app.get("/v2/health/ready", summary="v2: at least one model is loaded and the server is not draining")
-        async def ready() -> Response:
-            return Response(status_code=200 if core.ready else 503)
-
-        @app.get("/v2", summary="v2: server metadata")
-        async def metadata() -> dict[str, Any]:
-            return server_metadata()
-
-        @app.get("/v2/models/{name}", summary="v2: model metadata")
-        async def model(name: str) -> dict[str, Any]:
-            return model_metadata(core, name, None)
-
-        @app.get("/v2/models/{name}/versions/{version}", summary="v2: model metadata of one version")
-        async def model_version(name: str, version: str) -> dict[str, Any]:
-            return model_metadata(core, name, parse_version(version))
-
-        @app.get("/v2/models/{name}/ready", summary="v2: model readiness")
-        async def model_ready(name: str) -> Response:
-            core.store.get(name)
-            return Response(status_code=200)
-
-        @app.get("/v2/models/{name}/versions/{version}/ready", summary="v2: readiness of one version")
-        async def version_ready(name: str, version: str) -> Response:
-            core.store.get(name, parse_version(version))
-            return Response(status_code=200)
-
-        async def infer(request: Request, name: str, version: int | None) -> Response:
-            core.store.get(name, version)  # an unknown model is NOT_FOUND whatever the body
-            body = await request.body()
-            header, binary = _split_body(body, request.headers.get(HEADER_LENGTH))
-            queries, wants_binary = _decode_request(header, binary)
-            strict = (header.get("parameters") or {}).get("strict")
-            result = await core.predict(
-                queries, model=name, version=version, strict=bool(strict) if strict is not None else None,
-                transport="rest-v2",
-            )  # fmt: skip
-            out = result.trajectories
-            tensor: dict[str, Any] = {"name": OUTPUT_NAME, "datatype": "FP32", "shape": list(out.shape)}
-            reply: dict[str, Any] = {"model_name": result.model, "model_version": str(result.version),
-                                     "outputs": [tensor]}  # fmt: skip
-            if "id" in header:
-                reply["id"] = header["id"]
-            if not wants_binary:
-                tensor["data"] = out.reshape(-1)
-                return Response(orjson.dumps(reply, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
-            raw = out.astype("<f4", copy=False).tobytes()
-            tensor["parameters"] = {"binary_data_size": len(raw)}
-            head = orjson.dumps(reply)
-            return Response(head + raw, media_type="application/octet-stream", headers={HEADER_LENGTH: str(len(head))})
-
-        @app.post("/v2/models/{name}/infer", summary="v2: inference on the newest version")
-        async def infer_newest(request: Request, name: str) -> Response:
-            return await infer(request, name, None)
-
-        @app.post("/v2/models/{name}/versions/{version}/infer", summary="v2: inference on one version")
-        async def infer_version(request: Request, name: str, version: str) -> Response:
-            return await infer(request, name, parse_version(version))
-
-
-def _split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], bytes]:
+def split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], bytes]:
     if header_length is None:
         json_part, binary = body, b""
     else:
@@ -173,7 +100,7 @@ def _split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any],
     return header, binary
 
 
-def _decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, bool]:
+def decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, bool]:
     """The queries tensor and whether the output goes back as binary."""
     if len(header["inputs"]) != 1:
         raise MalformedRequestError(f"the model takes exactly one input ({INPUT_NAME!r}), got {len(header['inputs'])}")
@@ -201,3 +128,20 @@ def _decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, 
             check_output_name(out.get("name"))
             wants_binary = bool((out.get("parameters") or {}).get("binary_data", wants_binary))
     return queries, wants_binary
+
+
+def encode_reply(
+    header: dict[str, Any], model: str, version: int, trajectories: np.ndarray, wants_binary: bool
+) -> tuple[bytes, int | None]:
+    """The inference response body, and the JSON header's length when binary tensor data follow it."""
+    tensor: dict[str, Any] = {"name": OUTPUT_NAME, "datatype": "FP32", "shape": list(trajectories.shape)}
+    reply: dict[str, Any] = {"model_name": model, "model_version": str(version), "outputs": [tensor]}
+    if "id" in header:
+        reply["id"] = header["id"]
+    if not wants_binary:
+        tensor["data"] = trajectories.reshape(-1)
+        return orjson.dumps(reply, option=orjson.OPT_SERIALIZE_NUMPY), None
+    raw = trajectories.astype("<f4", copy=False).tobytes()
+    tensor["parameters"] = {"binary_data_size": len(raw)}
+    head = orjson.dumps(reply)
+    return head + raw, len(head)

@@ -156,7 +156,7 @@ class InferenceServicer:
     async def model_ready(self, request: v2pb.ModelReadyRequest) -> v2pb.ModelReadyResponse:
         # Triton answers an unknown model with ready = false, not an error (tritonclient relies on it).
         try:
-            self.core.store.get(request.name, parse_version(request.version))
+            self.core.resolve(request.name, parse_version(request.version))
         except (ModelNotFoundError, ModelNotReadyError):
             return v2pb.ModelReadyResponse(ready=False)
         return v2pb.ModelReadyResponse(ready=True)
@@ -185,7 +185,7 @@ class InferenceServicer:
 
     async def model_infer(self, request: v2pb.ModelInferRequest) -> v2pb.ModelInferResponse:
         version = parse_version(request.model_version)
-        self.core.store.get(request.model_name, version)  # an unknown model is NOT_FOUND whatever the body
+        self.core.resolve(request.model_name, version)  # an unknown model is NOT_FOUND whatever the body
         queries = _infer_queries(request)
         for output in request.outputs:
             check_output_name(output.name)

@@ -30,7 +30,7 @@ from mp_rbfn.kernel.errors import (
 )
 from mp_rbfn.service.core.dataplane import InferenceCore, Prediction
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
-from mp_rbfn.service.core.v2 import V2Codec
+from mp_rbfn.service.transports.rest_v2 import register_v2_routes
 
 log = logging.getLogger(__name__)
 
@@ -231,7 +231,6 @@ def create_app(core: InferenceCore) -> FastAPI:
         version=__version__,
         description="Learned vehicle motion primitives (MP-RBFN): trajectories for (v0, delta0, xf, yf, thetaf).",
     )
-    v2 = V2Codec(core)
 
     @app.exception_handler(MpRbfnError)
     async def _domain_error(request: Request, exc: MpRbfnError) -> JSONResponse:
@@ -295,9 +294,7 @@ def create_app(core: InferenceCore) -> FastAPI:
 
     @app.get("/v1/models/{name}", summary="A model's versions and the newest version's manifest")
     async def model(name: str) -> dict[str, Any]:
-        loaded = core.store.get(name)
-        versions = sorted(core.store.snapshot.get(name, {}))
-        return {"name": name, "versions": versions, "newest": loaded.version, "manifest": loaded.manifest}
+        return core.describe_model(name)
 
     @app.get("/v1/models/{name}/versions/{version}", summary="One version's manifest")
     async def model_version(name: str, version: int) -> dict[str, Any]:
@@ -307,7 +304,7 @@ def create_app(core: InferenceCore) -> FastAPI:
     async def metrics() -> Response:
         return Response(core.metrics.exposition(), media_type=core.metrics.content_type)
 
-    v2.register(app)
+    register_v2_routes(app, core)
     return app
 
 

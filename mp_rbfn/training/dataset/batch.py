@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES
-
-_WORKER_OCP: object | None = None
 
 
 @dataclass(frozen=True)
@@ -37,18 +36,12 @@ class BatchResult:
         }
 
 
-def _init_worker(solver: str, max_iter: int) -> None:
-    global _WORKER_OCP
-    from mp_rbfn.training.ocp import JerkOptimalOcp
+def _solve_chunk(
+    chunk: np.ndarray, solver: str, max_iter: int
+) -> list[tuple[bool, np.ndarray, str, int, float, float]]:
+    from mp_rbfn.training.ocp import cached_ocp
 
-    _WORKER_OCP = JerkOptimalOcp(solver, max_iter=max_iter)  # type: ignore[arg-type]
-
-
-def _solve_chunk(chunk: np.ndarray) -> list[tuple[bool, np.ndarray, str, int, float, float]]:
-    from mp_rbfn.training.ocp import JerkOptimalOcp
-
-    ocp = _WORKER_OCP
-    assert isinstance(ocp, JerkOptimalOcp)
+    ocp = cached_ocp(solver, max_iter)
     out = []
     for q in chunk:
         s = ocp.solve(q)
@@ -68,14 +61,14 @@ def solve_batch(
     chunks = np.array_split(queries, max(1, min(n, workers * 8)))
     rows: list[tuple[bool, np.ndarray, str, int, float, float]] = []
     if workers == 1:
-        _init_worker(solver, max_iter)
         for chunk in chunks:
-            rows += _solve_chunk(chunk)
+            rows += _solve_chunk(chunk, solver, max_iter)
             if progress:
                 progress(len(chunk))
     else:
-        with cf.ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(solver, max_iter)) as pool:
-            for chunk, part in zip(chunks, pool.map(_solve_chunk, chunks), strict=True):
+        solve = functools.partial(_solve_chunk, solver=solver, max_iter=max_iter)
+        with cf.ProcessPoolExecutor(workers) as pool:
+            for chunk, part in zip(chunks, pool.map(solve, chunks), strict=True):
                 rows += part
                 if progress:
                     progress(len(chunk))

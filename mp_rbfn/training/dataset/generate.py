@@ -15,11 +15,8 @@ code drives them.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import hashlib
 import json
 import logging
-import os
-import platform
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -28,33 +25,34 @@ from pathlib import Path
 
 import numpy as np
 
-from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json, npz_bytes
+from mp_rbfn.kernel.atomic import atomic_write_json, npz_bytes
 from mp_rbfn.kernel.contract import (
     N_NODES,
     OCP_MAX_ITER,
-    STATE_ORDER,
     THETAF_RANGE_RAD,
-    VEHICLE,
     SamplingGrid,
     initial_state_admissible,
 )
-from mp_rbfn.kernel.errors import MpRbfnError
 from mp_rbfn.training.dataset.domain import steering_values, task_grid
+from mp_rbfn.training.dataset.format import (
+    FORMAT_VERSION,
+    SETTINGS_FILE,
+    SHARD_DIR,
+    GenerationError,
+    TaskCounts,
+    finished_shards,
+    read_counts,
+    shard_paths,
+    write_manifest,
+    write_shard,
+)
 
 log = logging.getLogger(__name__)
 
-SHARD_DIR = "shards"
-SETTINGS_FILE = "settings.json"
-MANIFEST_FILE = "manifest.json"
-FORMAT_VERSION = 1
 PRESETS = ("paper", "continuous")
 # The continuous preset: v0 every 0.5 m/s (each task jittered by up to +-0.25 m/s), this many initial
 # steering values per speed spread over the lateral-acceleration limit, end poses jittered in their cells.
 CONTINUOUS_V0_STEP_M_S = 0.5
-
-
-class GenerationError(MpRbfnError, ValueError):
-    """Bad generator settings or an output directory that belongs to another run."""
 
 
 @dataclass(frozen=True)
@@ -199,40 +197,13 @@ class Task:
         return (self.settings.seed * 1_000_003 + self.index[0]) * 101 + self.index[1]
 
 
-@dataclass
-class TaskCounts:
-    candidates: int = 0  # grid points of the task inside the annulus (restricted to thetaf_range)
-    skipped: int = 0  # rejected by a necessary condition or never reached by the flood
-    attempted: int = 0
-    infeasible: int = 0
-    feasible: int = 0
-    solve_time_s: float = 0.0
-    wall_time_s: float = 0.0
-
-    def add(self, other: TaskCounts) -> None:
-        for key, value in asdict(other).items():
-            setattr(self, key, getattr(self, key) + value)
-
-
 # ----------------------------------------------------------------------------------------------
 # Worker side
 # ----------------------------------------------------------------------------------------------
-_OCP_CACHE: dict[tuple[str, int], object] = {}
-
-
-def _ocp_for(settings: GeneratorSettings) -> object:
-    """One OCP per worker process and solver configuration: built once, reused for every task."""
-    from mp_rbfn.training.ocp import JerkOptimalOcp
-
-    key = (settings.solver, settings.max_iter)
-    if key not in _OCP_CACHE:
-        _OCP_CACHE[key] = JerkOptimalOcp(settings.solver, max_iter=settings.max_iter)  # type: ignore[arg-type]
-    return _OCP_CACHE[key]
-
-
 def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
     """Solve one task; returns (shard name, .npz bytes, counts). Runs in a worker."""
     from mp_rbfn.training.dataset.floodfill import flood_fill
+    from mp_rbfn.training.ocp import cached_ocp
 
     t0 = time.perf_counter()
     settings = task.settings
@@ -240,7 +211,7 @@ def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
     in_theta = (grid.thetaf >= settings.thetaf_range[0] - 1e-9) & (grid.thetaf <= settings.thetaf_range[1] + 1e-9)
     grid.candidate[:, :, ~in_theta] = False
     grid.admissible[:, :, ~in_theta] = False
-    result, attempted = flood_fill(_ocp_for(settings), grid)  # type: ignore[arg-type]
+    result, attempted = flood_fill(cached_ocp(settings.solver, settings.max_iter), grid)
     n_feas = len(result.feasible_queries)
     arrays: dict[str, np.ndarray] = {
         "queries": _stack(result.feasible_queries, (5,)).astype(np.float32),
@@ -323,7 +294,7 @@ def prepare_out_dir(out_dir: Path, settings: GeneratorSettings) -> set[str]:
         atomic_write_json(settings_path, wanted)
     for stale in shard_dir.glob(".*.tmp"):
         stale.unlink()  # a temp file is a write that never completed; its task reruns
-    return {p.stem for p in shard_dir.glob("shard-*.npz")}
+    return finished_shards(out_dir)
 
 
 def _identity(settings: GeneratorSettings) -> dict[str, object]:
@@ -382,7 +353,7 @@ def _generate_locked(
     pending = [t for t in tasks if t.name not in done]
     counts = TaskCounts()
     for name in sorted(done):
-        counts.add(_read_counts(out_dir, name))
+        counts.add(read_counts(out_dir, name))
     t0 = time.perf_counter()
     finished = len(tasks) - len(pending)
     if progress:
@@ -394,15 +365,17 @@ def _generate_locked(
                 executor, pending, 2 * slots, lambda: max_count is not None and counts.feasible >= max_count
             ):
                 tc = TaskCounts(**task_counts)  # type: ignore[arg-type]
-                _write_shard(out_dir, name, payload, tc)
+                write_shard(out_dir, name, payload, tc)
                 counts.add(tc)
                 run_counts.add(tc)
                 finished += 1
                 if progress:
                     progress(finished, counts)
     wall = time.perf_counter() - t0
-    complete = len(list((out_dir / SHARD_DIR).glob("shard-*.npz"))) == len(tasks)
-    content_hash = write_manifest(out_dir, settings, counts, run_wall_s=wall, complete=complete, max_count=max_count)
+    complete = len(shard_paths(out_dir)) == len(tasks)
+    content_hash = write_manifest(
+        out_dir, settings.to_json(), counts, run_wall_s=wall, complete=complete, max_count=max_count
+    )
     return RunSummary(out_dir, counts, len(tasks), len(tasks) - len(pending), finished - (len(tasks) - len(pending)),
                       wall, content_hash)  # fmt: skip
 
@@ -421,72 +394,3 @@ def _run_bounded(
         done, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
         for fut in done:
             yield fut.result()
-
-
-def _write_shard(out_dir: Path, name: str, payload: bytes, counts: TaskCounts) -> None:
-    # Counts go first: a shard without its counts file is never listed, so the two can't disagree.
-    atomic_write_json(out_dir / SHARD_DIR / f"{name}.json", asdict(counts))
-    atomic_write_bytes(out_dir / SHARD_DIR / f"{name}.npz", payload)
-
-
-def _read_counts(out_dir: Path, name: str) -> TaskCounts:
-    return TaskCounts(**json.loads((out_dir / SHARD_DIR / f"{name}.json").read_text()))
-
-
-def dataset_hash(out_dir: Path) -> str:
-    """sha256 over every shard's arrays in name order: equal for equal content, whatever the run."""
-    digest = hashlib.sha256()
-    for path in sorted((Path(out_dir) / SHARD_DIR).glob("shard-*.npz")):
-        digest.update(path.stem.encode())
-        with np.load(path) as data:
-            for key in sorted(data.files):
-                digest.update(key.encode())
-                digest.update(np.ascontiguousarray(data[key]).tobytes())
-    return digest.hexdigest()
-
-
-def write_manifest(
-    out_dir: Path,
-    settings: GeneratorSettings,
-    counts: TaskCounts,
-    run_wall_s: float,
-    complete: bool = True,
-    max_count: int | None = None,
-) -> str:
-    content_hash = dataset_hash(out_dir)
-    import casadi
-
-    manifest = {
-        "format_version": FORMAT_VERSION,
-        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "settings": settings.to_json(),
-        "vehicle": VEHICLE.as_dict(),
-        "state_order": list(STATE_ORDER),
-        "counts": asdict(counts),
-        # False while tasks are missing (interrupted, or stopped by --max-count): resume to complete.
-        "complete": complete,
-        "max_count": max_count,
-        "last_run_wall_time_s": run_wall_s,
-        "shards": sorted(p.stem for p in (out_dir / SHARD_DIR).glob("shard-*.npz")),
-        "content_hash": content_hash,
-        "versions": {
-            "casadi": getattr(casadi, "__version__", "?"),
-            "numpy": np.__version__,
-            "python": platform.python_version(),
-        },
-        "host": {"cpus": os.cpu_count(), "machine": platform.machine()},
-    }
-    atomic_write_json(out_dir / MANIFEST_FILE, manifest)
-    return content_hash
-
-
-def load_dataset(out_dir: Path) -> dict[str, np.ndarray]:
-    """Concatenate all shards: queries [N, 5], trajectories [N, 31, 5], accelerations [N, 31], ..."""
-    parts: dict[str, list[np.ndarray]] = {}
-    for path in sorted((Path(out_dir) / SHARD_DIR).glob("shard-*.npz")):
-        with np.load(path) as data:
-            for key in data.files:
-                parts.setdefault(key, []).append(data[key])
-    if not parts:
-        raise GenerationError(f"{out_dir} holds no shards")
-    return {key: np.concatenate(chunks) for key, chunks in parts.items()}

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import QUERY_FIELDS
-from mp_rbfn.training.dataset.generate import MANIFEST_FILE, SETTINGS_FILE, load_dataset
+from mp_rbfn.training.dataset.format import MANIFEST_FILE, SETTINGS_FILE, load_dataset
 
 # Signs of the reflection y -> -y: queries (v0, delta0, xf, yf, thetaf), states (x, y, v, delta, theta).
 _QUERY_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, -1.0])

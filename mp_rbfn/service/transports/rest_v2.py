@@ -1,0 +1,78 @@
+"""The Open Inference Protocol v2 over REST: routes only, over ``InferenceCore`` and the v2 codec.
+
+Health (``/v2/health/live``, ``/v2/health/ready``), server and model metadata, readiness and inference
+with the binary tensor data extension (``core/v2.py`` decodes and encodes; nothing here knows tensors).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request, Response
+
+from mp_rbfn.service.core.dataplane import InferenceCore
+from mp_rbfn.service.core.v2 import (
+    HEADER_LENGTH,
+    decode_request,
+    encode_reply,
+    model_metadata,
+    parse_version,
+    server_metadata,
+    split_body,
+)
+
+
+def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
+    """Add the v2 routes to ``app``; domain errors propagate to the app's one exception handler."""
+
+    @app.get("/v2/health/live", summary="v2: the server process is up")
+    async def live() -> Response:
+        return Response(status_code=200)
+
+    @app.get("/v2/health/ready", summary="v2: at least one model is loaded and the server is not draining")
+    async def ready() -> Response:
+        return Response(status_code=200 if core.ready else 503)
+
+    @app.get("/v2", summary="v2: server metadata")
+    async def metadata() -> dict[str, Any]:
+        return server_metadata()
+
+    @app.get("/v2/models/{name}", summary="v2: model metadata")
+    async def model(name: str) -> dict[str, Any]:
+        return model_metadata(core, name, None)
+
+    @app.get("/v2/models/{name}/versions/{version}", summary="v2: model metadata of one version")
+    async def model_version(name: str, version: str) -> dict[str, Any]:
+        return model_metadata(core, name, parse_version(version))
+
+    @app.get("/v2/models/{name}/ready", summary="v2: model readiness")
+    async def model_ready(name: str) -> Response:
+        core.resolve(name)
+        return Response(status_code=200)
+
+    @app.get("/v2/models/{name}/versions/{version}/ready", summary="v2: readiness of one version")
+    async def version_ready(name: str, version: str) -> Response:
+        core.resolve(name, parse_version(version))
+        return Response(status_code=200)
+
+    async def infer(request: Request, name: str, version: int | None) -> Response:
+        core.resolve(name, version)  # an unknown model is NOT_FOUND whatever the body
+        header, binary = split_body(await request.body(), request.headers.get(HEADER_LENGTH))
+        queries, wants_binary = decode_request(header, binary)
+        strict = (header.get("parameters") or {}).get("strict")
+        result = await core.predict(
+            queries, model=name, version=version, strict=bool(strict) if strict is not None else None,
+            transport="rest-v2",
+        )  # fmt: skip
+        body, head_length = encode_reply(header, result.model, result.version, result.trajectories, wants_binary)
+        if head_length is None:
+            return Response(body, media_type="application/json")
+        return Response(body, media_type="application/octet-stream", headers={HEADER_LENGTH: str(head_length)})
+
+    @app.post("/v2/models/{name}/infer", summary="v2: inference on the newest version")
+    async def infer_newest(request: Request, name: str) -> Response:
+        return await infer(request, name, None)
+
+    @app.post("/v2/models/{name}/versions/{version}/infer", summary="v2: inference on one version")
+    async def infer_version(request: Request, name: str, version: str) -> Response:
+        return await infer(request, name, parse_version(version))

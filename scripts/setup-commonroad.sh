@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Opt-in: the CommonRoad side of `mp-rbfn drive` (commonroad-io, commonroad-drivability-checker) in its own
+# virtual environment, .venv/commonroad (MPRBFN_COMMONROAD_ENV overrides). Not part of scripts/setup.sh nor of
+# the server image: commonroad-io pins protobuf 3.20.2, the project's gRPC stack needs protobuf 6, so the
+# CommonRoad code runs there as a worker that `mp-rbfn drive` talks to over a pipe (docs/commonroad.md).
+# Idempotent: a second run with the environment in place only checks it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ENV_DIR="${MPRBFN_COMMONROAD_ENV:-.venv/commonroad}"
+if ! "$ENV_DIR/bin/python" -c "import commonroad, commonroad_dc" 2>/dev/null; then
+    python3 -m venv "$ENV_DIR"
+    "$ENV_DIR/bin/python" -m pip install --quiet --upgrade pip
+    "$ENV_DIR/bin/python" -m pip install --quiet -c constraints-commonroad.txt \
+        commonroad-io commonroad-drivability-checker commonroad-vehicle-models protobuf
+fi
+"$ENV_DIR/bin/python" -c "import commonroad, commonroad_dc.feasibility.solution_checker; print('commonroad env ok:', '$ENV_DIR')"
