@@ -126,6 +126,44 @@ def initial_state_admissible(
     return steerable & (lateral <= vehicle.a_max_lat_m_s2 * (1.0 + 1e-9))
 
 
+# The initial-steering support of a model's training data (SPEC "Answers a planner can trust": in_domain):
+# per v0 bin of this width, the [min, max] delta0 of the training queries. A query is supported when its
+# delta0 lies in the union of its bin's and the two neighbouring bins' ranges, widened by the margin.
+STEERING_SUPPORT_BIN_M_S = 0.5
+STEERING_SUPPORT_MARGIN_RAD = 0.01
+
+
+def steering_support(queries: np.ndarray, bin_m_s: float = STEERING_SUPPORT_BIN_M_S) -> dict[str, object]:
+    """Per-speed initial-steering range of training queries [N, 5] (None where a bin holds no data)."""
+    q = np.asarray(queries, dtype=np.float64)
+    n_bins = int(np.ceil(VEHICLE.v_max_m_s / bin_m_s))
+    index = np.clip((q[:, 0] / bin_m_s).astype(np.int64), 0, n_bins - 1)
+    lo, hi = np.full(n_bins, np.inf), np.full(n_bins, -np.inf)
+    np.minimum.at(lo, index, q[:, 1])
+    np.maximum.at(hi, index, q[:, 1])
+    empty = ~np.isfinite(lo)
+    return {
+        "v0_bin_m_s": bin_m_s,
+        "delta0_min_rad": [None if e else round(float(v), 6) for v, e in zip(lo, empty, strict=True)],
+        "delta0_max_rad": [None if e else round(float(v), 6) for v, e in zip(hi, empty, strict=True)],
+    }
+
+
+def within_steering_support(
+    v0: np.ndarray, delta0: np.ndarray, support: dict[str, object], margin_rad: float = STEERING_SUPPORT_MARGIN_RAD
+) -> np.ndarray:
+    """[N] bool: delta0 inside the training data's steering range at (about) this speed, see above."""
+    width = float(support["v0_bin_m_s"])  # type: ignore[arg-type]
+    lo = np.array([np.inf if v is None else v for v in support["delta0_min_rad"]], dtype=np.float64)  # type: ignore[attr-defined]
+    hi = np.array([-np.inf if v is None else v for v in support["delta0_max_rad"]], dtype=np.float64)  # type: ignore[attr-defined]
+    pad_lo, pad_hi = np.concatenate([[np.inf], lo, [np.inf]]), np.concatenate([[-np.inf], hi, [-np.inf]])
+    index = np.clip((np.asarray(v0, dtype=np.float64) / width).astype(np.int64), 0, lo.size - 1) + 1
+    near_lo = np.minimum.reduce([pad_lo[index - 1], pad_lo[index], pad_lo[index + 1]])
+    near_hi = np.maximum.reduce([pad_hi[index - 1], pad_hi[index], pad_hi[index + 1]])
+    d = np.asarray(delta0, dtype=np.float64)
+    return (d >= near_lo - margin_rad) & (d <= near_hi + margin_rad)
+
+
 def r_min(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
     """Paper eq. 16: stopping distance at full braking, v0^2 / (2 |a_min|) [m]."""
     v = np.asarray(v0, dtype=np.float64)

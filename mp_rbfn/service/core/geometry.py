@@ -7,7 +7,15 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import VEHICLE, SamplingGrid, lateral_acceleration, r_max, r_min
+from mp_rbfn.kernel.contract import (
+    QUERY_FIELDS,
+    VEHICLE,
+    SamplingGrid,
+    lateral_acceleration,
+    r_max,
+    r_min,
+    within_steering_support,
+)
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
 
 _GRID = SamplingGrid()
@@ -22,25 +30,35 @@ class InputDomain:
     delta0_rad: tuple[float, float] = (-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad)
     thetaf_rad: tuple[float, float] = (_GRID.thetaf_min, _GRID.thetaf_max)
     a_max_lat_m_s2: float = VEHICLE.a_max_lat_m_s2
+    # Rule data-support-v1 (manifests of models trained since): the training data's extent per query field
+    # ([min, max], keys of QUERY_FIELDS) and its per-speed initial-steering range (kernel steering_support).
+    extent: dict[str, tuple[float, float]] | None = None
+    steering: dict[str, Any] | None = None
 
     @staticmethod
     def from_manifest(domain: dict[str, Any]) -> InputDomain:
         default = InputDomain()
+        steering = domain.get("steering_support")
+        extent = domain.get("data_extent") if steering is not None else None
         return InputDomain(
             v0_m_s=tuple(domain.get("v0_m_s", default.v0_m_s)),
             delta0_rad=tuple(domain.get("delta0_rad", default.delta0_rad)),
             thetaf_rad=tuple(domain.get("thetaf_rad", default.thetaf_rad)),
             a_max_lat_m_s2=float(domain.get("a_max_lat_m_s2", default.a_max_lat_m_s2)),
+            extent={k: (float(v[0]), float(v[1])) for k, v in extent.items()} if extent else None,
+            steering=steering,
         )
 
     def contains(self, queries: np.ndarray) -> np.ndarray:
         """[N] bool for queries [N, 5]: speed, steering and final-yaw ranges, the g-g ellipse at t = 0,
-        and the reachable annulus r_min(v0) <= |(xf, yf)| <= r_max(v0) of paper eqs. 16-17."""
+        the reachable annulus r_min(v0) <= |(xf, yf)| <= r_max(v0) of paper eqs. 16-17 and, for models
+        whose manifest records it, the support of the training data (extent of every field and the
+        initial-steering range covered at that speed)."""
         q = np.asarray(queries, dtype=np.float64)
         v0, d0, xf, yf, thf = q.T
         radius = np.hypot(xf, yf)
         lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5))
-        return (
+        inside = (
             _within(v0, self.v0_m_s)
             & _within(d0, self.delta0_rad)
             & _within(thf, self.thetaf_rad)
@@ -48,6 +66,13 @@ class InputDomain:
             & (radius >= r_min(v0) - _EPS)
             & (radius <= r_max(v0) + _EPS)
         )
+        if self.extent is not None:
+            for column, name in enumerate(QUERY_FIELDS):
+                if name in self.extent:
+                    inside &= _within(q[:, column], self.extent[name])
+        if self.steering is not None:
+            inside &= within_steering_support(v0, d0, self.steering)
+        return inside
 
 
 def _within(x: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:

@@ -25,18 +25,23 @@ from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingEr
 
 log = logging.getLogger(__name__)
 
-# The SPEC domain rule the server evaluates for ``in_domain`` (service side, no torch).
-DOMAIN_RULE = "spec-annulus-v1"
+# The domain rule the server evaluates for ``in_domain`` (service side, no torch): the SPEC ranges and
+# annulus, and the training data's support (extent, per-speed steering range) where the run recorded it.
+DOMAIN_RULE = "data-support-v1"
+LEGACY_DOMAIN_RULE = "spec-annulus-v1"
 
 
 def input_domain(data: dict[str, Any]) -> dict[str, Any]:
     """The domain the model was trained on: SPEC ranges and the annulus rule, and the data's extent."""
     ranges = data.get("extent", {})
+    support = data.get("steering_support")
     return {
-        "rule": DOMAIN_RULE,
+        "rule": DOMAIN_RULE if support is not None else LEGACY_DOMAIN_RULE,
         "description": "0 <= v0 <= v_max; v0^2 tan|delta0| / wheelbase <= a_max_lat; "
         "r_min(v0) <= hypot(xf, yf) <= r_max(v0) (paper eqs. 16-17, r_max capped by v_max); "
-        "thetaf within thetaf_rad",
+        "thetaf within thetaf_rad; every field within data_extent; delta0 within the steering_support "
+        "range of the training data at that speed (+- one v0 bin, + 0.01 rad)",
+        "steering_support": support,
         "v0_m_s": [0.0, VEHICLE.v_max_m_s],
         "delta0_rad": [-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad],
         "thetaf_rad": list(THETAF_RANGE_RAD),

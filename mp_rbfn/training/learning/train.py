@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
+from mp_rbfn.kernel.contract import steering_support
 from mp_rbfn.kernel.errors import MpRbfnError
 from mp_rbfn.training.learning.data import Dataset, extent, mirrored, split
 from mp_rbfn.training.learning.metrics import trajectory_errors
@@ -194,7 +195,8 @@ class Trainer:
             "validation": len(self.parts.val),
             "test": len(self.parts.test),
             "data_hash": data_hash(data),
-            "extent": extent(data.queries),
+            "extent": extent(self.train.queries),
+            "steering_support": steering_support(self.train.queries),
             **(data_info or {}),
         }
         torch.manual_seed(config.seed)

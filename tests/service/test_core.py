@@ -1,0 +1,89 @@
+"""The inference core and the REST app in process (no sockets): the one door every transport goes through.
+
+The real-server tests (test_rest.py, test_grpc.py) show the same behaviour over the wire; these pin the
+core's own contract and let a failure point at the core rather than at a transport.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import httpx
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from mp_rbfn.kernel.errors import InvalidQueryError, ModelNotFoundError
+from mp_rbfn.service.core.dataplane import InferenceCore
+from mp_rbfn.service.core.geometry import GridSpec
+from mp_rbfn.service.settings import ServeSettings
+from mp_rbfn.service.transports.rest import create_app
+from tests.service.conftest import MODEL, publish_small, sample_queries
+
+
+@pytest.fixture(scope="module")
+def registry(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("core-models")
+    publish_small(root, seed=3)
+    publish_small(root, seed=4)
+    return root
+
+
+def run_with_core(registry: Path, body: object) -> object:
+    """Start a core on ``registry``, run ``await body(core)``, drain it."""
+
+    async def main() -> object:
+        core = InferenceCore(ServeSettings.load(models_dir=registry, threads=1))
+        await core.start()
+        try:
+            return await body(core)  # type: ignore[operator]
+        finally:
+            await core.drain(1.0)
+
+    return asyncio.run(main())
+
+
+def test_the_core_serves_every_version_and_matches_bare_onnxruntime(registry: Path) -> None:
+    queries = sample_queries(40, seed=5)
+
+    async def body(core: InferenceCore) -> None:
+        assert core.ready and core.versions(MODEL) == [1, 2]
+        assert core.resolve(MODEL) == (MODEL, 2)
+        for version in (1, 2):
+            got = await core.predict(queries, version=version)
+            bare = ort.InferenceSession(str(registry / MODEL / str(version) / "model.onnx"))
+            np.testing.assert_allclose(got.trajectories, bare.run(None, {"queries": queries})[0], atol=1e-6)
+        described = core.describe_model(MODEL)
+        assert described["versions"] == [1, 2] and described["newest"] == 2
+        with pytest.raises(ModelNotFoundError):
+            core.resolve("no-such-model")
+        with pytest.raises(InvalidQueryError, match="v0"):
+            await core.predict([[-1.0, 0.0, 10.0, 0.0, 0.0]])
+
+    run_with_core(registry, body)
+
+
+def test_the_core_builds_a_grid_inside_the_domain(registry: Path) -> None:
+    async def body(core: InferenceCore) -> None:
+        result = await core.predict_grid(GridSpec(v0=10.0, delta0=0.0))
+        assert len(result.queries) > 100 and result.in_domain.all()
+        assert result.trajectories.shape == (len(result.queries), 31, 5)
+
+    run_with_core(registry, body)
+
+
+def test_the_rest_app_in_process_maps_domain_errors_once(registry: Path) -> None:
+    async def body(core: InferenceCore) -> None:
+        transport = httpx.ASGITransport(app=create_app(core))
+        async with httpx.AsyncClient(transport=transport, base_url="http://app") as client:
+            ok = await client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]})
+            assert ok.status_code == 200 and ok.json()["version"] == 2
+            bad = await client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2]]})
+            assert bad.status_code == 400 and "at least 5 items" in bad.json()["error"]
+            missing = await client.get("/v1/models/nope")
+            assert missing.status_code == 404 and "nope" in missing.json()["error"]
+            ready = await client.get("/v2/health/ready")
+            assert ready.status_code == 200
+
+    run_with_core(registry, body)
