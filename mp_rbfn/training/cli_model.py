@@ -10,6 +10,8 @@ from typing import Any
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME
 
+OFFGRID_FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "offgrid.npz"
+
 TRAIN_HELP = """\
 Train MP-RBFN (or one of the paper's comparison models) on a generated dataset.
 
@@ -117,6 +119,91 @@ def register(sub: Any) -> None:
     ev.add_argument("--batch-size", type=int, default=256, help="minibatch size (default: 256)")
     ev.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
     ev.set_defaults(handler=run_evaluate)
+    _register_offgrid(sub)
+
+
+OFFGRID_HELP = """\
+Score published model versions on the off-grid test set: OCP solutions of queries drawn at random
+over the continuous domain (any v0, any delta0 inside the lateral-acceleration limit, end poses off the
+lattice), independent of the training generator. Runs each version through onnxruntime as the server
+does; reports the mean position error by v0 band, straight vs steered starts, mean / p95 / p99 / max,
+velocity and heading errors, and the share the model calls in-domain; plots error against v0.
+
+examples:
+  mp-rbfn offgrid --versions 1 2                                # print the tables
+  mp-rbfn offgrid --versions 1 2 --out-md docs/offgrid.md --plot docs/img/offgrid_error_vs_v0.png
+"""
+
+TESTSET_HELP = """\
+Build an off-grid test set: draw --candidates queries over the continuous domain
+(mp_rbfn/training/dataset/offgrid.py says how), skip those that fail a sound necessary condition, solve
+the rest cold with the OCP and write the feasible solutions and the infeasible queries to an .npz.
+The repository's copy is tests/fixtures/offgrid.npz (6 500 candidates, seed 0).
+"""
+
+
+def _register_offgrid(sub: Any) -> None:
+    off = sub.add_parser(
+        "offgrid", help="score published models on the off-grid test set", description=OFFGRID_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    off.add_argument("--models-dir", type=Path, default=REPO_MODELS_DIR, help="the registry (default: the repo's)")
+    off.add_argument("--name", default=DEFAULT_MODEL_NAME, help=f"model name (default: {DEFAULT_MODEL_NAME})")
+    off.add_argument("--versions", type=int, nargs="+", required=True, help="the versions to score, side by side")
+    off.add_argument("--testset", type=Path, default=OFFGRID_FIXTURE, help="the test set (default: the fixture)")
+    off.add_argument("--out-md", type=Path, default=None, help="also write the tables (and a .json) here")
+    off.add_argument("--plot", type=Path, default=None, help="write the error-against-v0 plot here (.png)")
+    off.set_defaults(handler=run_offgrid)
+
+    ts = sub.add_parser(
+        "testset", help="build an off-grid test set (OCP solves)", description=TESTSET_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    ts.add_argument("--out", type=Path, required=True, help="the .npz to write")
+    ts.add_argument("--candidates", type=int, default=6500, help="queries to draw (default: %(default)s)")
+    ts.add_argument("--seed", type=int, default=0, help="seed of the draw (default: %(default)s)")
+    ts.add_argument("--workers", type=int, default=1, help="solver processes (default: %(default)s)")
+    ts.set_defaults(handler=run_testset)
+
+
+def run_offgrid(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+    import time
+
+    from mp_rbfn.kernel.atomic import atomic_write_bytes
+    from mp_rbfn.training.dataset.offgrid import load_testset
+    from mp_rbfn.training.paper.offgrid import evaluate_version, plot_error_vs_speed, report_markdown, to_json
+
+    testset = load_testset(args.testset)
+    reports = [evaluate_version(args.models_dir, args.name, v, testset) for v in args.versions]
+    command = "mp-rbfn " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    text = report_markdown(reports, testset, command, time.strftime("%Y-%m-%d"))
+    print(text)
+    if args.out_md is not None:
+        atomic_write_bytes(args.out_md, text.encode())
+        atomic_write_bytes(args.out_md.with_suffix(".json"), to_json(reports).encode())
+    if args.plot is not None:
+        plot_error_vs_speed(reports, testset["queries"], args.plot)
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def run_testset(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from mp_rbfn.training.dataset.offgrid import build_testset, write_testset
+
+    if args.candidates < 1 or args.workers < 1:
+        from mp_rbfn.training.learning.train import TrainingError
+
+        raise TrainingError("--candidates and --workers must be >= 1")
+    with tqdm(total=args.candidates, unit="query", desc="testset", mininterval=5) as bar:
+        arrays = build_testset(args.candidates, seed=args.seed, workers=args.workers, progress=bar.update)
+    write_testset(args.out, arrays)
+    print(f"{args.out}: {len(arrays['queries'])} feasible, {len(arrays['infeasible_queries'])} infeasible, "
+          f"{len(arrays['screened_queries'])} screened out")  # fmt: skip
+    return 0
 
 
 def train_config(args: argparse.Namespace) -> Any:
