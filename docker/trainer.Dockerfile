@@ -5,6 +5,7 @@
 # Build from the repository root:
 #
 #   docker build -f docker/trainer.Dockerfile -t mp-rbfn-trainer .
+#   docker build -f docker/trainer.Dockerfile --build-arg TORCH_FIND_LINKS=<dir or URL> -t mp-rbfn-trainer .  # see below
 #   docker run --rm -v mp-rbfn_data:/work/data mp-rbfn-trainer generate --out /work/data/quick --v0 5 8 --fraction 0.2
 #
 # Datasets and runs go to /work/data, published models to /srv/models (both volumes).
@@ -21,9 +22,20 @@ RUN pip install --no-cache-dir pip==26.3
 
 WORKDIR /src
 COPY constraints.txt ./
-# torch first, in a layer of its own (the largest; it changes only with the pin): the CPU build from
-# PyTorch's CPU index. The version is constraints.txt's pin; the `torch` of the train extra is then satisfied.
-RUN pip install --no-cache-dir -c constraints.txt --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+# torch first, in a layer of its own (the largest; it changes only with the pin): the CPU build. The version is
+# constraints.txt's pin; the `torch` of the train extra is then satisfied. Where it comes from is a build arg:
+#   TORCH_INDEX_URL   PyTorch's CPU wheel index (the default)
+#   TORCH_FIND_LINKS  instead, a directory or URL holding the wheel (pip --find-links, no index: nothing else
+#                     can be picked), e.g. with podman a host directory mounted into the build:
+#                     podman build -v /opt/wheels:/wheels:ro --build-arg TORCH_FIND_LINKS=/wheels ...
+#                     torch's own dependencies then come from PyPI in the next layer.
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG TORCH_FIND_LINKS=""
+RUN if [ -n "$TORCH_FIND_LINKS" ]; then \
+        pip install --no-cache-dir -c constraints.txt --no-index --find-links "$TORCH_FIND_LINKS" --no-deps torch==2.13.0; \
+    else \
+        pip install --no-cache-dir -c constraints.txt --index-url "$TORCH_INDEX_URL" torch==2.13.0; \
+    fi
 
 # The other dependencies, from pyproject.toml alone: rebuilt only when it or the pins change.
 COPY pyproject.toml ./

@@ -117,21 +117,45 @@ def healthcheck_cmd(path: Path) -> list[str]:
     return json.loads(args[args.index("CMD ") + 4 :])
 
 
+SHELL_SEPARATORS = {";", "&&", "||", "|", "&"}
+SHELL_KEYWORDS = {"if", "then", "else", "elif", "fi", "do", "done"}
+
+
 def shell_commands(path: Path) -> list[list[str]]:
-    """Every command of every RUN (split on &&), as words, output redirections removed."""
+    """Every command of every RUN (split on &&, ||, ;, |; if/then/else/fi dropped), as words, redirections removed."""
     commands = []
     for i in parse_dockerfile(path):
         if i.keyword != "RUN":
             continue
-        for part in i.args.split("&&"):
-            words = shlex.split(part)
+        lexer = shlex.shlex(i.args, posix=True, punctuation_chars=";&|")
+        lexer.whitespace_split = True
+        words: list[str] = []
+        for token in [*lexer, ";"]:
+            if token not in SHELL_SEPARATORS:
+                words.append(token)
+                continue
+            while words and words[0] in SHELL_KEYWORDS:
+                words.pop(0)
             cut = [n for n, w in enumerate(words) if w.startswith(">")]
-            commands.append(words[: cut[0]] if cut else words)
+            words = words[: cut[0]] if cut else words
+            if words:
+                commands.append(words)
+            words = []
     return commands
 
 
+def build_args(path: Path) -> dict[str, str]:
+    """ARG name -> default (empty when it has none)."""
+    found = {}
+    for i in parse_dockerfile(path):
+        if i.keyword == "ARG":
+            name, _, value = i.args.partition("=")
+            found[name] = shlex.split(value)[0] if value.strip() else ""
+    return found
+
+
 VALUE_OPTIONS = {"-c", "--constraint", "-r", "--requirement", "--index-url", "-i", "--extra-index-url",
-                 "--build-constraint", "-w", "--wheel-dir"}  # fmt: skip
+                 "--build-constraint", "-w", "--wheel-dir", "--find-links", "-f"}  # fmt: skip
 
 
 @dataclass
@@ -498,14 +522,24 @@ def test_the_server_image_installs_only_the_serve_extra() -> None:
 
 
 def test_the_trainer_image_installs_the_pinned_cpu_torch_first() -> None:
+    """torch's source is a build arg: PyPI's CUDA build can never be picked (no PyPI index in either form)."""
     assert extras_installed(TRAINER_DOCKERFILE) == {"train", "serve"}  # serve: the CLI's settings, publish's parity
     assert packages_named(TRAINER_DOCKERFILE) == {"pip", "torch"}
     installs = pip_installs(TRAINER_DOCKERFILE)
-    torch_at = next(n for n, i in enumerate(installs) if any(t.startswith("torch") for t in i.targets))
-    assert installs[torch_at].targets == [pinned("torch")]
-    assert installs[torch_at].options["--index-url"] == ["https://download.pytorch.org/whl/cpu"]
-    assert installs[torch_at].options["-c"] == ["constraints.txt"]
-    assert torch_at < next(n for n, i in enumerate(installs) if "-r" in i.options)
+    torch = [n for n, i in enumerate(installs) if any(t.startswith("torch") for t in i.targets)]
+    assert len(torch) == 2, "one install from find-links, the other from the index"
+    by_links, by_index = (installs[n] for n in torch)
+    for install in (by_index, by_links):
+        assert install.targets == [pinned("torch")] and install.options["-c"] == ["constraints.txt"]
+    args = build_args(TRAINER_DOCKERFILE)
+    assert by_index.options["--index-url"] == ["$TORCH_INDEX_URL"]
+    assert args["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"  # the default: PyTorch's CPU index
+    assert by_links.options["--find-links"] == ["$TORCH_FIND_LINKS"] and "--no-index" in by_links.flags
+    assert "--no-deps" in by_links.flags  # a wheel directory need hold torch only; its dependencies come next
+    assert args["TORCH_FIND_LINKS"] == ""  # the alternative, off by default
+    text = TRAINER_DOCKERFILE.read_text()
+    assert 'if [ -n "$TORCH_FIND_LINKS" ]; then' in text
+    assert max(torch) < next(n for n, i in enumerate(installs) if "-r" in i.options)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -646,7 +680,8 @@ def test_dockerignore_keeps_what_the_images_copy_and_drops_the_rest() -> None:
     for dropped in (".venv/bin/python", ".git/HEAD", "data/full/manifest.json", "runs/default/model.pt",
                     "service/__pycache__/core.cpython-311.pyc", ".mypy_cache/x", ".pytest_cache/x", ".ruff_cache/x",
                     "mp_rbfn/service/grpc_gen/inference/grpc_service_pb2.py", "mp_rbfn/service/grpc_gen/_pool.py",
-                    "mp_rbfn.egg-info/PKG-INFO", "models/mp-rbfn/.publish.lock"):  # fmt: skip
+                    "mp_rbfn.egg-info/PKG-INFO", "models/mp-rbfn/.publish.lock", "models/notes.txt",
+                    "models/mp-rbfn/99999/model.onnx", "models/experiment/1/model.onnx"):  # fmt: skip
         assert dockerignore_excludes(dropped, patterns), f"{dropped} would be in the build context"
     copied: set[str] = set()
     for path in DOCKERFILES:
@@ -654,12 +689,15 @@ def test_dockerignore_keeps_what_the_images_copy_and_drops_the_rest() -> None:
             if i.keyword == "COPY" and "--from=" not in i.args:
                 copied.update(w for w in i.args.split()[:-1] if not w.startswith("--"))
     leftovers = re.compile(r"models/.*/(\.publish\.lock|\.staging-[^/]*(/.*)?)")  # a publisher's, dropped above
+    shipped = shipped_versions()
     for source in sorted(copied):
         files = [ROOT / source] if (ROOT / source).is_file() else sorted((ROOT / source).rglob("*"))
         files = [f for f in files if f.is_file() and is_source(f)]
         assert files, f"{source}: copied by a Dockerfile but missing"
         for rel in (f.relative_to(ROOT).as_posix() for f in files):
-            if not leftovers.fullmatch(rel):
+            if rel.startswith("models/") and not any(rel.startswith(f"models/{v}/") for v in shipped):
+                assert dockerignore_excludes(rel, patterns), f"{rel}: not an allow-listed version, yet it would ship"
+            elif not leftovers.fullmatch(rel):
                 assert not dockerignore_excludes(rel, patterns), f"{rel}: copied, yet .dockerignore drops it"
     assert {"models/", "protos/"} <= copied
 
@@ -675,3 +713,35 @@ def test_every_package_of_the_project_is_copied_into_the_image(dockerfile: str) 
     assert packages == FIRST_PARTY
     for package in packages:
         assert f"COPY {package}/ {package}/" in text, f"{dockerfile} does not copy {package}/"
+
+
+def shipped_versions() -> list[str]:
+    """The model versions the images ship: .dockerignore's `!models/<name>/<version>` lines."""
+    lines = (ROOT / ".dockerignore").read_text().splitlines()
+    return [m.group(1) for line in lines if (m := re.fullmatch(r"!models/([^/*]+/\d+)/?", line.strip()))]
+
+
+def test_the_images_ship_only_the_allow_listed_model_versions() -> None:
+    """models/ also holds local experiments: .dockerignore excludes all of it but the versions it names (the one
+    place to change when another version ships, e.g. a newly promoted default)."""
+    lines = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()]
+    patterns = [line for line in lines if line and not line.startswith("#")]
+    shipped = shipped_versions()
+    assert shipped, ".dockerignore ships no model version"
+    for version in shipped:
+        for name in ("model.onnx", "manifest.json"):
+            assert (ROOT / "models" / version / name).is_file(), f"allow-listed models/{version} lacks {name}"
+            assert not dockerignore_excludes(f"models/{version}/{name}", patterns)
+    name, number = shipped[0].split("/")
+    assert dockerignore_excludes(f"models/{name}/{int(number) + 1000}/model.onnx", patterns)
+    assert patterns.index("models/*") < min(patterns.index(f"!models/{v}") for v in shipped)
+
+
+def test_the_container_smoke_test_runs_in_ci() -> None:
+    smoke = ROOT / "scripts" / "container-smoke.sh"
+    assert smoke.is_file() and os.access(smoke, os.X_OK)
+    assert "scripts/container-smoke.sh" in (ROOT / ".ci" / "run").read_text()
+    text = smoke.read_text()
+    for dockerfile in ("docker/server.Dockerfile", "docker/trainer.Dockerfile"):
+        assert f"-f {dockerfile}" in text
+    assert "trap cleanup EXIT" in text
