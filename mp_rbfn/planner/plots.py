@@ -64,7 +64,7 @@ def _view(result: DemoResult) -> tuple[float, float, float, float]:
 def plot_still(result: DemoResult, path: Path, fan_times_s: tuple[float, ...] = (0.0, 2.0, 4.0, 6.0)) -> Path:
     """Road, candidate fans at a few times, the ego's executed path and the obstacles' paths with markers
     every 0.5 s and footprints every second; below, speed and lateral acceleration over time."""
-    from mp_rbfn.planner.costs import lateral_acceleration
+    from mp_rbfn.kernel.contract import lateral_acceleration
 
     plt = _pyplot()
     sc = result.scenario

@@ -230,7 +230,8 @@ def _solve_file(args: argparse.Namespace) -> int:
 def run_generate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from mp_rbfn.training.dataset.generate import GeneratorSettings, TaskCounts, generate
+    from mp_rbfn.training.dataset.format import TaskCounts
+    from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
 
     settings = GeneratorSettings.for_preset(
         args.preset, v0_range=tuple(args.v0), delta0_range=tuple(args.delta0),

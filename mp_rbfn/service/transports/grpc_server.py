@@ -29,7 +29,7 @@ from google.protobuf.message import DecodeError, Message
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS
+from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME, QUERY_FIELDS
 from mp_rbfn.kernel.errors import (
     InvalidQueryError,
     MalformedRequestError,
@@ -40,8 +40,6 @@ from mp_rbfn.kernel.errors import (
 from mp_rbfn.service.core.dataplane import InferenceCore, Prediction
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.core.v2 import (
-    INPUT_NAME,
-    OUTPUT_NAME,
     check_output_name,
     decode_input,
     model_metadata,

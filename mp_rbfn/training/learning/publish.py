@@ -11,7 +11,9 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import (
+    INPUT_NAME,
     JERK_NORMALISATION_M_S3,
+    OUTPUT_NAME,
     QUERY_FIELDS,
     STATE_ORDER,
     THETAF_RANGE_RAD,
@@ -19,7 +21,7 @@ from mp_rbfn.kernel.contract import (
     VEHICLE,
 )
 from mp_rbfn.service.registry import ModelVersion, publish
-from mp_rbfn.training.learning.export import INPUT_NAME, OPSET, OUTPUT_NAME, check_parity, export_onnx
+from mp_rbfn.training.learning.export import OPSET, check_parity, export_onnx
 from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
 from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, load_model
 
