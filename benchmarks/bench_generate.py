@@ -1,0 +1,167 @@
+"""Dataset generation throughput on a fixed slice of the grid, and the projected time for the whole grid.
+
+``mp_rbfn.training.dataset.generate.generate`` on the slice v0 10..12 m/s, delta0 -0.1..0.1 rad (``--quick``: one
+task at v0 4 m/s) into a temporary directory with N worker processes: feasible MPs per second, infeasible solves per
+feasible MP, the workers' CPU time, and the whole grid's time at this rate (measured) and at full occupancy (the
+CPU-time rate times the workers, i.e. no waiting for a busy core).
+
+    .venv/bin/python benchmarks/bench_generate.py [--quick] [--workers 2] [--write-docs]
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import common
+
+from mp_rbfn.training.dataset.generate import GeneratorSettings, RunSummary, generate
+
+GRID_FEASIBLE_MPS = 2.6e6  # SPEC "The sampling domain": about 2.6 million feasible grid points
+TARGET_MPS_PER_S = 250.0
+TARGET_GRID_HOURS = 3.0
+FULL_SLICE = GeneratorSettings(v0_range=(10.0, 12.0), delta0_range=(-0.1, 0.1))  # 1-3 min on 2 workers
+QUICK_SLICE = GeneratorSettings(v0_range=(4.0, 4.0), delta0_range=(0.0, 0.0), thetaf_range=(-0.16, 0.16))
+
+
+@dataclass(frozen=True)
+class Throughput:
+    settings: GeneratorSettings
+    workers: int
+    tasks: int
+    feasible: int
+    infeasible: int
+    attempted: int
+    wall_s: float
+    solve_s: float
+    worker_cpu_s: float  # user + system CPU time of the worker processes
+    load_before: tuple[float, float, float]  # os.getloadavg() before and after the run
+    load_after: tuple[float, float, float]
+
+    @property
+    def feasible_per_s(self) -> float:
+        return self.feasible / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def cpu_utilisation(self) -> float:
+        """Share of the workers' wall-clock slots they spent on a CPU (< 1: waiting, e.g. for a busy core)."""
+        return self.worker_cpu_s / (self.wall_s * self.workers) if self.wall_s > 0 else float("nan")
+
+    @property
+    def feasible_per_cpu_s(self) -> float:
+        return self.feasible / self.worker_cpu_s if self.worker_cpu_s > 0 else float("nan")
+
+    @property
+    def dedicated_feasible_per_s(self) -> float:
+        """Full-occupancy estimate: the CPU-time rate times the worker count, i.e. every worker busy on its own
+        core all the time (no waiting for a core, no idle tail once fewer tasks than workers remain)."""
+        return self.feasible_per_cpu_s * self.workers
+
+    @property
+    def dedicated_grid_hours(self) -> float:
+        return GRID_FEASIBLE_MPS / self.dedicated_feasible_per_s / 3600.0
+
+    @property
+    def infeasible_per_feasible(self) -> float:
+        return self.infeasible / self.feasible if self.feasible else float("nan")
+
+    @property
+    def grid_hours(self) -> float:
+        return GRID_FEASIBLE_MPS / self.feasible_per_s / 3600.0
+
+
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def measure_throughput(settings: GeneratorSettings, workers: int) -> Throughput:
+    """One generation run; the worker processes' CPU time is read from RUSAGE_CHILDREN after the pool exits."""
+    load_before = os.getloadavg()
+    cpu0 = _children_cpu_s()
+    with tempfile.TemporaryDirectory(prefix="bench-ocp-") as tmp:
+        summary: RunSummary = generate(Path(tmp) / "dataset", settings, workers=workers)
+    worker_cpu = _children_cpu_s() - cpu0
+    c = summary.counts
+    return Throughput(
+        settings=settings,
+        workers=workers,
+        tasks=summary.tasks_run,
+        feasible=c.feasible,
+        infeasible=c.infeasible,
+        attempted=c.attempted,
+        wall_s=summary.wall_time_s,
+        solve_s=c.solve_time_s,
+        worker_cpu_s=worker_cpu,
+        load_before=load_before,
+        load_after=os.getloadavg(),
+    )
+
+
+def span(lo_hi: tuple[float, float]) -> str:
+    lo, hi = lo_hi
+    return f"{lo:g}" if lo == hi else f"{lo:g}..{hi:g}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = common.parser("bench_generate.py", (__doc__ or "").split("\n")[0])
+    p.add_argument("--workers", type=int, default=2, help="worker processes")
+    args = p.parse_args(argv)
+    settings = QUICK_SLICE if args.quick else FULL_SLICE
+    common.log(f"generating {len(settings.tasks())} tasks with {args.workers} workers ...")
+    tp = measure_throughput(settings, args.workers)
+    s = settings
+    lines = common.header(argv, args.quick, ["casadi"])
+    lines += [
+        f"Slice v0 {span(s.v0_range)} m/s, delta0 {span(s.delta0_range)} rad, thetaf {span(s.thetaf_range)} rad "
+        f"({tp.tasks} tasks, solver {s.solver}, max_iter {s.max_iter}), {tp.workers} worker processes.",
+        "",
+    ]
+    lines += common.table(
+        ["figure", "value"],
+        [
+            ["feasible MPs", tp.feasible],
+            ["infeasible solves", f"{tp.infeasible} ({common.fmt(tp.infeasible_per_feasible)} per feasible MP)"],
+            ["wall time", f"{tp.wall_s:.1f} s"],
+            [
+                f"feasible MPs per second ({tp.workers} workers)",
+                f"{common.fmt(tp.feasible_per_s, 1)} ({common.fmt(tp.feasible_per_s / tp.workers, 1)} per worker)",
+            ],
+            [
+                "mean solver time per attempted solve (warm-started)",
+                f"{common.fmt(1e3 * tp.solve_s / max(tp.attempted, 1))} ms",
+            ],
+            [
+                f"projected whole grid ({GRID_FEASIBLE_MPS / 1e6:.1f} M feasible MPs)",
+                f"{common.fmt(tp.grid_hours, 1)} h",
+            ],
+            [
+                "worker CPU time (user + sys)",
+                f"{tp.worker_cpu_s:.1f} s ({tp.cpu_utilisation:.0%} of {tp.workers} x wall)",
+            ],
+            ["load average (1 min) before / after", f"{tp.load_before[0]:.2f} / {tp.load_after[0]:.2f}"],
+            ["feasible MPs per worker CPU second", common.fmt(tp.feasible_per_cpu_s, 1)],
+            [
+                f"full-occupancy estimate on {tp.workers} cores (CPU-time rate x {tp.workers})",
+                f"{common.fmt(tp.dedicated_feasible_per_s, 1)} /s, "
+                f"whole grid {common.fmt(tp.dedicated_grid_hours, 1)} h",
+            ],
+        ],
+    )
+    lines += [
+        "",
+        f"Target: >= {TARGET_MPS_PER_S:g} feasible MPs/s on 2 cores: {tp.feasible_per_s:.1f} /s (full-occupancy "
+        f"estimate {tp.dedicated_feasible_per_s:.1f} /s); whole grid < {TARGET_GRID_HOURS:g} h: {tp.grid_hours:.1f} h "
+        f"(estimate {tp.dedicated_grid_hours:.1f} h).",
+    ]
+    return common.finish(args, "bench_generate", lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
