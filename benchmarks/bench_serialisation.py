@@ -44,14 +44,12 @@ def steps(pred: Any) -> dict[str, Callable[[], object]]:
     from mp_rbfn.service.core.geometry import InputDomain
     from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
     from mp_rbfn.service.transports.grpc_server import parse
-    from mp_rbfn.service.transports.rest import (
-        JSON,
-        RAW,
-        TrajectoriesBody,
-        decode_queries,
-        encode_prediction,
-        parse_body,
-    )
+    from mp_rbfn.service.transports.rest import decode_queries, encode_prediction, parse_body
+
+    try:  # the REST schemas moved to their own module; before that they lived in rest.py
+        from mp_rbfn.service.transports.schemas import JSON, RAW, TrajectoriesBody
+    except ImportError:
+        from mp_rbfn.service.transports.rest import JSON, RAW, TrajectoriesBody  # type: ignore[attr-defined]
 
     q, traj, n = pred.queries, pred.trajectories, len(pred.queries)
     domain = InputDomain.from_manifest(common.manifest().get("input_domain", {}))
