@@ -132,8 +132,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             common.fmt(p90, 3),
             common.fmt(torch_ms, 3),
             common.fmt(gemm, 3),
-            f"{ort / torch_ms:.2f}",
-            f"{ort / gemm:.1f}",
+            f"{ort / torch_ms:.2f}x",
+            f"{ort / gemm:.1f}x",
             common.count(n / (ort / 1e3)),
             PAPER_CPU_MS.get(n, "—"),
         ]

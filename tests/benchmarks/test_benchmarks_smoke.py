@@ -1,0 +1,83 @@
+"""Each benchmark script's ``--quick`` mode runs once (real servers on loopback) and prints the figures it promises.
+
+About a minute in all on 2 busy cores; deselect with ``-m "not benchmarks"``.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+BENCH = REPO / "benchmarks"
+RATIO = re.compile(r"\d+\.\d+x")
+
+# script -> strings its --quick output must contain (table heads, rows and the ratios against its baseline)
+EXPECTED: dict[str, list[str]] = {
+    "bench_inference": ["| trajectories | threads | ort median", "| 50 | 1 |", "| 1,000 | 2 |", "ort/torch", "ort/gemm",
+                        "Fixed cost of a call", "onnxruntime's profile"],
+    "bench_spinning": ["`session.intra_op.allow_spinning`", "| 1 (default, the server's) |", "| 0 |",
+                       "Spinning on / off"],
+    "bench_serialisation": ["| JSON: server encode (orjson numpy) |", "| raw: server decode", "| gRPC: client decode",
+                            "JSON's four steps"],
+    "bench_rest": ["| rest-json | 50 |", "| rest-client | 1,000 |", "| rest-binary | 50 |", "p50 / bare",
+                   "GET /v1/models", "Target: REST p50"],
+    "bench_grpc": ["| grpc-unary | 50 |", "| grpc-stream | 1,000 |", "health Check", "| trajectories/s |",
+                   "| stream / bare ort |"],
+    "bench_batching": ["| rest-binary | 1 | on |", "| rest-binary | 4 | off |", "| grpc-unary | 4 | on |",
+                       "with/without batching"],
+    "bench_ocp": ["| naive Opti + IPOPT |", "| ours fatrop |", "| ours ipopt |", "speed ratio naive/ours"],
+    "bench_generate": ["| feasible MPs |", "feasible MPs per second", "projected whole grid", "full-occupancy"],
+}  # fmt: skip
+
+pytestmark = pytest.mark.benchmarks
+
+
+def run(script: str, *args: str) -> str:
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / f"{script}.py"), "--quick", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_every_script_is_covered() -> None:
+    assert {p.stem for p in BENCH.glob("bench_*.py")} == set(EXPECTED)
+
+
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize("script", sorted(EXPECTED))
+def test_quick(script: str) -> None:
+    out = run(script)
+    missing = [s for s in EXPECTED[script] if s not in out]
+    assert not missing, f"{script} --quick printed no {missing}:\n{out}"
+    assert out.startswith("- Command: `"), out[:200]
+    assert "quick mode" in out
+    if script not in ("bench_generate", "bench_serialisation"):
+        assert RATIO.search(out), f"{script}: no ratio measured against its baseline:\n{out}"
+
+
+def test_help() -> None:
+    for script in EXPECTED:
+        proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--help"], capture_output=True, text=True)
+        assert proc.returncode == 0 and "--quick" in proc.stdout and "--write-docs" in proc.stdout, script
+
+
+@pytest.mark.timeout(200)
+def test_write_docs_replaces_only_its_block(tmp_path: Path) -> None:
+    docs = tmp_path / "benchmarks.md"
+    shutil.copy(REPO / "docs" / "benchmarks.md", docs)
+    before = docs.read_text()
+    begin, end = "<!-- begin bench_spinning -->", "<!-- end bench_spinning -->"
+    assert before.count(begin) == before.count(end) == 1
+    out = run("bench_spinning", "--write-docs", "--docs", str(docs))
+    after = docs.read_text()
+    assert after.split(begin)[0] == before.split(begin)[0]
+    assert after.split(end)[1] == before.split(end)[1]
+    assert out.strip() in after.split(begin)[1].split(end)[0]
