@@ -1,9 +1,13 @@
-"""The model registry (SPEC "Model artifacts"): ``<root>/<name>/<version>/{model.onnx, manifest.json}``.
+"""The model registry (SPEC "Model artifacts", "Version policy"): ``<root>/<name>/<version>/{model.onnx,
+manifest.json}`` and ``<root>/<name>/default.json``.
 
 Versions are positive integers, newest = largest (Triton's model-repository convention). Publishing
 builds the version in a hidden staging directory beside its final place and renames it in one step, so
 a reader sees either no version or a complete one; the checksum in the manifest is verified on every
-read. Used by ``mp-rbfn publish`` (training) and by the server, so no torch and no casadi here.
+read. Publishing never changes a model's default: ``promote`` does, by rewriting ``default.json``
+atomically (the version, when, whether forced, and the history of earlier promotions). A model with no
+``default.json`` (nothing ever promoted) defaults to its newest version. Used by ``mp-rbfn publish`` and
+``mp-rbfn promote`` and by the server, so no torch and no casadi here.
 """
 
 from __future__ import annotations
@@ -26,6 +30,11 @@ from mp_rbfn.kernel.errors import CorruptModelError, ModelNotFoundError, MpRbfnE
 
 MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
+DEFAULT_FILE = "default.json"
+# Held-out metrics promote compares (manifest ``metrics.test``): lower is better for trajectory models ...
+TRAJECTORY_METRICS = ("position_m", "velocity_m_s", "heading_rad")
+# ... and higher is better for feasibility classifiers (kind "feasibility").
+FEASIBILITY_METRICS = ("feasible_accepted", "infeasible_rejected")
 DEFAULT_MODEL_NAME = "mp-rbfn"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 # Fields every manifest must hold (SPEC); publish refuses a manifest without them.
@@ -35,11 +44,34 @@ REQUIRED_MANIFEST_FIELDS: tuple[str, ...] = (
 )  # fmt: skip
 
 
-__all__ = ["CorruptModelError", "ModelNotFoundError", "ModelVersion", "Registry", "RegistryError", "publish"]
+__all__ = [
+    "CorruptModelError", "DefaultVersion", "ModelNotFoundError", "ModelVersion", "PromotionRefused", "Registry",
+    "RegistryError", "promote", "publish",
+]  # fmt: skip
 
 
 class RegistryError(MpRbfnError):
     """Publishing failed: bad name, bad manifest, or the version already exists."""
+
+
+class PromotionRefused(RegistryError):
+    """``promote`` would make a version with worse held-out metrics the default (use force)."""
+
+
+@dataclass(frozen=True)
+class DefaultVersion:
+    """The version an unpinned request gets, and why: ``promoted`` (default.json) or ``newest`` (never promoted)."""
+
+    version: int
+    why: str
+    promoted_at: str | None = None
+    forced: bool = False
+    note: str = ""
+    previous: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"version": self.version, "why": self.why, "promoted_at": self.promoted_at, "forced": self.forced,
+                "note": self.note, "previous": self.previous}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -88,10 +120,32 @@ class Registry:
             raise ModelNotFoundError(f"model {name!r} has no versions in {self.root} (models there: {known})")
         return versions[-1]
 
+    def promoted(self, name: str) -> dict[str, Any] | None:
+        """The content of ``<name>/default.json``, or None when nothing was ever promoted."""
+        path = self.root / name / DEFAULT_FILE
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CorruptModelError(f"{path}: unreadable ({exc}); run mp-rbfn promote again") from None
+        if not isinstance(data, dict) or not isinstance(data.get("version"), int):
+            raise CorruptModelError(f'{path}: expected {{"version": <int>, ...}}')
+        return data
+
+    def default(self, name: str) -> DefaultVersion:
+        """The unpinned default of ``name`` (SPEC "Version policy"): the promoted version, else the newest."""
+        record = self.promoted(name)
+        if record is not None:
+            return DefaultVersion(int(record["version"]), "promoted", record.get("promoted_at"),
+                                  bool(record.get("forced", False)), str(record.get("note", "")),
+                                  record.get("previous"))  # fmt: skip
+        return DefaultVersion(self.latest_version(name), "newest")
+
     def load(self, name: str, version: int | None = None) -> ModelVersion:
-        """Read and verify one version (the newest when ``version`` is None)."""
+        """Read and verify one version (the default when ``version`` is None)."""
         if version is None:
-            version = self.latest_version(name)
+            version = self.default(name).version
         elif version not in self.versions(name):
             have = self.versions(name)
             if not have:
@@ -161,6 +215,61 @@ def publish(root: Path | str, name: str, onnx_bytes: bytes, manifest: dict[str, 
             raise
         fsync_dir(model_dir)
     return Registry(root).load(name, version)
+
+
+def _headline(manifest: dict[str, Any]) -> tuple[dict[str, float], bool]:
+    """The held-out metrics promote compares, and whether higher is better."""
+    metrics = manifest.get("metrics") or {}
+    test = metrics.get("test") or {}
+    if manifest.get("kind") == "feasibility":
+        return {k: float(test[k]) for k in FEASIBILITY_METRICS if isinstance(test.get(k), int | float)}, True
+    return {k: float(test[k]) for k in TRAJECTORY_METRICS if isinstance(test.get(k), int | float)}, False
+
+
+def compare_metrics(candidate: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """Why ``candidate``'s held-out metrics are worse than ``current``'s (empty: not worse)."""
+    mine, higher = _headline(candidate)
+    theirs, _ = _headline(current)
+    if not mine:
+        return ["it has no held-out metrics (manifest metrics.test) to compare"]
+    worse = []
+    for key, value in theirs.items():
+        if key not in mine:
+            worse.append(f"{key} missing (current: {value:.4g})")
+        elif (mine[key] < value) if higher else (mine[key] > value):
+            worse.append(f"{key} {mine[key]:.4g} vs {value:.4g}")
+    return worse
+
+
+def promote(root: Path | str, name: str, version: int, *, force: bool = False, note: str = "") -> DefaultVersion:
+    """Make ``version`` the default of ``name`` (atomic). Refuses a version whose held-out metrics are worse
+    than the current default's unless ``force``; promoting an earlier version is how to roll back."""
+    registry = Registry(root)
+    check_name(name)
+    model_dir = registry.root / name
+    if not model_dir.is_dir():
+        raise ModelNotFoundError(f"model {name!r} not found in {registry.root}")
+    with _publish_lock(model_dir):
+        candidate = registry.load(name, version)  # exists and its checksum holds
+        record = registry.promoted(name)
+        current = registry.default(name) if registry.versions(name) else None
+        if current is not None and current.version != version and not force:
+            worse = compare_metrics(candidate.manifest, registry.load(name, current.version).manifest)
+            if worse:
+                raise PromotionRefused(
+                    f"{name} version {version} is worse than the default, version {current.version} "
+                    f"({current.why}): {'; '.join(worse)}. Pass --force to promote it anyway"
+                )
+        history = list((record or {}).get("history", []))
+        if record is not None:
+            history.append({k: record.get(k) for k in ("version", "promoted_at", "forced", "note")})
+        new = {
+            "version": version, "promoted_at": _utc_now(), "forced": bool(force), "note": note,
+            "previous": current.version if current is not None else None, "history": history[-50:],
+        }  # fmt: skip
+        atomic_write_json(model_dir / DEFAULT_FILE, new)
+        fsync_dir(model_dir)
+    return registry.default(name)
 
 
 @contextmanager

@@ -21,6 +21,11 @@ class ServeSettings(BaseSettings):
 
     models_dir: Path = Field(REPO_MODELS_DIR, description="the model registry: <dir>/<name>/<version>/")
     default_model: str = Field("mp-rbfn", description="the model of requests that name none")
+    feasibility_model: str = Field(
+        "mp-rbfn-feasibility",
+        description="the feasibility classifier (p_feasible) of trajectory versions whose manifest pins none; "
+        "'' for none",
+    )
     host: str = Field("0.0.0.0", description="interface to listen on (both servers)")
     http_port: int = Field(8000, ge=0, le=65535, description="REST port (0: pick a free one)")
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: pick a free one)")

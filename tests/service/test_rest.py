@@ -14,6 +14,7 @@ import pytest
 
 from mp_rbfn.service.clients.rest_client import RestClient, ServiceError
 from mp_rbfn.service.core.geometry import InputDomain
+from mp_rbfn.service.core.kinematics import kinematic_violation
 
 from .conftest import MODEL, Server, sample_queries
 
@@ -48,8 +49,12 @@ def test_binary_encodings_carry_the_same_numbers(server: Server, reference: Refe
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == accept and r.headers["x-shape"] == "300,31,5"
     if accept == "application/octet-stream":
+        assert r.headers["x-layout"] == "trajectories,in_domain,p_feasible,kinematic_violation"
+        assert len(r.content) == 300 * (155 * 4 + 1 + 4 + 4)
         traj = np.frombuffer(r.content, "<f4", count=300 * 155).reshape(300, 31, 5)
-        in_domain = np.frombuffer(r.content, np.uint8, offset=300 * 155 * 4).astype(bool)
+        in_domain = np.frombuffer(r.content, np.uint8, count=300, offset=300 * 155 * 4).astype(bool)
+        violation = np.frombuffer(r.content, "<f4", offset=300 * (155 * 4 + 1 + 4))
+        np.testing.assert_array_equal(violation, kinematic_violation(reference(q)))
     elif accept == "application/x-npy":
         traj, in_domain = np.load(io.BytesIO(r.content)), None
     else:
@@ -90,7 +95,7 @@ def test_the_grid_request_builds_the_papers_grid(server: Server, reference: Refe
 
 def test_models_and_manifests(server: Server) -> None:
     with RestClient(server.http_url) as client:
-        assert client.models() == [{"name": MODEL, "versions": [1], "newest": 1}]
+        assert client.models() == [{"name": MODEL, "kind": "trajectories", "versions": [1], "newest": 1, "default": 1}]
         manifest = client.manifest(MODEL)
         assert manifest["version"] == 1 and client.manifest(MODEL, 1)["sha256"] == manifest["sha256"]
     assert httpx.get(f"{server.http_url}/docs").status_code == 200

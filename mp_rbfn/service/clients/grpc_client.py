@@ -8,7 +8,9 @@ planner that replans in a loop, one long-lived bidirectional stream::
             candidates = stream.grid(v0, delta0)
 
 An error answer raises ``ServiceError(code_name, message)`` (e.g. ``"INVALID_ARGUMENT"``); on a stream it
-leaves the stream usable for the next request.
+leaves the stream usable for the next request. Queries take every form ``RestClient`` takes (``[N, 5]``, one
+flat query ``[5]``, mappings with named fields); answers are the same ``Trajectories``, with ``p_feasible``,
+``kinematic_violation`` and, for grids, ``dropped``.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import grpc
 import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
-from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories
+from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
@@ -55,9 +57,7 @@ def predict_request(
     strict: bool | None = None,
     request_id: str = "",
 ) -> mppb.PredictRequest:
-    q = np.ascontiguousarray(queries, dtype="<f4")
-    if q.ndim == 1 and q.size == len(QUERY_FIELDS):
-        q = q[None, :]  # one query
+    q = as_queries(queries)
     request = mppb.PredictRequest(
         model=model or "", version=version or 0, queries=q.tobytes(), n=q.shape[0] if q.ndim else 0,
         origin=_pose(origin), request_id=request_id,
@@ -78,10 +78,12 @@ def grid_request(
     version: int | None = None,
     origin: Triple | None = None,
     request_id: str = "",
+    feasible_only: bool = False,
 ) -> mppb.GridRequest:
     return mppb.GridRequest(
         model=model or "", version=version or 0, v0=v0, delta0=delta0, xf=_range(xf), yf=_range(yf),
         thetaf=_range(thetaf), include_out_of_domain=not in_domain_only, origin=_pose(origin), request_id=request_id,
+        feasible_only=feasible_only,
     )  # fmt: skip
 
 
@@ -90,7 +92,19 @@ def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Traje
     trajectories = np.frombuffer(response.trajectories, dtype="<f4").reshape(n, N_NODES, len(STATE_ORDER))
     in_domain = np.frombuffer(response.in_domain, dtype=np.uint8).astype(bool)
     queries = np.frombuffer(response.queries, dtype="<f4").reshape(n, len(QUERY_FIELDS)) if with_queries else None
-    return Trajectories(response.model, int(response.version), trajectories, in_domain, queries)
+    p_feasible = np.frombuffer(response.p_feasible, dtype="<f4") if response.p_feasible else np.full(n, np.nan, "<f4")
+    violation = np.frombuffer(response.kinematic_violation, dtype="<f4") if response.kinematic_violation else None
+    feasibility = None
+    if response.feasibility_model:
+        feasibility = (response.feasibility_model, int(response.feasibility_version), response.feasibility_threshold)
+    dropped = None
+    if with_queries:
+        dropped = {
+            "p_feasible": int(response.dropped_infeasible),
+            "kinematic_violation": int(response.dropped_kinematic),
+        }
+    return Trajectories(response.model, int(response.version), trajectories, in_domain, queries, p_feasible,
+                        violation, feasibility, dropped)  # fmt: skip
 
 
 def _error(exc: grpc.RpcError) -> ServiceError:
@@ -101,7 +115,17 @@ def _error(exc: grpc.RpcError) -> ServiceError:
 # The client
 # ----------------------------------------------------------------------------------------------
 class GrpcClient:
-    """The domain API over one channel; ``timeout_s`` is the deadline of each unary call."""
+    """The domain API (``mprbfn.v1.MotionPrimitives``) over one channel, numpy in and out.
+
+    ``target``: HOST:PORT; ``timeout_s``: the deadline of each unary call; ``max_message_bytes``: the largest
+    request sent (the server's --max-body-mb). For a planner that replans in a loop, ``stream()`` opens one
+    long-lived bidirectional stream (the lowest latency per step; see ``docs/planner-guide.md``).
+
+    >>> with GrpcClient("localhost:50051") as c:
+    ...     r = c.predict([10, 0, 30, 2, 0.16])            # one flat query, or [N, 5], or dicts
+    ...     with c.stream() as s:
+    ...         fan = s.grid(15.0, 0.02, feasible_only=True, origin=(100.0, -3.5, 0.1))
+    """
 
     def __init__(
         self,
@@ -130,6 +154,7 @@ class GrpcClient:
         origin: Triple | None = None,
         strict: bool | None = None,
     ) -> Trajectories:
+        """Trajectories for ``queries``; the arguments are ``RestClient.predict``'s."""
         request = predict_request(queries, model, version, origin, strict)
         try:
             return trajectories_of(self._stub.Predict(request, timeout=self.timeout_s), with_queries=False)
@@ -147,8 +172,10 @@ class GrpcClient:
         model: str | None = None,
         version: int | None = None,
         origin: Triple | None = None,
+        feasible_only: bool = False,
     ) -> Trajectories:
-        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin)
+        """The candidate grid at (v0, delta0); the arguments are ``RestClient.grid``'s."""
+        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
         try:
             return trajectories_of(self._stub.PredictGrid(request, timeout=self.timeout_s), with_queries=True)
         except grpc.RpcError as exc:
@@ -190,6 +217,7 @@ class PredictStream:
         origin: Triple | None = None,
         strict: bool | None = None,
     ) -> Trajectories:
+        """One predict request on the stream; the arguments are ``RestClient.predict``'s."""
         request_id = str(next(self._ids))
         message = predict_request(queries, model, version, origin, strict, request_id)
         return self._send(mppb.StreamRequest(predict=message), request_id, with_queries=False)
@@ -205,9 +233,13 @@ class PredictStream:
         model: str | None = None,
         version: int | None = None,
         origin: Triple | None = None,
+        feasible_only: bool = False,
     ) -> Trajectories:
+        """One grid request on the stream; the arguments are ``RestClient.grid``'s."""
         request_id = str(next(self._ids))
-        message = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, request_id)
+        message = grid_request(
+            v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, request_id, feasible_only
+        )
         return self._send(mppb.StreamRequest(grid=message), request_id, with_queries=True)
 
     def _send(self, request: mppb.StreamRequest, request_id: str, with_queries: bool) -> Trajectories:

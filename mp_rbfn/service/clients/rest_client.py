@@ -2,19 +2,22 @@
 
 The REST client sends JSON for small batches and raw float32 above ``binary_threshold`` queries, and
 always asks for raw float32 back (no JSON number formatting on either side for large batches).
+
+Queries, for both clients: an array-like ``[N, 5]`` (v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad],
+vehicle frame), one flat query ``[5]``, a mapping with those named fields, or a list of such mappings.
+Which transport for which batch size: ``docs/planner-guide.md``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER
-from mp_rbfn.kernel.errors import MpRbfnError
-
-_TRAJ_BYTES = N_NODES * len(STATE_ORDER) * 4
+from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.kernel.errors import InvalidQueryError, MpRbfnError
 
 
 class ServiceError(MpRbfnError):
@@ -28,11 +31,47 @@ class ServiceError(MpRbfnError):
 
 @dataclass(frozen=True)
 class Trajectories:
+    """One answer. Per query: ``trajectories`` float32 [N, 31, 5] (x [m], y [m], v [m/s], delta [rad],
+    theta [rad] at t = 0, 0.1, ..., 3 s; the global frame when an origin was sent), ``in_domain`` bool [N]
+    (inside the training data's support), ``p_feasible`` float32 [N] (probability that the OCP has a
+    solution; NaN when no classifier serves the model) and ``kinematic_violation`` float32 [N] (largest
+    normalised constraint violation of the trajectory; 0: none). ``feasibility``: (classifier name, version,
+    threshold) or None; p_feasible >= threshold counts as feasible. Grid answers add ``queries`` [N, 5] and
+    ``dropped`` (feasible_only: grid points left out, by reason)."""
+
     model: str
     version: int
-    trajectories: np.ndarray  # float32 [N, 31, 5]
-    in_domain: np.ndarray  # bool [N]
-    queries: np.ndarray | None = None  # float32 [N, 5] (grid requests)
+    trajectories: np.ndarray
+    in_domain: np.ndarray
+    queries: np.ndarray | None = None
+    p_feasible: np.ndarray | None = None
+    kinematic_violation: np.ndarray | None = None
+    feasibility: tuple[str, int, float] | None = None
+    dropped: dict[str, int] | None = None
+
+    @property
+    def feasible(self) -> np.ndarray:
+        """bool [N]: p_feasible reaches the served threshold (all True when no classifier served)."""
+        if self.feasibility is None or self.p_feasible is None:
+            return np.ones(len(self.trajectories), dtype=bool)
+        return np.asarray(self.p_feasible >= self.feasibility[2])
+
+
+def as_queries(queries: Any) -> np.ndarray:
+    """Any accepted query form (module docstring) as contiguous little-endian float32 (a flat query -> [1, 5])."""
+    if isinstance(queries, Mapping):
+        queries = [queries]
+    if isinstance(queries, list | tuple) and queries and isinstance(queries[0], Mapping):
+        try:
+            queries = [[float(q[name]) for name in QUERY_FIELDS] for q in queries]
+        except KeyError as exc:
+            raise InvalidQueryError(
+                f"a query object needs the fields {', '.join(QUERY_FIELDS)}; {exc} is missing"
+            ) from None
+    q = np.ascontiguousarray(queries, dtype="<f4")
+    if q.ndim == 1 and q.size == len(QUERY_FIELDS):
+        q = q[None, :]
+    return q  # other shapes go to the server, which answers 400 naming the shape
 
 
 def origin_dict(origin: tuple[float, float, float] | None) -> dict[str, float] | None:
@@ -40,7 +79,17 @@ def origin_dict(origin: tuple[float, float, float] | None) -> dict[str, float] |
 
 
 class RestClient:
-    """``with RestClient("http://localhost:8000") as c: c.predict(q).trajectories``"""
+    """The REST API (``/v1``) with numpy in and out.
+
+    ``url``: the server's base URL; ``timeout_s``: per request; ``binary_threshold``: batches of at least this
+    many queries travel as raw float32 instead of JSON. Answers always come back as raw float32. A server
+    error raises ``ServiceError(status, message)``; a server that is not there raises ``httpx.ConnectError``.
+
+    >>> with RestClient("http://localhost:8000") as c:
+    ...     r = c.predict([10, 0, 30, 2, 0.16])              # one flat query, or [N, 5], or dicts
+    ...     r.trajectories.shape, r.in_domain, r.p_feasible, r.kinematic_violation
+    ...     fan = c.grid(v0=15, delta0=0.02, feasible_only=True, origin=(100.0, -3.5, 0.1))
+    """
 
     def __init__(self, url: str = "http://localhost:8000", timeout_s: float = 30.0, binary_threshold: int = 256):
         import httpx
@@ -65,7 +114,13 @@ class RestClient:
         origin: tuple[float, float, float] | None = None,
         strict: bool | None = None,
     ) -> Trajectories:
-        q = np.ascontiguousarray(queries, dtype="<f4")
+        """Trajectories for ``queries`` (any form of the module docstring).
+
+        ``model`` / ``version``: default the server's default model and that model's default version (promoted,
+        else newest); ``origin`` (x [m], y [m], theta [rad]): return the trajectories in the global frame in
+        which the vehicle is there; ``strict``: reject the batch (400) if any query is outside the domain.
+        """
+        q = as_queries(queries)
         headers = {"Accept": "application/octet-stream"}
         if q.ndim == 2 and len(q) >= self.binary_threshold:
             params: dict[str, str] = {}
@@ -98,13 +153,22 @@ class RestClient:
         model: str | None = None,
         version: int | None = None,
         origin: tuple[float, float, float] | None = None,
+        feasible_only: bool = False,
     ) -> Trajectories:
+        """The candidate grid at one start state (v0 [m/s], delta0 [rad]).
+
+        ``xf``, ``yf``, ``thetaf``: (min, max, step) in the vehicle frame (defaults: the paper's grid);
+        ``in_domain_only``: only points in the model's domain; ``feasible_only``: only points the classifier
+        accepts whose trajectory keeps the OCP's constraints (``result.dropped`` counts the rest).
+        """
+
         def rng(r: tuple[float, float, float] | None) -> dict[str, float] | None:
             return None if r is None else {"min": r[0], "max": r[1], "step": r[2]}
 
         body = {
             "v0": v0, "delta0": delta0, "xf": rng(xf), "yf": rng(yf), "thetaf": rng(thetaf),
             "in_domain_only": in_domain_only, "model": model, "version": version, "origin": origin_dict(origin),
+            "feasible_only": feasible_only or None,
         }  # fmt: skip
         response = self._http.post(
             "/v1/trajectories/grid", json={k: v for k, v in body.items() if v is not None},
@@ -113,10 +177,16 @@ class RestClient:
         return _decode_raw(response, with_queries=True)
 
     def models(self) -> list[dict[str, Any]]:
+        """Every served model: name, kind, versions, newest, default."""
         models: list[dict[str, Any]] = _json(self._http.get("/v1/models"))["models"]
         return models
 
+    def describe(self, name: str = "mp-rbfn") -> dict[str, Any]:
+        """One model: versions, ``default`` (version and why: promoted or newest), manifest, feasibility."""
+        return _json(self._http.get(f"/v1/models/{name}"))
+
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
+        """A version's manifest (the default version's when ``version`` is None)."""
         if version is None:
             manifest: dict[str, Any] = _json(self._http.get(f"/v1/models/{name}"))["manifest"]
             return manifest
@@ -138,18 +208,40 @@ def _raise_for_error(response: Any) -> None:
         raise ServiceError(response.status_code, message)
 
 
+_ARRAYS = {  # name -> (dtype, values per query) of the raw layout's arrays (header X-Layout)
+    "queries": ("<f4", 5), "trajectories": ("<f4", N_NODES * len(STATE_ORDER)), "in_domain": ("u1", 1),
+    "p_feasible": ("<f4", 1), "kinematic_violation": ("<f4", 1),
+}  # fmt: skip
+
+
+def parse_feasibility(header: str | None) -> tuple[str, int, float] | None:
+    """``X-Feasibility: name/version;threshold=t`` -> (name, version, t)."""
+    if not header:
+        return None
+    ident, _, threshold = header.partition(";threshold=")
+    name, _, version = ident.rpartition("/")
+    return name, int(version), float(threshold)
+
+
 def _decode_raw(response: Any, with_queries: bool) -> Trajectories:
-    """[queries N x 5 f32 (grid)] [trajectories N x 31 x 5 f32] [in_domain N u8]."""
+    """The arrays of the raw layout back to back, in the order the X-Layout header names them."""
     _raise_for_error(response)
     body = response.content
     n = int(response.headers["X-Shape"].split(",")[0])
+    layout = response.headers.get("X-Layout", ("queries," if with_queries else "") + "trajectories,in_domain")
+    arrays: dict[str, np.ndarray] = {}
     offset = 0
-    queries = None
+    for name in layout.split(","):
+        dtype, per = _ARRAYS[name]
+        arrays[name] = np.frombuffer(body, dtype=dtype, count=n * per, offset=offset)
+        offset += arrays[name].nbytes
+    dropped = None
     if with_queries:
-        queries = np.frombuffer(body, dtype="<f4", count=n * 5).reshape(n, 5)
-        offset = n * 20
-    trajectories = np.frombuffer(body, dtype="<f4", count=n * N_NODES * 5, offset=offset).reshape(n, N_NODES, 5)
-    in_domain = np.frombuffer(body, dtype=np.uint8, count=n, offset=offset + n * _TRAJ_BYTES).astype(bool)
+        pairs = (item.split("=") for item in response.headers.get("X-Dropped", "").split(",") if "=" in item)
+        dropped = {k: int(v) for k, v in pairs}
     return Trajectories(
-        response.headers["X-Model"], int(response.headers["X-Model-Version"]), trajectories, in_domain, queries
-    )
+        response.headers["X-Model"], int(response.headers["X-Model-Version"]),
+        arrays["trajectories"].reshape(n, N_NODES, len(STATE_ORDER)), arrays["in_domain"].astype(bool),
+        arrays["queries"].reshape(n, 5) if "queries" in arrays else None, arrays.get("p_feasible"),
+        arrays.get("kinematic_violation"), parse_feasibility(response.headers.get("X-Feasibility")), dropped,
+    )  # fmt: skip

@@ -3,6 +3,10 @@ wire format to these calls and back.
 
 ``predict`` validates a batch, picks the model version, marks in-domain queries, runs the (batched)
 onnxruntime session and frames the result; ``predict_grid`` builds the planner's candidate grid first.
+Every answer carries, per query, ``in_domain``, ``p_feasible`` (the feasibility classifier serving that
+version: the one its manifest pins, else the default of ``settings.feasibility_model``; NaN when none) and
+``kinematic_violation`` (``core.kinematics``). ``feasible_only`` grid requests classify first and run the
+trajectory model only on the accepted queries, then drop trajectories over ``KINEMATIC_TOLERANCE``.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import asyncio
 import concurrent.futures as cf
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -19,8 +23,9 @@ import numpy as np
 from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID, validate_queries
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError, MpRbfnError, ServerShuttingDownError
 from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
+from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
 from mp_rbfn.service.core.metrics import Metrics
-from mp_rbfn.service.core.sessions import DynamicBatcher, LoadedModel
+from mp_rbfn.service.core.sessions import FEASIBILITY, DynamicBatcher, LoadedModel
 from mp_rbfn.service.core.store import ModelStore
 from mp_rbfn.service.settings import ServeSettings
 
@@ -34,6 +39,19 @@ class Prediction:
     queries: np.ndarray  # float32 [N, 5], as served (the grid's points for grid requests)
     trajectories: np.ndarray  # float32 [N, 31, 5], SPEC state order, vehicle frame unless an origin was given
     in_domain: np.ndarray  # bool [N]
+    p_feasible: np.ndarray  # float32 [N] in 0..1; NaN where no feasibility classifier serves the model
+    kinematic_violation: np.ndarray  # float32 [N] >= 0 (core.kinematics)
+    feasibility: Feasibility | None = None  # the classifier that answered p_feasible
+    dropped: dict[str, int] = field(default_factory=dict)  # feasible_only: queries dropped, by reason
+
+
+@dataclass(frozen=True)
+class Feasibility:
+    """Which classifier gave ``p_feasible`` and the threshold it is served with (its manifest's)."""
+
+    model: str
+    version: int
+    threshold: float
 
 
 class InferenceCore:
@@ -107,8 +125,12 @@ class InferenceCore:
         model: str | None = None,
         version: int | None = None,
         origin: Pose | None = None,
+        feasible_only: bool = False,
         transport: str = "core",
     ) -> Prediction:
+        """The candidate grid of ``spec`` and its trajectories. ``feasible_only``: only the queries whose
+        p_feasible reaches the threshold and whose trajectory's kinematic_violation is within
+        KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others)."""
         with self._request(transport) as scope:
             loaded = self.store.get(model or self.settings.default_model, version)
             validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
@@ -118,7 +140,7 @@ class InferenceCore:
                     f"the grid for v0={spec.v0}, delta0={spec.delta0} has no point in the model's domain"
                 )
             self._check_size(len(batch))
-            return scope.answered(await self._run(loaded, batch, origin, strict=False))
+            return scope.answered(await self._run(loaded, batch, origin, strict=False, feasible_only=feasible_only))
 
     def _check(self, queries: Any) -> np.ndarray:
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
@@ -131,7 +153,9 @@ class InferenceCore:
         if n > self.settings.max_queries:
             raise BatchTooLargeError(f"{n} queries in one request; the limit is {self.settings.max_queries}")
 
-    async def _run(self, loaded: LoadedModel, batch: np.ndarray, origin: Pose | None, strict: bool) -> Prediction:
+    async def _run(
+        self, loaded: LoadedModel, batch: np.ndarray, origin: Pose | None, strict: bool, feasible_only: bool = False
+    ) -> Prediction:
         in_domain = loaded.domain.contains(batch)
         if strict and not in_domain.all():
             bad = np.nonzero(~in_domain)[0]
@@ -140,19 +164,74 @@ class InferenceCore:
                 f"version {loaded.version} (first: query {int(bad[0])} = {batch[bad[0]].tolist()}); "
                 "send strict=false to get them anyway"
             )
-        if loaded.batcher is not None:
-            out = await loaded.batcher.submit(batch)
-        else:
-            start = time.perf_counter()
-            out = await asyncio.get_running_loop().run_in_executor(self.executor, loaded.run, batch)
-            self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
-            self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
+        loop = asyncio.get_running_loop()
+        classifier = self.classifier_for(loaded)
+        info = None
+        if classifier is not None:
+            info = Feasibility(classifier.name, classifier.version, classifier.threshold or 0.0)
+        p_feasible: np.ndarray | None = None
+        dropped: dict[str, int] = {}
+        if feasible_only and classifier is not None and len(batch):
+            p_feasible = await loop.run_in_executor(self.executor, classifier.run, batch)
+            keep = p_feasible >= classifier.threshold
+            dropped["p_feasible"] = int(len(batch) - keep.sum())
+            batch, in_domain, p_feasible = batch[keep], in_domain[keep], p_feasible[keep]
+        out = await self._trajectories(loaded, batch) if len(batch) else np.zeros((0, 31, 5), np.float32)
+        if p_feasible is None:
+            p_feasible = await loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
+        violation = await loop.run_in_executor(self.executor, kinematic_violation, out)
+        if feasible_only:
+            keep = violation <= KINEMATIC_TOLERANCE
+            dropped["kinematic_violation"] = int(len(batch) - keep.sum())
+            if not keep.all():
+                batch, in_domain, p_feasible, violation, out = (
+                    batch[keep],
+                    in_domain[keep],
+                    p_feasible[keep],
+                    violation[keep],
+                    out[keep],
+                )
         if origin is not None:
             out = to_global(out if out.flags.writeable else out.copy(), origin)
         labels = (loaded.name, str(loaded.version))
         self.metrics.trajectories.labels(*labels).inc(len(batch))
         self.metrics.request_size.labels(*labels).observe(len(batch))
-        return Prediction(loaded.name, loaded.version, batch, out, in_domain)
+        for reason, count in dropped.items():
+            self.metrics.dropped.labels(*labels, reason).inc(count)
+        return Prediction(loaded.name, loaded.version, batch, out, in_domain, p_feasible, violation, info, dropped)
+
+    async def _trajectories(self, loaded: LoadedModel, batch: np.ndarray) -> np.ndarray:
+        if loaded.batcher is not None:
+            return await loaded.batcher.submit(batch)
+        start = time.perf_counter()
+        out: np.ndarray = await asyncio.get_running_loop().run_in_executor(self.executor, loaded.run, batch)
+        self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
+        self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
+        return out
+
+    @staticmethod
+    def _p_feasible(classifier: LoadedModel | None, batch: np.ndarray) -> np.ndarray:
+        if classifier is None or not len(batch):
+            return np.full(len(batch), np.nan, dtype=np.float32)
+        return classifier.run(batch)
+
+    def classifier_for(self, loaded: LoadedModel) -> LoadedModel | None:
+        """The feasibility classifier of a trajectory version: the one its manifest pins (``feasibility``:
+        ``{"model": name, "version"?: int}``), else the default of ``settings.feasibility_model``; None when
+        that is not loaded or was trained for other vehicle parameters."""
+        pin = loaded.manifest.get("feasibility")
+        name = pin.get("model") if isinstance(pin, dict) else self.settings.feasibility_model
+        version = pin.get("version") if isinstance(pin, dict) else None
+        if not name or name not in self.store.snapshot:
+            return None
+        try:
+            classifier = self.store.get(str(name), version, kind=FEASIBILITY)
+        except MpRbfnError:
+            return None
+        mine, theirs = loaded.manifest.get("vehicle") or {}, classifier.manifest.get("vehicle") or {}
+        if mine and theirs and mine != theirs:
+            return None  # trained for another vehicle: its probabilities do not apply
+        return classifier
 
     def _request(self, transport: str) -> _RequestScope:
         if self.draining:
@@ -163,13 +242,17 @@ class InferenceCore:
     # -- descriptions -----------------------------------------------------------------------------
     def describe_models(self) -> list[dict[str, Any]]:
         snapshot = self.store.snapshot
-        return [
-            {"name": name, "versions": sorted(versions), "newest": max(versions)}
-            for name, versions in sorted(snapshot.items())
-        ]
+        out = []
+        for name, versions in sorted(snapshot.items()):
+            default = self.store.default(name)
+            out.append({
+                "name": name, "kind": self.store.kind(name), "versions": sorted(versions), "newest": max(versions),
+                "default": default.version if default else max(versions),
+            })  # fmt: skip
+        return out
 
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
-        return self.store.get(name, version).manifest
+        return self.store.get(name, version, kind=None).manifest
 
     def resolve(self, name: str, version: int | None = None) -> tuple[str, int]:
         """(name, version) that a request for ``name`` (and ``version``, or the default) is served by.
@@ -184,9 +267,23 @@ class InferenceCore:
         return sorted(self.store.snapshot.get(name, {}))
 
     def describe_model(self, name: str) -> dict[str, Any]:
-        """A model's versions, the version an unpinned request gets and that version's manifest."""
-        loaded = self.store.get(name)
-        return {"name": name, "versions": self.versions(name), "newest": loaded.version, "manifest": loaded.manifest}
+        """A model's versions, its default (the version an unpinned request gets, and why: ``promoted`` or
+        ``newest``), that version's manifest and, for trajectory models, the classifier serving p_feasible."""
+        loaded = self.store.get(name, kind=None)
+        default = self.store.default(name)
+        versions = self.versions(name)
+        out: dict[str, Any] = {
+            "name": name, "kind": loaded.kind, "versions": versions, "newest": max(versions),
+            "default": default.as_dict() if default else {"version": loaded.version, "why": "newest"},
+            "manifest": loaded.manifest,
+        }  # fmt: skip
+        if loaded.kind != FEASIBILITY:
+            classifier = self.classifier_for(loaded)
+            out["feasibility"] = None if classifier is None else {
+                "model": classifier.name, "version": classifier.version, "threshold": classifier.threshold,
+                "metrics": classifier.manifest.get("metrics", {}), "kinematic_tolerance": KINEMATIC_TOLERANCE,
+            }  # fmt: skip
+        return out
 
     @staticmethod
     def contract() -> dict[str, Any]:

@@ -49,8 +49,15 @@ class Metrics:
             "mprbfn_model_versions_loaded", "Versions loaded and serving", ("model",), registry=self.registry
         )
         self.newest_version = Gauge(
-            "mprbfn_model_newest_version", "The version answering unpinned requests", ("model",),
-            registry=self.registry,
+            "mprbfn_model_newest_version", "The newest loaded version", ("model",), registry=self.registry
+        )
+        self.default_version = Gauge(
+            "mprbfn_model_default_version", "The version answering unpinned requests (promoted, else newest)",
+            ("model",), registry=self.registry,
+        )  # fmt: skip
+        self.dropped = Counter(
+            "mprbfn_grid_dropped_total", "Grid queries dropped by feasible_only, by reason",
+            ("model", "version", "reason"), registry=self.registry,
         )  # fmt: skip
 
     def exposition(self) -> bytes:

@@ -1,4 +1,9 @@
-"""onnxruntime sessions of loaded model versions, and the dynamic batcher that coalesces small requests."""
+"""onnxruntime sessions of loaded model versions, and the dynamic batcher that coalesces small requests.
+
+A version is one of two kinds (manifest ``kind``): ``trajectories`` (the default: ``queries`` [N, 5] ->
+``trajectories`` [N, 31, 5]) or ``feasibility`` (``queries`` [N, 5] -> ``p_feasible`` [N], with the served
+``threshold`` in its manifest; see ``mp_rbfn.training.learning.feasibility``).
+"""
 
 from __future__ import annotations
 
@@ -19,6 +24,9 @@ from mp_rbfn.service.registry import ModelVersion
 log = logging.getLogger(__name__)
 
 _WARMUP_QUERY = np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], dtype=np.float32)
+TRAJECTORIES = "trajectories"
+FEASIBILITY = "feasibility"
+FEASIBILITY_OUTPUT = "p_feasible"
 
 
 def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
@@ -43,23 +51,38 @@ class LoadedModel:
     session: Any
     domain: InputDomain
     batcher: DynamicBatcher | None = field(default=None, repr=False)
+    kind: str = TRAJECTORIES
+    threshold: float | None = None  # feasibility classifiers: p_feasible >= threshold is "feasible"
 
     @staticmethod
     def load(published: ModelVersion, intra_op_threads: int) -> LoadedModel:
         """Build the session and run one query through it: a graph that cannot answer is not served."""
+        kind = str(published.manifest.get("kind", TRAJECTORIES))
+        if kind not in (TRAJECTORIES, FEASIBILITY):
+            raise ValueError(f"manifest kind {kind!r} is neither {TRAJECTORIES!r} nor {FEASIBILITY!r}")
+        output = OUTPUT_NAME if kind == TRAJECTORIES else FEASIBILITY_OUTPUT
         session = make_session(published.onnx_bytes, intra_op_threads)
         names = ([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()])
-        if names != ([INPUT_NAME], [OUTPUT_NAME]):
-            raise ValueError(f"graph I/O is {names}, expected ([{INPUT_NAME!r}], [{OUTPUT_NAME!r}])")
-        out = session.run([OUTPUT_NAME], {INPUT_NAME: _WARMUP_QUERY})[0]
-        if out.shape != (1, N_NODES, len(STATE_ORDER)) or not np.isfinite(out).all():
+        if names != ([INPUT_NAME], [output]):
+            raise ValueError(f"graph I/O is {names}, expected ([{INPUT_NAME!r}], [{output!r}])")
+        out = session.run([output], {INPUT_NAME: _WARMUP_QUERY})[0]
+        shape = (1, N_NODES, len(STATE_ORDER)) if kind == TRAJECTORIES else (1,)
+        if out.shape != shape or not np.isfinite(out).all():
             raise ValueError(f"warm-up query gave shape {list(out.shape)} / non-finite values")
+        threshold = None
+        if kind == FEASIBILITY:
+            threshold = published.manifest.get("threshold")
+            if not isinstance(threshold, int | float) or not 0.0 <= threshold <= 1.0:
+                raise ValueError(f"a feasibility classifier's manifest needs a threshold in [0, 1], got {threshold!r}")
+            threshold = float(threshold)
         domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
-        return LoadedModel(published.name, published.version, published.manifest, session, domain)
+        return LoadedModel(published.name, published.version, published.manifest, session, domain, None, kind,
+                           threshold)  # fmt: skip
 
     def run(self, queries: np.ndarray) -> np.ndarray:
-        """float32 [N, 5] -> float32 [N, 31, 5] (blocking; onnxruntime releases the GIL)."""
-        out: np.ndarray = self.session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
+        """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL."""
+        output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
+        out: np.ndarray = self.session.run([output], {INPUT_NAME: queries})[0]
         return out
 
 

@@ -1,7 +1,9 @@
 """The Open Inference Protocol v2 (KServe / Triton): the transport-neutral tensor and metadata codec.
 
 Tensor names are the ONNX model's (``queries`` FP32 [N, 5] -> ``trajectories`` FP32 [N, 31, 5]), so the
-stock ``tritonclient`` works unchanged. The REST routes implement the binary tensor data extension: a
+stock ``tritonclient`` works unchanged. Two extra outputs, FP32 [N], are returned only when a request names
+them in ``outputs``: ``p_feasible`` and ``kinematic_violation`` (SPEC "Answers a planner can trust"); a
+request without ``outputs`` gets ``trajectories`` alone. The REST routes implement the binary tensor data extension: a
 request whose ``Inference-Header-Content-Length`` header is n carries an n-byte JSON header followed by
 the binary inputs; outputs asked for with ``binary_data`` come back the same way. The REST routes are in
 ``transports/rest_v2.py``, the gRPC servicer in ``transports/grpc_server.py``; both use this codec, which
@@ -24,6 +26,8 @@ if TYPE_CHECKING:
 
 PLATFORM = "onnxruntime_onnx"
 HEADER_LENGTH = "Inference-Header-Content-Length"
+EXTRA_OUTPUTS = ("p_feasible", "kinematic_violation")
+OUTPUTS = (OUTPUT_NAME, *EXTRA_OUTPUTS)
 _DTYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"), "FP16": np.dtype("<f2")}
 
 
@@ -39,7 +43,10 @@ def model_metadata(core: InferenceCore, name: str, version: int | None) -> dict[
         "versions": versions if version is None else [str(served)],
         "platform": PLATFORM,
         "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, len(QUERY_FIELDS)]}],
-        "outputs": [{"name": OUTPUT_NAME, "datatype": "FP32", "shape": [-1, N_NODES, len(STATE_ORDER)]}],
+        "outputs": [
+            {"name": OUTPUT_NAME, "datatype": "FP32", "shape": [-1, N_NODES, len(STATE_ORDER)]},
+            *({"name": name, "datatype": "FP32", "shape": [-1]} for name in EXTRA_OUTPUTS),
+        ],
     }
 
 
@@ -70,10 +77,16 @@ def decode_input(name: str, datatype: str, shape: list[int], raw: bytes | None, 
     return values.reshape(shape).astype(np.float32, copy=False)
 
 
-def check_output_name(name: object) -> None:
-    """A requested output must be the model's one output."""
-    if name != OUTPUT_NAME:
-        raise MalformedRequestError(f"unknown output {name!r}; the model has {OUTPUT_NAME!r}")
+def check_output_name(name: object) -> str:
+    """A requested output must be one the server answers (``OUTPUTS``)."""
+    if name not in OUTPUTS:
+        raise MalformedRequestError(f"unknown output {name!r}; the outputs are {', '.join(OUTPUTS)}")
+    return str(name)
+
+
+def output_tensors(names: list[str], result: Any) -> list[tuple[str, np.ndarray]]:
+    """(name, FP32 array) of each requested output of a ``Prediction``, in request order (none: trajectories)."""
+    return [(name, np.asarray(getattr(result, name), dtype=np.float32)) for name in (names or [OUTPUT_NAME])]
 
 
 def parse_version(version: str | None) -> int | None:
@@ -100,8 +113,8 @@ def split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], 
     return header, binary
 
 
-def decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, bool]:
-    """The queries tensor and whether the output goes back as binary."""
+def decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, bool, list[str]]:
+    """The queries tensor, whether the outputs go back as binary, and the outputs asked for ([]: trajectories)."""
     if len(header["inputs"]) != 1:
         raise MalformedRequestError(f"the model takes exactly one input ({INPUT_NAME!r}), got {len(header['inputs'])}")
     spec = header["inputs"][0]
@@ -123,25 +136,31 @@ def decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, b
             raise
         raise MalformedRequestError(f"input {spec.get('name')!r}: bad shape ({exc})") from None
     wants_binary = bool((header.get("parameters") or {}).get("binary_data_output", False))
+    outputs: list[str] = []
     for out in header.get("outputs") or []:
         if isinstance(out, dict):
-            check_output_name(out.get("name"))
+            outputs.append(check_output_name(out.get("name")))
             wants_binary = bool((out.get("parameters") or {}).get("binary_data", wants_binary))
-    return queries, wants_binary
+    return queries, wants_binary, outputs
 
 
 def encode_reply(
-    header: dict[str, Any], model: str, version: int, trajectories: np.ndarray, wants_binary: bool
+    header: dict[str, Any], model: str, version: int, tensors: list[tuple[str, np.ndarray]], wants_binary: bool
 ) -> tuple[bytes, int | None]:
     """The inference response body, and the JSON header's length when binary tensor data follow it."""
-    tensor: dict[str, Any] = {"name": OUTPUT_NAME, "datatype": "FP32", "shape": list(trajectories.shape)}
-    reply: dict[str, Any] = {"model_name": model, "model_version": str(version), "outputs": [tensor]}
+    reply: dict[str, Any] = {"model_name": model, "model_version": str(version), "outputs": []}
     if "id" in header:
         reply["id"] = header["id"]
+    raws: list[bytes] = []
+    for name, array in tensors:
+        tensor: dict[str, Any] = {"name": name, "datatype": "FP32", "shape": list(array.shape)}
+        if wants_binary:
+            raws.append(array.astype("<f4", copy=False).tobytes())
+            tensor["parameters"] = {"binary_data_size": len(raws[-1])}
+        else:
+            tensor["data"] = array.reshape(-1)
+        reply["outputs"].append(tensor)
     if not wants_binary:
-        tensor["data"] = trajectories.reshape(-1)
         return orjson.dumps(reply, option=orjson.OPT_SERIALIZE_NUMPY), None
-    raw = trajectories.astype("<f4", copy=False).tobytes()
-    tensor["parameters"] = {"binary_data_size": len(raw)}
     head = orjson.dumps(reply)
-    return head + raw, len(head)
+    return head + b"".join(raws), len(head)

@@ -29,7 +29,7 @@ from google.protobuf.message import DecodeError, Message
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2
 
-from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME, QUERY_FIELDS
+from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS
 from mp_rbfn.kernel.errors import (
     InvalidQueryError,
     MalformedRequestError,
@@ -43,6 +43,7 @@ from mp_rbfn.service.core.v2 import (
     check_output_name,
     decode_input,
     model_metadata,
+    output_tensors,
     parse_version,
     server_metadata,
 )
@@ -173,11 +174,11 @@ class InferenceServicer:
     async def model_config(self, request: v2pb.ModelConfigRequest) -> v2pb.ModelConfigResponse:
         """A minimal configuration: enough for clients that read the tensor names, types and dims."""
         meta = model_metadata(self.core, request.name, parse_version(request.version))
-        (inp,), (out,) = meta["inputs"], meta["outputs"]
+        (inp,), outs = meta["inputs"], meta["outputs"]
         config = configpb.ModelConfig(
             name=meta["name"], platform=meta["platform"], backend="onnxruntime", max_batch_size=0,
             input=[configpb.ModelInput(name=inp["name"], data_type=configpb.TYPE_FP32, dims=inp["shape"])],
-            output=[configpb.ModelOutput(name=out["name"], data_type=configpb.TYPE_FP32, dims=out["shape"])],
+            output=[configpb.ModelOutput(name=o["name"], data_type=configpb.TYPE_FP32, dims=o["shape"]) for o in outs],
         )  # fmt: skip
         return v2pb.ModelConfigResponse(config=config)
 
@@ -185,16 +186,16 @@ class InferenceServicer:
         version = parse_version(request.model_version)
         self.core.resolve(request.model_name, version)  # an unknown model is NOT_FOUND whatever the body
         queries = _infer_queries(request)
-        for output in request.outputs:
-            check_output_name(output.name)
+        names = [check_output_name(output.name) for output in request.outputs]
         result = await self.core.predict(
             queries, model=request.model_name, version=version, strict=_strict(request), transport="grpc-v2"
         )
-        out = result.trajectories
-        tensor = v2pb.ModelInferResponse.InferOutputTensor(name=OUTPUT_NAME, datatype="FP32", shape=out.shape)
+        tensors = output_tensors(names, result)
+        meta = v2pb.ModelInferResponse.InferOutputTensor
         return v2pb.ModelInferResponse(
-            model_name=result.model, model_version=str(result.version), id=request.id, outputs=[tensor],
-            raw_output_contents=[_f32(out)],
+            model_name=result.model, model_version=str(result.version), id=request.id,
+            outputs=[meta(name=name, datatype="FP32", shape=array.shape) for name, array in tensors],
+            raw_output_contents=[_f32(array) for _, array in tensors],
         )  # fmt: skip
 
     async def stream_answer(self, data: bytes) -> v2pb.ModelStreamInferResponse:
@@ -269,7 +270,7 @@ class MotionPrimitivesServicer:
         )  # fmt: skip
         result = await self.core.predict_grid(
             spec, model=request.model or None, version=_version(request.version), origin=_origin(request),
-            transport="grpc",
+            feasible_only=request.feasible_only, transport="grpc",
         )  # fmt: skip
         return _prediction(result, request.request_id, with_queries=True)
 
@@ -325,10 +326,16 @@ def _range(request: mppb.GridRequest, field: str) -> Range | None:
 
 
 def _prediction(result: Prediction, request_id: str, with_queries: bool) -> mppb.PredictResponse:
+    info = result.feasibility
     return mppb.PredictResponse(
         model=result.model, version=result.version, n=len(result.trajectories),
         trajectories=_f32(result.trajectories), in_domain=result.in_domain.astype(np.uint8).tobytes(),
         request_id=request_id, queries=_f32(result.queries) if with_queries else b"",
+        p_feasible=_f32(result.p_feasible), kinematic_violation=_f32(result.kinematic_violation),
+        feasibility_model=info.model if info else "", feasibility_version=info.version if info else 0,
+        feasibility_threshold=info.threshold if info else 0.0,
+        dropped_infeasible=result.dropped.get("p_feasible", 0),
+        dropped_kinematic=result.dropped.get("kinematic_violation", 0),
     )  # fmt: skip
 
 

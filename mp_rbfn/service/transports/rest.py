@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import io
 import logging
-from typing import Annotated, Any, TypeVar
+from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import orjson
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ValidationError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mp_rbfn import __version__
@@ -29,66 +32,28 @@ from mp_rbfn.kernel.errors import (
     UnsupportedMediaTypeError,
 )
 from mp_rbfn.service.core.dataplane import InferenceCore, Prediction
-from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
+from mp_rbfn.service.core.geometry import Pose
 from mp_rbfn.service.transports.rest_v2 import register_v2_routes
+from mp_rbfn.service.transports.schemas import (
+    JSON,
+    NPY,
+    NPZ,
+    RAW,
+    GridBody,
+    GridResponse,
+    ModelDescription,
+    ModelsResponse,
+    TrajectoriesBody,
+    TrajectoriesResponse,
+    json_body,
+    openapi_document,
+    prediction_responses,
+)
 
 log = logging.getLogger(__name__)
 
-JSON = "application/json"
-RAW = "application/octet-stream"
-NPY = "application/x-npy"
-NPZ = "application/x-npz"
 _RESPONSE_TYPES = (JSON, RAW, NPY, NPZ)
-
-
-# ----------------------------------------------------------------------------------------------
-# Request bodies (pydantic: validation at the edge, messages that name the field)
-# ----------------------------------------------------------------------------------------------
-class OriginBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    x: float
-    y: float
-    theta: float
-
-    def pose(self) -> Pose:
-        return Pose(self.x, self.y, self.theta)
-
-
-class TrajectoriesBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    queries: list[Annotated[list[float], Field(min_length=5, max_length=5)]] = Field(
-        description="[N, 5] rows (v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad]), vehicle frame"
-    )
-    model: str | None = None
-    version: Annotated[int, Field(ge=1)] | None = None
-    origin: OriginBody | None = Field(None, description="return trajectories in the frame where the vehicle is here")
-    strict: bool | None = Field(None, description="reject queries outside the model's input domain")
-
-
-class RangeBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    min: float
-    max: float
-    step: Annotated[float, Field(gt=0)]
-
-
-class GridBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    v0: float = Field(description="initial speed [m/s]")
-    delta0: float = Field(0.0, description="initial steering angle [rad]")
-    xf: RangeBody | None = Field(None, description="default: 0 .. r_max(v0), step 3 m")
-    yf: RangeBody | None = Field(None, description="default: -r_max(v0) .. r_max(v0), step 1 m")
-    thetaf: RangeBody | None = Field(None, description="default: -1.6 .. 1.6 rad, step 0.16 rad")
-    in_domain_only: bool = Field(True, description="only the grid points in the model's input domain")
-    model: str | None = None
-    version: Annotated[int, Field(ge=1)] | None = None
-    origin: OriginBody | None = None
-
-    def spec(self) -> GridSpec:
-        def rng(r: RangeBody | None) -> Range | None:
-            return Range(r.min, r.max, r.step) if r else None
-
-        return GridSpec(self.v0, self.delta0, rng(self.xf), rng(self.yf), rng(self.thetaf), self.in_domain_only)
+DOCS_STATIC = "/docs-static"
 
 
 BodyT = TypeVar("BodyT", bound=BaseModel)
@@ -105,7 +70,34 @@ def parse_body(model: type[BodyT], body: bytes) -> BodyT:
         raise MalformedRequestError(_validation_message(exc.errors())) from None
 
 
+_UNION_TAGS = ("list[float]", "QueryObject")  # the members of a query's union (a row or an object)
+
+
+def _errors_without_union_tags(errors: Any) -> list[dict[str, Any]]:
+    """Pydantic reports a bad query once per union member; keep the member's errors that match what was sent
+    (a list or an object) and drop the tag from the location."""
+    out: list[dict[str, Any]] = []
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        tags = [p for p in loc if p in _UNION_TAGS]
+        if not tags:
+            out.append(dict(e))
+            continue
+        cut = loc.index(tags[0])
+        groups.setdefault(loc[:cut], []).append({**e, "loc": loc[:cut] + loc[cut + 1 :]})
+    for where, items in groups.items():
+        relevant = [e for e in items if e.get("type") not in ("list_type", "model_type", "dict_type")]
+        if relevant:
+            out.extend(relevant)
+        else:
+            msg = "a query is a list of 5 numbers or an object with v0, delta0, xf, yf, thetaf"
+            out.append({"loc": where, "msg": msg})
+    return out
+
+
 def _validation_message(errors: Any) -> str:
+    errors = _errors_without_union_tags(errors)
     parts = []
     for e in list(errors)[:5]:
         loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
@@ -152,27 +144,43 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
         "X-Shape": ",".join(str(d) for d in result.trajectories.shape),
         "X-In-Domain-Count": str(int(result.in_domain.sum())),
     }
+    if result.feasibility is not None:
+        info = result.feasibility
+        headers["X-Feasibility"] = f"{info.model}/{info.version};threshold={info.threshold!r}"
+    if with_queries:
+        headers["X-Dropped"] = ",".join(f"{k}={v}" for k, v in result.dropped.items())
     if media == JSON:
         payload: dict[str, Any] = {"model": result.model, "version": result.version, **InferenceCore.contract()}
         del payload["query_fields"]
         if with_queries:
             payload["queries"] = result.queries
+            payload["dropped"] = result.dropped
         payload["trajectories"] = result.trajectories
         payload["in_domain"] = result.in_domain
+        payload["p_feasible"] = result.p_feasible  # NaN (no classifier) is written as null
+        payload["kinematic_violation"] = result.kinematic_violation
+        f = result.feasibility
+        payload["feasibility"] = (
+            None if f is None else {"model": f.model, "version": f.version, "threshold": f.threshold}
+        )
         body = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
         return Response(body, media_type=JSON, headers=headers)
     if media == RAW:
-        # [queries float32 N x 5 (grid only)] [trajectories float32 N x 31 x 5] [in_domain uint8 N]
-        parts = [result.trajectories, result.in_domain.view(np.uint8)]
+        # [queries f32 N x 5 (grid only)] [trajectories f32 N x 31 x 5] [in_domain u8 N] [p_feasible f32 N]
+        # [kinematic_violation f32 N]: the arrays added later come last, so older readers of the prefix still work
+        parts = [result.trajectories, result.in_domain.view(np.uint8), result.p_feasible, result.kinematic_violation]
         if with_queries:
             parts.insert(0, result.queries)
-        headers["X-Layout"] = ("queries," if with_queries else "") + "trajectories,in_domain"
+        headers["X-Layout"] = (
+            "queries," if with_queries else ""
+        ) + "trajectories,in_domain,p_feasible,kinematic_violation"
         return Response(_concat_bytes(parts), media_type=RAW, headers=headers)
     if media == NPY:
         buf = io.BytesIO()
         np.save(buf, result.trajectories)
         return Response(buf.getvalue(), media_type=media, headers=headers)
-    arrays = {"trajectories": result.trajectories, "in_domain": result.in_domain, "queries": result.queries}
+    arrays = {"trajectories": result.trajectories, "in_domain": result.in_domain, "queries": result.queries,
+              "p_feasible": result.p_feasible, "kinematic_violation": result.kinematic_violation}  # fmt: skip
     return Response(npz_bytes(arrays), media_type=media, headers=headers)
 
 
@@ -225,12 +233,25 @@ async def _drain_nothing() -> Message:
 
 
 # ----------------------------------------------------------------------------------------------
+API_DESCRIPTION = """Learned vehicle motion primitives (MP-RBFN). A query is (v0 [m/s], delta0 [rad], xf [m], yf [m],
+thetaf [rad]) in the vehicle frame at the rear axle at t = 0 (x forward, y left); a trajectory is 31 samples at
+t = 0.0, 0.1, ..., 3.0 s of [x, y, v, delta, theta]. Every answer carries per query in_domain, p_feasible and
+kinematic_violation. Guide: docs/planner-guide.md; contract: docs/spec.md."""
+
+
+def _docs_assets() -> Path | None:
+    """Swagger UI and ReDoc files shipped with the fastapi-offline wheel (no CDN), or None if not installed."""
+    try:
+        import fastapi_offline
+    except ImportError:
+        return None
+    path = Path(fastapi_offline.__file__).parent / "static"
+    return path if (path / "swagger-ui-bundle.js").is_file() else None
+
+
 def create_app(core: InferenceCore) -> FastAPI:
-    app = FastAPI(
-        title="mp-rbfn",
-        version=__version__,
-        description="Learned vehicle motion primitives (MP-RBFN): trajectories for (v0, delta0, xf, yf, thetaf).",
-    )
+    app = FastAPI(title="mp-rbfn", version=__version__, description=API_DESCRIPTION, docs_url=None, redoc_url=None)
+    app.openapi = lambda: app.openapi_schema or _cache_openapi(app)  # type: ignore[method-assign]
 
     @app.exception_handler(MpRbfnError)
     async def _domain_error(request: Request, exc: MpRbfnError) -> JSONResponse:
@@ -249,7 +270,10 @@ def create_app(core: InferenceCore) -> FastAPI:
     @app.post(
         "/v1/trajectories",
         summary="Trajectories for a batch of queries",
-        openapi_extra={"requestBody": {"content": {JSON: {"schema": TrajectoriesBody.model_json_schema()}}}},
+        description="JSON, raw float32 or .npy queries in; the answer in the encoding the Accept header names "
+        "(JSON default; application/octet-stream, application/x-npy, application/x-npz).",
+        openapi_extra=json_body(TrajectoriesBody, binary=True),
+        responses=prediction_responses(TrajectoriesResponse),
     )
     async def trajectories(request: Request) -> Response:
         media = negotiate(request.headers.get("accept"))
@@ -257,7 +281,7 @@ def create_app(core: InferenceCore) -> FastAPI:
         body = await request.body()
         if content_type == JSON:
             req = parse_body(TrajectoriesBody, body)
-            queries: Any = req.queries
+            queries: Any = req.rows()
             model, version, origin, strict = (
                 req.model,
                 req.version,
@@ -277,35 +301,87 @@ def create_app(core: InferenceCore) -> FastAPI:
     @app.post(
         "/v1/trajectories/grid",
         summary="The planner's candidate set: a grid of end poses for one start state",
-        openapi_extra={"requestBody": {"content": {JSON: {"schema": GridBody.model_json_schema()}}}},
+        description="The server builds the grid (defaults: the paper's sampling grid), keeps the points in the "
+        "model's domain (in_domain_only) and, with feasible_only, those the classifier accepts and whose trajectory "
+        "keeps the OCP's constraints.",
+        openapi_extra=json_body(GridBody),
+        responses=prediction_responses(GridResponse),
     )
     async def grid(request: Request) -> Response:
         media = negotiate(request.headers.get("accept"))
         req = parse_body(GridBody, await request.body())
         result = await core.predict_grid(
             req.spec(), model=req.model, version=req.version, origin=req.origin.pose() if req.origin else None,
-            transport="rest",
+            feasible_only=req.feasible_only, transport="rest",
         )  # fmt: skip
         return encode_prediction(result, media, with_queries=True)
 
-    @app.get("/v1/models", summary="Served models and their versions")
+    @app.get("/v1/models", summary="Served models, their versions and defaults", response_model=ModelsResponse)
     async def models() -> dict[str, Any]:
         return {"models": core.describe_models()}
 
-    @app.get("/v1/models/{name}", summary="A model's versions and the newest version's manifest")
+    @app.get(
+        "/v1/models/{name}",
+        summary="A model: its versions, its default and why (promoted or newest), the default's manifest",
+        response_model=ModelDescription,
+    )
     async def model(name: str) -> dict[str, Any]:
         return core.describe_model(name)
 
-    @app.get("/v1/models/{name}/versions/{version}", summary="One version's manifest")
-    async def model_version(name: str, version: int) -> dict[str, Any]:
-        return core.manifest(name, version)
+    @app.get(
+        "/v1/models/{name}/versions/{version}",
+        summary="One version's manifest",
+        responses={200: {"description": "the manifest (SPEC 'Model artifacts')",
+                         "content": {JSON: {"schema": {"type": "object"}}}}},
+    )  # fmt: skip
+    async def model_version(name: str, version: int) -> Response:
+        return JSONResponse(core.manifest(name, version))
 
-    @app.get("/metrics", summary="Prometheus metrics")
+    @app.get("/metrics", summary="Prometheus metrics", responses={200: {"content": {"text/plain": {}}}})
     async def metrics() -> Response:
         return Response(core.metrics.exposition(), media_type=core.metrics.content_type)
 
+    _register_docs(app)
     register_v2_routes(app, core)
     return app
+
+
+def _cache_openapi(app: FastAPI) -> dict[str, Any]:
+    app.openapi_schema = openapi_document(app)
+    return app.openapi_schema
+
+
+def _register_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` from bundled files: they work without internet."""
+    assets = _docs_assets()
+    if assets is None:
+        log.warning("fastapi-offline is not installed: /docs and /redoc are off (pip install fastapi-offline)")
+        return
+    app.mount(DOCS_STATIC, StaticFiles(directory=assets), name="docs-static")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        static = f"{root}{DOCS_STATIC}"
+        return get_swagger_ui_html(
+            openapi_url=f"{root}/openapi.json",
+            title="mp-rbfn API",
+            swagger_js_url=f"{static}/swagger-ui-bundle.js",
+            swagger_css_url=f"{static}/swagger-ui.css",
+            swagger_favicon_url=f"{static}/favicon.png",
+        )
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        static = f"{root}{DOCS_STATIC}"
+        return get_redoc_html(
+            openapi_url=f"{root}/openapi.json",
+            title="mp-rbfn API",
+            redoc_js_url=f"{static}/redoc.standalone.js",
+            redoc_favicon_url=f"{static}/favicon.png",
+            with_google_fonts=False,
+        )
 
 
 def _binary_params(request: Request) -> tuple[str | None, int | None, Pose | None, bool | None]:

@@ -16,10 +16,30 @@ from mp_rbfn.service.core.v2 import (
     decode_request,
     encode_reply,
     model_metadata,
+    output_tensors,
     parse_version,
     server_metadata,
     split_body,
 )
+
+_V2_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "description": "An Open Inference Protocol v2 request: one input 'queries' FP32 [N, 5]; outputs "
+        "'trajectories' (default), 'p_feasible', 'kinematic_violation'. With the binary tensor extension the JSON "
+        "header (Inference-Header-Content-Length bytes) is followed by the raw tensors.",
+        "content": {
+            "application/json": {
+                "schema": {"type": "object", "required": ["inputs"]},
+                "example": {
+                    "inputs": [{"name": "queries", "datatype": "FP32", "shape": [1, 5], "data": [10, 0, 30, 2, 0.16]}],
+                    "outputs": [{"name": "trajectories"}, {"name": "p_feasible"}, {"name": "kinematic_violation"}],
+                },
+            },
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
 
 
 def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
@@ -58,21 +78,24 @@ def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
     async def infer(request: Request, name: str, version: int | None) -> Response:
         core.resolve(name, version)  # an unknown model is NOT_FOUND whatever the body
         header, binary = split_body(await request.body(), request.headers.get(HEADER_LENGTH))
-        queries, wants_binary = decode_request(header, binary)
+        queries, wants_binary, outputs = decode_request(header, binary)
         strict = (header.get("parameters") or {}).get("strict")
         result = await core.predict(
             queries, model=name, version=version, strict=bool(strict) if strict is not None else None,
             transport="rest-v2",
         )  # fmt: skip
-        body, head_length = encode_reply(header, result.model, result.version, result.trajectories, wants_binary)
+        tensors = output_tensors(outputs, result)
+        body, head_length = encode_reply(header, result.model, result.version, tensors, wants_binary)
         if head_length is None:
             return Response(body, media_type="application/json")
         return Response(body, media_type="application/octet-stream", headers={HEADER_LENGTH: str(head_length)})
 
-    @app.post("/v2/models/{name}/infer", summary="v2: inference on the newest version")
+    @app.post("/v2/models/{name}/infer", summary="v2: inference on the default version", openapi_extra=_V2_BODY)
     async def infer_newest(request: Request, name: str) -> Response:
         return await infer(request, name, None)
 
-    @app.post("/v2/models/{name}/versions/{version}/infer", summary="v2: inference on one version")
+    @app.post(
+        "/v2/models/{name}/versions/{version}/infer", summary="v2: inference on one version", openapi_extra=_V2_BODY
+    )
     async def infer_version(request: Request, name: str, version: str) -> Response:
         return await infer(request, name, parse_version(version))

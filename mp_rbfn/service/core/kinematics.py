@@ -1,0 +1,94 @@
+"""``kinematic_violation``: how far a predicted trajectory breaks the OCP's constraints (SPEC "Answers a planner
+can trust"), vectorised numpy over a batch ``[N, 31, 5]`` (STATE_ORDER ``[x, y, v, delta, theta]``).
+
+Each constraint's violation is normalised by its bound, and a trajectory's ``kinematic_violation`` is the largest
+over constraints and samples (0: none; 0.1: some constraint is exceeded by 10 % of its bound):
+
+- steering ``|delta| <= delta_max`` at every sample: ``|delta| / delta_max - 1``;
+- speed ``v_min <= v <= v_max``: ``(v_min - v) / v_max`` and ``v / v_max - 1``;
+- steering rate ``|v_delta| <= 0.4 rad/s``, ``v_delta`` by first differences of delta (exact for the OCP's
+  zero-order-hold steering rate);
+- longitudinal jerk ``|j_long| <= 10 m/s^3`` by second differences of v (the OCP's Heun step makes
+  ``v[k+1] - 2 v[k] + v[k-1] = dt^2 (j[k] + j[k-1]) / 2``, so OCP solutions meet it exactly);
+- braking ``a >= a_min``, ``a`` by first differences of v (the mean of two nodes' ``a``);
+- the g-g ellipse ``(a / a_long_bar(a, v))^2 + (v^2 tan(delta) / l / a_lat_max)^2 <= 1`` at every sample:
+  ``sqrt(ellipse) - 1``. ``a`` at a node is not in the trajectory; the jerk bound puts it within
+  ``dt j_max / 2`` of both neighbouring first differences, and the value of that interval nearest 0 is used
+  (so an OCP solution is never judged by a larger ``|a|`` than its own).
+
+Computed in float32. The OCP's own solutions score below ``1e-4`` (float32 rounding);
+``feasible_only`` grid requests drop trajectories above ``KINEMATIC_TOLERANCE``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import DT_S, VEHICLE, VehicleParams
+
+# feasible_only drops trajectories whose kinematic_violation exceeds this (5 % of a bound).
+KINEMATIC_TOLERANCE = 0.05
+TERMS = ("steering", "speed", "steering_rate", "jerk", "braking", "gg_ellipse")
+
+
+def violation_terms(
+    trajectories: np.ndarray, vehicle: VehicleParams = VEHICLE, dt: float = DT_S
+) -> dict[str, np.ndarray]:
+    """Per constraint (``TERMS``), the largest normalised violation of each trajectory: [N] float64, >= 0."""
+    t = np.asarray(trajectories, dtype=np.float32)
+    vd = np.ascontiguousarray(np.moveaxis(t[..., 2:4], -1, 0))  # [2, N, 31]: contiguous v and delta
+    v, delta = vd[0], vd[1]
+    veh = vehicle
+    f32 = np.float32
+    mid_a = np.diff(v, axis=1)
+    mid_a *= f32(1.0 / dt)  # [N, 30]: (a[k] + a[k+1]) / 2
+    jerk = np.diff(mid_a, axis=1)  # [N, 29] * dt: (j[k] + j[k-1]) / 2
+    rate = np.abs(np.diff(delta, axis=1)).max(axis=1) / dt  # [N]
+    # a at each node: within half a step's jerk (dt j_max / 2) of both neighbouring means; take the value of
+    # that interval closest to 0 (sound: never more than the OCP solution's |a|), the mean where it is empty.
+    half = f32(0.5 * dt * veh.j_long_max_m_s3)
+    before = np.concatenate([mid_a[:, :1], mid_a], axis=1)  # [N, 31]: the mean left of node k (k = 0: right)
+    after = np.concatenate([mid_a, mid_a[:, -1:]], axis=1)
+    lo = np.maximum(before, after)
+    lo -= half
+    hi = np.minimum(before, after)
+    hi += half
+    a = np.minimum(np.maximum(lo, f32(0.0)), hi)
+    empty = lo > hi
+    if empty.any():
+        a[empty] = f32(0.5) * (before[empty] + after[empty])
+    # (a / a_long_bar)^2 = (a / a_max)^2 * max(1, v / v_s)^2 when accelerating (eq. 3), (a / a_max)^2 braking
+    scale = np.maximum(v, f32(veh.v_switch_m_s))
+    scale *= f32(1.0 / (veh.v_switch_m_s * veh.a_max_long_m_s2))
+    scale[a <= 0] = f32(1.0 / veh.a_max_long_m_s2)
+    a *= scale
+    a *= a
+    lat = np.tan(np.clip(delta, -1.5, 1.5))
+    lat *= v
+    lat *= v
+    lat *= f32(1.0 / (veh.wheelbase_m * veh.a_max_lat_m_s2))
+    lat *= lat
+    lat += a
+    ellipse = np.sqrt(lat.max(axis=1))
+    terms = {
+        "steering": np.abs(delta).max(axis=1) / veh.delta_max_rad - 1.0,
+        "speed": np.maximum((veh.v_min_m_s - v.min(axis=1)) / veh.v_max_m_s, v.max(axis=1) / veh.v_max_m_s - 1.0),
+        "steering_rate": rate / veh.v_delta_max_rad_s - 1.0,
+        "jerk": np.abs(jerk).max(axis=1) / (dt * veh.j_long_max_m_s3) - 1.0 if jerk.shape[1] else np.zeros(len(t)),
+        "braking": -mid_a.min(axis=1) / abs(veh.a_min_m_s2) - 1.0,
+        "gg_ellipse": ellipse - 1.0,
+    }
+    return {name: np.maximum(value, 0.0) for name, value in terms.items()}
+
+
+def kinematic_violation(trajectories: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+    """[N] float32 >= 0: the largest normalised violation of any OCP constraint (see the module docstring).
+
+    Non-finite trajectories score inf.
+    """
+    if len(trajectories) == 0:
+        return np.zeros(0, dtype=np.float32)
+    terms = violation_terms(trajectories, vehicle)
+    worst = np.maximum.reduce(list(terms.values()))
+    worst[~np.isfinite(worst)] = np.inf
+    return worst.astype(np.float32)

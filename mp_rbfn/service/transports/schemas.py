@@ -1,0 +1,295 @@
+"""The REST API's bodies as a planner reads them: pydantic models of every request and response (units,
+ranges, examples), the error statuses of each route, and the OpenAPI document built from them.
+
+Request bodies are parsed with these models (``rest.parse_body``); responses are written with orjson (the
+models only document them). ``openapi_document`` puts every schema under ``components/schemas`` so each
+``$ref`` resolves, and documents the statuses the server really answers (400, never FastAPI's 422).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic import BaseModel, ConfigDict, Field
+
+from mp_rbfn.kernel.contract import QUERY_FIELDS, VEHICLE
+from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
+from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE
+
+JSON = "application/json"
+RAW = "application/octet-stream"
+NPY = "application/x-npy"
+NPZ = "application/x-npz"
+
+QueryRow = Annotated[
+    list[float],
+    Field(
+        min_length=5, max_length=5,
+        description="[v0 m/s, delta0 rad, xf m, yf m, thetaf rad] in the vehicle frame at the rear axle at t = 0",
+        examples=[[10.0, 0.0, 30.0, 2.0, 0.16]],
+    ),
+]  # fmt: skip
+
+
+# Ranges shown in the schema; the values themselves are checked by the core (kernel validate_queries), whose
+# messages name the query and the field.
+_SPEED: dict[str, Any] = {"minimum": 0.0, "maximum": VEHICLE.v_max_m_s}
+_STEER: dict[str, Any] = {"minimum": -VEHICLE.delta_max_rad, "maximum": VEHICLE.delta_max_rad}
+
+
+class QueryObject(BaseModel):
+    """One query with named fields (the same as the 5-number row, in any order)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0, "thetaf": 0.16}]})  # fmt: skip
+    v0: float = Field(description="initial speed [m/s], 0 .. 28", json_schema_extra=_SPEED)
+    delta0: float = Field(
+        description="initial steering angle [rad], |delta0| <= 1; in the domain when v0^2 tan|delta0| / 2.6 <= 4.9",
+        json_schema_extra=_STEER,
+    )
+    xf: float = Field(description="final x [m], forward; in the domain inside the annulus r_min(v0) .. r_max(v0)")
+    yf: float = Field(description="final y [m], left")
+    thetaf: float = Field(description="final heading [rad], counter-clockwise; the domain covers -1.6 .. 1.6")
+
+    def row(self) -> list[float]:
+        return [getattr(self, name) for name in QUERY_FIELDS]
+
+
+class OriginBody(BaseModel):
+    """A global pose of the vehicle at t = 0: trajectories come back in the frame in which it stands here."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"x": 100.0, "y": -3.5, "theta": 0.1}]})
+    x: float = Field(description="[m]")
+    y: float = Field(description="[m]")
+    theta: float = Field(description="heading [rad], counter-clockwise from the global x axis")
+
+    def pose(self) -> Pose:
+        return Pose(self.x, self.y, self.theta)
+
+
+_MODEL = Field(None, description="model name (default: the server's default model, mp-rbfn)")
+_VERSION = Field(None, description="pin a version (default: the model's default: promoted, else newest)")
+
+
+class TrajectoriesBody(BaseModel):
+    """A batch of queries. Binary alternative: Content-Type application/octet-stream (little-endian float32
+    [N, 5]) or application/x-npy, with model, version, origin=x,y,theta and strict in the query string."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"queries": [[10.0, 0.0, 30.0, 2.0, 0.16]]},
+        {"queries": [{"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0, "thetaf": 0.16}], "version": 1,
+         "origin": {"x": 100.0, "y": -3.5, "theta": 0.1}},
+    ]})  # fmt: skip
+    queries: list[QueryRow | QueryObject] = Field(
+        description="N >= 1 queries, each a 5-number row or an object with named fields",
+        json_schema_extra={"minItems": 1},
+    )
+    model: str | None = _MODEL
+    version: Annotated[int, Field(ge=1)] | None = _VERSION
+    origin: OriginBody | None = Field(None, description="return trajectories in the global frame of this pose")
+    strict: bool | None = Field(
+        None, description="reject (400) a batch with any query outside the model's domain (default: --strict, off)"
+    )
+
+    def rows(self) -> list[list[float]]:
+        return [q.row() if isinstance(q, QueryObject) else q for q in self.queries]
+
+
+class RangeBody(BaseModel):
+    """min, min + step, ..., up to max (inclusive)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"min": 15.0, "max": 60.0, "step": 3.0}]})
+    min: float
+    max: float
+    step: Annotated[float, Field(gt=0)]
+
+
+class GridBody(BaseModel):
+    """The planner's candidate set: every end pose of a grid (in the vehicle frame) for one start state."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"v0": 15.0, "delta0": 0.02, "feasible_only": True},
+        {"v0": 20.0, "delta0": 0.0, "xf": {"min": 30, "max": 66, "step": 3}, "yf": {"min": -4, "max": 4, "step": 0.5},
+         "thetaf": {"min": -0.2, "max": 0.2, "step": 0.05}, "origin": {"x": 0, "y": 0, "theta": 0},
+         "feasible_only": True},
+    ]})  # fmt: skip
+    v0: float = Field(description="initial speed [m/s], 0 .. 28", json_schema_extra=_SPEED)
+    delta0: float = Field(0.0, description="initial steering angle [rad], |delta0| <= 1", json_schema_extra=_STEER)
+    xf: RangeBody | None = Field(None, description="final x [m] (default: 0 .. r_max(v0), step 3 m)")
+    yf: RangeBody | None = Field(None, description="final y [m] (default: -r_max(v0) .. r_max(v0), step 1 m)")
+    thetaf: RangeBody | None = Field(None, description="final heading [rad] (default: -1.6 .. 1.6, step 0.16)")
+    in_domain_only: bool = Field(True, description="only the grid points in the model's input domain")
+    feasible_only: bool = Field(
+        False,
+        description="only the points whose p_feasible reaches the served threshold and whose trajectory's "
+        f"kinematic_violation is at most {KINEMATIC_TOLERANCE}; the answer's dropped says how many went",
+    )
+    model: str | None = _MODEL
+    version: Annotated[int, Field(ge=1)] | None = _VERSION
+    origin: OriginBody | None = Field(None, description="return trajectories in the global frame of this pose")
+
+    def spec(self) -> GridSpec:
+        def rng(r: RangeBody | None) -> Range | None:
+            return Range(r.min, r.max, r.step) if r else None
+
+        return GridSpec(self.v0, self.delta0, rng(self.xf), rng(self.yf), rng(self.thetaf), self.in_domain_only)
+
+
+# ----------------------------------------------------------------------------------------------
+# Responses (documentation only: the server writes them with orjson)
+# ----------------------------------------------------------------------------------------------
+class FeasibilityInfo(BaseModel):
+    model: str = Field(description="the classifier that gave p_feasible")
+    version: int
+    threshold: float = Field(description="p_feasible >= threshold counts as feasible (the classifier's manifest)")
+
+
+class TrajectoriesResponse(BaseModel):
+    """Raw (Accept: application/octet-stream): little-endian float32 trajectories [N, 31, 5], N uint8 in_domain,
+    float32 p_feasible [N], float32 kinematic_violation [N] back to back (header X-Layout names them, X-Shape
+    the trajectories' shape); application/x-npz holds the same arrays by name; application/x-npy the
+    trajectories only."""
+
+    model: str = Field(examples=["mp-rbfn"])
+    version: int = Field(description="the version that answered", examples=[1])
+    time: list[float] = Field(description="the 31 sample times [s]: 0.0, 0.1, ..., 3.0")
+    states: list[str] = Field(
+        description="the order of a sample's 5 values", examples=[["x", "y", "v", "delta", "theta"]]
+    )
+    trajectories: list[list[list[float]]] = Field(
+        description="[N][31][5]: x [m], y [m], v [m/s], delta [rad], theta [rad]; vehicle frame unless origin given"
+    )
+    in_domain: list[bool] = Field(description="[N] the query lies inside the support of the model's training data")
+    p_feasible: list[float | None] = Field(
+        description="[N] probability that the OCP has a solution; null when no classifier serves the model"
+    )
+    kinematic_violation: list[float] = Field(
+        description="[N] largest violation of the OCP's constraints by the predicted trajectory, each normalised "
+        "by its bound (|delta|, v range, |v_delta|, |j_long|, braking, g-g ellipse); 0: none"
+    )
+    feasibility: FeasibilityInfo | None = None
+
+
+class GridResponse(TrajectoriesResponse):
+    """Raw: float32 queries [N, 5] first, then as /v1/trajectories."""
+
+    queries: list[QueryRow] = Field(description="[N][5] the grid points answered (after the filters)")
+    dropped: dict[str, int] = Field(
+        description="feasible_only: grid points dropped, by reason (p_feasible, kinematic_violation)"
+    )
+
+
+class ErrorResponse(BaseModel):
+    error: str = Field(
+        description="what is wrong, naming the field or setting", examples=["query 0: v0 = -1.0 m/s is negative"]
+    )
+
+
+class DefaultInfo(BaseModel):
+    version: int = Field(description="the version unpinned requests get")
+    why: str = Field(description="promoted (mp-rbfn promote) or newest (nothing was ever promoted)")
+    promoted_at: str | None = None
+    forced: bool = Field(False, description="promoted with --force over worse held-out metrics")
+    note: str = ""
+    previous: int | None = Field(None, description="the default before this promotion (roll back to it)")
+
+
+class ModelSummary(BaseModel):
+    name: str
+    kind: str | None = Field(description="trajectories or feasibility")
+    versions: list[int]
+    newest: int
+    default: int
+
+
+class ModelsResponse(BaseModel):
+    models: list[ModelSummary]
+
+
+class ModelDescription(BaseModel):
+    name: str
+    kind: str
+    versions: list[int] = Field(description="the loaded versions")
+    newest: int
+    default: DefaultInfo
+    manifest: dict[str, Any] = Field(description="the default version's manifest (SPEC 'Model artifacts')")
+    feasibility: dict[str, Any] | None = Field(
+        None, description="trajectory models: the classifier serving p_feasible (model, version, threshold, metrics)"
+    )
+
+
+SCHEMAS: tuple[type[BaseModel], ...] = (
+    TrajectoriesBody, GridBody, TrajectoriesResponse, GridResponse, ErrorResponse, ModelsResponse, ModelDescription,
+)  # fmt: skip
+
+_ERRORS = {
+    400: "bad input: wrong shape, a non-finite or impossible value, malformed JSON, an out-of-domain query with "
+    "strict (the message names the query and the field)",
+    404: "unknown model or version",
+    406: "an Accept header naming no supported encoding",
+    413: "more queries than --max-queries, or a body over --max-body-mb",
+    415: "a Content-Type the route does not read",
+    500: "a published version whose files fail their checksum, or a bug (logged)",
+    503: "no version of the model is loaded yet, or the server is draining (retry elsewhere)",
+}
+ROUTE_ERRORS: dict[str, tuple[int, ...]] = {
+    "/v1/trajectories": (400, 404, 406, 413, 415, 500, 503),
+    "/v1/trajectories/grid": (400, 404, 406, 413, 500, 503),
+    "/v1/models": (),
+    "/v1/models/{name}": (404, 503),
+    "/v1/models/{name}/versions/{version}": (400, 404, 503),
+    "/v2/models/{name}/infer": (400, 404, 413, 500, 503),
+    "/v2/models/{name}/versions/{version}/infer": (400, 404, 413, 500, 503),
+    "/v2/models/{name}": (404, 503),
+    "/v2/models/{name}/versions/{version}": (404, 503),
+    "/v2/models/{name}/ready": (404, 503),
+    "/v2/models/{name}/versions/{version}/ready": (404, 503),
+}
+
+
+def ref(model: type[BaseModel] | str) -> dict[str, str]:
+    return {"$ref": f"#/components/schemas/{model if isinstance(model, str) else model.__name__}"}
+
+
+def json_body(model: type[BaseModel], binary: bool = False) -> dict[str, Any]:
+    """``openapi_extra`` of a route that parses its body itself: a required body of ``model``."""
+    content: dict[str, Any] = {JSON: {"schema": ref(model)}}
+    if binary:
+        content[RAW] = {"schema": {"type": "string", "format": "binary",
+                                   "description": "little-endian float32 queries [N, 5]"}}  # fmt: skip
+        content[NPY] = {"schema": {"type": "string", "format": "binary", "description": "a .npy array [N, 5]"}}
+    return {"requestBody": {"required": True, "content": content}}
+
+
+def prediction_responses(model: type[BaseModel]) -> dict[int | str, dict[str, Any]]:
+    binary = {"schema": {"type": "string", "format": "binary"}}
+    return {200: {"description": "the answer", "content": {JSON: {"schema": ref(model)}, RAW: binary, NPY: binary,
+                                                            NPZ: binary}}}  # fmt: skip
+
+
+def _components() -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for model in SCHEMAS:
+        schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        out.update(schema.pop("$defs", {}))
+        out[model.__name__] = schema
+    return out
+
+
+def openapi_document(app: FastAPI) -> dict[str, Any]:
+    """The app's OpenAPI document with every schema in components and the real error statuses per route."""
+    doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    schemas.update(_components())
+    for name in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(name, None)
+    error = {JSON: {"schema": ref(ErrorResponse)}}
+    for path, methods in doc.get("paths", {}).items():
+        for operation in methods.values():
+            responses = operation.setdefault("responses", {})
+            responses.pop("422", None)
+            for status in ROUTE_ERRORS.get(path, ()):
+                responses[str(status)] = {"description": _ERRORS[status], "content": error}
+    return doc
