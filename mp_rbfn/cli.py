@@ -17,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
     from mp_rbfn.planner import cli as planner_cli
     from mp_rbfn.service import cli as service_cli
     from mp_rbfn.training import cli as training_cli
+    from mp_rbfn.training.learning import feasibility_cli
 
     parser = argparse.ArgumentParser(
         prog="mp-rbfn",
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     training_cli.register(sub)
+    feasibility_cli.register(sub)
     service_cli.register(sub)
     planner_cli.register(sub)
     return parser

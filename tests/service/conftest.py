@@ -11,13 +11,19 @@ import pytest
 from mp_rbfn.service.launch import ServerProcess as Server
 from mp_rbfn.service.launch import start_server
 
-__all__ = ["MODEL", "Server", "publish_small", "sample_queries", "small_model_onnx", "start_server"]
+__all__ = [
+    "CLASSIFIER", "MODEL", "Server", "publish_classifier_small", "publish_small", "sample_queries", "small_classifier",
+    "small_model_onnx", "start_server",
+]  # fmt: skip
 
 MODEL = "mp-rbfn"
 
 
-def small_model_onnx(seed: int) -> bytes:
-    """A 16-unit exact-boundary MP-RBFN with seeded random weights, exported to ONNX (no data needed)."""
+def small_model_onnx(seed: int, weight_std: float = 0.5) -> bytes:
+    """A 16-unit exact-boundary MP-RBFN with seeded random weights, exported to ONNX (no data needed).
+
+    ``weight_std`` 0.5: trajectories far from any OCP solution (they break the constraints); 0: the boundary
+    interpolation alone (kinematic_violation 0)."""
     import torch
 
     from mp_rbfn.training.learning.export import export_onnx
@@ -28,19 +34,27 @@ def small_model_onnx(seed: int) -> bytes:
     with torch.no_grad():
         model.q_std.copy_(torch.tensor([10.0, 0.5, 30.0, 10.0, 1.0]))
         for p in model.parameters():
-            p.normal_(std=0.5)
+            p.normal_(std=weight_std)
     return export_onnx(model)
 
 
-def publish_small(models_dir: Path, seed: int, name: str = MODEL) -> int:
+def publish_small(
+    models_dir: Path,
+    seed: int,
+    name: str = MODEL,
+    test_metrics: dict[str, float] | None = None,
+    weight_std: float = 0.5,
+) -> int:
+    """Publish a small random model; ``test_metrics``: its manifest's held-out metrics (what promote compares)."""
     from mp_rbfn.service.registry import publish
 
+    metrics = {"test": test_metrics} if test_metrics else {}
     manifest = {
         "architecture": {"architecture": "mp-rbfn", "latent": 16}, "time_grid_s": [], "state_order": [],
-        "vehicle": {}, "ocp_weights": {}, "training_data": {"seed": seed}, "metrics": {}, "training_time_s": 0.0,
+        "vehicle": {}, "ocp_weights": {}, "training_data": {"seed": seed}, "metrics": metrics, "training_time_s": 0.0,
         "library_versions": {}, "input_domain": {"rule": "spec-annulus-v1"},
     }  # fmt: skip
-    return publish(models_dir, name, small_model_onnx(seed), manifest).version
+    return publish(models_dir, name, small_model_onnx(seed, weight_std), manifest).version
 
 
 @pytest.fixture(scope="session")
@@ -75,3 +89,37 @@ def sample_queries(n: int, seed: int = 0) -> np.ndarray:
     from mp_rbfn.training.learning.export import random_domain_queries
 
     return random_domain_queries(n, seed)
+
+
+CLASSIFIER = "mp-rbfn-feasibility"
+
+
+def small_classifier(seed: int) -> tuple[bytes, object]:
+    """A seeded random 8-unit feasibility classifier exported to ONNX, and its network."""
+    import torch
+
+    from mp_rbfn.training.learning.feasibility import FeasibilityNet, export_classifier
+
+    torch.manual_seed(seed)
+    net = FeasibilityNet(hidden=8, layers=2)
+    return export_classifier(net, sample_queries(200, seed)), net
+
+
+def publish_classifier_small(models_dir: Path, seed: int, threshold: float | None = None, **metrics: float) -> int:
+    """Publish a small random classifier; ``threshold`` None: the median p_feasible of random domain queries
+    (so that about half of them count as feasible)."""
+    import onnxruntime as ort
+
+    from mp_rbfn.service.registry import publish
+
+    onnx_bytes = small_classifier(seed)[0]
+    if threshold is None:
+        session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+        threshold = float(np.median(session.run(["p_feasible"], {"queries": sample_queries(4000, seed)})[0]))
+
+    manifest = {
+        "kind": "feasibility", "threshold": threshold, "architecture": {"architecture": "feasibility-mlp"},
+        "time_grid_s": [], "state_order": [], "vehicle": {}, "ocp_weights": {}, "training_data": {"seed": seed},
+        "metrics": {"test": metrics}, "training_time_s": 0.0, "library_versions": {}, "input_domain": {"rule": "any"},
+    }  # fmt: skip
+    return publish(models_dir, CLASSIFIER, onnx_bytes, manifest).version

@@ -92,8 +92,11 @@ def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Traje
     trajectories = np.frombuffer(response.trajectories, dtype="<f4").reshape(n, N_NODES, len(STATE_ORDER))
     in_domain = np.frombuffer(response.in_domain, dtype=np.uint8).astype(bool)
     queries = np.frombuffer(response.queries, dtype="<f4").reshape(n, len(QUERY_FIELDS)) if with_queries else None
-    p_feasible = np.frombuffer(response.p_feasible, dtype="<f4") if response.p_feasible else np.full(n, np.nan, "<f4")
-    violation = np.frombuffer(response.kinematic_violation, dtype="<f4") if response.kinematic_violation else None
+    # Absent (an older server): NaN p_feasible, no violations; present and empty when n = 0.
+    p_feasible = (
+        np.frombuffer(response.p_feasible, "<f4") if response.p_feasible or not n else np.full(n, np.nan, "<f4")
+    )
+    violation = np.frombuffer(response.kinematic_violation, "<f4") if response.kinematic_violation or not n else None
     feasibility = None
     if response.feasibility_model:
         feasibility = (response.feasibility_model, int(response.feasibility_version), response.feasibility_threshold)

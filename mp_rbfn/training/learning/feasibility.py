@@ -53,7 +53,7 @@ KIND = "feasibility"
 DEFAULT_CLASSIFIER_NAME = "mp-rbfn-feasibility"
 OPSET = 17
 PARITY_TOLERANCE = 1e-5
-_N_FEATURES = 11
+_N_FEATURES = 17
 
 
 class FeasibilityError(MpRbfnError):
@@ -100,9 +100,16 @@ class FeasibilityNet(nn.Module):
         radius = torch.sqrt(xf**2 + yf**2 + 1e-6)
         lat0 = v**2 * torch.tan(d0) / veh.wheelbase_m / veh.a_max_lat_m_s2
         bearing = torch.atan2(yf, xf)
+        v_avg = radius / 3.0  # the mean speed a 3 s path at least as long as the chord needs
+        tan0 = torch.tan(d0)
         feats = [
             v / 14.0 - 1.0, d0, lat0, xf / reach, yf / reach, (radius - stop) / (reach - stop + 1e-3),
             th / 1.6, bearing, th - 2.0 * bearing, radius / 40.0, v * th / 28.0,
+            v_avg / 14.0 - 1.0, (v_avg - v) / 10.0,
+            2.0 * (radius - 3.0 * v) / 9.0 / veh.a_max_long_m_s2,  # mean acceleration to cover the chord
+            radius * th / 9.0 / veh.a_max_lat_m_s2,  # mean lateral acceleration of turning by thetaf over it
+            (th - v_avg * tan0 * 3.0 / veh.wheelbase_m) / 1.6,  # heading change the initial steering would give
+            v_avg**2 * tan0 / veh.wheelbase_m / veh.a_max_lat_m_s2,
         ]  # fmt: skip
         return torch.stack(feats, dim=1)
 

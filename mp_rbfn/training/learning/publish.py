@@ -106,8 +106,15 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int) -> dic
     }
 
 
-def publish_run(run_dir: Path, models_dir: Path, name: str) -> ModelVersion:
-    """Export the run's best model, check parity with PyTorch, publish as the next version of ``name``."""
+def publish_run(
+    run_dir: Path, models_dir: Path, name: str, feasibility: tuple[str, int | None] | None = None
+) -> ModelVersion:
+    """Export the run's best model, check parity with PyTorch, publish as the next version of ``name``.
+
+    ``feasibility`` (classifier name, version or None for its default) pins the classifier that serves this
+    version's p_feasible (manifest ``feasibility``); without it the server's --feasibility-model serves.
+    Publishing never changes the model's default: ``mp-rbfn promote`` does.
+    """
     run_dir = Path(run_dir)
     try:
         run = json.loads((run_dir / METRICS_FILE).read_text())
@@ -117,6 +124,20 @@ def publish_run(run_dir: Path, models_dir: Path, name: str) -> ModelVersion:
     onnx_bytes = export_onnx(model)
     parity = check_parity(model, onnx_bytes)
     manifest = build_manifest(run, parity, model.n_parameters())
+    if feasibility is not None:
+        manifest["feasibility"] = {"model": feasibility[0], "version": feasibility[1]}
     published = publish(models_dir, name, onnx_bytes, manifest)
     log.info("published %s version %d at %s", name, published.version, published.path)
+    return published
+
+
+def publish_classifier(classifier_dir: Path, models_dir: Path, name: str) -> ModelVersion:
+    """Publish a trained feasibility classifier (``mp-rbfn train-feasibility --out DIR``) as the next version of
+    its own model ``name`` (kind ``feasibility``: model.onnx maps queries to p_feasible; the manifest holds the
+    served threshold and the measured rates). Trajectory versions use the classifier model's default."""
+    from mp_rbfn.training.learning.feasibility import read_classifier
+
+    onnx_bytes, manifest = read_classifier(Path(classifier_dir))
+    published = publish(models_dir, name, onnx_bytes, manifest)
+    log.info("published feasibility classifier %s version %d at %s", name, published.version, published.path)
     return published
