@@ -1,0 +1,69 @@
+"""The feasibility classifier in CI-small form: labelled from a tiny generated dataset, trained, calibrated,
+exported to ONNX, published as its own model and served beside a trajectory model."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from mp_rbfn.service.registry import Registry
+from mp_rbfn.training.dataset.domain import end_pose_admissible
+from mp_rbfn.training.learning.feasibility import (
+    CLASSIFIER_JSON,
+    CLASSIFIER_ONNX,
+    ClassifierConfig,
+    calibrate,
+    labelled_queries,
+    mirrored,
+)
+
+
+def test_labels_come_from_the_shards_and_the_screens(tiny_dataset_dir: Path) -> None:
+    data = labelled_queries(tiny_dataset_dir, ClassifierConfig(synthetic_per_task=400, screened_draws=3000))
+    counts = data.counts
+    assert counts["feasible"] > 0 and counts["boundary"] > 0 and counts["beyond_boundary"] > 0
+    assert counts["screened"] > 0 and counts["tasks"] >= 4
+    screened = data.queries[data.source == 3]
+    assert not end_pose_admissible(screened).any()  # certainly infeasible: a sound screen rejects every one
+    assert data.feasible[data.source == 0].all() and not data.feasible[data.source > 0].any()
+    # Beyond the boundary: no feasible query of the same task within one lattice cell.
+    good = data.queries[data.source == 0]
+    far = data.queries[data.source == 2]
+    same = np.isclose(far[:, None, 0], good[None, :, 0]) & np.isclose(far[:, None, 1], good[None, :, 1])
+    cells = np.abs(far[:, None, 2:] - good[None, :, 2:]) / np.array([3.0, 1.0, 0.16])
+    near = same & (np.max(cells, axis=2) < 0.5)
+    assert not near.any()
+    np.testing.assert_array_equal(mirrored(mirrored(data.queries)), data.queries)
+
+
+def test_calibrate_accepts_the_target_share() -> None:
+    p = np.random.default_rng(0).uniform(size=10_000).astype(np.float32)
+    threshold = calibrate(p, 0.99)
+    assert 0.989 <= (p >= threshold).mean() <= 0.9912
+
+
+def test_train_publish_and_serve(tiny_dataset_dir: Path, tmp_path: Path) -> None:
+    out, models = tmp_path / "clf", tmp_path / "models"
+    cmd = [sys.executable, "-m", "mp_rbfn.cli", "train-feasibility", "--data", str(tiny_dataset_dir), "--out", str(out),
+           "--epochs", "3", "--hidden", "16", "--screened-draws", "3000", "--synthetic-per-task", "400",
+           "--batch-size", "1024", "--threads", "1"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("epoch ") == 3  # a line per epoch, also when the output is not a terminal
+    manifest = json.loads((out / CLASSIFIER_JSON).read_text())
+    assert manifest["kind"] == "feasibility" and 0.0 <= manifest["threshold"] <= 1.0
+    assert manifest["metrics"]["validation"]["feasible_accepted"] >= 0.99
+    session = ort.InferenceSession((out / CLASSIFIER_ONNX).read_bytes(), providers=["CPUExecutionProvider"])
+    p = session.run(["p_feasible"], {"queries": np.tile(np.float32([10, 0, 30, 0, 0]), (7, 1))})[0]
+    assert p.shape == (7,) and ((p >= 0) & (p <= 1)).all()
+    pub = [sys.executable, "-m", "mp_rbfn.cli", "publish-feasibility", str(out), "--models-dir", str(models)]
+    done = subprocess.run(pub, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    published = Registry(models).load("mp-rbfn-feasibility")
+    assert published.manifest["threshold"] == manifest["threshold"] and published.version == 1
+    assert Registry(models).default("mp-rbfn-feasibility").why == "newest"  # publishing promotes nothing
