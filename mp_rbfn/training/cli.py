@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import OCP_MAX_ITER, QUERY_FIELDS, STATE_ORDER, TIME_GRID
+from mp_rbfn.flags import add_flags, from_args
+from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
 from mp_rbfn.kernel.errors import InvalidQueryError
 
 SOLVE_HELP = """\
@@ -73,64 +74,22 @@ def _register_data_commands(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     gen.add_argument("--out", type=Path, required=True, help="output directory (created; re-run to resume)")
-    gen.add_argument(
-        "--v0",
-        nargs=2,
-        type=float,
-        metavar=("LO", "HI"),
-        default=(0.0, 28.0),
-        help="initial-speed range [m/s] (default: 0 28)",
-    )
-    gen.add_argument(
-        "--delta0",
-        nargs=2,
-        type=float,
-        metavar=("LO", "HI"),
-        default=(-1.0, 1.0),
-        help="initial-steering range [rad] (default: -1 1)",
-    )
-    gen.add_argument(
-        "--thetaf",
-        nargs=2,
-        type=float,
-        metavar=("LO", "HI"),
-        default=(-1.6, 1.6),
-        help="final-yaw range [rad] (default: -1.6 1.6)",
-    )
-    gen.add_argument(
-        "--preset",
-        choices=("paper", "continuous"),
-        default="paper",
-        help="paper: the SPEC grid (v0 step 1 m/s, delta0 step 0.1 rad, end poses on the 3 m x 1 m x 0.16 rad "
-        "lattice); continuous: v0 every ~0.5 m/s, --steering-count delta0 per speed spread over the "
-        "lateral-acceleration limit, every value jittered off the lattice (default: paper)",
-    )
-    gen.add_argument(
-        "--steering-count",
-        type=int,
-        default=15,
-        help="continuous preset: initial steering values per speed (default: 15)",
-    )
-    gen.add_argument(
-        "--fraction",
-        type=float,
-        default=1.0,
-        help="share of the admissible (v0, delta0) tasks of every v0, evenly spaced in delta0, in (0, 1] (default: 1)",
-    )
-    gen.add_argument(
-        "--seed", type=int, default=0, help="seed of the start of --fraction's evenly spaced picks (default: 0)"
-    )
-    gen.add_argument(
+    from mp_rbfn.training.dataset.generate import GeneratorSettings  # numpy only
+
+    add_flags(gen.add_argument_group("dataset settings (GeneratorSettings: they make the dataset's identity)"),
+              GeneratorSettings)  # fmt: skip
+    run = gen.add_argument_group("run")
+    run.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    run.add_argument(
         "--max-count", type=int, default=None, help="stop starting tasks once this many feasible MPs are stored"
     )
-    gen.add_argument(
+    run.add_argument(
         "--scheduler",
         default=None,
         metavar="ADDRESS",
         help="a Dask scheduler (tcp://host:8786) to run the tasks on instead of local workers",
     )
-    _add_solver_args(gen, default_max_iter=OCP_MAX_ITER)
-    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(handler=run_generate)
 
 
@@ -233,11 +192,7 @@ def run_generate(args: argparse.Namespace) -> int:
     from mp_rbfn.training.dataset.format import TaskCounts
     from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
 
-    settings = GeneratorSettings.for_preset(
-        args.preset, v0_range=tuple(args.v0), delta0_range=tuple(args.delta0),
-        thetaf_range=tuple(args.thetaf), fraction=args.fraction, seed=args.seed,
-        solver=args.solver, max_iter=args.max_iter, steering_count=args.steering_count,
-    )  # fmt: skip
+    settings = from_args(GeneratorSettings, args, grid=GeneratorSettings.for_preset(args.preset).grid)
     settings.validate()
     if args.max_count is not None and args.max_count < 1:
         raise InvalidQueryError(f"--max-count must be >= 1, got {args.max_count}")

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from mp_rbfn.flags import add_flags, from_args
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME
 
@@ -56,40 +57,9 @@ def register(sub: Any) -> None:
     )  # fmt: skip
     train.add_argument("--data", type=Path, required=True, help="a dataset directory (mp-rbfn generate --out)")
     train.add_argument("--out", type=Path, required=True, help="the run directory")
-    model = train.add_argument_group("model")
-    model.add_argument(
-        "--arch", choices=("mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid"), default="mp-rbfn",
-        help="mp-rbfn (eq. 14), rbfn (eq. 12), or an MLP with one hidden layer (default: mp-rbfn)",
-    )  # fmt: skip
-    model.add_argument(
-        "--boundary", choices=("none", "interp", "exact"), default="exact",
-        help="none: plain output; interp: eq. 14's interpolation branch; exact: boundary conditions met "
-        "by construction (default: exact)",
-    )  # fmt: skip
-    model.add_argument(
-        "--kernel", choices=("gaussian", "inverse_quadratic", "inverse_multiquadric"), default="gaussian",
-        help="RBF kernel (Table I; default: gaussian)",
-    )  # fmt: skip
-    model.add_argument("--latent", type=int, default=1024, help="latent / hidden units N = K (default: 1024)")
-    opt = train.add_argument_group("optimisation")
-    opt.add_argument("--head", choices=("lstsq", "adam"), default="lstsq", help="see above (default: lstsq)")
-    opt.add_argument("--epochs", type=int, default=40, help="epochs (default: 40)")
-    opt.add_argument("--batch-size", type=int, default=1024, help="minibatch size (default: 1024)")
-    opt.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default: 1e-3)")
-    opt.add_argument(
-        "--lr-schedule", choices=("cosine", "constant"), default="cosine",
-        help="cosine: decay to lr/20 over the run (default); constant: the paper's",
-    )  # fmt: skip
-    opt.add_argument("--ridge", type=float, default=1e-6, help="least-squares ridge, relative (default: 1e-6)")
-    opt.add_argument("--w-position", type=float, default=1.0, help="loss weight of the x, y MSE [1/m^2] (1)")
-    opt.add_argument("--w-velocity", type=float, default=1.0, help="loss weight of the v MSE [s^2/m^2] (1)")
-    opt.add_argument("--w-heading", type=float, default=100.0, help="loss weight of the theta MSE [1/rad^2] (100)")
-    opt.add_argument("--w-steering", type=float, default=100.0, help="loss weight of the delta MSE [1/rad^2] (100)")
-    data = train.add_argument_group("data")
-    data.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and batches (0)")
-    data.add_argument("--test-fraction", type=float, default=0.3, help="held-out test share (default: 0.3)")
-    data.add_argument("--val-fraction", type=float, default=0.1, help="validation share of train (default: 0.1)")
-    data.add_argument("--no-mirror", action="store_true", help="do not add the mirrored training MPs")
+    from mp_rbfn.training.learning.config import TrainConfig  # no torch: the parser is built on every install
+
+    add_flags(train.add_argument_group("training settings (TrainConfig)"), TrainConfig)
     train.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=run_train)
@@ -207,16 +177,9 @@ def run_testset(args: argparse.Namespace) -> int:
 
 
 def train_config(args: argparse.Namespace) -> Any:
-    from mp_rbfn.training.learning.models import ModelConfig
-    from mp_rbfn.training.learning.train import LossWeights, TrainConfig
+    from mp_rbfn.training.learning.train import TrainConfig
 
-    return TrainConfig(
-        model=ModelConfig(architecture=args.arch, boundary=args.boundary, kernel=args.kernel, latent=args.latent),
-        weights=LossWeights(args.w_position, args.w_velocity, args.w_heading, args.w_steering),
-        head=args.head, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-        lr_schedule=args.lr_schedule, ridge=args.ridge, mirror=not args.no_mirror,
-        test_fraction=args.test_fraction, val_fraction=args.val_fraction, seed=args.seed,
-    )  # fmt: skip
+    return from_args(TrainConfig, args)
 
 
 def run_train(args: argparse.Namespace) -> int:

@@ -22,9 +22,11 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
+from mp_rbfn.flags import flag
 from mp_rbfn.kernel.atomic import atomic_write_json, npz_bytes
 from mp_rbfn.kernel.contract import (
     N_NODES,
@@ -53,22 +55,42 @@ PRESETS = ("paper", "continuous")
 # The continuous preset: v0 every 0.5 m/s (each task jittered by up to +-0.25 m/s), this many initial
 # steering values per speed spread over the lateral-acceleration limit, end poses jittered in their cells.
 CONTINUOUS_V0_STEP_M_S = 0.5
+LOW_SPEEDS_FIRST_M_S = 6.0  # continuous tasks below this v0 are scheduled first
 
 
 @dataclass(frozen=True)
 class GeneratorSettings:
     """Everything that determines the dataset's content (and so its hash)."""
 
-    grid: SamplingGrid = field(default_factory=SamplingGrid)
-    v0_range: tuple[float, float] = (0.0, 28.0)
-    delta0_range: tuple[float, float] = (-1.0, 1.0)
-    thetaf_range: tuple[float, float] = THETAF_RANGE_RAD
-    fraction: float = 1.0  # share of the (v0, delta0) tasks, drawn with `seed`
-    seed: int = 0
-    solver: str = "fatrop"
-    max_iter: int = OCP_MAX_ITER
-    preset: str = "paper"  # "paper": the SPEC grid; "continuous": see CONTINUOUS_V0_STEP_M_S
-    steering_count: int = 15  # continuous preset: initial steering values per speed
+    grid: SamplingGrid = field(default_factory=SamplingGrid)  # set by the preset (for_preset)
+    v0_range: tuple[float, float] = field(default=(0.0, 28.0), metadata=flag("--v0", "initial-speed range [m/s]"))
+    delta0_range: tuple[float, float] = field(
+        default=(-1.0, 1.0), metadata=flag("--delta0", "initial-steering range [rad]")
+    )
+    thetaf_range: tuple[float, float] = field(
+        default=THETAF_RANGE_RAD, metadata=flag("--thetaf", "final-yaw range [rad]")
+    )
+    fraction: float = field(
+        default=1.0,
+        metadata=flag("--fraction", "share of the admissible (v0, delta0) tasks of every v0, evenly spaced in "
+                      "delta0 (paper; continuous: a prefix of the shuffled tasks), in (0, 1]"),
+    )  # fmt: skip
+    seed: int = field(default=0, metadata=flag("--seed", "seed of --fraction's picks and of the continuous jitter"))
+    solver: Literal["fatrop", "ipopt"] = field(
+        default="fatrop", metadata=flag("--solver", "NLP solver (fatrop, the faster one; docs/benchmarks.md)")
+    )
+    max_iter: int = field(
+        default=OCP_MAX_ITER, metadata=flag("--max-iter", "solver iteration cap; hitting it counts as infeasible")
+    )
+    preset: Literal["paper", "continuous"] = field(
+        default="paper",
+        metadata=flag("--preset", "paper: the SPEC grid (v0 step 1 m/s, delta0 step 0.1 rad, end poses on the "
+                      "3 m x 1 m x 0.16 rad lattice); continuous: v0 every ~0.5 m/s, --steering-count delta0 per "
+                      "speed spread over the lateral-acceleration limit, every value jittered off the lattice"),
+    )  # fmt: skip
+    steering_count: int = field(
+        default=15, metadata=flag("--steering-count", "continuous preset: initial steering values per speed")
+    )
 
     @staticmethod
     def for_preset(preset: str, **overrides: object) -> GeneratorSettings:
@@ -151,6 +173,9 @@ class GeneratorSettings:
         tasks = [tasks[i] for i in order]
         if self.fraction < 1.0:
             tasks = tasks[: max(1, round(self.fraction * len(tasks)))]
+        # Low speeds first (order only, the content is the same): their tasks are small (few feasible end
+        # poses, most with a large delta0), so a partial dataset still covers them fully.
+        tasks.sort(key=lambda t: t.v0 >= LOW_SPEEDS_FIRST_M_S)
         return tasks
 
     def _stratified_share(self, tasks: list[Task]) -> list[Task]:

@@ -20,52 +20,17 @@ Input scaling is a buffer inside the model, so the exported ONNX graph takes raw
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any, Literal
 
 import torch
 from torch import nn
 
 from mp_rbfn.kernel.contract import HORIZON_S, N_NODES, STATE_ORDER, TIME_GRID
+from mp_rbfn.training.learning.config import Kernel
+from mp_rbfn.training.learning.config import ModelConfig as ModelConfig  # re-exported: models' settings
 
 N_STATES = len(STATE_ORDER)
 N_OUT = N_NODES * N_STATES  # 155
-Kernel = Literal["gaussian", "inverse_quadratic", "inverse_multiquadric"]
-Boundary = Literal["none", "interp", "exact"]
-ARCHITECTURES = ("mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid")
 _STAT_ROWS = 200_000  # rows used for the feature mean
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Architecture and hyperparameters; stored in checkpoints and in the registry manifest."""
-
-    architecture: str = "mp-rbfn"  # one of ARCHITECTURES
-    boundary: Boundary = "exact"
-    kernel: Kernel = "gaussian"
-    latent: int = 1024  # N: latent units = RBF units for mp-rbfn; centres for rbfn; hidden units for MLPs
-
-    def validate(self) -> None:
-        if self.architecture not in ARCHITECTURES:
-            raise ValueError(f"architecture must be one of {', '.join(ARCHITECTURES)}, got {self.architecture!r}")
-        if self.boundary not in ("none", "interp", "exact"):
-            raise ValueError(f"boundary must be none, interp or exact, got {self.boundary!r}")
-        if self.kernel not in ("gaussian", "inverse_quadratic", "inverse_multiquadric"):
-            raise ValueError(f"unknown kernel {self.kernel!r}")
-        if self.latent < 1:
-            raise ValueError(f"latent must be >= 1, got {self.latent}")
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @property
-    def label(self) -> str:
-        """The name the paper's tables use."""
-        if self.architecture == "mp-rbfn":
-            return {"none": "MP-RBFN w/o interp.", "interp": "MP-RBFN", "exact": "MP-RBFN exact-BC (ours)"}[
-                self.boundary
-            ]
-        return {"rbfn": "basic RBFN", "mlp-tanh": "MLP tanh", "mlp-sigmoid": "MLP sigmoid"}[self.architecture]
 
 
 def rbf(kernel: Kernel, r2: torch.Tensor) -> torch.Tensor:

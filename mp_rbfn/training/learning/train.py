@@ -20,16 +20,20 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
 from mp_rbfn.kernel.contract import steering_support
-from mp_rbfn.kernel.errors import MpRbfnError
+
+# Re-exported: the settings of a run are part of train's API.
+from mp_rbfn.training.learning.config import LossWeights as LossWeights
+from mp_rbfn.training.learning.config import TrainConfig as TrainConfig
+from mp_rbfn.training.learning.config import TrainingError as TrainingError
 from mp_rbfn.training.learning.data import Dataset, extent, mirrored, split
 from mp_rbfn.training.learning.metrics import trajectory_errors
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel, head_column_fixed
@@ -43,69 +47,6 @@ METRICS_FILE = "metrics.json"
 CURVE_FILE = "training_curve.png"
 PREDICTIONS_FILE = "predictions.png"
 _EVAL_CHUNK = 65_536
-
-
-class TrainingError(MpRbfnError):
-    """Bad training settings, an unusable dataset, or a run directory of another run."""
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of the per-state MSEs [1/m^2, s^2/m^2, 1/rad^2, 1/rad^2].
-
-    Defaults balance the states' typical errors (position ~0.2 m, velocity ~0.2 m/s, angles ~0.02 rad):
-    angles get 100x so that 0.02 rad counts like 0.2 m.
-    """
-
-    position: float = 1.0
-    velocity: float = 1.0
-    heading: float = 100.0
-    steering: float = 100.0
-
-    def per_state(self) -> torch.Tensor:
-        # STATE_ORDER: x, y, v, delta, theta
-        return torch.tensor([self.position, self.position, self.velocity, self.steering, self.heading])
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    model: ModelConfig = field(default_factory=ModelConfig)
-    weights: LossWeights = field(default_factory=LossWeights)
-    head: Literal["lstsq", "adam"] = "lstsq"
-    epochs: int = 40
-    batch_size: int = 1024
-    lr: float = 1e-3
-    betas: tuple[float, float] = (0.9, 0.999)
-    lr_schedule: Literal["cosine", "constant"] = "cosine"  # cosine: lr -> lr / 20 over the run
-    lstsq_rows: int = 300_000  # training rows used for each least-squares solve of the head
-    ridge: float = 1e-6  # Tikhonov term relative to mean(diag(phi^T phi)); bounds |W| for float32 parity
-    mirror: bool = True
-    test_fraction: float = 0.3
-    val_fraction: float = 0.1
-    seed: int = 0
-
-    def validate(self) -> None:
-        self.model.validate()
-        if self.head not in ("lstsq", "adam"):
-            raise TrainingError(f"head must be lstsq or adam, got {self.head!r}")
-        for name in ("epochs", "batch_size", "lstsq_rows"):
-            if getattr(self, name) < 1:
-                raise TrainingError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise TrainingError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 < self.test_fraction < 1.0 or not 0.0 < self.val_fraction < 1.0:
-            raise TrainingError("test_fraction and val_fraction must lie in (0, 1)")
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(raw: dict[str, Any]) -> TrainConfig:
-        raw = dict(raw)
-        raw["model"] = ModelConfig(**raw["model"])
-        raw["weights"] = LossWeights(**raw["weights"])
-        raw["betas"] = tuple(raw["betas"])
-        return TrainConfig(**raw)
 
 
 @dataclass
@@ -122,6 +63,11 @@ ProgressFn = Callable[[int, int, dict[str, float]], None]  # (epoch, epochs, fig
 
 
 # ----------------------------------------------------------------------------------------------
+def per_state_weights(weights: LossWeights) -> torch.Tensor:
+    """[5] loss weights in STATE_ORDER (x, y, v, delta, theta)."""
+    return torch.tensor([weights.position, weights.position, weights.velocity, weights.steering, weights.heading])
+
+
 def weighted_mse(pred: torch.Tensor, truth: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """sum_s w_s * mean over batch and time of (pred - truth)_s^2; position counts x and y together."""
     return ((pred - truth) ** 2).mean(dim=(0, 1)).mul(weights).sum()
@@ -203,7 +149,7 @@ class Trainer:
         self.model = TrajectoryModel(config.model)
         self.q = torch.as_tensor(self.train.queries, dtype=torch.float32)
         self.y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
-        self.weights = config.weights.per_state()
+        self.weights = per_state_weights(config.weights)
         self.history: list[dict[str, float]] = []
         self.best: dict[str, Any] = {"val_loss": math.inf, "epoch": -1, "state": None}
         self.epoch = 0

@@ -1,0 +1,127 @@
+"""The typed settings of training (no torch: the CLI builds its flags from these on a serve-only install).
+
+``ModelConfig`` is stored in checkpoints and in the registry manifest; ``TrainConfig`` is the identity of a
+run directory (a resumed run must have the same). ``mp-rbfn train``'s flags are generated from the field
+metadata (``mp_rbfn.flags``); validation is ``validate()``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+from mp_rbfn.flags import flag
+from mp_rbfn.kernel.errors import MpRbfnError
+
+
+class TrainingError(MpRbfnError):
+    """Bad training settings, an unusable dataset, or a run directory of another run."""
+
+
+Kernel = Literal["gaussian", "inverse_quadratic", "inverse_multiquadric"]
+Boundary = Literal["none", "interp", "exact"]
+Architecture = Literal["mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid"]
+ARCHITECTURES: tuple[str, ...] = ("mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture and hyperparameters; stored in checkpoints and in the registry manifest."""
+
+    architecture: Architecture = field(
+        default="mp-rbfn",
+        metadata=flag("--arch", "mp-rbfn (eq. 14), rbfn (eq. 12), or an MLP with one hidden layer"),
+    )
+    boundary: Boundary = field(
+        default="exact",
+        metadata=flag("--boundary", "none: plain output; interp: eq. 14's interpolation branch; exact: boundary "
+                      "conditions met by construction"),
+    )  # fmt: skip
+    kernel: Kernel = field(default="gaussian", metadata=flag("--kernel", "RBF kernel (Table I)"))
+    # N: latent units = RBF units for mp-rbfn; centres for rbfn; hidden units for MLPs
+    latent: int = field(default=1024, metadata=flag("--latent", "latent / hidden units N = K"))
+
+    def validate(self) -> None:
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"architecture must be one of {', '.join(ARCHITECTURES)}, got {self.architecture!r}")
+        if self.boundary not in ("none", "interp", "exact"):
+            raise ValueError(f"boundary must be none, interp or exact, got {self.boundary!r}")
+        if self.kernel not in ("gaussian", "inverse_quadratic", "inverse_multiquadric"):
+            raise ValueError(f"unknown kernel {self.kernel!r}")
+        if self.latent < 1:
+            raise ValueError(f"latent must be >= 1, got {self.latent}")
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @property
+    def label(self) -> str:
+        """The name the paper's tables use."""
+        if self.architecture == "mp-rbfn":
+            return {"none": "MP-RBFN w/o interp.", "interp": "MP-RBFN", "exact": "MP-RBFN exact-BC (ours)"}[
+                self.boundary
+            ]
+        return {"rbfn": "basic RBFN", "mlp-tanh": "MLP tanh", "mlp-sigmoid": "MLP sigmoid"}[self.architecture]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the per-state MSEs [1/m^2, s^2/m^2, 1/rad^2, 1/rad^2].
+
+    Defaults balance the states' typical errors (position ~0.2 m, velocity ~0.2 m/s, angles ~0.02 rad):
+    angles get 100x so that 0.02 rad counts like 0.2 m.
+    """
+
+    position: float = field(default=1.0, metadata=flag("--w-position", "loss weight of the x, y MSE [1/m^2]"))
+    velocity: float = field(default=1.0, metadata=flag("--w-velocity", "loss weight of the v MSE [s^2/m^2]"))
+    heading: float = field(default=100.0, metadata=flag("--w-heading", "loss weight of the theta MSE [1/rad^2]"))
+    steering: float = field(default=100.0, metadata=flag("--w-steering", "loss weight of the delta MSE [1/rad^2]"))
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+    head: Literal["lstsq", "adam"] = field(default="lstsq", metadata=flag("--head", "see above"))
+    epochs: int = field(default=40, metadata=flag("--epochs", "epochs"))
+    batch_size: int = field(default=1024, metadata=flag("--batch-size", "minibatch size"))
+    lr: float = field(default=1e-3, metadata=flag("--lr", "Adam learning rate"))
+    betas: tuple[float, float] = (0.9, 0.999)
+    lr_schedule: Literal["cosine", "constant"] = field(
+        default="cosine", metadata=flag("--lr-schedule", "cosine: decay to lr/20 over the run; constant: the paper's")
+    )
+    lstsq_rows: int = field(  # training rows used for each least-squares solve of the head
+        default=300_000, metadata=flag("--lstsq-rows", "training rows of each least-squares solve of the head")
+    )
+    ridge: float = field(  # Tikhonov term relative to mean(diag(phi^T phi)); bounds |W| for float32 parity
+        default=1e-6, metadata=flag("--ridge", "least-squares ridge, relative")
+    )
+    mirror: bool = field(
+        default=True, metadata=flag("--no-mirror", "do not add the mirrored training MPs", invert=True)
+    )
+    test_fraction: float = field(default=0.3, metadata=flag("--test-fraction", "held-out test share"))
+    val_fraction: float = field(default=0.1, metadata=flag("--val-fraction", "validation share of train"))
+    seed: int = field(default=0, metadata=flag("--seed", "seed of the split, initialisation and batches"))
+
+    def validate(self) -> None:
+        self.model.validate()
+        if self.head not in ("lstsq", "adam"):
+            raise TrainingError(f"head must be lstsq or adam, got {self.head!r}")
+        for name in ("epochs", "batch_size", "lstsq_rows"):
+            if getattr(self, name) < 1:
+                raise TrainingError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise TrainingError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 < self.test_fraction < 1.0 or not 0.0 < self.val_fraction < 1.0:
+            raise TrainingError("test_fraction and val_fraction must lie in (0, 1)")
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(raw: dict[str, Any]) -> TrainConfig:
+        raw = dict(raw)
+        raw["model"] = ModelConfig(**raw["model"])
+        raw["weights"] = LossWeights(**raw["weights"])
+        raw["betas"] = tuple(raw["betas"])
+        return TrainConfig(**raw)
