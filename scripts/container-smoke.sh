@@ -79,6 +79,8 @@ cleanup() {
     local rc=$?
     set +e
     trap - EXIT INT TERM
+    if [ -n "${NGINX_JOB:-}" ]; then kill "$NGINX_JOB" 2>/dev/null; wait "$NGINX_JOB" 2>/dev/null; fi  # timeout passes it on
+    rm -f "$CACHE"/*.partial.tar
     for project in "${COMPOSE_PROJECTS[@]}"; do
         timeout 120 "$COMPOSE" -f "$WORK/compose/compose.yml" -p "$project" --profile scale down -v -t 5 >/dev/null 2>&1
     done
@@ -101,7 +103,7 @@ trap 'exit 130' INT TERM
 if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v mmdebstrap >/dev/null \
     || ! command -v curl >/dev/null; then
     [ "$(id -u)" = 0 ] || skip "podman, runc or mmdebstrap missing and not root to install them"
-    step 600 apt-install sh -c 'apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends podman runc mmdebstrap curl uidmap fuse-overlayfs ca-certificates'
+    step 600 apt-install sh -c 'apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman runc mmdebstrap curl ca-certificates'
 fi
 [ "$(id -u)" = 0 ] || skip "rootless podman is not what this test sets up (run it as root)"
 # podman's configuration for this run only: the machine's hard limits refuse podman's default ulimits, and
@@ -132,16 +134,17 @@ standin() {  # name, suite, packages, tarball, import options...
     shift 4
     if podman image exists "$name"; then say "$name: already there, used as it is"; return; fi
     if [ ! -s "$tarball" ]; then
-        step 600 "mmdebstrap-$suite" nice -n 5 mmdebstrap --variant=minbase --include="$packages" "$suite" "$tarball.tmp"
-        mv "$tarball.tmp" "$tarball"
+        # (mmdebstrap picks the output format from the name's extension: the partial file must end in .tar)
+        step 600 "mmdebstrap-$suite" nice -n 5 mmdebstrap --variant=minbase --include="$packages" "$suite" "$tarball.partial.tar"
+        mv "$tarball.partial.tar" "$tarball"
     fi
     step 120 "import-$suite" podman import "$@" "$tarball" "$name"
     CREATED_IMAGES+=("$name")
 }
 # The nginx stand-in is built in the background meanwhile (only the `scale` profile needs it).
 if ! podman image exists "$NGINX_IMAGE" && [ ! -s "$CACHE/nginx-trixie.tar" ]; then
-    (timeout 600 nice -n 5 mmdebstrap --variant=minbase --include=nginx,wget trixie "$CACHE/nginx-trixie.tar.tmp" \
-        >"$WORK/mmdebstrap-nginx.log" 2>&1 && mv "$CACHE/nginx-trixie.tar.tmp" "$CACHE/nginx-trixie.tar") &
+    timeout 600 nice -n 5 mmdebstrap --variant=minbase --include=nginx,wget trixie "$CACHE/nginx-trixie.tar.partial.tar" \
+        >"$WORK/mmdebstrap-nginx.log" 2>&1 &
     NGINX_JOB=$!
 fi
 standin "$PY_BASE" bookworm ca-certificates,python3,python3-venv,python3-pip,python-is-python3 python-bookworm.tar \
@@ -151,7 +154,7 @@ timeout 60 podman run --rm --network host "$PY_BASE" python -c 'print("hello")' 
 ok "a container runs (podman $(podman version --format '{{.Client.Version}}'), runc, host network)"
 
 # ---- 3. .dockerignore: only the allow-listed model versions go into the build context -------------------------
-mapfile -t SHIPPED < <(sed -n 's|^!models/\([^/*]*/[0-9][0-9]*\)/*$|\1|p' .dockerignore | sort)
+mapfile -t SHIPPED < <(sed -n 's|^!models/\([^/*]*/[0-9][0-9]*\)/*$|\1|p' .dockerignore | sort -V)
 [ "${#SHIPPED[@]}" -ge 1 ] || fail ".dockerignore allow-lists no model version (!models/<name>/<version>)"
 for v in "${SHIPPED[@]}"; do
     [ -s "models/$v/model.onnx" ] && [ -s "models/$v/manifest.json" ] || fail ".dockerignore ships models/$v, which is not a model version here"
@@ -164,7 +167,7 @@ touch "$WORK/ctx/models/mp-rbfn/99999/model.onnx" "$WORK/ctx/models/mp-rbfn/.sta
 printf 'FROM %s\nCOPY models/ /m/\n' "$PY_BASE" >"$WORK/ctx/Dockerfile"
 CREATED_IMAGES+=("localhost/$PREFIX-ignore")
 step 120 ignore-build podman build --layers=false --network none -t "$PREFIX-ignore" "$WORK/ctx"
-got=$(podman run --rm --network none --entrypoint sh "$PREFIX-ignore" -c 'cd /m && find . -name model.onnx | sort')
+got=$(podman run --rm --network none --no-healthcheck --entrypoint sh "$PREFIX-ignore" -c 'cd /m && find . -name model.onnx | sort -V')
 want=$(for v in "${SHIPPED[@]}"; do echo "./$v/model.onnx"; done)
 [ "$got" = "$want" ] || fail ".dockerignore: a context with local experiments gives the image [$got], expected [$want]"
 ok ".dockerignore: of a registry with local experiments only ${SHIPPED[*]} reach the image"
@@ -184,11 +187,16 @@ ok "server image built in $SERVER_BUILD_S s: $((size / 1000000)) MB ($(((size - 
 [ "$(podman image inspect --format '{{.Config.User}}' "$SERVER_IMAGE")" = "10001:10001" ] || fail "the image's USER is not 10001:10001"
 health=$(podman image inspect --format '{{json .Config.Healthcheck}}' "$SERVER_IMAGE")
 case $health in *v2/health/ready*) ok "image: USER 10001:10001, HEALTHCHECK on /v2/health/ready" ;; *) fail "no HEALTHCHECK in the image: $health" ;; esac
-got=$(podman run --rm --network none --entrypoint sh "$SERVER_IMAGE" -c 'cd /srv/models && find . -mindepth 2 -maxdepth 2 | sort')
+got=$(podman run --rm --network none --no-healthcheck --entrypoint sh "$SERVER_IMAGE" -c 'cd /srv/models && find . -mindepth 2 -maxdepth 2 -type d | sort -V')
 want=$(for v in "${SHIPPED[@]}"; do echo "./$v"; done)
 [ "$got" = "$want" ] || fail "the image's /srv/models holds [$got], the allow-list says [$want]"
 ok "the image ships exactly the allow-listed versions: ${SHIPPED[*]}"
-NAME=${SHIPPED[-1]%/*} VERSION=${SHIPPED[-1]#*/}   # the newest allow-listed version answers unpinned requests
+# The version unpinned requests get: the promoted one (models/<name>/default.json, shipped when there), else the newest.
+NAME=${SHIPPED[-1]%/*} VERSION=${SHIPPED[-1]#*/}
+if [ -f "models/$NAME/default.json" ]; then
+    VERSION=$("$PY" -c 'import json, sys; print(int(json.load(open(sys.argv[1]))["version"]))' "models/$NAME/default.json")
+    case " ${SHIPPED[*]} " in *" $NAME/$VERSION "*) ;; *) fail "models/$NAME/default.json promotes version $VERSION, which does not ship" ;; esac
+fi
 ONNX=$ROOT/models/$NAME/$VERSION/model.onnx
 
 # ---- 5. run it: a named registry volume, REST, gRPC, non-root, health check, hot reload, SIGTERM ---------------
@@ -214,20 +222,21 @@ ok "non-root: every process of the container runs as uid 10001"
 # "unable to get systemd connection" messages podman logs, which are harmless)
 timeout 30 podman healthcheck run "$SERVER" >"$WORK/health.log" 2>&1 || fail "the HEALTHCHECK command fails: $(cat "$WORK/health.log")"
 ok "the HEALTHCHECK command passes (podman healthcheck run: exit 0, healthy)"
-seeded=$(podman exec "$SERVER" sh -c 'cd /srv/models && find . -mindepth 2 -maxdepth 2 | sort; stat -c %u "$0"' "/srv/models/$NAME/$VERSION")
+seeded=$(podman exec "$SERVER" sh -c 'cd /srv/models && find . -mindepth 2 -maxdepth 2 -type d | sort -V; stat -c %u "$0"' "/srv/models/$NAME/$VERSION")
 [ "$seeded" = "$(printf '%s\n10001' "$want")" ] || fail "the volume was not seeded from the image: $seeded"
 ok "the empty named volume was seeded from the image (${SHIPPED[*]}, owned by 10001), mounted read-only"
 # Publish into the volume as the trainer would (the registry's atomic publish, uid 10001, another container):
 # the same ONNX as a new version; the running server must switch to it without a restart.
-new=$(timeout 60 podman run --rm --network none -v "$VOLUME:/srv/models" --entrypoint python "$SERVER_IMAGE" -c '
+new=$(timeout 60 podman run --rm --network none --no-healthcheck -v "$VOLUME:/srv/models" --entrypoint python "$SERVER_IMAGE" -c '
 import sys
 from mp_rbfn.service.registry import Registry, publish
 name, version = sys.argv[1], int(sys.argv[2])
 old = Registry("/srv/models").load(name, version)
 manifest = {k: v for k, v in old.manifest.items() if k not in ("name", "version", "sha256", "created_at")}
 print(publish("/srv/models", name, old.onnx_bytes, manifest).version)' "$NAME" "$VERSION") || fail "publishing into the volume"
-check wait-ready --rest "http://127.0.0.1:$HTTP" --timeout 30 --version "$new"
-check predict --rest "http://127.0.0.1:$HTTP" --grpc "127.0.0.1:$GRPC" --onnx "$ONNX" --version "$new" --count 50
+# (pinned: publishing does not change a promoted default)
+check wait-ready --rest "http://127.0.0.1:$HTTP" --timeout 30 --version "$new" --pin
+check predict --rest "http://127.0.0.1:$HTTP" --grpc "127.0.0.1:$GRPC" --onnx "$ONNX" --version "$new" --pin --count 50
 ok "hot reload: version $new published into the mounted volume is served without a restart"
 check drain --rest "http://127.0.0.1:$HTTP" --container "$SERVER" --grace "$GRACE" --queries 100000
 grep -q "Traceback" <(podman logs "$SERVER" 2>&1) && { podman logs "$SERVER" 2>&1 | tail -n 30 >&2; fail "a traceback in the server's log"; }
@@ -237,6 +246,8 @@ ok "SIGTERM drained and exited 0; no traceback in the log"
 # ---- 6. docker/docker-compose.yml: `server`, then `scale` (nginx + 2 replicas) ---------------------------------
 if [ -n "${NGINX_JOB:-}" ]; then
     wait "$NGINX_JOB" || { tail -n 20 "$WORK/mmdebstrap-nginx.log" >&2; fail "mmdebstrap of the nginx stand-in"; }
+    NGINX_JOB=""
+    mv "$CACHE/nginx-trixie.tar.partial.tar" "$CACHE/nginx-trixie.tar"
 fi
 if ! podman image exists "$NGINX_IMAGE"; then
     step 120 import-nginx podman import --change 'CMD ["nginx", "-g", "daemon off;"]' --change 'STOPSIGNAL SIGQUIT' \
@@ -290,13 +301,13 @@ if [ "$TRAINER" = 1 ]; then
         && mp-rbfn train --data /work/data/ds --out /work/data/run --epochs 3 --batch-size 256 \
         && mp-rbfn publish /work/data/run --models-dir /srv/models'
     grep -E "feasible:|this run:|^wrote|^published" "$WORK/trainer-run.log" | sed "s/^/    trainer: /"
-    trained=$(podman run --rm --network none -v "$SHARED:/srv/models:ro" --entrypoint sh "$SERVER_IMAGE" \
-        -c "ls /srv/models/$NAME | sort -n | tail -n 1")
+    trained=$(podman run --rm --network none --no-healthcheck -v "$SHARED:/srv/models:ro" --entrypoint sh "$SERVER_IMAGE" \
+        -c "ls /srv/models/$NAME | grep -x '[0-9]*' | sort -n | tail -n 1")
     [ "$trained" -gt "$VERSION" ] || fail "the trainer published no new version into the shared volume"
-    check wait-ready --rest "http://127.0.0.1:$HTTP" --timeout 30 --version "$trained"
+    check wait-ready --rest "http://127.0.0.1:$HTTP" --timeout 30 --version "$trained" --pin
     mountpoint=$(podman volume inspect --format '{{.Mountpoint}}' "$SHARED")
     check predict --rest "http://127.0.0.1:$HTTP" --grpc "127.0.0.1:$GRPC" --onnx "$mountpoint/$NAME/$trained/model.onnx" \
-        --version "$trained" --count 50
+        --version "$trained" --pin --count 50
     timeout 60 podman stop -t "$GRACE" "$SERVER" >/dev/null 2>&1 && podman rm "$SERVER" >/dev/null 2>&1
     ok "trainer: generate -> train -> publish (version $trained) in $((SECONDS - t0)) s; the running server switched to it"
 else

@@ -174,15 +174,17 @@ def predict(args: argparse.Namespace) -> int:
 
     queries = smoke_queries(args.count)
     want = bare_model(args.onnx, queries)
+    pin = args.version if args.pin else None  # else the unpinned default must be args.version
     for rest in args.rest or []:
         with RestClient(rest, timeout_s=30) as client:
-            compare(f"REST {rest} (JSON, 1 query)", client_json(rest, queries[:1]), want[:1], args.version)
-            compare(f"REST {rest} (binary)", client.predict(queries), want, args.version)
+            compare(f"REST {rest} (JSON, 1 query)", client_json(rest, queries[:1], pin), want[:1], args.version)
+            compare(f"REST {rest} (binary)", client.predict(queries, version=pin), want, args.version)
     for target in args.grpc or []:
         with GrpcClient(target, timeout_s=30) as client:
-            compare(f"gRPC {target} Predict", client.predict(queries), want, args.version)
+            compare(f"gRPC {target} Predict", client.predict(queries, version=pin), want, args.version)
             with client.stream(timeout_s=30) as stream:
-                compare(f"gRPC {target} PredictStream", stream.predict(queries[:8]), want[:8], args.version)
+                answer = stream.predict(queries[:8], version=pin)
+                compare(f"gRPC {target} PredictStream", answer, want[:8], args.version)
     return 0
 
 
@@ -192,10 +194,13 @@ class _Json:
         self.version = int(body["version"])
 
 
-def client_json(rest: str, queries: np.ndarray) -> _Json:
+def client_json(rest: str, queries: np.ndarray, version: int | None = None) -> _Json:
     import httpx
 
-    r = httpx.post(f"{rest}/v1/trajectories", json={"queries": queries.tolist()}, timeout=30)
+    body: dict[str, Any] = {"queries": queries.tolist()}
+    if version is not None:
+        body["version"] = version
+    r = httpx.post(f"{rest}/v1/trajectories", json=body, timeout=30)
     if r.status_code != 200:
         raise CheckFailed(f"REST {rest}: HTTP {r.status_code}: {r.text[:300]}")
     return _Json(r.json())
@@ -205,7 +210,7 @@ def client_json(rest: str, queries: np.ndarray) -> _Json:
 # waits
 # ----------------------------------------------------------------------------------------------
 def wait_ready(args: argparse.Namespace) -> int:
-    """Until /v2/health/ready answers 200 (and, with --version, unpinned requests are answered by that version)."""
+    """Until /v2/health/ready answers 200 and, with --version, that version answers (--pin: when asked for)."""
     import httpx
 
     deadline = time.monotonic() + args.timeout
@@ -218,7 +223,7 @@ def wait_ready(args: argparse.Namespace) -> int:
                 if args.version is None:
                     log(f"ok: {args.rest} ready")
                     return 0
-                answer = client_json(args.rest, smoke_queries(1))
+                answer = client_json(args.rest, smoke_queries(1), args.version if args.pin else None)
                 last = f"ready, answered by version {answer.version}"
                 if answer.version == args.version:
                     log(f"ok: {args.rest} ready, answering with version {args.version}")
@@ -252,7 +257,8 @@ def drain(args: argparse.Namespace) -> int:
                 headers={"Content-Type": "application/octet-stream", "Accept": "application/octet-stream"},
                 timeout=args.grace + 10,
             )
-            result["status"], result["bytes"] = r.status_code, len(r.content)
+            result.update(status=r.status_code, bytes=len(r.content), shape=r.headers.get("x-shape"))
+            result["done"] = time.monotonic()
         except httpx.HTTPError as exc:
             result["error"] = f"{type(exc).__name__}: {exc}"
 
@@ -267,9 +273,11 @@ def drain(args: argparse.Namespace) -> int:
     worker.join(timeout=args.grace + 15)
     if "error" in result or result.get("status") != 200:
         raise CheckFailed(f"the request in flight at SIGTERM did not complete: {result}")
-    expected = queries.shape[0] * 31 * 5 * 4 + queries.shape[0]  # float32 trajectories + one in-domain byte each
-    if result["bytes"] != expected:
-        raise CheckFailed(f"the request in flight at SIGTERM got {result['bytes']} bytes, expected {expected}")
+    shape = f"{len(queries)},31,5"
+    if result["shape"] != shape or result["bytes"] < len(queries) * 31 * 5 * 4:  # float32 trajectories first
+        raise CheckFailed(f"the request in flight at SIGTERM got X-Shape {result['shape']}, {result['bytes']} bytes")
+    if result["done"] <= signalled:
+        raise CheckFailed("the request finished before SIGTERM was sent: nothing was in flight (raise --queries)")
     if code.strip() != "0":
         raise CheckFailed(f"the container exited {code} after SIGTERM, expected 0")
     if exited > args.grace:
@@ -333,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--grpc", action="append", help="host:port (repeatable)")
         p.add_argument("--onnx", required=True, help="the bare model to compare with")
         p.add_argument("--version", type=int, help="the version expected to answer")
+        p.add_argument("--pin", action="store_true", help="ask for --version (else: the unpinned default)")
         p.add_argument("--count", type=int, default=300)
         if name == "balance":
             p.add_argument("--replica", action="append", required=True, help="a replica's base URL (its /metrics)")
@@ -343,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rest", required=True)
     p.add_argument("--timeout", type=float, default=60)
     p.add_argument("--version", type=int)
+    p.add_argument("--pin", action="store_true", help="ask for --version (else: the unpinned default)")
     p.set_defaults(run=wait_ready)
 
     p = sub.add_parser("drain")

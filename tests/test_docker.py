@@ -735,6 +735,11 @@ def test_the_images_ship_only_the_allow_listed_model_versions() -> None:
     name, number = shipped[0].split("/")
     assert dockerignore_excludes(f"models/{name}/{int(number) + 1000}/model.onnx", patterns)
     assert patterns.index("models/*") < min(patterns.index(f"!models/{v}") for v in shipped)
+    for policy in sorted((ROOT / "models").glob("*/default.json")):  # the promoted default (mp-rbfn promote)
+        rel = policy.relative_to(ROOT).as_posix()
+        version = f"{policy.parent.name}/{json.loads(policy.read_text())['version']}"
+        if not dockerignore_excludes(rel, patterns):
+            assert version in shipped, f"{rel} promotes {version}, which .dockerignore does not ship"
 
 
 def test_the_container_smoke_test_runs_in_ci() -> None:
