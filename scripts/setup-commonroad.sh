@@ -7,10 +7,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ENV_DIR="${MPRBFN_COMMONROAD_ENV:-.venv/commonroad}"
-if ! "$ENV_DIR/bin/python" -c "import commonroad, commonroad_dc" 2>/dev/null; then
+if ! "$ENV_DIR/bin/python" -c "import commonroad, commonroad_dc, triangle" 2>/dev/null; then
     python3 -m venv "$ENV_DIR"
     "$ENV_DIR/bin/python" -m pip install --quiet --upgrade pip
     "$ENV_DIR/bin/python" -m pip install --quiet -c constraints-commonroad.txt \
-        commonroad-io commonroad-drivability-checker commonroad-vehicle-models protobuf
+        commonroad-io "commonroad-drivability-checker[triangle]" commonroad-vehicle-models protobuf triangle
 fi
 "$ENV_DIR/bin/python" -c "import commonroad, commonroad_dc.feasibility.solution_checker; print('commonroad env ok:', '$ENV_DIR')"
