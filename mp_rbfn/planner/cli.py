@@ -24,6 +24,9 @@ DEFAULT_STEPS = {"overtake": 120, "junction": 100}
 
 def register(sub: Any) -> None:
     from mp_rbfn.kernel.contract import REPO_MODELS_DIR
+    from mp_rbfn.planner.commonroad import cli as commonroad_cli
+
+    commonroad_cli.register(sub)  # mp-rbfn drive SCENARIO.xml
 
     demo = sub.add_parser(
         "demo", help="run the sampling-planner demo (overtake, junction) against the service",

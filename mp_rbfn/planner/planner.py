@@ -123,6 +123,13 @@ class Planner:
         self._plan: np.ndarray | None = None  # the plan being executed (global frame) ...
         self._age = 0  # ... and how many steps of it have been executed
 
+    def save(self) -> tuple[np.ndarray | None, int]:
+        """The plan being executed and its age, for ``restore`` (to try a second request at the same step)."""
+        return self._plan, self._age
+
+    def restore(self, saved: tuple[np.ndarray | None, int]) -> None:
+        self._plan, self._age = saved
+
     def ranges(self, state: EgoState) -> tuple[Triple, Triple, Triple]:
         """The (xf, yf, thetaf) ranges for ``state`` (vehicle frame). With ``GridRanges.align`` the yf and thetaf
         lattices are shifted (by less than half a step) so that one grid point lies on the reference path,

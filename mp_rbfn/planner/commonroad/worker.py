@@ -35,6 +35,7 @@ VEHICLE_TYPE_ID = 2  # CommonRoad vehicle type 2: BMW 320i, the paper's vehicle 
 EXTEND_M = 200.0  # the reference path goes on this far past the route (straight, or along successors)
 BAND_PROBE_M = 12.0  # how far to each side the road band is searched [m]
 LANE_CHANGE_COST_M = 30.0  # route search: a lane change costs as much as this many metres of driving
+SIMPLIFY_M = 0.05  # the reference path may depart this far from the lanelets' centre lines [m]
 
 
 class ScenarioError(Exception):
@@ -151,7 +152,7 @@ def _reference(scenario: Any, route: list[int], start: np.ndarray) -> np.ndarray
     pts = np.vstack([pts, pts[-1] + EXTEND_M * head / np.linalg.norm(head)])
     tail = pts[0] - pts[1]
     pts = np.vstack([pts[0] + EXTEND_M * tail / np.linalg.norm(tail), pts])
-    return _resample(pts, 1.0)
+    return _simplify(_resample(pts, 1.0), SIMPLIFY_M)
 
 
 def _resample(pts: np.ndarray, step: float) -> np.ndarray:
@@ -161,6 +162,14 @@ def _resample(pts: np.ndarray, step: float) -> np.ndarray:
     out = np.stack([np.interp(grid, s, pts[:, 0]), np.interp(grid, s, pts[:, 1])], axis=1)
     keep = np.r_[True, np.linalg.norm(np.diff(out, axis=0), axis=1) > 1e-6]
     return out[keep]
+
+
+def _simplify(pts: np.ndarray, tolerance: float) -> np.ndarray:
+    """Fewer vertices, none of the dropped ones more than ``tolerance`` [m] off (the planner projects every
+    candidate onto every segment: a 1 m resampled path would cost ~10x more)."""
+    from shapely.geometry import LineString
+
+    return np.asarray(LineString(pts).simplify(tolerance, preserve_topology=False).coords, dtype=float)
 
 
 def _band(scenario: Any, reference: np.ndarray, route: list[int]) -> tuple[float, float]:
@@ -302,10 +311,13 @@ def load(path: str) -> dict[str, Any]:
         "planning_problem_id": int(problem.planning_problem_id),
         "dt": float(scenario.dt),
         "initial": {
-            "step": int(init.time_step), "x": float(position[0]), "y": float(position[1]),
-            "theta": float(init.orientation), "v": float(init.velocity),
+            "step": int(init.time_step),
+            "x": float(position[0]),
+            "y": float(position[1]),
+            "theta": float(init.orientation),
+            "v": float(init.velocity),
             "yaw_rate": float(getattr(init, "yaw_rate", 0.0) or 0.0),
-        },  # fmt: skip
+        },
         "vehicle": _vehicle(),
         "route": route,
         "reference": reference.round(4).tolist(),

@@ -1,0 +1,305 @@
+"""Drive a CommonRoad planning problem with the sampling planner over the service, and check the result with
+CommonRoad.
+
+``drive(path, "grpc", target, out_dir)`` -> ``DriveResult``: every time step of the scenario (``dt``), the
+planner (``mp_rbfn.planner.planner.Planner``) asks the service for the candidate grid at the ego's current
+(v0, delta0) over one gRPC stream (or REST), checks and scores the candidates against the road band and the
+other vehicles' trajectories as the scenario gives them, and the ego (CommonRoad's KS model,
+``vehicle.py``) tracks the best plan for one step. After each step the planning problem's goal test (in the
+CommonRoad worker) says whether the goal is reached; the drive stops there or at the end of the goal's time
+window. Then the worker checks the driven trajectory: collisions with CommonRoad's drivability checker, the
+goal test, and the written CommonRoad solution (KS, BMW 320i) with the solution / feasibility checker.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.kernel.contract import DT_S, TIME_GRID
+from mp_rbfn.planner.commonroad.bridge import CommonRoadWorker
+from mp_rbfn.planner.commonroad.problem import (
+    FAR_AWAY_M,
+    DriveProblem,
+    from_worker,
+    grid_ranges_for,
+    local_reference,
+    rectangle_of,
+)
+from mp_rbfn.planner.commonroad.vehicle import simulate, track
+from mp_rbfn.planner.costs import CostWeights
+from mp_rbfn.planner.demo import FAN_SAMPLE, _fan_sample, open_source
+from mp_rbfn.planner.geometry import rectangle_distance
+from mp_rbfn.planner.planner import Planner, clamp_state
+from mp_rbfn.planner.scenarios import EgoState
+
+# The heading check of the candidates (costs.heading_residual) per 0.1 s. The demo (0.01 rad) executes the plans'
+# samples themselves; here the ego is the KS model tracking the plan's steering angle and speed, so the driven
+# path is KS-consistent whatever the plan's heading does, and the check only has to keep out plainly wrong
+# candidates (model extrapolation: 0.01-0.04 rad and more).
+DRIVE_RESIDUAL_LIMIT_RAD = 0.03
+
+
+@dataclass
+class DriveResult:
+    """A drive: the KS states (rear axle ``[x, y, delta, v, theta]``) at each time step, the plan executed at
+    each step, a sample of each step's candidates, latencies, and CommonRoad's verdict (``check``)."""
+
+    problem: DriveProblem
+    transport: str
+    times: np.ndarray  # [K+1] s from the initial time step
+    ks: np.ndarray  # [K+1, 5] rear-axle KS states
+    plans: np.ndarray  # [K, 31, 5] the plan tracked at each step (STATE_ORDER, global frame, rear axle)
+    fans: np.ndarray  # [K, FAN_SAMPLE, 31, 2]
+    fan_feasible: np.ndarray  # [K, FAN_SAMPLE]
+    n_candidates: np.ndarray  # [K]
+    n_feasible: np.ndarray  # [K]
+    service_s: np.ndarray  # [K] request round trips
+    scoring_s: np.ndarray  # [K] checks, costs and the choice
+    fallback_steps: int  # steps whose tracked plan did not pass every check
+    brake_steps: int  # steps at which no candidate stayed on the road clear of the others: braking_plan
+    retry_steps: int  # steps that asked a second time, from the steering angle nearest 0 (a fallback at the first)
+    stopped: str  # why the drive ended: "goal reached", "time window over", "step limit"
+    check: dict[str, Any] = field(default_factory=dict)  # the worker's check answer
+    min_distance_m: float | None = None
+    model: str = ""
+    version: int = 0
+
+    @property
+    def steps(self) -> int:
+        return len(self.service_s)
+
+    def cg_states(self) -> np.ndarray:
+        """[K+1, 6] rows (time step, x, y, delta, v, theta) with CommonRoad's position (centre of gravity)."""
+        cx, cy = self.problem.centre(self.ks[:, 0], self.ks[:, 1], self.ks[:, 4])
+        step = self.problem.initial_step + np.arange(len(self.ks))
+        return np.column_stack([step, cx, cy, self.ks[:, 2], self.ks[:, 3], self.ks[:, 4]])
+
+    def latency_ms(self) -> dict[str, float]:
+        total = (self.service_s + self.scoring_s) * 1e3
+        if not len(total):
+            return {"p50": math.nan, "p99": math.nan}
+        return {"p50": float(np.percentile(total, 50)), "p99": float(np.percentile(total, 99))}
+
+    def spec_summary(self) -> dict[str, Any]:
+        """The object of SPEC's ``mp-rbfn drive --json``."""
+        return {
+            "scenario": self.problem.scenario_id,
+            "goal_reached": bool(self.check.get("goal_reached", False)),
+            "collision_free": bool(self.check.get("collision_free", False)),
+            "solution_valid": bool(self.check.get("solution_valid", False)),
+            "min_distance_m": self.min_distance_m,
+            "steps": self.steps,
+            "step_latency_ms": self.latency_ms(),
+        }
+
+    @property
+    def ok(self) -> bool:
+        s = self.spec_summary()
+        return bool(s["goal_reached"] and s["collision_free"] and s["solution_valid"])
+
+    def details(self) -> dict[str, Any]:
+        """The SPEC summary and more (written next to the solution as ``drive.json``)."""
+        final = self.cg_states()[-1]
+        return {
+            **self.spec_summary(),
+            "transport": self.transport,
+            "model": self.model,
+            "version": self.version,
+            "stopped": self.stopped,
+            "duration_s": float(self.times[-1]),
+            "route": list(self.problem.route),
+            "solution": self.check.get("solution_path"),
+            "solution_check": self.check.get("solution_reason"),
+            "commonroad_io": self.check.get("commonroad_io"),
+            "drivability_checker": self.check.get("drivability_checker"),
+            "final_state": dict(zip(("step", "x", "y", "delta", "v", "theta"), map(float, final), strict=True)),
+            "service_ms_p50": float(np.percentile(self.service_s, 50) * 1e3) if self.steps else math.nan,
+            "scoring_ms_p50": float(np.percentile(self.scoring_s, 50) * 1e3) if self.steps else math.nan,
+            "candidates_median": float(np.median(self.n_candidates)) if self.steps else 0.0,
+            "fallback_steps": self.fallback_steps,
+            "retry_steps": self.retry_steps,
+            "brake_steps": self.brake_steps,
+        }
+
+    def summary_lines(self) -> list[str]:
+        s = self.details()
+        yes = {True: "yes", False: "NO"}
+        dist = "n/a (no other vehicle)" if s["min_distance_m"] is None else f"{s['min_distance_m']:.2f} m"
+        lat = s["step_latency_ms"]
+        return [
+            f"scenario {s['scenario']} over {s['steps']} steps ({s['duration_s']:.1f} s, stopped: {s['stopped']}), "
+            f"model {self.model} v{self.version}, transport {self.transport}",
+            f"goal reached: {yes[s['goal_reached']]}; collision-free (drivability checker): "
+            f"{yes[s['collision_free']]}; solution valid: {yes[s['solution_valid']]} ({s['solution_check']})",
+            f"min distance to the other vehicles (rectangle to rectangle): {dist}",
+            f"step latency p50 / p99: {lat['p50']:.1f} / {lat['p99']:.1f} ms (service p50 {s['service_ms_p50']:.1f} "
+            f"ms, scoring p50 {s['scoring_ms_p50']:.1f} ms; median {s['candidates_median']:.0f} candidates)",
+            f"solution: {s['solution']}",
+        ]
+
+
+def load(path: str | Path, worker: CommonRoadWorker) -> DriveProblem:
+    """Read the scenario and its planning problem (in the worker) into a DriveProblem."""
+    return from_worker(worker.call("load", path=str(Path(path).resolve())))
+
+
+def min_distance(problem: DriveProblem, ks: np.ndarray, times: np.ndarray) -> float | None:
+    """Smallest exact rectangle-to-rectangle distance [m] between the ego and any other vehicle present at the
+    same time step (None: there is no other vehicle)."""
+    sc = problem.scenario
+    if not sc.obstacles:
+        return None
+    mine = sc.ego_footprint.corners(ks[:, 0], ks[:, 1], ks[:, 4])
+    best = math.inf
+    for ob in sc.obstacles:
+        pose = ob.predict(times)
+        present = pose[:, 0] < FAR_AWAY_M / 2
+        if present.any():
+            theirs = rectangle_of(ob).corners(pose[:, 0], pose[:, 1], pose[:, 2])
+            best = min(best, float(rectangle_distance(mine[present], theirs[present]).min()))
+    return best if math.isfinite(best) else None
+
+
+def drive(
+    path: str | Path,
+    transport: str,
+    target: str,
+    out_dir: Path,
+    worker: CommonRoadWorker,
+    weights: CostWeights | None = None,
+    max_steps: int | None = None,
+    commit_margin: float | None = 0.1,
+    seed: int = 0,
+    residual_limit_rad: float = DRIVE_RESIDUAL_LIMIT_RAD,
+) -> DriveResult:
+    """Drive the scenario at ``path`` against the server at ``target`` (``transport`` grpc: HOST:PORT, rest: a
+    URL) and check the result; the solution is written to ``out_dir``."""
+    problem = load(path, worker)
+    dt = problem.dt
+    if abs(dt - DT_S) > 1e-9:  # a plan's remainder is kept only when a step is one sample of the model
+        commit_margin = None
+    base = problem.scenario
+    limit = math.ceil(problem.t_end / dt - 1e-9)
+    if max_steps is not None:
+        limit = min(limit, max_steps)
+    rng = np.random.default_rng(seed)
+    start = problem.start
+    x = np.array([start.x, start.y, start.delta, start.v, start.theta])
+    ks, plans, fans, fan_ok = [x], [], [], []
+    n_cand, n_feas, service_s, scoring_s = [], [], [], []
+    fallback, retries, braked, model, version = 0, 0, 0, "", 0
+    stopped = "step limit" if max_steps is not None and max_steps < limit + 1 else "time window over"
+    if _goal(worker, problem, x, 0):
+        stopped = "goal reached"
+        limit = 0
+    with open_source(transport, target) as source:
+        planner = Planner(base, source, weights, commit_margin=commit_margin, residual_limit_rad=residual_limit_rad)
+        for k in range(limit):
+            t = k * dt
+            state = EgoState(float(x[0]), float(x[1]), float(x[4]), float(x[3]), float(x[2]))
+            s_now = float(base.reference.project(np.array([state.x, state.y])).s)
+            local = replace(base, reference=local_reference(base.reference, s_now, state.v))
+            planner.scenario = replace(
+                local, desired_speed_m_s=problem.desired_speed(t, s_now),
+                ranges=grid_ranges_for(local, state, base.ranges),
+            )  # fmt: skip
+            request, _ = clamp_state(state)
+            saved = planner.save()
+            step, _, _ = planner.step(request, t)
+            retried = False
+            reach = problem.vehicle.steering_rate_max_rad_s * dt
+            delta = float(np.sign(request.delta) * max(abs(request.delta) - reach, 0.0))
+            if step.fallback and delta != request.delta:
+                # no new candidate passed the checks: ask again from the steering angle nearest 0 that the car
+                # reaches within this step (where the model's data hold most plans; docs/commonroad.md) and take
+                # those candidates if one passes
+                first = planner.save()
+                planner.restore(saved)
+                again, _, _ = planner.step(replace(request, delta=delta), t)
+                retried = True
+                if again.fallback:
+                    planner.restore(first)
+                    step.service_s += again.service_s
+                    step.scoring_s += again.scoring_s
+                else:
+                    again.service_s += step.service_s
+                    again.scoring_s += step.scoring_s
+                    step = again
+            retries += retried
+            plan = step.executed
+            if step.fallback and not step.kept and not np.isfinite(step.evaluation.relaxed).any():
+                # every candidate hits someone or leaves the road: brake along the current path instead
+                plan = braking_plan(x)
+                braked += 1
+            x = simulate(x, track(x, plan, TIME_GRID, dt, problem.vehicle), dt, problem.vehicle)
+            ks.append(x)
+            plans.append(plan)
+            traj, feasible = step.candidates.trajectories, step.evaluation.feasible
+            pick = _fan_sample(rng, feasible)
+            fan = np.full((FAN_SAMPLE, traj.shape[1], 2), np.nan)
+            fan[: len(pick)] = traj[pick, :, :2]
+            ok = np.zeros(FAN_SAMPLE, dtype=bool)
+            ok[: len(pick)] = feasible[pick]
+            fans.append(fan)
+            fan_ok.append(ok)
+            n_cand.append(len(traj))
+            n_feas.append(int(feasible.sum()))
+            service_s.append(step.service_s)
+            scoring_s.append(step.scoring_s)
+            fallback += step.fallback
+            model, version = step.candidates.model, step.candidates.version
+            if _goal(worker, problem, x, k + 1):
+                stopped = "goal reached"
+                break
+    ks_arr = np.array(ks)
+    times = dt * np.arange(len(ks_arr))
+    result = DriveResult(
+        problem=problem, transport=transport, times=times, ks=ks_arr,
+        plans=np.array(plans) if plans else np.zeros((0, len(TIME_GRID), 5)),
+        fans=np.array(fans) if fans else np.zeros((0, FAN_SAMPLE, len(TIME_GRID), 2)),
+        fan_feasible=np.array(fan_ok) if fan_ok else np.zeros((0, FAN_SAMPLE), dtype=bool),
+        n_candidates=np.array(n_cand), n_feasible=np.array(n_feas), service_s=np.array(service_s),
+        scoring_s=np.array(scoring_s), fallback_steps=fallback, retry_steps=retries, brake_steps=braked,
+        stopped=stopped, model=model, version=version,
+    )  # fmt: skip
+    result.min_distance_m = min_distance(problem, ks_arr, times)
+    result.check = worker.call("check", states=result.cg_states().tolist(), out_dir=str(Path(out_dir).resolve()))
+    return result
+
+
+BRAKE_M_S2 = 4.0  # deceleration of braking_plan [m/s^2]
+
+
+def braking_plan(x: np.ndarray) -> np.ndarray:
+    """From KS state ``x`` (rear axle ``[x, y, delta, v, theta]``): brake at BRAKE_M_S2 to a stop, steering held,
+    as a plan [31, 5] in STATE_ORDER on TIME_GRID (the fallback when every candidate is rejected by the
+    collision or the road check: standing still beats swerving into the unknown)."""
+    t = TIME_GRID
+    v0, delta, theta0 = float(x[3]), float(x[2]), float(x[4])
+    t_stop = v0 / BRAKE_M_S2
+    tc = np.minimum(t, t_stop)
+    v = v0 - BRAKE_M_S2 * tc
+    s = v0 * tc - 0.5 * BRAKE_M_S2 * tc**2
+    # heading along the arc of the held steering angle (curvature tan(delta) / L, L of the model's vehicle)
+    from mp_rbfn.kernel.contract import VEHICLE
+
+    kappa = np.tan(delta) / VEHICLE.wheelbase_m
+    theta = theta0 + kappa * s
+    if abs(kappa) > 1e-9:
+        px = x[0] + (np.sin(theta) - np.sin(theta0)) / kappa
+        py = x[1] - (np.cos(theta) - np.cos(theta0)) / kappa
+    else:
+        px, py = x[0] + s * np.cos(theta0), x[1] + s * np.sin(theta0)
+    return np.stack([px, py, v, np.full_like(t, delta), theta], axis=1)
+
+
+def _goal(worker: CommonRoadWorker, problem: DriveProblem, x: np.ndarray, k: int) -> bool:
+    """The planning problem's goal test of KS state ``x`` (rear axle) at step ``k`` after the initial one."""
+    cx, cy = problem.centre(x[0], x[1], x[4])
+    row = [problem.initial_step + k, float(cx), float(cy), float(x[4]), float(x[3])]
+    return bool(worker.call("goal", states=[row])[0])

@@ -1,0 +1,167 @@
+"""Figures of a CommonRoad drive: a still (PNG) and an animation (GIF), like the demo's (``planner/plots.py``).
+
+Drawn from the data the worker sent (lanelet bounds, goal polygons) and the drive itself, with matplotlib
+(imported only here, inside the functions).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mp_rbfn.planner.commonroad.drive import DriveResult
+from mp_rbfn.planner.commonroad.problem import FAR_AWAY_M, rectangle_of
+from mp_rbfn.planner.geometry import Footprint
+from mp_rbfn.planner.plots import EGO_COLOUR, FAN_COLOUR, OBSTACLE_COLOUR, REJECTED_COLOUR, _pyplot
+
+GOAL_COLOUR = "#2ca02c"
+ROAD_COLOUR = "#f0f0f0"
+
+
+def _draw_lanelets(ax: Any, result: DriveResult) -> None:
+    for left, right in result.problem.lanelets:
+        poly = np.vstack([left, right[::-1]])
+        ax.fill(poly[:, 0], poly[:, 1], color=ROAD_COLOUR, zorder=0)
+        ax.plot(left[:, 0], left[:, 1], color="0.55", lw=0.6, zorder=1)
+        ax.plot(right[:, 0], right[:, 1], color="0.55", lw=0.6, zorder=1)
+    for i, poly in enumerate(result.problem.goal.polygons):
+        label = "goal region" if i == 0 else None
+        ax.fill(poly[:, 0], poly[:, 1], color=GOAL_COLOUR, alpha=0.15, zorder=1, label=label)
+    ref = result.problem.scenario.reference.vertices
+    ax.plot(ref[:, 0], ref[:, 1], color="0.6", lw=0.8, ls=":", zorder=1, label="reference path (route)")
+
+
+def _rect(ax: Any, fp: Footprint, pose: np.ndarray, colour: str, alpha: float, **kw: Any) -> Any:
+    c = fp.corners(np.asarray(pose[0]), np.asarray(pose[1]), np.asarray(pose[2]))
+    (patch,) = ax.fill(c[:, 0], c[:, 1], color=colour, alpha=alpha, lw=0.8, ec=colour, **kw)
+    return patch
+
+
+def _obstacle_poses(result: DriveResult) -> list[np.ndarray]:
+    return [ob.predict(result.times) for ob in result.problem.scenario.obstacles]
+
+
+def _view(result: DriveResult, margin: float = 12.0) -> tuple[float, float, float, float]:
+    pts = [result.ks[:, :2]]
+    for poly in result.problem.goal.polygons:
+        pts.append(poly)
+    p = np.vstack(pts)
+    (x0, y0), (x1, y1) = p.min(axis=0) - margin, p.max(axis=0) + margin
+    return float(x0), float(x1), float(y0), float(y1)
+
+
+def _title(result: DriveResult) -> str:
+    s = result.spec_summary()
+    yes = {True: "yes", False: "no"}
+    dist = "n/a" if s["min_distance_m"] is None else f"{s['min_distance_m']:.2f} m"
+    return (
+        f"{s['scenario']}: goal {yes[s['goal_reached']]}, collision-free {yes[s['collision_free']]}, "
+        f"solution valid {yes[s['solution_valid']]}, min distance {dist}"
+    )
+
+
+def plot_still(result: DriveResult, path: Path, fan_every_s: float = 2.0) -> Path:
+    """Lanelets, goal region, candidate fans every ``fan_every_s``, the ego's driven path (footprints every
+    second) and the other vehicles' paths over the drive; beside it, speed over time."""
+    plt = _pyplot()
+    sc = result.problem.scenario
+    x0, x1, y0, y1 = _view(result)
+    wide = (x1 - x0) > 2.5 * (y1 - y0)
+    fig = plt.figure(figsize=(12, 5.2) if wide else (11, 6.4), dpi=110)
+    grid = fig.add_gridspec(2, 1, height_ratios=[2.3, 1]) if wide else fig.add_gridspec(1, 2, width_ratios=[1.6, 1])
+    ax = fig.add_subplot(grid[0])
+    _draw_lanelets(ax, result)
+    dt = float(result.times[1] - result.times[0]) if len(result.times) > 1 else 0.1
+    every = max(1, round(fan_every_s / dt))
+    for n, k in enumerate(range(0, len(result.fans), every)):
+        fan, ok = result.fans[k], result.fan_feasible[k]
+        for j in range(len(fan)):
+            ax.plot(fan[j, :, 0], fan[j, :, 1], color=FAN_COLOUR if ok[j] else REJECTED_COLOUR,
+                    lw=0.5, alpha=0.9 if ok[j] else 0.5, zorder=2 if ok[j] else 1.5,
+                    label="candidates (feasible / rejected)" if n == j == 0 else None)  # fmt: skip
+    second = max(1, round(1.0 / dt))
+    e = result.ks
+    ax.plot(e[:, 0], e[:, 1], color=EGO_COLOUR, lw=1.6, zorder=4, label="ego (driven, rear axle)")
+    for k in range(0, len(e), second):
+        _rect(ax, sc.ego_footprint, e[k, [0, 1, 4]], EGO_COLOUR, 0.18, zorder=3)
+    for i, (ob, pose) in enumerate(zip(sc.obstacles, _obstacle_poses(result), strict=True)):
+        present = pose[:, 0] < FAR_AWAY_M / 2
+        ax.plot(pose[present, 0], pose[present, 1], color=OBSTACLE_COLOUR, lw=1.2, zorder=4,
+                label="other vehicles (scenario trajectories)" if i == 0 else None)  # fmt: skip
+        for k in range(0, len(pose), second):
+            if present[k]:
+                _rect(ax, rectangle_of(ob), pose[k], OBSTACLE_COLOUR, 0.15, zorder=3)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(_title(result), fontsize=9)
+    ax.legend(loc="best", fontsize=7, framealpha=0.9)
+    ax_v = fig.add_subplot(grid[1])
+    ax_v.plot(result.times, e[:, 3], color=EGO_COLOUR, label="ego")
+    for i, ob in enumerate(sc.obstacles):
+        speed = ob.speed(result.times) if hasattr(ob, "speed") else np.full(len(result.times), ob.v)
+        ax_v.plot(result.times, speed, color=OBSTACLE_COLOUR, lw=0.8, alpha=0.7, label="others" if i == 0 else None)
+    lo, hi = result.problem.goal.t_range
+    if hi < result.times[-1] + 5.0:
+        ax_v.axvspan(lo, hi, color=GOAL_COLOUR, alpha=0.15, label="goal time window")
+    ax_v.set_xlabel("t [s]")
+    ax_v.set_ylabel("v [m/s]")
+    ax_v.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int = 60) -> Path:
+    """An animated GIF: every few steps the candidate fan (a sample), the tracked plan and all vehicles."""
+    plt = _pyplot()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    sc = result.problem.scenario
+    steps = len(result.plans)
+    stride = max(1, int(np.ceil(steps / frames)))
+    ks = list(range(0, max(steps, 1), stride))
+    x0, x1, y0, y1 = _view(result)
+    fig, ax = plt.subplots(figsize=(8, 8 * (y1 - y0) / (x1 - x0) + 0.8) if x1 - x0 > y1 - y0 else (6, 6), dpi=dpi)
+    _draw_lanelets(ax, result)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    fan_lines = [ax.plot([], [], lw=0.5, zorder=2)[0] for _ in range(result.fans.shape[1])]
+    (plan_line,) = ax.plot([], [], color=EGO_COLOUR, lw=1.6, zorder=5)
+    (past_line,) = ax.plot([], [], color=EGO_COLOUR, lw=1.0, alpha=0.5, zorder=4)
+    poses = _obstacle_poses(result)
+    patches: list[Any] = []
+    title = ax.set_title(" ", fontsize=8)
+
+    def draw(k: int) -> list[Any]:
+        for p in patches:
+            p.remove()
+        patches.clear()
+        if steps:
+            fan, ok = result.fans[k], result.fan_feasible[k]
+            for line, f, good in zip(fan_lines, fan, ok, strict=True):
+                line.set_data(f[:, 0], f[:, 1])
+                line.set_color(FAN_COLOUR if good else REJECTED_COLOUR)
+            plan_line.set_data(result.plans[k][:, 0], result.plans[k][:, 1])
+        past_line.set_data(result.ks[: k + 1, 0], result.ks[: k + 1, 1])
+        patches.append(_rect(ax, sc.ego_footprint, result.ks[k, [0, 1, 4]], EGO_COLOUR, 0.6, zorder=6))
+        for ob, pose in zip(sc.obstacles, poses, strict=True):
+            if pose[k, 0] < FAR_AWAY_M / 2:
+                patches.append(_rect(ax, rectangle_of(ob), pose[k], OBSTACLE_COLOUR, 0.6, zorder=6))
+        title.set_text(f"{result.problem.scenario_id}  t = {result.times[k]:4.1f} s  v = {result.ks[k, 3]:4.1f} m/s")
+        return [*fan_lines, plan_line, past_line, *patches, title]
+
+    fig.tight_layout()
+    anim = FuncAnimation(fig, draw, frames=ks, blit=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    dt = float(result.times[1] - result.times[0]) if len(result.times) > 1 else 0.1
+    anim.save(str(path), writer=PillowWriter(fps=max(1, round(1.0 / (dt * stride)))))
+    plt.close(fig)
+    return path
