@@ -15,8 +15,11 @@ or REST), checks and scores every candidate, and executes the best one for one s
   overtake  the paper's Fig. 5: ego at 20 m/s, an obstacle 30 m ahead in its lane at 10 m/s
   junction  a 90 degree left turn (radius 12 m) at 8 m/s
 
-With neither --grpc nor --rest it starts a server on free loopback ports with --models-dir. Prints the
-summary and writes <out-dir>/<scenario>.png (and .gif); exits 1 if the maneuver was not completed.
+The server filters the grid (feasible_only: its feasibility classifier and the trajectories' kinematic
+violations), so only candidates worth scoring travel (--all-candidates: every grid point). With neither
+--grpc nor --rest it starts a server on free loopback ports with --models-dir. Prints the summary (with
+the planning step's p99 against the 100 ms replanning period) and a line every 20 steps, and writes
+<out-dir>/<scenario>.png (and .gif); exits 1 if the maneuver was not completed.
 """
 
 DEFAULT_STEPS = {"overtake": 120, "junction": 100}
@@ -38,7 +41,11 @@ def register(sub: Any) -> None:
     demo.add_argument("--transport", choices=("grpc", "rest"), default=None,
                       help="how to ask for candidates (default: grpc, or rest when only --rest is given)")  # fmt: skip
     demo.add_argument("--steps", type=int, default=None, help="planning steps of 0.1 s (default: 120 / 100)")
-    demo.add_argument("--out-dir", type=Path, default=Path("docs/img"), help="figures go here (default: %(default)s)")
+    demo.add_argument("--out-dir", type=Path, default=Path("runs/demo"),
+                      help="figures go here (default: %(default)s; the shipped figures are docs/img)")  # fmt: skip
+    demo.add_argument("--version", type=int, default=None, help="pin a model version (default: the server's default)")
+    demo.add_argument("--all-candidates", action="store_true",
+                      help="ask for the whole grid (no feasible_only filtering on the server)")  # fmt: skip
     demo.add_argument("--no-gif", action="store_true", help="write only the PNG")
     demo.add_argument("--no-figures", action="store_true", help="write no figure")
     demo.add_argument("--models-dir", type=Path, default=REPO_MODELS_DIR,
@@ -70,7 +77,14 @@ def run_demo(args: argparse.Namespace) -> int:
         address = server.grpc_target if transport == "grpc" else server.http_url
         print(f"started a server on {server.http_url} (REST) and {server.grpc_target} (gRPC)")
     try:
-        result = demo.run(args.scenario, transport, address, steps, commit_margin=margin)
+        def progress(step: int, total: int) -> None:
+            if step % 20 == 0 or step == total:
+                print(f"step {step}/{total}", flush=True)
+
+        result = demo.run(
+            args.scenario, transport, address, steps, commit_margin=margin, feasible_only=not args.all_candidates,
+            version=args.version, progress=progress,
+        )  # fmt: skip
     finally:
         if server is not None:
             server.stop()

@@ -8,7 +8,7 @@ per-step latencies split into service time and scoring time, and the summary fig
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +21,7 @@ from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
 from mp_rbfn.planner.scenarios import SCENARIOS, Scenario
 
 FAN_SAMPLE = 48  # candidates kept per step for the figures
+STEP_BUDGET_MS = 100.0  # the replanning period: a whole planning step (request + scoring) must fit in it
 
 
 @dataclass
@@ -42,6 +43,7 @@ class DemoResult:
     fallback_kept_steps: int  # ... and of those, the ones at which the plan being executed went on
     clamped_steps: int
     kept_steps: int  # steps that went on with the plan being executed (no new candidate was better enough)
+    dropped: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [K] candidates the server dropped
     model: str = ""
     version: int = 0
     summary: dict[str, Any] = field(default_factory=dict)
@@ -60,11 +62,16 @@ class DemoResult:
             f"latency p50 / p99 [ms]: service {s['service_ms_p50']:.1f} / {s['service_ms_p99']:.1f}, "
             f"scoring {s['scoring_ms_p50']:.1f} / {s['scoring_ms_p99']:.1f}, "
             f"total {s['total_ms_p50']:.1f} / {s['total_ms_p99']:.1f}",
+            f"planning step p99 {s['total_ms_p99']:.1f} ms of the {STEP_BUDGET_MS:.0f} ms replanning period: "
+            + ("within" if s["total_ms_p99"] <= STEP_BUDGET_MS else "OVER")
+            + f"; {s['dropped_median']:.0f} candidates a step (median) dropped by the server (feasible_only), "
+            f"{s['wire_kb_median']:.0f} kB a step on the wire",
+            f"steps without a feasible new candidate: {self.fallback_steps} of {s['steps']}",
         ]
         if self.fallback_steps or self.clamped_steps:
             lines.append(
-                f"steps without a feasible new candidate: {self.fallback_steps} (the plan being executed went on at "
-                f"{self.fallback_kept_steps}); clamped states: {self.clamped_steps}"
+                f"  (the plan being executed went on at {self.fallback_kept_steps} of them); "
+                f"clamped states: {self.clamped_steps}"
             )
         return lines
 
@@ -96,21 +103,25 @@ def run(
     commit_margin: float | None = 0.1,
     residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
     commit_steps: int = 30,
+    feasible_only: bool = True,
+    version: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> DemoResult:
     """Drive ``scenario`` for ``steps`` planning steps of 0.1 s against the server at ``target``
-    (``client_kind`` ``grpc``: HOST:PORT, ``rest``: a URL). ``commit_margin``: see ``Planner``."""
+    (``client_kind`` ``grpc``: HOST:PORT, ``rest``: a URL). ``commit_margin``, ``feasible_only``, ``version``:
+    see ``Planner``; ``progress(step, steps)`` is called after every step."""
     sc = SCENARIOS[scenario]() if isinstance(scenario, str) else scenario
     rng = np.random.default_rng(seed)
     state = sc.start
     ego, chosen, fans, fan_ok = [state.as_array()], [], [], []
-    n_cand, n_feas, service_s, scoring_s = [], [], [], []
+    n_cand, n_feas, service_s, scoring_s, dropped = [], [], [], [], []
     rejections = dict.fromkeys(REJECTIONS, 0)
     fallback = fallback_kept = clamped = kept = 0
-    model, version = "", 0
+    model, served = "", 0
     with open_source(client_kind, target) as source:
         planner = Planner(
             sc, source, weights, commit_margin=commit_margin, commit_steps=commit_steps,
-            residual_limit_rad=residual_limit_rad,
+            residual_limit_rad=residual_limit_rad, feasible_only=feasible_only, version=version,
         )  # fmt: skip
         for k in range(steps):
             step, state, was_clamped = planner.step(state, k * STEP_S)
@@ -128,13 +139,16 @@ def run(
             n_feas.append(int(feasible.sum()))
             for name, count in step.evaluation.counts().items():
                 rejections[name] += count
+            dropped.append(sum((step.candidates.dropped or {}).values()))
             service_s.append(step.service_s)
             scoring_s.append(step.scoring_s)
             fallback += step.fallback
             fallback_kept += step.fallback and step.kept
             kept += step.kept
             clamped += was_clamped
-            model, version = step.candidates.model, step.candidates.version
+            model, served = step.candidates.model, step.candidates.version
+            if progress is not None:
+                progress(k + 1, steps)
     times = STEP_S * np.arange(steps + 1)
     obstacles = (
         np.stack([ob.predict(times) for ob in sc.obstacles], axis=1) if sc.obstacles else np.zeros((steps + 1, 0, 3))
@@ -144,7 +158,7 @@ def run(
         chosen=np.array(chosen), fans=np.array(fans), fan_feasible=np.array(fan_ok), n_candidates=np.array(n_cand),
         n_feasible=np.array(n_feas), rejections=rejections, service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, fallback_kept_steps=fallback_kept,
-        clamped_steps=clamped, kept_steps=kept, model=model, version=version,
+        clamped_steps=clamped, kept_steps=kept, dropped=np.array(dropped), model=model, version=served,
     )  # fmt: skip
     result.summary = summarise(result)
     return result
@@ -207,4 +221,9 @@ def summarise(result: DemoResult) -> dict[str, Any]:
         "scoring_ms_p99": ms(result.scoring_s, 99),
         "total_ms_p50": ms(total, 50),
         "total_ms_p99": ms(total, 99),
+        "step_budget_ms": STEP_BUDGET_MS,
+        "within_budget": bool(ms(total, 99) <= STEP_BUDGET_MS),
+        "dropped_median": float(np.median(result.dropped)) if len(result.dropped) else 0.0,
+        # queries, trajectories, in_domain, p_feasible and kinematic_violation of every candidate that travelled
+        "wire_kb_median": float(np.median(result.n_candidates)) * (20 + 620 + 1 + 4 + 4) / 1e3,
     }

@@ -44,6 +44,7 @@ class CandidateSource(Protocol):
         model: str | None = None,
         version: int | None = None,
         origin: Triple | None = None,
+        feasible_only: bool = False,
     ) -> Trajectories: ...
 
 
@@ -55,7 +56,7 @@ class PlanStep:
     state: EgoState
     candidates: Trajectories
     evaluation: Evaluation
-    chosen: int  # the best new candidate
+    chosen: int  # the best new candidate (-1: the server returned none)
     fallback: bool  # no new candidate passed the hard checks: the least-bad one is ``chosen``
     kept: bool  # the plan being executed was kept (``executed`` is its remainder), not ``chosen``
     executed: np.ndarray  # [31, 5] the trajectory whose sample at t = 0.1 s is the next state
@@ -102,7 +103,10 @@ class Planner:
 
     ``commit_margin`` [cost units] and ``commit_steps``: keep the plan being executed while it stays
     feasible and no new candidate is cheaper by more than the margin, for at most that many steps
-    (``commit_margin=None``: always execute the best new candidate).
+    (``commit_margin=None``: always execute the best new candidate). ``feasible_only`` (default): the server
+    drops the candidates its feasibility classifier rejects and those whose trajectory breaks the OCP's
+    constraints, so only the rest travel and get scored; when it returns none, the plan being executed goes
+    on (or, with none, the grid is asked for again without the filter).
     """
 
     def __init__(
@@ -113,8 +117,12 @@ class Planner:
         commit_margin: float | None = 0.1,
         commit_steps: int = 30,
         residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
+        feasible_only: bool = True,
+        version: int | None = None,
     ) -> None:
         self.residual_limit_rad = residual_limit_rad
+        self.feasible_only = feasible_only
+        self.version = version  # pin a model version (None: the server's default)
         self.scenario = scenario
         self.source = source
         self.weights = weights or CostWeights()
@@ -146,28 +154,38 @@ class Planner:
         theta_rel = float(wrap_angle(heading - state.theta))
         return xf, _aligned(r.yf, y_rel), _aligned(r.thetaf, theta_rel)
 
-    def request(self, state: EgoState) -> Trajectories:
+    def request(self, state: EgoState, feasible_only: bool | None = None) -> Trajectories:
         xf, yf, thetaf = self.ranges(state)
         return self.source.grid(
             v0=state.v, delta0=state.delta, xf=xf, yf=yf, thetaf=thetaf, in_domain_only=True,
-            origin=(state.x, state.y, state.theta),
+            origin=(state.x, state.y, state.theta), version=self.version,
+            feasible_only=self.feasible_only if feasible_only is None else feasible_only,
         )  # fmt: skip
 
     def step(self, state: EgoState, t: float) -> tuple[PlanStep, EgoState, bool]:
         started = time.perf_counter()
         candidates = self.request(state)
+        if len(candidates.trajectories) == 0 and self._plan is None:
+            candidates = self.request(state, feasible_only=False)  # nothing to go on with: take every candidate
         received = time.perf_counter()
         evaluation = evaluate(candidates.trajectories, self.scenario, t, self.weights, self.residual_limit_rad)
         fallback = not evaluation.feasible.any()
-        chosen = _least_bad(evaluation) if fallback else int(np.argmin(evaluation.total))
         kept = False
-        executed = np.asarray(candidates.trajectories[chosen], dtype=np.float64)
+        if len(candidates.trajectories) == 0:
+            chosen, best = -1, np.inf
+            assert self._plan is not None  # asked for again above
+            executed = remainder(self._plan, self._age)
+        else:
+            chosen = _least_bad(evaluation) if fallback else int(np.argmin(evaluation.total))
+            executed = np.asarray(candidates.trajectories[chosen], dtype=np.float64)
+            best = float(evaluation.total[chosen])
         if self.commit_margin is not None and self._plan is not None and self._age < self.commit_steps:
             current = remainder(self._plan, self._age)
             score = evaluate(current[None], self.scenario, t, self.weights, self.residual_limit_rad)
-            best = float(evaluation.total[chosen])
-            if score.feasible[0] and (fallback or float(score.total[0]) <= best + self.commit_margin):
+            if (score.feasible[0] or chosen < 0) and (fallback or float(score.total[0]) <= best + self.commit_margin):
                 kept, executed = True, current
+        elif chosen < 0:
+            kept = True  # the plan being executed is all there is, however old
         if kept:
             self._age += 1
         else:

@@ -265,7 +265,9 @@ def promote(root: Path | str, name: str, version: int, *, force: bool = False, n
             history.append({k: record.get(k) for k in ("version", "promoted_at", "forced", "note")})
         new = {
             "version": version, "promoted_at": _utc_now(), "forced": bool(force), "note": note,
-            "previous": current.version if current is not None else None, "history": history[-50:],
+            "previous": current.version if current is not None and current.version != version
+            else (record or {}).get("previous"),
+            "history": history[-50:],
         }  # fmt: skip
         atomic_write_json(model_dir / DEFAULT_FILE, new)
         fsync_dir(model_dir)

@@ -48,6 +48,9 @@ def test_overtake_passes_with_a_safe_distance_and_returns_to_its_lane(overtake: 
     assert len(overtake.service_s) == len(overtake.scoring_s) == 120
     assert np.all(overtake.service_s > 0) and np.all(overtake.scoring_s > 0)
     assert s["service_ms_p99"] >= s["service_ms_p50"] > 0
+    assert s["dropped_median"] > 0  # feasible_only: the server dropped grid points before they travelled
+    assert s["step_budget_ms"] == 100.0 and s["within_budget"] == (s["total_ms_p99"] <= 100.0)
+    assert any(line.startswith("planning step p99") for line in overtake.summary_lines())
 
 
 def test_junction_turns_left_past_the_curve(server: ServerProcess) -> None:
@@ -66,6 +69,31 @@ def test_rest_gives_the_same_path_as_grpc(server: ServerProcess) -> None:
     np.testing.assert_allclose(over_rest.ego, over_grpc.ego, atol=1e-5)
     np.testing.assert_array_equal(over_rest.n_candidates, over_grpc.n_candidates)
     assert over_rest.transport == "rest"
+
+
+def test_feasible_only_sends_only_candidates_worth_scoring(server: ServerProcess) -> None:
+    from mp_rbfn.planner.planner import Planner
+    from mp_rbfn.planner.scenarios import SCENARIOS
+    from mp_rbfn.service.clients.grpc_client import GrpcClient
+
+    for name in ("overtake", "junction"):
+        sc = SCENARIOS[name]()
+        with GrpcClient(server.grpc_target) as client, client.stream() as stream:
+            planner = Planner(sc, stream)
+            filtered, everything = planner.request(sc.start), planner.request(sc.start, feasible_only=False)
+        assert filtered.dropped is not None and sum(filtered.dropped.values()) > 0
+        assert len(filtered.trajectories) + sum(filtered.dropped.values()) == len(everything.trajectories)
+        assert filtered.feasible.all() and (filtered.kinematic_violation <= 0.05).all()  # type: ignore[operator]
+
+
+def test_figures_go_outside_the_tracked_files_by_default() -> None:
+    from mp_rbfn.cli import build_parser
+
+    args = build_parser().parse_args(["demo", "overtake"])
+    assert args.out_dir == Path("runs/demo") and args.version is None
+    root = Path(__file__).resolve().parents[2]
+    ignored = subprocess.run(["git", "check-ignore", "-q", "runs/demo/overtake.png"], cwd=root)
+    assert ignored.returncode == 0  # git ignores it: the demo never overwrites the shipped docs/img figures
 
 
 def test_figures_are_written(overtake: DemoResult, tmp_path: Path) -> None:
