@@ -62,15 +62,15 @@ class FeasibilityError(MpRbfnError):
 
 @dataclass(frozen=True)
 class ClassifierConfig:
-    hidden: int = 96
+    hidden: int = 64
     layers: int = 3
-    epochs: int = 40
-    batch_size: int = 4096
-    lr: float = 3e-3
+    epochs: int = 30
+    batch_size: int = 8192
+    lr: float = 5e-3
     weight_decay: float = 1e-5
     val_fraction: float = 0.15  # of the tasks (shards)
-    target_acceptance: float = 0.995  # of the validation tasks' feasible queries, at the served threshold
-    synthetic_per_task: int = 3000  # drawn per task, kept where beyond the boundary
+    target_acceptance: float = 0.99  # of the validation tasks' feasible queries, at the served threshold
+    synthetic_per_task: int = 1500  # drawn per task, kept where beyond the boundary
     screened_draws: int = 200_000  # off-grid draws for certainly-infeasible queries
     seed: int = 0
 
@@ -78,7 +78,7 @@ class ClassifierConfig:
 class FeasibilityNet(nn.Module):
     """queries [N, 5] (raw SI) -> logit [N]; ``forward_probability`` is what the ONNX graph computes."""
 
-    def __init__(self, hidden: int = 96, layers: int = 3) -> None:
+    def __init__(self, hidden: int = 64, layers: int = 3) -> None:
         super().__init__()
         dims = [_N_FEATURES, *([hidden] * layers)]
         blocks: list[nn.Module] = []

@@ -41,12 +41,12 @@ def register(sub: Any) -> None:
     train.add_argument("--data", type=Path, required=True, help="a dataset directory (mp-rbfn generate --out)")
     train.add_argument("--out", type=Path, required=True, help="the classifier directory to write")
     train.add_argument("--testset", type=Path, default=None, help="also measure on this off-grid test set (.npz)")
-    train.add_argument("--epochs", type=int, default=20, help="epochs (default: %(default)s)")
+    train.add_argument("--epochs", type=int, default=30, help="epochs (default: %(default)s)")
     train.add_argument("--hidden", type=int, default=64, help="units per hidden layer (default: %(default)s)")
     train.add_argument("--layers", type=int, default=3, help="hidden layers (default: %(default)s)")
     train.add_argument("--batch-size", type=int, default=8192, help="minibatch size (default: %(default)s)")
     train.add_argument("--lr", type=float, default=5e-3, help="peak learning rate (default: %(default)s)")
-    train.add_argument("--target-acceptance", type=float, default=0.995,
+    train.add_argument("--target-acceptance", type=float, default=0.99,
                        help="share of held-out feasible queries the threshold accepts (%(default)s)")  # fmt: skip
     train.add_argument("--synthetic-per-task", type=int, default=1500,
                        help="queries drawn per task beyond the flood fill's boundary (%(default)s)")  # fmt: skip
