@@ -186,6 +186,18 @@ def _check_and_score(
         inside = (end.d >= lo) & (end.d <= hi)
         ev.rejected_by[alive[~inside]] = 2
         alive, proximity = alive[inside], proximity[inside]
+    # ... then the rear axle at every sample: the footprint contains the axle, so where the axle is further off
+    # the band than the footprint may be at t = 0, a corner is too (exact for a straight band; for a curve of
+    # radius much larger than the footprint up to a negligible second-order term) ...
+    axle = None
+    if alive.size:
+        tr = traj[alive].astype(np.float64)
+        axle = scenario.reference.project(tr[..., :2])  # [n, 31], reused by the costs
+        start = scenario.reference.project(ego.corners(tr[:, :1, X], tr[:, :1, Y], tr[:, :1, THETA])).d  # [n, 1, 4]
+        allowed = np.maximum(np.maximum(lo - start, start - hi).max(axis=2), 0.0) + 1e-6  # [n, 1]
+        inside = (np.maximum(lo - axle.d, axle.d - hi) <= allowed).all(axis=1)
+        ev.rejected_by[alive[~inside]] = 2
+        alive, proximity, axle = alive[inside], proximity[inside], axle.take(inside)
     # ... then every footprint corner at every sample (exact projection onto the reference)
     if alive.size:
         tr = traj[alive].astype(np.float64)
@@ -194,11 +206,11 @@ def _check_and_score(
         inside = (excess <= np.maximum(excess[:, :1], 0.0) + 1e-6).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
         alive, proximity = alive[inside], proximity[inside]
-    if alive.size == 0:
+        axle = axle.take(inside) if axle is not None else None
+    if alive.size == 0 or axle is None:
         return alive, np.zeros(0)
 
     tr = traj[alive].astype(np.float64)
-    axle = scenario.reference.project(tr[..., :2])  # [n, 31]
     v_ref = scenario.reference.speed_limit(axle.s, scenario.desired_speed_m_s, scenario.curve_a_lat_m_s2)
     w = weights
     parts = {

@@ -30,6 +30,10 @@ class Projection:
     heading: np.ndarray
     segment: np.ndarray
 
+    def take(self, rows: np.ndarray) -> Projection:
+        """The projections of the points ``rows`` (an index or mask over the first axis) selects."""
+        return Projection(self.s[rows], self.d[rows], self.heading[rows], self.segment[rows])
+
 
 @dataclass(frozen=True)
 class Polyline:
