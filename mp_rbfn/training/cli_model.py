@@ -82,7 +82,8 @@ def register(sub: Any) -> None:
     ev.add_argument("--data", type=Path, help="a dataset directory (default with --quick: a tiny generated one)")
     ev.add_argument("--quick", action="store_true", help="tiny dataset, 1 epoch, small models: a smoke run (CI)")
     ev.add_argument("--runs-dir", type=Path, default=Path("runs/eval"), help="one run per model (default: %(default)s)")
-    ev.add_argument("--out-md", type=Path, default=Path("docs/results.md"), help="the report (default: %(default)s)")
+    ev.add_argument("--out-md", type=Path, default=None,
+                    help="the report (default: docs/results.md; --quick: RUNS_DIR/quick/results.md)")  # fmt: skip
     ev.add_argument("--img-dir", type=Path, default=None, help="figures (default: <out-md dir>/img)")
     ev.add_argument("--epochs", type=int, default=None, help="epochs per model (default: 60; quick: 1)")
     ev.add_argument("--latent", type=int, default=None, help="latent / hidden units (default: 1024; quick: 32)")
@@ -249,6 +250,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     if args.data is None and not args.quick:
         raise TrainingError("give --data DIR (or --quick for a smoke run on a tiny generated dataset)")
+    if args.out_md is None:  # a smoke run never overwrites the published report
+        args.out_md = args.runs_dir / "quick" / "results.md" if args.quick else Path("docs/results.md")
     torch.set_num_threads(args.threads)
     epochs = args.epochs or (1 if args.quick else 60)
     latent = args.latent or (32 if args.quick else 1024)
