@@ -199,6 +199,7 @@ def run_generate(args: argparse.Namespace) -> int:
     n_tasks = len(settings.tasks())
     bar = tqdm(total=n_tasks, unit="task", desc="generate", disable=True if args.no_progress else None)
     start_feasible: list[int] = []
+    every = max(1, n_tasks // 20)
 
     def progress(finished: int, counts: TaskCounts) -> None:
         if not start_feasible:
@@ -207,6 +208,10 @@ def run_generate(args: argparse.Namespace) -> int:
         rate = (counts.feasible - start_feasible[0]) / max(bar.format_dict["elapsed"], 1e-9)
         bar.set_postfix(feasible=counts.feasible, infeasible=counts.infeasible, mp_per_s=f"{rate:.0f}")
         bar.refresh()
+        if bar.disable and not args.no_progress and (finished % every == 0 or finished == n_tasks):
+            # not a terminal (a log file): a line per ~5 % of the tasks
+            print(f"generate: {finished}/{n_tasks} tasks, {counts.feasible} feasible, {counts.infeasible} "
+                  f"infeasible, {rate:.0f} MP/s", flush=True)  # fmt: skip
 
     summary = generate(
         args.out, settings, workers=args.workers, scheduler=args.scheduler, max_count=args.max_count, progress=progress
