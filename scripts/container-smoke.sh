@@ -123,7 +123,11 @@ import socket, sys
 base = int(sys.argv[1])
 for offset in (0, 51, 52, 80, 101, 102, 151, 152):
     with socket.socket() as s:
-        s.bind(("127.0.0.1", base + offset))
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the servers do: TIME_WAIT is no conflict
+        try:
+            s.bind(("127.0.0.1", base + offset))
+        except OSError as exc:
+            sys.exit(f"127.0.0.1:{base + offset}: {exc}")
 EOF
 
 # ---- 2. the base images: local stand-ins from Debian's packages (no registry to pull from) -------------------
