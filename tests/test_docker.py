@@ -695,7 +695,8 @@ def test_dockerignore_keeps_what_the_images_copy_and_drops_the_rest() -> None:
         files = [f for f in files if f.is_file() and is_source(f)]
         assert files, f"{source}: copied by a Dockerfile but missing"
         for rel in (f.relative_to(ROOT).as_posix() for f in files):
-            if rel.startswith("models/") and not any(rel.startswith(f"models/{v}/") for v in shipped):
+            policy = re.fullmatch(r"models/[^/]+/default\.json", rel)  # the version policy ships (its test below)
+            if rel.startswith("models/") and not policy and not any(rel.startswith(f"models/{v}/") for v in shipped):
                 assert dockerignore_excludes(rel, patterns), f"{rel}: not an allow-listed version, yet it would ship"
             elif not leftovers.fullmatch(rel):
                 assert not dockerignore_excludes(rel, patterns), f"{rel}: copied, yet .dockerignore drops it"
