@@ -131,3 +131,37 @@ def test_the_registry_imports_neither_torch_nor_casadi() -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"
+
+
+def test_promote_compares_held_out_metrics_and_records_the_history(tmp_path: Path) -> None:
+    from mp_rbfn.kernel.errors import CorruptModelError
+    from mp_rbfn.service.registry import PromotionRefused, promote
+
+    from .conftest import publish_classifier_small, publish_small
+
+    good = {"position_m": 0.1, "velocity_m_s": 0.1, "heading_rad": 0.01}
+    v1 = publish_small(tmp_path, seed=1, test_metrics=good)
+    v2 = publish_small(tmp_path, seed=2)  # no held-out metrics at all
+    registry = Registry(tmp_path)
+    assert registry.default("mp-rbfn").version == v2 and registry.default("mp-rbfn").why == "newest"
+    assert promote(tmp_path, "mp-rbfn", v1).version == v1  # the newest (the default) has nothing to compare
+    v3 = publish_small(tmp_path, seed=3, test_metrics={**good, "heading_rad": 0.005})  # better
+    assert registry.default("mp-rbfn").version == v1  # publishing does not change the default
+    with pytest.raises(PromotionRefused, match="no held-out metrics"):
+        promote(tmp_path, "mp-rbfn", v2)
+    assert promote(tmp_path, "mp-rbfn", v3, note="better heading").version == v3
+    rollback = promote(tmp_path, "mp-rbfn", v1, force=True)  # worse heading: needs force
+    assert (rollback.version, rollback.previous, rollback.forced) == (v1, v3, True)
+    record = json.loads((tmp_path / "mp-rbfn" / "default.json").read_text())
+    assert [h["version"] for h in record["history"]] == [v1, v3] and record["history"][1]["note"] == "better heading"
+    with pytest.raises(ModelNotFoundError):
+        promote(tmp_path, "mp-rbfn", 99)
+    # Classifiers: higher acceptance and rejection rates are better.
+    c1 = publish_classifier_small(tmp_path, seed=1, feasible_accepted=0.99, infeasible_rejected=0.95)
+    c2 = publish_classifier_small(tmp_path, seed=2, feasible_accepted=0.99, infeasible_rejected=0.90)
+    promote(tmp_path, "mp-rbfn-feasibility", c1)
+    with pytest.raises(PromotionRefused, match="infeasible_rejected"):
+        promote(tmp_path, "mp-rbfn-feasibility", c2)
+    (tmp_path / "mp-rbfn" / "default.json").write_text("{not json")
+    with pytest.raises(CorruptModelError, match="promote again"):
+        registry.default("mp-rbfn")
