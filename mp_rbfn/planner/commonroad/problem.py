@@ -21,7 +21,7 @@ from mp_rbfn.planner.scenarios import EgoState, GridRanges, Obstacle, Scenario
 
 FAR_AWAY_M = 1.0e6  # where a vehicle is before it appears and after its trajectory ends
 ROAD_MARGIN_M = 0.1  # the planner's road band stays this far inside the lanelets' union (tracking error) [m]
-GOAL_LEAD_M = 10.0  # aim this far into the goal region along the path (at most its middle) [m]
+GOAL_SPEED_MARGIN_M_S = 1.0  # cruise this far below the top of the goal's speed interval (at most a quarter of it)
 CLEARANCE_M = 0.25  # the planner sees the other vehicles this much larger on every side [m]
 N_DISCS = 5  # discs per vehicle in the planner's collision check: tighter than the demo's 3 where vehicles cross
 
@@ -72,9 +72,10 @@ class Goal:
 
     @property
     def s_target(self) -> float:
-        """Where to arrive [m along the path]: GOAL_LEAD_M into the region, at most its middle."""
+        """Where to arrive [m along the path]: the middle of the region, which leaves the most slack for being
+        early or late (the speed target is capped by the cruise speed, so a long region only means "go on")."""
         lo, hi = self.s_range
-        return lo + min(GOAL_LEAD_M, 0.5 * (hi - lo))
+        return 0.5 * (lo + hi)
 
     @property
     def t_target(self) -> float:
@@ -137,10 +138,11 @@ class DriveProblem:
 
     def cruise_speed(self) -> float:
         """The speed to drive at when not timing the arrival [m/s]: the speed limit, else the initial speed,
-        within the goal's speed interval and the model's range."""
+        inside the goal's speed interval (GOAL_SPEED_MARGIN_M_S below its top) and the model's range."""
         v = self.speed_limit_m_s if self.speed_limit_m_s is not None else max(self.start.v, 1.0)
-        if self.goal.velocity is not None:
-            v = min(v, max(self.goal.velocity[1], 0.0))
+        if self.goal.velocity is not None:  # below its upper end by a margin (the planner overshoots a little)
+            lo, hi = self.goal.velocity
+            v = min(v, max(hi - min(GOAL_SPEED_MARGIN_M_S, 0.25 * (hi - lo)), 0.0))
         return float(np.clip(v, 0.0, VEHICLE.v_max_m_s))
 
     def desired_speed(self, t: float, s: float) -> float:
