@@ -83,11 +83,12 @@ def _shift_start(scenario: Any, problem: Any, metres: float) -> None:
     net = scenario.lanelet_network
     init = problem.initial_state
     lid = net.find_lanelet_by_position([np.asarray(init.position)])[0][0]
+    from shapely.geometry import LineString, Point
+
     centre = np.asarray(net.find_lanelet_by_id(lid).center_vertices, dtype=float)
-    seg = np.linalg.norm(np.diff(centre, axis=0), axis=1)
-    cum = np.r_[0.0, np.cumsum(seg)]
-    i = int(np.argmin(np.linalg.norm(centre - init.position, axis=1)))
-    pos, heading = _resample_path(centre, np.array([float(np.clip(cum[i] + metres, 0.0, cum[-1]))]))
+    line = LineString(centre)
+    s0 = float(line.project(Point(np.asarray(init.position, dtype=float))))  # exact, not the nearest vertex
+    pos, heading = _resample_path(centre, np.array([float(np.clip(s0 + metres, 0.0, line.length))]))
     init.position = pos[0]
     init.orientation = float(heading[0])
 
