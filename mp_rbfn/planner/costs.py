@@ -189,12 +189,17 @@ def _check_and_score(
     # ... then the rear axle at every sample: the footprint contains the axle, so where the axle is further off
     # the band than the footprint may be at t = 0, a corner is too (exact for a straight band; for a curve of
     # radius much larger than the footprint up to a negligible second-order term) ...
+    # (every third sample first: a subset of the same test, so it only saves the projections of the rejected)
     axle = None
     if alive.size:
         tr = traj[alive].astype(np.float64)
-        axle = scenario.reference.project(tr[..., :2])  # [n, 31], reused by the costs
         start = scenario.reference.project(ego.corners(tr[:, :1, X], tr[:, :1, Y], tr[:, :1, THETA])).d  # [n, 1, 4]
         allowed = np.maximum(np.maximum(lo - start, start - hi).max(axis=2), 0.0) + 1e-6  # [n, 1]
+        coarse = scenario.reference.project(tr[:, ::3, :2]).d  # [n, 11]
+        inside = (np.maximum(lo - coarse, coarse - hi) <= allowed).all(axis=1)
+        ev.rejected_by[alive[~inside]] = 2
+        alive, proximity, tr, allowed = alive[inside], proximity[inside], tr[inside], allowed[inside]
+        axle = scenario.reference.project(tr[..., :2])  # [n, 31], reused by the costs
         inside = (np.maximum(lo - axle.d, axle.d - hi) <= allowed).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
         alive, proximity, axle = alive[inside], proximity[inside], axle.take(inside)

@@ -83,7 +83,7 @@ class Polyline:
             j = slice(j0, min(n_seg, j0 + block))
             rx = flat[:, None, 0] - a[None, j, 0]  # [M, B]
             ry = flat[:, None, 1] - a[None, j, 1]
-            t = np.clip(rx * u[None, j, 0] + ry * u[None, j, 1], 0.0, seg_len[None, j])  # along the segment [m]
+            t = np.minimum(np.maximum(rx * u[None, j, 0] + ry * u[None, j, 1], 0.0), seg_len[None, j])  # along it [m]
             ex, ey = rx - t * u[None, j, 0], ry - t * u[None, j, 1]
             dist2 = ex * ex + ey * ey
             k = np.argmin(dist2, axis=1)

@@ -61,6 +61,20 @@ def test_train_publish_and_serve(tiny_dataset_dir: Path, tmp_path: Path) -> None
     session = ort.InferenceSession((out / CLASSIFIER_ONNX).read_bytes(), providers=["CPUExecutionProvider"])
     p = session.run(["p_feasible"], {"queries": np.tile(np.float32([10, 0, 30, 0, 0]), (7, 1))})[0]
     assert p.shape == (7,) and ((p >= 0) & (p <= 1)).all()
+    # The threshold from an off-grid calibration set (here: a stand-in built from the dataset's own queries).
+    from mp_rbfn.training.dataset.format import load_dataset
+
+    data = load_dataset(tiny_dataset_dir)
+    calibration = tmp_path / "calibration.npz"
+    np.savez(calibration, queries=data["queries"][::3], infeasible_queries=data["infeasible_queries"][::3],
+             screened_queries=np.zeros((0, 5), np.float32), seed=np.array(5))  # fmt: skip
+    cal = [sys.executable, "-m", "mp_rbfn.cli", "calibrate-feasibility", str(out), "--calibration", str(calibration),
+           "--target-acceptance", "0.98"]  # fmt: skip
+    done = subprocess.run(cal, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    manifest = json.loads((out / CLASSIFIER_JSON).read_text())
+    p_cal = session.run(["p_feasible"], {"queries": data["queries"][::3]})[0]
+    assert (p_cal >= manifest["threshold"]).mean() >= 0.98 and manifest["metrics"]["calibration"]["seeds"] == [5]
     pub = [sys.executable, "-m", "mp_rbfn.cli", "publish-feasibility", str(out), "--models-dir", str(models)]
     done = subprocess.run(pub, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

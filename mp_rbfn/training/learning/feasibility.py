@@ -16,10 +16,13 @@ Labels come from what generation recorded (``mp_rbfn.training.dataset.format``):
   seeds other than the test set's) that a sound necessary condition rejects (``domain.end_pose_admissible``).
 
 Every query enters with its mirror image (y -> -y). The split is by task (shard), so the threshold is
-calibrated on tasks the network never saw: the served threshold is the largest one that accepts
-``target_acceptance`` of the validation tasks' feasible queries. The trained classifier is a directory
-``feasibility.onnx`` + ``feasibility.json`` (threshold, rates, training summary); ``mp-rbfn publish`` puts it
-in the registry as its own model (``mp-rbfn-feasibility``), see ``docs/planner-guide.md``.
+calibrated on queries the network never saw: the served threshold is the largest one that accepts
+``target_acceptance`` of the validation tasks' feasible queries or, better (``recalibrate``), of the feasible
+queries of an off-grid calibration set (``mp-rbfn testset --seed S``, S other than the test set's 0): the
+distribution planners query and the test set measures, which the lattice tasks are not. The trained classifier
+is a directory ``feasibility.onnx`` + ``feasibility.json`` (threshold, rates, training summary);
+``mp-rbfn publish-feasibility`` puts it in the registry as its own model (``mp-rbfn-feasibility``), see
+``docs/planner-guide.md``.
 """
 
 from __future__ import annotations
@@ -438,6 +441,44 @@ def read_classifier(run_dir: Path) -> tuple[bytes, dict[str, Any]]:
     except FileNotFoundError as exc:
         raise FeasibilityError(f"{run_dir}: no classifier ({exc.filename}); run mp-rbfn train-feasibility") from None
     return onnx_bytes, manifest
+
+
+def load_offgrid(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as arrays:
+        return {k: arrays[k] for k in arrays.files}
+
+
+def recalibrate(
+    classifier_dir: Path, calibration_paths: list[Path], target_acceptance: float, testset_path: Path | None = None
+) -> dict[str, Any]:
+    """Set the served threshold of a trained classifier from an off-grid calibration set: the largest one that
+    accepts ``target_acceptance`` of its feasible queries; re-measure the rates (calibration, test set) and
+    rewrite ``feasibility.json``. Returns the new manifest."""
+    import onnxruntime as ort
+
+    onnx_bytes, manifest = read_classifier(Path(classifier_dir))
+    sets = [load_offgrid(path) for path in calibration_paths]
+    seeds = [int(c.get("seed", -1)) for c in sets]
+    if testset_path is not None and int(load_offgrid(testset_path).get("seed", -2)) in seeds:
+        raise FeasibilityError(f"a calibration set was drawn with the test set's seed ({seeds}): use another draw")
+    names = ("queries", "infeasible_queries", "screened_queries")
+    calibration = {k: np.concatenate([c[k] for c in sets if k in c]) for k in names}
+    session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    p_good = session.run([OUTPUT_NAME], {INPUT_NAME: calibration["queries"].astype(np.float32)})[0]
+    threshold = calibrate(p_good, target_acceptance)
+    manifest["threshold"] = threshold
+    metrics = manifest["metrics"]
+    metrics["threshold"] = threshold
+    metrics["target_acceptance"] = target_acceptance
+    metrics["calibration"] = {**evaluate_testset(onnx_bytes, threshold, calibration),
+                              "sets": [str(p) for p in calibration_paths], "seeds": seeds}  # fmt: skip
+    metrics.pop("validation_at_threshold", None)
+    if testset_path is not None:
+        metrics["test"] = {**evaluate_testset(onnx_bytes, threshold, load_offgrid(testset_path)),
+                           "testset": str(testset_path)}  # fmt: skip
+    manifest.setdefault("training", {})["calibrated_on"] = "off-grid calibration set"
+    write_classifier(Path(classifier_dir), onnx_bytes, manifest)
+    return manifest
 
 
 def train_and_write(

@@ -21,6 +21,9 @@ feasible queries accepted), export it to ONNX and write OUT/feasibility.onnx and
 
 examples:
   mp-rbfn train-feasibility --data data/continuous --out runs/feasibility --testset tests/fixtures/offgrid.npz
+  mp-rbfn testset --out data/calibration.npz --candidates 8000 --seed 2   # an off-grid draw, not the test set's
+  mp-rbfn calibrate-feasibility runs/feasibility --calibration data/calibration.npz \
+      --testset tests/fixtures/offgrid.npz               # the threshold from the planners' distribution
   mp-rbfn publish-feasibility runs/feasibility           # -> models/mp-rbfn-feasibility/<next>/
   mp-rbfn promote mp-rbfn-feasibility <next>              # the server's p_feasible switches to it
 """
@@ -55,6 +58,19 @@ def register(sub: Any) -> None:
     train.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
     train.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads (default: all cores)")
     train.set_defaults(handler=run_train)
+
+    cal = sub.add_parser(
+        "calibrate-feasibility", help="set a trained classifier's threshold from an off-grid calibration set",
+        description="Set the served threshold of a trained classifier to the largest that accepts "
+        "--target-acceptance of the feasible queries of CALIBRATION (an off-grid set of mp-rbfn testset with a "
+        "seed other than the test set's), and re-measure its rates.",
+    )  # fmt: skip
+    cal.add_argument("classifier", type=Path, help="a directory of mp-rbfn train-feasibility")
+    cal.add_argument("--calibration", type=Path, nargs="+", required=True,
+                     help="off-grid sets (mp-rbfn testset --seed S, S not the test set's)")  # fmt: skip
+    cal.add_argument("--target-acceptance", type=float, default=0.995, help="(%(default)s)")
+    cal.add_argument("--testset", type=Path, default=None, help="also measure on this test set")
+    cal.set_defaults(handler=run_calibrate)
 
     pub = sub.add_parser(
         "publish-feasibility", help="publish a trained classifier as a model version", description=PUBLISH_HELP,
@@ -96,6 +112,20 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"test set {t['testset']}: {t['feasible_accepted']:.2%} of {t['n_feasible']} feasible accepted, "
               f"{t['infeasible_rejected']:.2%} of {t['n_infeasible']} infeasible rejected")  # fmt: skip
     print(f"wrote {args.out}/ (feasibility.onnx, feasibility.json)", file=sys.stderr)
+    return 0
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from mp_rbfn.training.learning.feasibility import recalibrate
+
+    metrics = recalibrate(args.classifier, args.calibration, args.target_acceptance, args.testset)["metrics"]
+    c = metrics["calibration"]
+    print(f"threshold {metrics['threshold']:.4f}: calibration set {c['feasible_accepted']:.2%} of {c['n_feasible']} "
+          f"feasible accepted, {c['infeasible_rejected']:.2%} of {c['n_infeasible']} infeasible rejected")  # fmt: skip
+    if args.testset is not None:
+        t = metrics["test"]
+        print(f"test set: {t['feasible_accepted']:.2%} of {t['n_feasible']} feasible accepted, "
+              f"{t['infeasible_rejected']:.2%} of {t['n_infeasible']} infeasible rejected")  # fmt: skip
     return 0
 
 
