@@ -87,3 +87,40 @@ def test_the_rest_app_in_process_maps_domain_errors_once(registry: Path) -> None
             assert ready.status_code == 200
 
     run_with_core(registry, body)
+
+
+def test_in_domain_follows_the_training_data_support(tmp_path: Path) -> None:
+    """A manifest with rule data-support-v1: in_domain is false where the training data had no such start
+    steering at that speed, or where an end pose lies outside the data's extent, though the annulus holds it."""
+    import json
+
+    from mp_rbfn.kernel.contract import steering_support
+    from mp_rbfn.service.registry import publish
+    from tests.service.conftest import small_model_onnx
+
+    train = np.array([[v, d, 20.0, 0.0, 0.0] for v in (4.0, 4.2, 15.0, 15.3) for d in (-0.3, 0.0, 0.3)])
+    train[6:, 1] = 0.0  # at 15 m/s the data only start straight
+    domain = {
+        "rule": "data-support-v1",
+        "steering_support": steering_support(train),
+        "data_extent": {"v0": [0.0, 28.0], "delta0": [-0.3, 0.3], "xf": [-5.0, 60.0], "yf": [-20.0, 20.0],
+                        "thetaf": [-1.6, 1.6]},
+    }  # fmt: skip
+    manifest = json.loads(json.dumps({
+        "architecture": {}, "time_grid_s": [], "state_order": [], "vehicle": {}, "ocp_weights": {},
+        "training_data": {}, "metrics": {}, "training_time_s": 0.0, "library_versions": {}, "input_domain": domain,
+    }))  # fmt: skip
+    publish(tmp_path, MODEL, small_model_onnx(7), manifest)
+    queries = [
+        [4.1, 0.2, 20.0, 1.0, 0.1],  # steering covered at 4 m/s
+        [15.1, 0.005, 40.0, 1.0, 0.0],  # straight start at 15 m/s: covered (margin 0.01 rad)
+        [15.1, 0.1, 40.0, 1.0, 0.0],  # steered start at 15 m/s: never in the data
+        [15.1, 0.0, 70.0, 1.0, 0.0],  # xf beyond the data's extent (inside the annulus)
+        [9.0, 0.0, 25.0, 0.0, 0.0],  # no data at 9 m/s
+    ]
+
+    async def body(core: InferenceCore) -> None:
+        got = await core.predict(queries)
+        assert got.in_domain.tolist() == [True, True, False, False, False]
+
+    run_with_core(tmp_path, body)
