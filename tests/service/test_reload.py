@@ -112,7 +112,7 @@ def test_sigterm_finishes_in_flight_requests_and_exits_zero(tmp_path: Path) -> N
                   "Content-Length": str(len(q))}  # fmt: skip
         r = httpx.post(f"{server.http_url}/v1/trajectories", content=body(), timeout=60, headers=binary)
         outcome.append(r.status_code)
-        assert len(r.content) == 20_000 * (31 * 5 * 4 + 1)
+        assert len(r.content) == 20_000 * (31 * 5 * 4 + 1 + 4 + 4)  # + in_domain, p_feasible, violation
 
     worker = threading.Thread(target=in_flight_request)
     worker.start()
