@@ -152,6 +152,8 @@ class Planner:
         c, s = np.cos(state.theta), np.sin(state.theta)
         y_rel = -s * (px - state.x) + c * (py - state.y)
         theta_rel = float(wrap_angle(heading - state.theta))
+        if r.centred:
+            return xf, _shifted(r.yf, y_rel), _shifted(r.thetaf, theta_rel)
         return xf, _aligned(r.yf, y_rel), _aligned(r.thetaf, theta_rel)
 
     def request(self, state: EgoState, feasible_only: bool | None = None) -> Trajectories:
@@ -195,6 +197,11 @@ class Planner:
                         done - received)  # fmt: skip
         nxt, clamped = clamp_state(state_after_one_step(executed))
         return step, nxt, clamped
+
+
+def _shifted(r: Triple, value: float) -> Triple:
+    """The range r = (min, max, step) of offsets from ``value``."""
+    return (value + r[0], value + r[1], r[2])
 
 
 def _aligned(r: Triple, value: float) -> Triple:

@@ -53,7 +53,9 @@ class Obstacle:
 class GridRanges:
     """The grid requested at each step around the current speed v0 (vehicle frame):
     xf from max(0, xf_ahead_s v0 - xf_back_m) to xf_ahead_s v0 + xf_forward_m (capped by r_max(v0)), step xf_step;
-    yf and thetaf (min, max, step), shifted by less than a half step onto the reference path if ``align``."""
+    yf and thetaf (min, max, step), shifted by less than a half step onto the reference path if ``align``, or,
+    with ``centred``, offsets from the reference path's lateral position and heading at the middle of the xf
+    range (a fan around the path instead of around the vehicle's heading: far fewer candidates in turns)."""
 
     xf_ahead_s: float = 3.0
     xf_back_m: float = 24.0
@@ -62,6 +64,7 @@ class GridRanges:
     yf: tuple[float, float, float] = (-8.0, 8.0, 1.0)
     thetaf: tuple[float, float, float] = (-0.8, 0.8, 0.16)
     align: bool = True  # shift the yf / thetaf lattices onto the reference path (Planner.ranges)
+    centred: bool = False  # yf / thetaf are offsets from the reference path (Planner.ranges)
 
     def xf(self, v0: float) -> tuple[float, float, float]:
         hi = min(self.xf_ahead_s * v0 + self.xf_forward_m, float(r_max(v0)))
@@ -141,7 +144,7 @@ def junction() -> Scenario:
         road=(-3.0, 3.0),
         desired_speed_m_s=8.0,
         start=EgoState(0.0, 0.0, 0.0, 8.0, 0.0),
-        ranges=GridRanges(yf=(-12.0, 12.0, 1.0), thetaf=(-1.6, 1.6, 0.16)),
+        ranges=GridRanges(yf=(-6.0, 6.0, 1.0), thetaf=(-0.8, 0.8, 0.16), centred=True),
         view=(-5.0, 50.0, -6.0, 50.0),
     )
 
