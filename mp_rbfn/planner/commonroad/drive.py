@@ -185,15 +185,15 @@ def drive(
         commit_margin = None
     base = problem.scenario
     limit = math.ceil(problem.t_end / dt - 1e-9)
-    if max_steps is not None:
-        limit = min(limit, max_steps)
+    stopped = "time window over"
+    if max_steps is not None and max_steps < limit:
+        limit, stopped = max_steps, "step limit"
     rng = np.random.default_rng(seed)
     start = problem.start
     x = np.array([start.x, start.y, start.delta, start.v, start.theta])
     ks, plans, fans, fan_ok = [x], [], [], []
     n_cand, n_feas, service_s, scoring_s = [], [], [], []
     fallback, retries, braked, model, version = 0, 0, 0, "", 0
-    stopped = "step limit" if max_steps is not None and max_steps < limit + 1 else "time window over"
     if _goal(worker, problem, x, 0):
         stopped = "goal reached"
         limit = 0
@@ -235,6 +235,7 @@ def drive(
             if step.fallback and not step.kept and not np.isfinite(step.evaluation.relaxed).any():
                 # every candidate hits someone or leaves the road: brake along the current path instead
                 plan = braking_plan(x)
+                planner.restore((plan, 1))  # the plan being executed now: it may be kept while it stays clear
                 braked += 1
             x = simulate(x, track(x, plan, TIME_GRID, dt, problem.vehicle), dt, problem.vehicle)
             ks.append(x)
