@@ -77,6 +77,7 @@ def run_demo(args: argparse.Namespace) -> int:
         address = server.grpc_target if transport == "grpc" else server.http_url
         print(f"started a server on {server.http_url} (REST) and {server.grpc_target} (gRPC)")
     try:
+
         def progress(step: int, total: int) -> None:
             if step % 20 == 0 or step == total:
                 print(f"step {step}/{total}", flush=True)
