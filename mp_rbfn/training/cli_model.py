@@ -34,7 +34,8 @@ examples:
 PUBLISH_HELP = """\
 Export a trained run to ONNX, check it against PyTorch on 10 000 random in-domain queries
 (max abs difference <= 1e-4), and publish it as the next version MODELS_DIR/NAME/<n>/ with
-model.onnx and manifest.json. Publishing is atomic and never overwrites a version.
+model.onnx and manifest.json. Publishing is atomic and never overwrites a version, and never changes
+the model's default: mp-rbfn promote NAME VERSION does (docs/spec.md, "Version policy").
 """
 
 
@@ -73,6 +74,11 @@ def register(sub: Any) -> None:
         "--models-dir", type=Path, default=REPO_MODELS_DIR, help=f"the registry (default: {REPO_MODELS_DIR})"
     )
     pub.add_argument("--name", default=DEFAULT_MODEL_NAME, help=f"model name (default: {DEFAULT_MODEL_NAME})")
+    pub.add_argument(
+        "--feasibility", metavar="NAME[:VERSION]", default=None,
+        help="pin the classifier serving this version's p_feasible (default: none pinned, the server's "
+        "--feasibility-model default serves, mp-rbfn-feasibility)",
+    )  # fmt: skip
     pub.set_defaults(handler=run_publish)
 
     ev = sub.add_parser(
@@ -231,9 +237,18 @@ def run_train(args: argparse.Namespace) -> int:
 def run_publish(args: argparse.Namespace) -> int:
     from mp_rbfn.training.learning.publish import publish_run
 
-    published = publish_run(args.run, args.models_dir, args.name)
+    pin = None
+    if args.feasibility:
+        name, _, version = args.feasibility.partition(":")
+        if version and not version.isdigit():
+            from mp_rbfn.training.learning.train import TrainingError
+
+            raise TrainingError(f"--feasibility NAME[:VERSION], got {args.feasibility!r}")
+        pin = (name, int(version) if version else None)
+    published = publish_run(args.run, args.models_dir, args.name, feasibility=pin)
     parity = published.manifest["metrics"]["onnx_parity_max_abs"]
-    print(f"published {published.name} version {published.version} at {published.path} (ONNX parity {parity:.1e})")
+    print(f"published {published.name} version {published.version} at {published.path} (ONNX parity {parity:.1e}); "
+          f"not the default until: mp-rbfn promote {published.name} {published.version}")  # fmt: skip
     return 0
 
 

@@ -81,3 +81,17 @@ def test_train_publish_and_serve(tiny_dataset_dir: Path, tmp_path: Path) -> None
     published = Registry(models).load("mp-rbfn-feasibility")
     assert published.manifest["threshold"] == manifest["threshold"] and published.version == 1
     assert Registry(models).default("mp-rbfn-feasibility").why == "newest"  # publishing promotes nothing
+
+
+def test_publish_pins_a_classifier_and_never_changes_the_default(trained_run: object, tmp_path: Path) -> None:
+    from mp_rbfn.cli import main
+
+    run_dir = str(trained_run.run_dir)  # type: ignore[attr-defined]
+    assert main(["publish", run_dir, "--models-dir", str(tmp_path)]) == 0
+    assert main(["promote", "mp-rbfn", "1", "--models-dir", str(tmp_path)]) == 0
+    assert main(["publish", run_dir, "--models-dir", str(tmp_path), "--feasibility", "mp-rbfn-feasibility:3"]) == 0
+    registry = Registry(tmp_path)
+    assert registry.load("mp-rbfn", 2).manifest["feasibility"] == {"model": "mp-rbfn-feasibility", "version": 3}
+    assert "feasibility" not in registry.load("mp-rbfn", 1).manifest
+    assert registry.default("mp-rbfn").version == 1  # publishing version 2 left the promoted default alone
+    assert main(["publish", run_dir, "--models-dir", str(tmp_path), "--feasibility", "x:y"]) == 2
