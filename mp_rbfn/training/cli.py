@@ -24,9 +24,13 @@ A file:      mp-rbfn solve --queries Q.npy|Q.csv --out RESULT.npz [--workers K]
              Q has shape [N, 5] in the order v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad]
              (CSV: one query a line, optional header). RESULT.npz holds queries [N,5],
              feasible [N] bool, trajectories [N,31,5] ([x, y, v, delta, theta], NaN where
-             infeasible), status, iterations, solve_time_s and constraint_violation.
+             infeasible), status, iterations, solve_time_s, constraint_violation, attempt
+             (which solver run found the solution, "" where infeasible) and attempts.
 A solve is feasible when the solver reports success and the returned point violates no
-constraint by more than 1e-6.
+constraint by more than 1e-6. Where the solver stops short of convergence next to a
+feasible point (fatrop's stall at a violation ~1e-8), the other solver takes over:
+first warm-started from that point, then from the initial guess (--no-fallback: not).
+The report says which attempt succeeded; times and iterations sum over the attempts.
 """
 
 GENERATE_HELP = """\
@@ -64,6 +68,9 @@ def _register_data_commands(sub: Any) -> None:
     solve.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5]")
     solve.add_argument("--out", type=Path, help="the .npz file to write (with --queries)")
     _add_solver_args(solve, default_max_iter=100)
+    solve.add_argument(
+        "--no-fallback", action="store_true", help="one solver run per query: no retry with the other solver"
+    )
     solve.add_argument("--json", action="store_true", help="print the single solution as JSON")
     solve.set_defaults(handler=run_solve)
 
@@ -130,17 +137,18 @@ def run_solve(args: argparse.Namespace) -> int:
 
 def _solve_one(args: argparse.Namespace) -> int:
     from mp_rbfn.kernel.contract import validate_queries
-    from mp_rbfn.training.ocp import JerkOptimalOcp
+    from mp_rbfn.training.ocp import solve_cold
 
     query = validate_queries(args.query)[0]
-    sol = JerkOptimalOcp(args.solver, max_iter=args.max_iter).solve(query)
-    report = {
+    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback)
+    report: dict[str, Any] = {
         "query": dict(zip(QUERY_FIELDS, query.tolist(), strict=True)),
         "feasible": sol.feasible, "status": sol.status, "iterations": sol.iterations,
         "solve_time_ms": round(sol.solve_time_s * 1e3, 3), "constraint_violation": sol.constraint_violation,
-        "cost": sol.cost,
+        "cost": sol.cost, "attempt": sol.attempt if sol.feasible else None,
     }  # fmt: skip
     if args.json:
+        report["attempts"] = [a.as_dict() for a in sol.attempts]
         report["time"] = TIME_GRID.tolist()
         report["states"] = list(STATE_ORDER)
         report["trajectory"] = sol.trajectory().tolist() if sol.feasible else None
@@ -152,6 +160,9 @@ def _solve_one(args: argparse.Namespace) -> int:
         extra = (sol.states[k, 5], *sol.controls[k])
         print(f"{t:5.1f} " + " ".join(f"{v:9.4f}" for v in (*traj[k], *extra)))
     print(" ".join(f"{k}={v}" for k, v in report.items() if k != "query"))
+    if len(sol.attempts) > 1:
+        print("attempts: " + "; ".join(f"{a.name} {a.status} ({a.iterations} it, {a.solve_time_s * 1e3:.1f} ms, "
+                                       f"violation {a.constraint_violation:.1e})" for a in sol.attempts))  # fmt: skip
     if not sol.feasible:
         print("INFEASIBLE: the trajectory above is the solver's last iterate, not a valid primitive", file=sys.stderr)
     return 0 if sol.feasible else 1
@@ -168,7 +179,10 @@ def _solve_file(args: argparse.Namespace) -> int:
         raise InvalidQueryError(f"--out must end in .npz, got {args.out}")
     workers = min(args.workers, len(queries))
     with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
-        result = solve_batch(queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update)
+        result = solve_batch(
+            queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update,
+            fallback=not args.no_fallback,
+        )  # fmt: skip
     import io
 
     from mp_rbfn.kernel.atomic import atomic_write_bytes
@@ -178,9 +192,11 @@ def _solve_file(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(args.out, buf.getvalue())
     n_feas = int(result.feasible.sum())
+    n_fallback = int(np.sum(result.feasible & (result.attempts > 1)))
     print(
-        f"{len(queries)} queries, {n_feas} feasible, {len(queries) - n_feas} infeasible; "
-        f"median solve {np.median(result.solve_time_s) * 1e3:.2f} ms; wrote {args.out}"
+        f"{len(queries)} queries, {n_feas} feasible ({n_fallback} by a fallback attempt), "
+        f"{len(queries) - n_feas} infeasible; median solve {np.median(result.solve_time_s) * 1e3:.2f} ms; "
+        f"wrote {args.out}"
     )
     return 0
 

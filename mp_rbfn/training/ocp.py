@@ -12,6 +12,7 @@ Control u = [j_long, v_delta]           (m/s^3, rad/s), zero-order hold over eac
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass
@@ -41,6 +42,28 @@ FEASIBILITY_TOL = 1e-6  # SPEC: a solve is feasible only below this constraint v
 WARM_MU_INIT = 1e-3  # barrier start for warm starts (measured best of 1e-1 .. 1e-6 on a grid task)
 # Feasible grid solves converge in <= 31 iterations (measured); infeasible ones run to this cap.
 DEFAULT_MAX_ITER = OCP_MAX_ITER
+# Cold-solve fallback (``solve_cold``): fatrop sometimes stalls next to the optimum (SOLVER_RET_UNKNOWN with a
+# violation ~1e-8, at or before its cap); infeasible queries end with violations >= 1e-3 (measured on the off-grid
+# fixture, benchmarks/bench_ocp_fallback.py). Only a stalled solve below this violation is retried.
+FALLBACK_MAX_VIOLATION = 1e-4
+FALLBACK_MIN_ITER = 100  # the fallback attempts' iteration cap is at least this
+# IPOPT's "acceptable" stop (tol 1e-6 over 15 iterations) is not convergence to our tol: the chain does not count it.
+NOT_CONVERGED_STATUSES = frozenset({"Solved_To_Acceptable_Level"})
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One solver run of a cold solve's fallback chain (``solve_cold``)."""
+
+    name: str  # "fatrop", "ipopt-warm" (from the previous attempt's iterate and multipliers), "ipopt"
+    status: str
+    iterations: int
+    solve_time_s: float
+    constraint_violation: float
+    feasible: bool  # under the chain's rule: success, a converged status, violation < FEASIBILITY_TOL
+
+    def as_dict(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -60,6 +83,10 @@ class Solution:
     primal: np.ndarray  # the raw decision vector, reusable as a warm start
     dual_g: np.ndarray
     dual_x: np.ndarray
+    # Which attempt this is: the solver's name, "-warm" when warm-started ("ipopt-warm"); ``solve_cold`` reports
+    # every attempt it made in ``attempts`` (and then ``solve_time_s`` and ``iterations`` are their totals).
+    attempt: str = ""
+    attempts: tuple[Attempt, ...] = ()
 
     def trajectory(self) -> np.ndarray:
         """[31, 5] in the served order [x, y, v, delta, theta]."""
@@ -287,6 +314,7 @@ class JerkOptimalOcp:
             primal=w,
             dual_g=np.asarray(out["lam_g"]).ravel(),
             dual_x=np.asarray(out["lam_x"]).ravel(),
+            attempt=self.solver_name + ("-warm" if warm_start is not None else ""),
         )
 
     def constraint_violation(self, w: np.ndarray, g: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> float:
@@ -305,6 +333,50 @@ def cached_ocp(solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER) -> Jerk
     if solver not in ("fatrop", "ipopt"):
         raise ValueError(f"solver must be fatrop or ipopt, got {solver!r}")
     return JerkOptimalOcp(solver, max_iter=max_iter)  # type: ignore[arg-type]
+
+
+OTHER_SOLVER: dict[str, SolverName] = {"fatrop": "ipopt", "ipopt": "fatrop"}
+
+
+def converged(sol: Solution) -> bool:
+    """The SPEC rule for one attempt of the chain: the solver reports success, with a status that means
+    convergence to our tolerance (not IPOPT's "acceptable" stop), and the violation is below 1e-6."""
+    return sol.success and sol.status not in NOT_CONVERGED_STATUSES and sol.constraint_violation < FEASIBILITY_TOL
+
+
+def solve_cold(
+    query: np.ndarray, solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, fallback: bool = True
+) -> Solution:
+    """A cold solve with a fallback chain (``mp-rbfn solve``, batch solves; not the warm-started flood fill).
+
+    1. ``solver`` from the initial guess (``max_iter``);
+    2. when that did not converge but stopped next to a feasible point (violation < FALLBACK_MAX_VIOLATION:
+       fatrop's stall short of its tolerance), the other solver warm-started from its iterate and multipliers;
+    3. if that fails too, the other solver from the initial guess.
+
+    Attempts 2 and 3 run with ``max(max_iter, FALLBACK_MIN_ITER)`` iterations. A query counts as feasible when
+    one attempt satisfies ``converged``; the returned Solution is that attempt's (else the first's), with
+    ``attempts`` listing every run and ``solve_time_s`` / ``iterations`` summed over them.
+    """
+    query = np.asarray(query, dtype=np.float64).reshape(5)
+    first = cached_ocp(solver, max_iter).solve(query)
+    runs = [first]
+    if fallback and not converged(first) and first.constraint_violation < FALLBACK_MAX_VIOLATION:
+        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER))
+        runs.append(other.solve(query, warm_start=first))
+        if not converged(runs[-1]):
+            runs.append(other.solve(query))
+    chosen = next((r for r in runs if converged(r)), first)
+    attempts = tuple(
+        Attempt(r.attempt, r.status, r.iterations, r.solve_time_s, r.constraint_violation, converged(r)) for r in runs
+    )
+    return dataclasses.replace(
+        chosen,
+        feasible=converged(chosen),
+        attempts=attempts,
+        solve_time_s=sum(r.solve_time_s for r in runs),
+        iterations=sum(r.iterations for r in runs),
+    )
 
 
 def _status_text(stats: dict[str, object]) -> str:

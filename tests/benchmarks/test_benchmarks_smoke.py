@@ -32,6 +32,8 @@ EXPECTED: dict[str, list[str]] = {
     "bench_batching": ["| rest-binary | 1 | on |", "| rest-binary | 4 | off |", "| grpc-unary | 4 | on |",
                        "with/without batching"],
     "bench_ocp": ["| naive Opti + IPOPT |", "| ours fatrop |", "| ours ipopt |", "speed ratio naive/ours"],
+    "bench_ocp_fallback": ["| fixture feasible |", "| fixture 'infeasible' |", "| the issue's 4 grid queries |",
+                           "| chain |", "Median per feasible solve, chain / baseline", "extra cost of the chain"],
     "bench_versions": ["| version | threads | queries | median [ms] | ratio to first |", "| mp-rbfn/1 | 2 | 500 |"],
     "bench_generate": ["| feasible MPs |", "feasible MPs per second", "projected whole grid", "full-occupancy"],
 }  # fmt: skip

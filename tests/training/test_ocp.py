@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import DT_S, VEHICLE
-from mp_rbfn.training.ocp import JerkOptimalOcp, Solution
+from mp_rbfn.training.ocp import FALLBACK_MAX_VIOLATION, JerkOptimalOcp, Solution, converged, solve_cold
 
 TOL = 1e-6
 QUERIES = [
@@ -109,3 +112,75 @@ def test_warm_start_from_a_neighbour_reaches_the_same_solution(fatrop: JerkOptim
     assert warm.feasible and cold.feasible
     np.testing.assert_allclose(warm.trajectory(), cold.trajectory(), atol=1e-5)
     assert_valid(warm)
+
+
+# --- the cold-solve fallback chain (solve_cold) ----------------------------------------------------------------
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "offgrid.npz"
+# fatrop (max_iter 100) stops with SOLVER_RET_UNKNOWN after 37 iterations at a violation ~1e-8 (the example)
+STALLED = (17.0, 0.0, 51.0, 1.0, -0.32)
+
+
+def test_fallback_finds_a_query_the_first_attempt_misses(fatrop: JerkOptimalOcp) -> None:
+    plain = solve_cold(np.array(STALLED), "fatrop", 100, fallback=False)
+    assert not plain.feasible and not plain.success and plain.constraint_violation < FALLBACK_MAX_VIOLATION
+    assert [a.name for a in plain.attempts] == ["fatrop"]
+    sol = solve_cold(np.array(STALLED), "fatrop", 100)
+    assert sol.feasible and sol.success and sol.constraint_violation < TOL
+    assert sol.attempt == "ipopt-warm" and sol.status == "Solve_Succeeded"
+    assert [a.name for a in sol.attempts] == ["fatrop", "ipopt-warm"]
+    assert [a.feasible for a in sol.attempts] == [False, True]
+    assert sol.solve_time_s == pytest.approx(sum(a.solve_time_s for a in sol.attempts))
+    assert sol.iterations == sum(a.iterations for a in sol.attempts)
+    assert_valid(sol)
+    # the same optimum as an IPOPT cold solve
+    ref = JerkOptimalOcp("ipopt", max_iter=100).solve(np.array(STALLED))
+    assert ref.feasible
+    np.testing.assert_allclose(sol.trajectory(), ref.trajectory(), atol=1e-4)
+
+
+def test_fallback_finds_a_fixture_query_recorded_infeasible() -> None:
+    # infeasible_queries[280] of the off-grid fixture: fatrop stalls at a violation ~1e-8; the query is feasible
+    query = np.load(FIXTURE)["infeasible_queries"][280].astype(np.float64)
+    assert not solve_cold(query, fallback=False).feasible
+    sol = solve_cold(query)
+    assert sol.feasible and sol.attempt in ("ipopt-warm", "ipopt")
+    assert_valid(sol)
+
+
+def test_infeasible_query_stays_infeasible_without_a_retry() -> None:
+    # unreachable: the last iterate is far from feasible, so no fallback runs and the answer stays "infeasible"
+    sol = solve_cold(np.array([28.0, 0.0, 3.0, 0.0, 0.0]))
+    assert not sol.feasible and sol.constraint_violation > FALLBACK_MAX_VIOLATION
+    assert [a.name for a in sol.attempts] == ["fatrop"] and sol.attempt == "fatrop"
+
+
+def test_infeasible_query_stays_infeasible_through_every_attempt(monkeypatch: pytest.MonkeyPatch) -> None:
+    # with the gate opened, the chain runs all three attempts on an unreachable query and none may count
+    import mp_rbfn.training.ocp as ocp_module
+
+    monkeypatch.setattr(ocp_module, "FALLBACK_MAX_VIOLATION", np.inf)
+    sol = solve_cold(np.array([28.0, 0.0, 3.0, 0.0, 0.0]), "fatrop", 30)
+    assert [a.name for a in sol.attempts] == ["fatrop", "ipopt-warm", "ipopt"]
+    assert not sol.feasible and not any(a.feasible for a in sol.attempts)
+    assert sol.attempt == "fatrop"  # the first attempt's report
+
+
+def test_acceptable_level_is_not_convergence() -> None:
+    ok = JerkOptimalOcp("ipopt", max_iter=100).solve(np.array(QUERIES[1]))
+    assert converged(ok)
+    assert not converged(dataclasses.replace(ok, status="Solved_To_Acceptable_Level"))
+    assert not converged(dataclasses.replace(ok, constraint_violation=2e-6))
+    assert not converged(dataclasses.replace(ok, success=False))
+
+
+def test_batch_records_the_attempt() -> None:
+    from mp_rbfn.training.dataset.batch import solve_batch
+
+    queries = np.array([STALLED, QUERIES[0], (28.0, 0.0, 3.0, 0.0, 0.0)])
+    res = solve_batch(queries, workers=1, max_iter=100)
+    assert res.feasible.tolist() == [True, True, False]
+    assert res.attempt.tolist() == ["ipopt-warm", "fatrop", ""]
+    assert res.attempts.tolist() == [2, 1, 1]
+    assert {"attempt", "attempts"} <= set(res.as_npz_dict())
+    plain = solve_batch(queries, workers=1, max_iter=100, fallback=False)
+    assert plain.feasible.tolist() == [False, True, False]

@@ -1,4 +1,8 @@
-"""Solving many independent queries on worker processes, each with its own OCP built once."""
+"""Solving many independent queries on worker processes, each with its own OCP built once.
+
+Every query is a cold ``mp_rbfn.training.ocp.solve_cold``: the solver from its initial guess, then (unless
+``fallback=False``) the other solver where the first stalled next to a feasible point.
+"""
 
 from __future__ import annotations
 
@@ -14,7 +18,11 @@ from mp_rbfn.kernel.contract import N_NODES
 
 @dataclass(frozen=True)
 class BatchResult:
-    """queries [N, 5], feasible [N], trajectories [N, 31, 5] (NaN where infeasible), and per-solve stats."""
+    """queries [N, 5], feasible [N], trajectories [N, 31, 5] (NaN where infeasible), and per-solve stats.
+
+    ``attempt``: the attempt that found the solution ("fatrop", "ipopt-warm", "ipopt"; "" where infeasible);
+    ``attempts``: how many solver runs the query took; ``solve_time_s`` and ``iterations`` sum over them.
+    """
 
     queries: np.ndarray
     feasible: np.ndarray
@@ -23,6 +31,8 @@ class BatchResult:
     iterations: np.ndarray
     solve_time_s: np.ndarray
     constraint_violation: np.ndarray
+    attempt: np.ndarray
+    attempts: np.ndarray
 
     def as_npz_dict(self) -> dict[str, np.ndarray]:
         return {
@@ -33,19 +43,23 @@ class BatchResult:
             "iterations": self.iterations,
             "solve_time_s": self.solve_time_s,
             "constraint_violation": self.constraint_violation,
+            "attempt": self.attempt,
+            "attempts": self.attempts,
         }
 
 
-def _solve_chunk(
-    chunk: np.ndarray, solver: str, max_iter: int
-) -> list[tuple[bool, np.ndarray, str, int, float, float]]:
-    from mp_rbfn.training.ocp import cached_ocp
+Row = tuple[bool, np.ndarray, str, int, float, float, str, int]
 
-    ocp = cached_ocp(solver, max_iter)
-    out = []
+
+def _solve_chunk(chunk: np.ndarray, solver: str, max_iter: int, fallback: bool) -> list[Row]:
+    from mp_rbfn.training.ocp import solve_cold
+
+    out: list[Row] = []
     for q in chunk:
-        s = ocp.solve(q)
-        out.append((s.feasible, s.trajectory(), s.status, s.iterations, s.solve_time_s, s.constraint_violation))
+        s = solve_cold(q, solver, max_iter, fallback=fallback)
+        attempt = s.attempt if s.feasible else ""
+        out.append((s.feasible, s.trajectory(), s.status, s.iterations, s.solve_time_s, s.constraint_violation,
+                    attempt, len(s.attempts)))  # fmt: skip
     return out
 
 
@@ -55,18 +69,19 @@ def solve_batch(
     solver: str = "fatrop",
     max_iter: int = 100,
     progress: Callable[[int], None] | None = None,
+    fallback: bool = True,
 ) -> BatchResult:
     """Cold-start solve of every query (independent of order and of the number of workers)."""
     n = len(queries)
     chunks = np.array_split(queries, max(1, min(n, workers * 8)))
-    rows: list[tuple[bool, np.ndarray, str, int, float, float]] = []
+    rows: list[Row] = []
     if workers == 1:
         for chunk in chunks:
-            rows += _solve_chunk(chunk, solver, max_iter)
+            rows += _solve_chunk(chunk, solver, max_iter, fallback)
             if progress:
                 progress(len(chunk))
     else:
-        solve = functools.partial(_solve_chunk, solver=solver, max_iter=max_iter)
+        solve = functools.partial(_solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback)
         with cf.ProcessPoolExecutor(workers) as pool:
             for chunk, part in zip(chunks, pool.map(solve, chunks), strict=True):
                 rows += part
@@ -83,4 +98,6 @@ def solve_batch(
         iterations=np.array([r[3] for r in rows], dtype=np.int32),
         solve_time_s=np.array([r[4] for r in rows]),
         constraint_violation=np.array([r[5] for r in rows]),
+        attempt=np.array([r[6] for r in rows], dtype="<U16"),
+        attempts=np.array([r[7] for r in rows], dtype=np.int32),
     )
