@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +14,14 @@ from mp_rbfn.kernel.contract import TIME_GRID
 from mp_rbfn.training.learning.data import Dataset, mirror_groups, mirrored, split
 from mp_rbfn.training.learning.metrics import trajectory_errors
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
-from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainingError, TrainResult, predict
+from mp_rbfn.training.learning.train import (
+    TrainConfig,
+    Trainer,
+    TrainingError,
+    TrainResult,
+    predict,
+    resolve_device,
+)
 from mp_rbfn.training.ocp import JerkOptimalOcp
 
 from .conftest import SMALL_MODEL
@@ -144,3 +153,52 @@ def test_the_split_keeps_mirror_pairs_together(tiny_dataset: Dataset) -> None:
     )
     assert abs(len(parts.test) - 0.3 * len(q)) <= 2
     assert len(TIME_GRID) == tiny_dataset.trajectories.shape[1]
+
+
+# --- --device (CPU only here; a GPU run is the same code with tensors on cuda) ----------------------------------
+def test_device_resolution_without_cuda(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto") == torch.device("cpu")
+    with pytest.raises(TrainingError, match="CUDA is not available"):
+        resolve_device("cuda")
+    with pytest.raises(TrainingError, match="device must be"):
+        TrainConfig(model=SMALL_MODEL, device="tpu").validate()  # type: ignore[arg-type]
+
+
+def test_device_is_not_part_of_the_run_identity(tiny_dataset: Dataset, tmp_path: Path) -> None:
+    # a run started on one device resumes on another ("auto" is the CPU here) to the same model, kept on the CPU
+    config = TrainConfig(model=SMALL_MODEL, epochs=2, batch_size=128)
+    whole = Trainer(tiny_dataset, config, tmp_path / "whole").run()
+
+    def stop_after_first(epoch: int, epochs: int, figures: dict[str, float]) -> None:
+        if epoch == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(tiny_dataset, config, tmp_path / "split").run(progress=stop_after_first)
+    moved = dataclasses.replace(config, device="auto")
+    resumed = Trainer(tiny_dataset, moved, tmp_path / "split").run()
+    for key, value in whole.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[key], value, rtol=0, atol=1e-6)
+    assert all(p.device.type == "cpu" for p in resumed.model.parameters())
+    saved = torch.load(tmp_path / "split" / "model.pt", weights_only=True)
+    assert all(v.device.type == "cpu" for v in saved["state"].values())
+    metrics = json.loads((tmp_path / "split" / "metrics.json").read_text())
+    assert metrics["device"] == "cpu" and metrics["config"]["device"] == "auto"
+
+
+def test_train_cli_device_cuda_without_cuda_exits_2(
+    tiny_dataset_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mp_rbfn.cli import main
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    argv = ["train", "--data", str(tiny_dataset_dir), "--out", str(tmp_path / "run"), "--epochs", "1",
+            "--latent", "8", "--threads", "1", "--no-progress"]  # fmt: skip
+    assert main([*argv, "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert "--device cuda: CUDA is not available" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    assert main([*argv, "--device", "cpu"]) == 0
+    assert (tmp_path / "run" / "model.pt").exists()

@@ -1,8 +1,9 @@
 """The typed settings of training (no torch: the CLI builds its flags from these on a serve-only install).
 
 ``ModelConfig`` is stored in checkpoints and in the registry manifest; ``TrainConfig`` is the identity of a
-run directory (a resumed run must have the same). ``mp-rbfn train``'s flags are generated from the field
-metadata (``mp_rbfn.flags``); validation is ``validate()``.
+run directory (a resumed run must have the same), except ``device``: where a run computes is not what it is, so
+a run may be resumed on another device (``Trainer._identity`` leaves it out). ``mp-rbfn train``'s flags are
+generated from the field metadata (``mp_rbfn.flags``); validation is ``validate()``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ class TrainingError(MpRbfnError):
 Kernel = Literal["gaussian", "inverse_quadratic", "inverse_multiquadric"]
 Boundary = Literal["none", "interp", "exact"]
 Architecture = Literal["mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid"]
+Device = Literal["cpu", "cuda", "auto"]
+DEVICES: tuple[str, ...] = ("cpu", "cuda", "auto")
 ARCHITECTURES: tuple[str, ...] = ("mp-rbfn", "rbfn", "mlp-tanh", "mlp-sigmoid")
 
 
@@ -102,9 +105,16 @@ class TrainConfig:
     test_fraction: float = field(default=0.3, metadata=flag("--test-fraction", "held-out test share"))
     val_fraction: float = field(default=0.1, metadata=flag("--val-fraction", "validation share of train"))
     seed: int = field(default=0, metadata=flag("--seed", "seed of the split, initialisation and batches"))
+    device: Device = field(  # not part of the run's identity: a run may resume on another device
+        default="cpu",
+        metadata=flag("--device", "where to train: cpu, cuda (an error without CUDA) or auto (cuda when available); "
+                      "saved models are on the CPU either way"),
+    )  # fmt: skip
 
     def validate(self) -> None:
         self.model.validate()
+        if self.device not in DEVICES:
+            raise TrainingError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.head not in ("lstsq", "adam"):
             raise TrainingError(f"head must be lstsq or adam, got {self.head!r}")
         for name in ("epochs", "batch_size", "lstsq_rows"):

@@ -73,11 +73,30 @@ def weighted_mse(pred: torch.Tensor, truth: torch.Tensor, weights: torch.Tensor)
     return ((pred - truth) ** 2).mean(dim=(0, 1)).mul(weights).sum()
 
 
+def resolve_device(name: str) -> torch.device:
+    """``cpu``, ``cuda`` (a TrainingError when CUDA is not available) or ``auto`` (cuda when available)."""
+    if name == "cpu":
+        return torch.device("cpu")
+    if name not in ("cuda", "auto"):
+        raise TrainingError(f"device must be cpu, cuda or auto, got {name!r}")
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if name == "auto":
+        return torch.device("cpu")
+    why = "this torch is built without CUDA" if torch.version.cuda is None else "no CUDA device is visible"
+    raise TrainingError(f"--device cuda: CUDA is not available ({why}); use --device cpu or auto")
+
+
+def model_device(model: torch.nn.Module) -> torch.device:
+    return next(model.parameters()).device
+
+
 @torch.no_grad()
 def predict(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
-    """[N, 5] -> [N, 31, 5] float64, in chunks."""
+    """[N, 5] -> [N, 31, 5] float64, in chunks, on the model's device."""
     model.eval()
-    out = [model(torch.as_tensor(c, dtype=torch.float32)).double().numpy() for c in _chunks(queries)]
+    dev = model_device(model)
+    out = [model(torch.as_tensor(c, dtype=torch.float32, device=dev)).double().cpu().numpy() for c in _chunks(queries)]
     return np.concatenate(out) if out else np.zeros((0, 31, 5))
 
 
@@ -87,18 +106,19 @@ def _chunks(a: np.ndarray, size: int = _EVAL_CHUNK) -> list[np.ndarray]:
 
 @torch.no_grad()
 def solve_head(model: TrajectoryModel, q: torch.Tensor, y: torch.Tensor, ridge: float) -> None:
-    """Least-squares W, b of the head for the current features (float64 normal equations).
+    """Least-squares W, b of the head for the current features (float64 normal equations, on q's device).
 
     Columns fixed by the boundary conditions have no target; their weights are set to zero.
     """
     fixed = head_column_fixed(model)
     k = model.head.in_features
+    dev = q.device
     model.phi_mean.add_(model.phi(q[:_EVAL_CHUNK]).mean(0))  # re-centre on the current features
-    gram = torch.zeros(k + 1, k + 1, dtype=torch.float64)
-    rhs = torch.zeros(k + 1, model.head.out_features, dtype=torch.float64)
+    gram = torch.zeros(k + 1, k + 1, dtype=torch.float64, device=dev)
+    rhs = torch.zeros(k + 1, model.head.out_features, dtype=torch.float64, device=dev)
     for start in range(0, len(q), _EVAL_CHUNK):
         qc, yc = q[start : start + _EVAL_CHUNK], y[start : start + _EVAL_CHUNK]
-        phi = torch.cat([model.phi(qc), torch.ones(len(qc), 1)], dim=1).double()
+        phi = torch.cat([model.phi(qc), torch.ones(len(qc), 1, device=dev)], dim=1).double()
         target = ((model.head_target(qc, yc) - model.out_mean) / model.out_scale).double()
         target[:, fixed] = 0.0
         gram += phi.T @ phi
@@ -145,23 +165,28 @@ class Trainer:
             "steering_support": steering_support(self.train.queries),
             **(data_info or {}),
         }
+        self.device = resolve_device(config.device)
+        self.data_summary["device"] = str(self.device)
         torch.manual_seed(config.seed)
         self.model = TrajectoryModel(config.model)
-        self.q = torch.as_tensor(self.train.queries, dtype=torch.float32)
-        self.y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
-        self.weights = per_state_weights(config.weights)
+        q = torch.as_tensor(self.train.queries, dtype=torch.float32)
+        y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
+        # Statistics and initialisation on the CPU (its seeded generator): the same start on every device.
+        self.model.fit_statistics(q, y, seed=config.seed)
+        self.model.to(self.device)
+        self.q, self.y = q.to(self.device), y.to(self.device)
+        self.weights = per_state_weights(config.weights).to(self.device)
         self.history: list[dict[str, float]] = []
         self.best: dict[str, Any] = {"val_loss": math.inf, "epoch": -1, "state": None}
         self.epoch = 0
         self.elapsed_s = 0.0
-        self.model.fit_statistics(self.q, self.y, seed=config.seed)
         params = (
             self.model.features.parameters() if config.head == "lstsq" else self.model.parameters()
         )  # the head's W is solved, not descended, in the hybrid
         self.optimizer = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
         steps = config.epochs
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda e: self._lr_factor(e, steps))
-        self.rng = torch.Generator().manual_seed(config.seed + 1)
+        self.rng = torch.Generator().manual_seed(config.seed + 1)  # on the CPU: the same batches on every device
 
     def _lr_factor(self, epoch: int, epochs: int) -> float:
         if self.config.lr_schedule == "constant":
@@ -171,14 +196,16 @@ class Trainer:
 
     # -- checkpoints ------------------------------------------------------------------------------
     def _identity(self) -> dict[str, Any]:
-        return {"config": self.config.as_dict(), "data_hash": self.data_summary["data_hash"]}
+        config = self.config.as_dict()
+        config.pop("device")  # where it runs is not what it is: a run may resume on another device
+        return {"config": config, "data_hash": self.data_summary["data_hash"]}
 
     def save_checkpoint(self) -> None:
         state = {
             "identity": self._identity(),
             "epoch": self.epoch,
             "elapsed_s": self.elapsed_s,
-            "model": self.model.state_dict(),
+            "model": _cpu_state(self.model),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "rng": self.rng.get_state(),
@@ -194,7 +221,7 @@ class Trainer:
         if not path.exists():
             return False
         try:
-            state = torch.load(path, weights_only=False)
+            state = torch.load(path, weights_only=False, map_location="cpu")
         except Exception as exc:  # a torn or foreign file: say so rather than train over it
             raise TrainingError(f"{path} is unreadable ({exc}); delete it to start over") from None
         if json.dumps(state.get("identity"), sort_keys=True) != json.dumps(self._identity(), sort_keys=True):
@@ -202,7 +229,7 @@ class Trainer:
                 f"{self.run_dir} holds a run with other settings or data; use another --out or delete it"
             )
         self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(state["optimizer"])  # moves its moments to the parameters' device
         self.scheduler.load_state_dict(state["scheduler"])
         self.rng.set_state(state["rng"])
         self.epoch, self.elapsed_s = state["epoch"], state["elapsed_s"]
@@ -236,7 +263,7 @@ class Trainer:
         order = torch.randperm(len(self.q), generator=self.rng)
         total, count = 0.0, 0
         for start in range(0, len(order), self.config.batch_size):
-            idx = order[start : start + self.config.batch_size]
+            idx = order[start : start + self.config.batch_size].to(self.device)
             loss = weighted_mse(self.model(self.q[idx]), self.y[idx], self.weights)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -248,13 +275,13 @@ class Trainer:
 
     def _solve_head(self) -> None:
         n = min(self.config.lstsq_rows, len(self.q))
-        rows = torch.randperm(len(self.q), generator=self.rng)[:n]
+        rows = torch.randperm(len(self.q), generator=self.rng)[:n].to(self.device)
         solve_head(self.model, self.q[rows], self.y[rows], self.config.ridge)
 
     def _record(self, train_loss: float, seconds: float) -> dict[str, float]:
         pred = predict(self.model, self.val.queries)
         val_loss = float(
-            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.val.trajectories), self.weights.double())
+            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.val.trajectories), self.weights.cpu().double())
         )
         errors = trajectory_errors(pred, self.val.trajectories, self.val.queries)
         figures = {
@@ -270,7 +297,7 @@ class Trainer:
         }
         self.history.append(figures)
         if val_loss < self.best["val_loss"]:
-            state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+            state = _cpu_state(self.model)
             self.best = {"val_loss": val_loss, "epoch": self.epoch, "state": state}
         return figures
 
@@ -279,9 +306,10 @@ class Trainer:
         self.model.load_state_dict(self.best["state"])
         self.model.eval()
         pred = predict(self.model, self.test.queries)
+        self.model.to("cpu")  # the saved and returned model lives on the CPU, whatever it trained on
         metrics = trajectory_errors(pred, self.test.trajectories, self.test.queries)
         metrics["mse_weighted"] = float(
-            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.test.trajectories), self.weights.double())
+            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.test.trajectories), self.weights.cpu().double())
         )
         metrics["best_epoch"] = self.best["epoch"]
         save_model(self.run_dir / MODEL_FILE, self.model)
@@ -293,6 +321,7 @@ class Trainer:
                 "config": self.config.as_dict(),
                 "data": self.data_summary,
                 "train_time_s": self.elapsed_s,
+                "device": str(self.device),
                 "parameters": self.model.n_parameters(),
             },
         )
@@ -319,9 +348,14 @@ def sample_rows(queries: np.ndarray, count: int = 6, seed: int = 0) -> np.ndarra
 
 
 # ----------------------------------------------------------------------------------------------
+def _cpu_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """A copy of the model's state on the CPU (checkpoints and saved models load on any machine)."""
+    return {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}
+
+
 def save_model(path: Path, model: TrajectoryModel) -> None:
     buf = io.BytesIO()
-    torch.save({"config": model.config.as_dict(), "state": model.state_dict()}, buf)
+    torch.save({"config": model.config.as_dict(), "state": _cpu_state(model)}, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
