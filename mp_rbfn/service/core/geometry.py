@@ -49,11 +49,11 @@ class InputDomain:
             steering=steering,
         )
 
-    def contains(self, queries: np.ndarray) -> np.ndarray:
+    def contains(self, queries: np.ndarray, data_support: bool = True) -> np.ndarray:
         """[N] bool for queries [N, 5]: speed, steering and final-yaw ranges, the g-g ellipse at t = 0,
         the reachable annulus r_min(v0) <= |(xf, yf)| <= r_max(v0) of paper eqs. 16-17 and, for models
-        whose manifest records it, the support of the training data (extent of every field and the
-        initial-steering range covered at that speed)."""
+        whose manifest records it and with ``data_support``, the support of the training data (extent of
+        every field and the initial-steering range covered at that speed)."""
         q = np.asarray(queries, dtype=np.float64)
         v0, d0, xf, yf, thf = q.T
         radius = np.hypot(xf, yf)
@@ -66,11 +66,11 @@ class InputDomain:
             & (radius >= r_min(v0) - _EPS)
             & (radius <= r_max(v0) + _EPS)
         )
-        if self.extent is not None:
+        if self.extent is not None and data_support:
             for column, name in enumerate(QUERY_FIELDS):
                 if name in self.extent:
                     inside &= _within(q[:, column], self.extent[name])
-        if self.steering is not None:
+        if self.steering is not None and data_support:
             inside &= within_steering_support(v0, d0, self.steering)
         return inside
 
@@ -128,7 +128,7 @@ class GridSpec:
     """The planner's candidate set: one start state and ranges of end poses (defaults: the paper's grid).
 
     Unset ranges: xf from 0 to r_max(v0) in 3 m steps, yf over +-r_max(v0) in 1 m steps, thetaf over
-    -1.6..1.6 rad in 0.16 rad steps. ``in_domain_only`` (default) keeps only the points in the model's
+    -1.6..1.6 rad in 0.16 rad steps. ``in_domain_only`` (default) keeps only the reachable points of the model's
     input domain; the full rectangle at high speed holds ~100 000 points, mostly unreachable.
     """
 
@@ -155,7 +155,9 @@ class GridSpec:
         q[:, 0], q[:, 1] = self.v0, self.delta0
         q[:, 2], q[:, 3], q[:, 4] = gx.ravel(), gy.ravel(), gt.ravel()
         if self.in_domain_only:
-            q = q[domain.contains(q)]
+            # Reachability only: the start state is the caller's, so the training data's steering support at
+            # that speed would keep all or none of the fan. The answer's in_domain flags still apply it.
+            q = q[domain.contains(q, data_support=False)]
         return q
 
 
