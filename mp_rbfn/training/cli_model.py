@@ -172,7 +172,7 @@ def run_testset(args: argparse.Namespace) -> int:
     from mp_rbfn.training.dataset.offgrid import build_testset, write_testset
 
     if args.candidates < 1 or args.workers < 1:
-        from mp_rbfn.training.learning.train import TrainingError
+        from mp_rbfn.training.learning.config import TrainingError  # no torch for a bad flag
 
         raise TrainingError("--candidates and --workers must be >= 1")
     with tqdm(total=args.candidates, unit="query", desc="testset", mininterval=5) as bar:

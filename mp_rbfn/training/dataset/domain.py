@@ -19,7 +19,6 @@ from mp_rbfn.kernel.contract import (
     SamplingGrid,
     VehicleParams,
     initial_state_admissible,
-    initial_steering_limit,
     r_max,
     r_min,
 )
@@ -101,18 +100,38 @@ def _max_yaw_rate(delta_hi: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray, vehi
     return np.where(tan_hi >= 0, positive, negative)
 
 
-def heading_bounds(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
-    """Relaxed reachable interval of theta(T) [rad], margins included."""
+def _yaw_rate_bounds(v0: float, delta0: float, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """t [601] s, and the lower and upper bounds of the yaw rate theta_dot(t) [rad/s] on it."""
     t = np.linspace(0.0, HORIZON_S, _FINE_STEPS + 1)
     v_lo, v_hi = speed_envelope(v0, t, vehicle)
     d_lo, d_hi = steering_envelope(delta0, t, vehicle)
     rate_hi = _max_yaw_rate(d_hi, v_lo, v_hi, vehicle)
     rate_lo = -_max_yaw_rate(-d_lo, v_lo, v_hi, vehicle)  # mirror: turning right is turning left of -delta
-    theta_hi = float(np.trapezoid(rate_hi, t))
-    theta_lo = float(np.trapezoid(rate_lo, t))
-    margin_hi = HEADING_MARGIN_REL * abs(theta_hi) + HEADING_MARGIN_ABS_RAD
-    margin_lo = HEADING_MARGIN_REL * abs(theta_lo) + HEADING_MARGIN_ABS_RAD
-    return theta_lo - margin_lo, theta_hi + margin_hi
+    return t, rate_lo, rate_hi
+
+
+def _widened(lo: float, hi: float) -> tuple[float, float]:
+    """[lo, hi] with the node-only margins added on both sides."""
+    return lo - (HEADING_MARGIN_REL * abs(lo) + HEADING_MARGIN_ABS_RAD), hi + (
+        HEADING_MARGIN_REL * abs(hi) + HEADING_MARGIN_ABS_RAD
+    )
+
+
+def _at_horizon(t: np.ndarray, rate_lo: np.ndarray, rate_hi: np.ndarray) -> tuple[float, float]:
+    return float(np.trapezoid(rate_lo, t)), float(np.trapezoid(rate_hi, t))
+
+
+def _running_extremes(t: np.ndarray, rate_lo: np.ndarray, rate_hi: np.ndarray) -> tuple[float, float]:
+    """min over t of the integrated lower bound and max over t of the integrated upper bound [rad]."""
+    dt = np.diff(t)
+    cum_hi = np.concatenate([[0.0], np.cumsum(0.5 * (rate_hi[1:] + rate_hi[:-1]) * dt)])
+    cum_lo = np.concatenate([[0.0], np.cumsum(0.5 * (rate_lo[1:] + rate_lo[:-1]) * dt)])
+    return float(cum_lo.min()), float(cum_hi.max())
+
+
+def heading_bounds(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
+    """Relaxed reachable interval of theta(T) [rad], margins included."""
+    return _widened(*_at_horizon(*_yaw_rate_bounds(v0, delta0, vehicle)))
 
 
 def heading_envelope(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
@@ -120,18 +139,7 @@ def heading_envelope(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE)
 
     The running extremes of the integrated yaw-rate bounds (``heading_bounds`` gives them at T only).
     """
-    t = np.linspace(0.0, HORIZON_S, _FINE_STEPS + 1)
-    v_lo, v_hi = speed_envelope(v0, t, vehicle)
-    d_lo, d_hi = steering_envelope(delta0, t, vehicle)
-    dt = np.diff(t)
-    rate_hi = _max_yaw_rate(d_hi, v_lo, v_hi, vehicle)
-    rate_lo = -_max_yaw_rate(-d_lo, v_lo, v_hi, vehicle)
-    cum_hi = np.concatenate([[0.0], np.cumsum(0.5 * (rate_hi[1:] + rate_hi[:-1]) * dt)])
-    cum_lo = np.concatenate([[0.0], np.cumsum(0.5 * (rate_lo[1:] + rate_lo[:-1]) * dt)])
-    hi, lo = float(cum_hi.max()), float(cum_lo.min())
-    return lo - (HEADING_MARGIN_REL * abs(lo) + HEADING_MARGIN_ABS_RAD), hi + (
-        HEADING_MARGIN_REL * abs(hi) + HEADING_MARGIN_ABS_RAD
-    )
+    return _widened(*_running_extremes(*_yaw_rate_bounds(v0, delta0, vehicle)))
 
 
 def end_pose_admissible(queries: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
@@ -148,10 +156,11 @@ def end_pose_admissible(queries: np.ndarray, vehicle: VehicleParams = VEHICLE) -
             continue
         if not float(r_min(v0, vehicle)) - 1e-9 <= radius <= float(r_max(v0, vehicle)) + 1e-9:
             continue
-        th_lo, th_hi = heading_bounds(v0, delta0, vehicle)
+        rates = _yaw_rate_bounds(v0, delta0, vehicle)  # one integration for both screens
+        th_lo, th_hi = _widened(*_at_horizon(*rates))
         if not th_lo <= thetaf <= th_hi:
             continue
-        lo, hi = heading_envelope(v0, delta0, vehicle)
+        lo, hi = _widened(*_running_extremes(*rates))
         if hi - lo < np.pi and radius > 1e-6 and not lo <= np.arctan2(yf, xf) <= hi:
             continue
         out[n] = True
@@ -199,11 +208,12 @@ def task_grid(
     return TaskGrid(float(v0), float(delta0), ix, iy, thetaf, grid.xf_step, grid.yf_step, candidate, admissible, jitter)
 
 
-def steering_values(v0: float, n: int, vehicle: VehicleParams = VEHICLE, edge: float = 0.995) -> np.ndarray:
-    """``n`` initial steering angles [rad] at speed ``v0``, evenly spaced in lateral acceleration.
-
-    a_lat0 = v0^2 tan(delta0) / l_wb spans +-``edge`` a_max_lat (capped by |delta0| <= delta_max), so
-    every speed gets the same number of initial steering values inside its g-g limit.
-    """
-    tan_max = np.tan(initial_steering_limit(v0, vehicle))
-    return np.arctan(np.linspace(-1.0, 1.0, n) * edge * tan_max)
+def steering_edge(v0: float, vehicle: VehicleParams = VEHICLE, edge: float = 0.995) -> float:
+    """The largest |delta0| [rad] of the continuous preset at speed ``v0``: ``edge`` of the initial steering
+    limit in lateral acceleration, a_lat0 = v0^2 tan(delta0) / l_wb = edge * the limit's (capped by delta_max)."""
+    # In tan(delta) space directly (not tan(initial_steering_limit)): the arctan / tan round trip moves some
+    # tasks' delta0 by 1 ulp, and the continuous dataset's tasks must stay exactly what they were.
+    tan_max = np.tan(vehicle.delta_max_rad)
+    if v0 > 0:
+        tan_max = min(tan_max, vehicle.a_max_lat_m_s2 * vehicle.wheelbase_m / v0**2)
+    return float(np.arctan(edge * tan_max))

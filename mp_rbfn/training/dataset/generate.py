@@ -35,7 +35,7 @@ from mp_rbfn.kernel.contract import (
     SamplingGrid,
     initial_state_admissible,
 )
-from mp_rbfn.training.dataset.domain import steering_values, task_grid
+from mp_rbfn.training.dataset.domain import steering_edge, task_grid
 from mp_rbfn.training.dataset.format import (
     FORMAT_VERSION,
     SETTINGS_FILE,
@@ -162,7 +162,7 @@ class GeneratorSettings:
             if not self.v0_range[0] - 1e-9 <= v0 <= self.v0_range[1] + 1e-9:
                 continue
             unit = np.clip(base + jit_d * (2.0 / (n - 1)), -1.0, 1.0)  # position in the a_lat0 range
-            edge = steering_values(v0, 2)[1]  # the 0.995 edge of the a_lat0 range
+            edge = steering_edge(v0)
             for j in range(n):
                 d0 = float(np.arctan(unit[j] * np.tan(edge)))
                 if self.delta0_range[0] - 1e-9 <= d0 <= self.delta0_range[1] + 1e-9:
