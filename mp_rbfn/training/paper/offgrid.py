@@ -8,6 +8,7 @@ mean over its 31 samples) and reported by v0 band, for straight and steered star
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import INPUT_NAME
 from mp_rbfn.service.core.geometry import InputDomain
+from mp_rbfn.service.core.sessions import make_session
 from mp_rbfn.service.registry import Registry
 
 V0_BANDS_M_S: tuple[tuple[float, float], ...] = ((0, 5), (5, 11), (11, 16), (16, 21), (21, 28.0001))
@@ -89,11 +91,8 @@ def goals_met(report: dict[str, Any]) -> dict[str, bool]:
 
 def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[str, np.ndarray]) -> dict[str, Any]:
     """Run one published version on the test set's feasible queries and score it."""
-    import onnxruntime as ort
-
     published = Registry(models_dir).load(name, version)
-    options = ort.SessionOptions()
-    session = ort.InferenceSession(published.onnx_bytes, options, providers=["CPUExecutionProvider"])
+    session = make_session(published.onnx_bytes, os.cpu_count() or 1)  # the server's session options
     queries = np.ascontiguousarray(testset["queries"], dtype=np.float32)
     pred = session.run(None, {INPUT_NAME: queries})[0]
     domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
