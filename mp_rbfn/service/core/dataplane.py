@@ -145,8 +145,15 @@ class InferenceCore:
     def _check(self, queries: Any) -> np.ndarray:
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
             self._check_size(len(queries))  # before any copy of a huge batch
-        batch = validate_queries(queries).astype(np.float32)
-        self._check_size(len(batch))
+        checked = validate_queries(queries)
+        self._check_size(len(checked))
+        batch = checked.astype(np.float32)
+        overflow = ~np.isfinite(batch)
+        if overflow.any():  # finite in float64, inf in float32 (|value| > 3.4e38)
+            row, col = map(int, np.argwhere(overflow)[0])
+            raise InvalidQueryError(
+                f"query {row}: {QUERY_FIELDS[col]} = {checked[row, col]} exceeds the float32 range of a query"
+            )
         return batch
 
     def _check_size(self, n: int) -> None:
@@ -180,6 +187,7 @@ class InferenceCore:
         if p_feasible is None:
             p_feasible = await loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
         violation = await loop.run_in_executor(self.executor, kinematic_violation, out)
+        _check_finite(batch, out, violation)
         if feasible_only:
             keep = violation <= KINEMATIC_TOLERANCE
             dropped["kinematic_violation"] = int(len(batch) - keep.sum())
@@ -292,6 +300,18 @@ class InferenceCore:
             "states": list(STATE_ORDER),
             "query_fields": list(QUERY_FIELDS),
         }
+
+
+def _check_finite(batch: np.ndarray, trajectories: np.ndarray, violation: np.ndarray) -> None:
+    """An answer is finite or not given: a query far outside the domain (xf = 1e30) can overflow the network's
+    float32 arithmetic, and NaN would go out as JSON null."""
+    bad = ~(np.isfinite(trajectories).all(axis=(1, 2)) & np.isfinite(violation))
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InvalidQueryError(
+            f"query {row} = {batch[row].tolist()}: the model's answer overflows (the query lies far outside the "
+            "model's domain); the batch is refused"
+        )
 
 
 class _RequestScope:

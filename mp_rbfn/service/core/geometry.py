@@ -20,6 +20,7 @@ from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
 
 _GRID = SamplingGrid()
 _EPS = 1e-6
+_MAX_STEPS = 1e15  # per range: far above any limit on queries, far below where floats stop counting
 
 
 @dataclass(frozen=True)
@@ -79,13 +80,30 @@ def _within(x: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
     return (x >= bounds[0] - _EPS) & (x <= bounds[1] + _EPS)
 
 
+# Bounds of an origin pose: beyond them float32 trajectories lose all precision or overflow to inf (1e39).
+POSE_MAX_M = 1e9
+POSE_MAX_RAD = 1e3
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
 @dataclass(frozen=True)
 class Pose:
-    """A global pose of the vehicle frame's origin: x, y [m], theta [rad]."""
+    """A global pose of the vehicle frame's origin: x, y [m], theta [rad]; finite, |x|, |y| <= 1e9 m and
+    |theta| <= 1e3 rad (InvalidQueryError otherwise), whichever transport built it."""
 
     x: float
     y: float
     theta: float
+
+    def __post_init__(self) -> None:
+        values = (self.x, self.y, self.theta)
+        if not all(np.isfinite(v) for v in values):
+            raise InvalidQueryError(f"origin ({self.x}, {self.y}, {self.theta}) must be finite")
+        if max(abs(self.x), abs(self.y)) > POSE_MAX_M or abs(self.theta) > POSE_MAX_RAD:
+            raise InvalidQueryError(
+                f"origin ({self.x}, {self.y}, {self.theta}) is out of range: |x|, |y| <= {POSE_MAX_M:g} m, "
+                f"|theta| <= {POSE_MAX_RAD:g} rad"
+            )
 
 
 def to_global(trajectories: np.ndarray, origin: Pose) -> np.ndarray:
@@ -113,11 +131,18 @@ class Range:
     def count(self, name: str) -> int:
         if not (np.isfinite(self.min) and np.isfinite(self.max) and np.isfinite(self.step)):
             raise InvalidQueryError(f"{name}: min, max and step must be finite")
+        if max(abs(self.min), abs(self.max)) > _F32_MAX:
+            raise InvalidQueryError(f"{name}: {self.min}..{self.max} exceeds the float32 range of a query")
         if self.step <= 0 or self.max < self.min:
             raise InvalidQueryError(
                 f"{name}: need step > 0 and max >= min, got {self.min}..{self.max} step {self.step}"
             )
-        return int(np.floor((self.max - self.min) / self.step + 1e-9)) + 1
+        steps = (self.max - self.min) / self.step  # inf for a span over the float range: no int(inf) below
+        if not np.isfinite(steps) or steps >= _MAX_STEPS:
+            raise BatchTooLargeError(
+                f"{name}: {self.min}..{self.max} step {self.step} has more than {_MAX_STEPS:.0e} points; narrow it"
+            )
+        return int(np.floor(steps + 1e-9)) + 1
 
     def values(self, name: str) -> np.ndarray:
         return self.min + self.step * np.arange(self.count(name))

@@ -12,10 +12,12 @@ imports no web framework.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import orjson
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr, ValidationError
 
 from mp_rbfn import __version__
 from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
@@ -89,21 +91,92 @@ def output_tensors(names: list[str], result: Any) -> list[tuple[str, np.ndarray]
     return [(name, np.asarray(getattr(result, name), dtype=np.float32)) for name in (names or [OUTPUT_NAME])]
 
 
+def decimal(text: str | None) -> int | None:
+    """A non-negative integer written in ASCII digits only (``str.isdigit`` accepts "²", which ``int`` refuses)."""
+    if text is None or not text or not text.isascii() or not text.isdigit():
+        return None
+    return int(text)
+
+
 def parse_version(version: str | None) -> int | None:
     if version in (None, ""):
         return None
-    if not version.isdigit() or int(version) < 1:
+    number = decimal(version)
+    if number is None or number < 1:
         raise ModelNotFoundError(f"version {version!r} is not a positive integer")
-    return int(version)
+    return number
+
+
+# The request header's structure, checked before anything is read from it (a list where an object belongs,
+# a shape of 1.9 or true, a strict of "false": 400 naming the field, never a 500 or a silent coercion).
+class _InputParameters(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    binary_data_size: StrictInt | None = Field(None, ge=0)
+
+
+class _Input(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: StrictStr
+    datatype: StrictStr
+    shape: list[StrictInt]
+    data: Any = None
+    parameters: _InputParameters | None = None
+
+
+class _OutputParameters(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    binary_data: StrictBool | None = None
+
+
+class _Output(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: StrictStr
+    parameters: _OutputParameters | None = None
+
+
+class _RequestParameters(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    binary_data_output: StrictBool | None = None
+    strict: StrictBool | None = None
+
+
+class _Header(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    id: StrictStr | None = None
+    inputs: list[_Input] = Field(min_length=1)
+    outputs: list[_Output] | None = None
+    parameters: _RequestParameters | None = None
+
+
+def _problems(exc: ValidationError) -> str:
+    def message(e: Any) -> str:
+        return "must be an object" if e["type"] == "model_type" else str(e["msg"])
+
+    parts = [f"{'.'.join(str(p) for p in e['loc']) or 'header'}: {message(e)}" for e in exc.errors()[:5]]
+    more = len(exc.errors()) - 5
+    return "; ".join(parts) + (f"; and {more} more" if more > 0 else "")
+
+
+@dataclass(frozen=True)
+class InferRequest:
+    """A decoded REST inference request: the queries, the outputs asked for ([]: trajectories), whether they go
+    back as binary, the ``strict`` parameter (None: the server's default) and the request id to echo."""
+
+    queries: np.ndarray
+    outputs: list[str]
+    wants_binary: bool
+    strict: bool | None
+    id: str | None
 
 
 def split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], bytes]:
     if header_length is None:
         json_part, binary = body, b""
     else:
-        if not header_length.isdigit() or int(header_length) > len(body):
+        length = decimal(header_length)
+        if length is None or length > len(body):
             raise MalformedRequestError(f"{HEADER_LENGTH} {header_length!r} does not fit a {len(body)}-byte body")
-        json_part, binary = body[: int(header_length)], body[int(header_length) :]
+        json_part, binary = body[:length], body[length:]
     try:
         header = orjson.loads(json_part)
     except orjson.JSONDecodeError as exc:
@@ -113,44 +186,41 @@ def split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], 
     return header, binary
 
 
-def decode_request(header: dict[str, Any], binary: bytes) -> tuple[np.ndarray, bool, list[str]]:
-    """The queries tensor, whether the outputs go back as binary, and the outputs asked for ([]: trajectories)."""
-    if len(header["inputs"]) != 1:
-        raise MalformedRequestError(f"the model takes exactly one input ({INPUT_NAME!r}), got {len(header['inputs'])}")
-    spec = header["inputs"][0]
-    if not isinstance(spec, dict):
-        raise MalformedRequestError("an input must be an object {name, shape, datatype, data}")
-    size = (spec.get("parameters") or {}).get("binary_data_size")
+def decode_request(header: dict[str, Any], binary: bytes) -> InferRequest:
+    """The request header (``split_body``) checked and decoded, with its binary tensor data."""
+    try:
+        parsed = _Header.model_validate(header)
+    except ValidationError as exc:
+        raise MalformedRequestError(f"the inference request header: {_problems(exc)}") from None
+    if len(parsed.inputs) != 1:
+        raise MalformedRequestError(f"the model takes exactly one input ({INPUT_NAME!r}), got {len(parsed.inputs)}")
+    spec = parsed.inputs[0]
+    size = spec.parameters.binary_data_size if spec.parameters else None
     raw = None
     if size is not None:
-        if not isinstance(size, int) or size != len(binary):
+        if size != len(binary):
             raise MalformedRequestError(f"binary_data_size {size!r} does not match the {len(binary)} binary bytes")
         raw = binary
-    elif "data" not in spec:
-        raise MalformedRequestError(f"input {spec.get('name')!r} has neither data nor binary_data_size")
-    try:
-        queries = decode_input(str(spec.get("name")), str(spec.get("datatype")), list(spec.get("shape") or []),
-                               raw, spec.get("data"))  # fmt: skip
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, MalformedRequestError):
-            raise
-        raise MalformedRequestError(f"input {spec.get('name')!r}: bad shape ({exc})") from None
-    wants_binary = bool((header.get("parameters") or {}).get("binary_data_output", False))
+    elif "data" not in spec.model_fields_set:
+        raise MalformedRequestError(f"input {spec.name!r} has neither data nor binary_data_size")
+    queries = decode_input(spec.name, spec.datatype, spec.shape, raw, spec.data)
+    params = parsed.parameters or _RequestParameters()
+    wants_binary = bool(params.binary_data_output)
     outputs: list[str] = []
-    for out in header.get("outputs") or []:
-        if isinstance(out, dict):
-            outputs.append(check_output_name(out.get("name")))
-            wants_binary = bool((out.get("parameters") or {}).get("binary_data", wants_binary))
-    return queries, wants_binary, outputs
+    for out in parsed.outputs or []:
+        outputs.append(check_output_name(out.name))
+        if out.parameters is not None and out.parameters.binary_data is not None:
+            wants_binary = out.parameters.binary_data
+    return InferRequest(queries, outputs, wants_binary, params.strict, parsed.id)
 
 
 def encode_reply(
-    header: dict[str, Any], model: str, version: int, tensors: list[tuple[str, np.ndarray]], wants_binary: bool
+    request_id: str | None, model: str, version: int, tensors: list[tuple[str, np.ndarray]], wants_binary: bool
 ) -> tuple[bytes, int | None]:
     """The inference response body, and the JSON header's length when binary tensor data follow it."""
     reply: dict[str, Any] = {"model_name": model, "model_version": str(version), "outputs": []}
-    if "id" in header:
-        reply["id"] = header["id"]
+    if request_id is not None:
+        reply["id"] = request_id
     raws: list[bytes] = []
     for name, array in tensors:
         tensor: dict[str, Any] = {"name": name, "datatype": "FP32", "shape": list(array.shape)}

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import weakref
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
@@ -31,7 +30,6 @@ from grpc_reflection.v1alpha import reflection, reflection_pb2
 
 from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS
 from mp_rbfn.kernel.errors import (
-    InvalidQueryError,
     MalformedRequestError,
     ModelNotFoundError,
     ModelNotReadyError,
@@ -313,9 +311,7 @@ def _origin(request: mppb.PredictRequest | mppb.GridRequest) -> Pose | None:
     if not request.HasField("origin"):
         return None
     pose = request.origin
-    if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
-        raise InvalidQueryError(f"origin ({pose.x}, {pose.y}, {pose.theta}) must be finite")
-    return Pose(pose.x, pose.y, pose.theta)
+    return Pose(pose.x, pose.y, pose.theta)  # checks its range (finite, not overflowing float32)
 
 
 def _range(request: mppb.GridRequest, field: str) -> Range | None:

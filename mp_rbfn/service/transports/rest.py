@@ -20,6 +20,7 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mp_rbfn import __version__
@@ -130,11 +131,34 @@ def decode_queries(body: bytes, content_type: str) -> np.ndarray:
                 f"a raw body holds float32 rows of 5 values (20 bytes each); got {len(body)} bytes"
             )
         return np.frombuffer(body, dtype="<f4").reshape(-1, 5)
+    return _load_npy(body)
+
+
+def _load_npy(body: bytes) -> np.ndarray:
+    """A .npy body, its header checked against the bytes that follow before anything is allocated (a header
+    declaring [10**12, 5] over 20 bytes is a 400, not a MemoryError)."""
+    buf = io.BytesIO(body)
     try:
-        arr: np.ndarray = np.load(io.BytesIO(body), allow_pickle=False)
-        return arr
-    except (ValueError, OSError, EOFError) as exc:
+        version = np.lib.format.read_magic(buf)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
+        else:
+            raise ValueError(f"format version {version} (send version 1.0 or 2.0)")
+    except (ValueError, OSError, EOFError, SyntaxError) as exc:
         raise MalformedRequestError(f"the body is not a .npy array: {exc}") from None
+    if dtype.hasobject or dtype.kind not in "fiub":
+        raise MalformedRequestError(f"a .npy body holds numbers; got dtype {dtype}")
+    count = int(np.prod(shape, dtype=object)) if shape else 1
+    data = len(body) - buf.tell()
+    if count * dtype.itemsize != data:
+        raise MalformedRequestError(
+            f"the .npy header declares shape {list(shape)} {dtype} ({count * dtype.itemsize} bytes), "
+            f"but {data} bytes follow it"
+        )
+    arr = np.frombuffer(body, dtype=dtype, count=count, offset=buf.tell())
+    return arr.reshape(shape, order="F" if fortran else "C")
 
 
 def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Response:
@@ -250,7 +274,12 @@ def _docs_assets() -> Path | None:
 
 
 def create_app(core: InferenceCore) -> FastAPI:
-    app = FastAPI(title="mp-rbfn", version=__version__, description=API_DESCRIPTION, docs_url=None, redoc_url=None)
+    # redirect_slashes off: Starlette builds the redirect's Location from the Host header (Host: evil.example ->
+    # 307 to it); a path with a trailing slash is a 404 like any unknown path.
+    app = FastAPI(
+        title="mp-rbfn", version=__version__, description=API_DESCRIPTION, docs_url=None, redoc_url=None,
+        redirect_slashes=False,
+    )  # fmt: skip
     app.openapi = lambda: app.openapi_schema or _cache_openapi(app)  # type: ignore[method-assign]
 
     @app.exception_handler(MpRbfnError)
@@ -262,6 +291,15 @@ def create_app(core: InferenceCore) -> FastAPI:
         # A bug, never the client's fault: logged with its traceback, answered as JSON, server keeps running.
         log.error("internal error on %s %s", request.method, request.url.path, exc_info=exc)
         return JSONResponse({"error": "internal server error (logged)"}, status_code=500)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        # The router's own 404 / 405 (and any HTTPException): {"error": ...} like every other error.
+        if exc.status_code in (204, 304):
+            return Response(status_code=exc.status_code, headers=exc.headers)
+        message = {404: f"no route {request.url.path}", 405: f"{request.method} is not allowed on {request.url.path}"}
+        text = message.get(exc.status_code, str(exc.detail))
+        return JSONResponse({"error": text}, status_code=exc.status_code, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def _bad_request(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -387,17 +425,24 @@ def _register_docs(app: FastAPI) -> None:
 def _binary_params(request: Request) -> tuple[str | None, int | None, Pose | None, bool | None]:
     """model, version, origin ("x,y,theta") and strict from the query string of a binary request."""
     params = request.query_params
+    usage = "query parameters: version=<int>, origin=<x>,<y>,<theta>, strict=true|false"
     try:
         version = int(params["version"]) if "version" in params else None
-        origin = None
-        if "origin" in params:
-            x, y, theta = (float(v) for v in params["origin"].split(","))
-            origin = Pose(x, y, theta)
-        strict = None if "strict" not in params else params["strict"].lower() in ("1", "true", "yes")
+        xyt = tuple(float(v) for v in params["origin"].split(",")) if "origin" in params else None
     except ValueError:
-        raise MalformedRequestError(
-            "query parameters: version=<int>, origin=<x>,<y>,<theta>, strict=true|false"
-        ) from None
+        raise MalformedRequestError(usage) from None
+    if xyt is not None and len(xyt) != 3:
+        raise MalformedRequestError(usage)
+    strict = None
+    if "strict" in params:
+        flag = params["strict"].lower()
+        if flag not in _TRUE + _FALSE:
+            raise MalformedRequestError(f"strict={params['strict']!r}: {usage}")
+        strict = flag in _TRUE
     if version is not None and version < 1:
         raise MalformedRequestError(f"version must be >= 1, got {version}")
+    origin = Pose(*xyt) if xyt is not None else None  # InvalidQueryError naming a non-finite or huge pose
     return params.get("model"), version, origin, strict
+
+
+_TRUE, _FALSE = ("1", "true", "yes"), ("0", "false", "no")

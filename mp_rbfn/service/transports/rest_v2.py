@@ -77,15 +77,12 @@ def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
 
     async def infer(request: Request, name: str, version: int | None) -> Response:
         core.resolve(name, version)  # an unknown model is NOT_FOUND whatever the body
-        header, binary = split_body(await request.body(), request.headers.get(HEADER_LENGTH))
-        queries, wants_binary, outputs = decode_request(header, binary)
-        strict = (header.get("parameters") or {}).get("strict")
+        decoded = decode_request(*split_body(await request.body(), request.headers.get(HEADER_LENGTH)))
         result = await core.predict(
-            queries, model=name, version=version, strict=bool(strict) if strict is not None else None,
-            transport="rest-v2",
-        )  # fmt: skip
-        tensors = output_tensors(outputs, result)
-        body, head_length = encode_reply(header, result.model, result.version, tensors, wants_binary)
+            decoded.queries, model=name, version=version, strict=decoded.strict, transport="rest-v2"
+        )
+        tensors = output_tensors(decoded.outputs, result)
+        body, head_length = encode_reply(decoded.id, result.model, result.version, tensors, decoded.wants_binary)
         if head_length is None:
             return Response(body, media_type="application/json")
         return Response(body, media_type="application/octet-stream", headers={HEADER_LENGTH: str(head_length)})
