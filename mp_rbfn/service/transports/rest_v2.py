@@ -42,14 +42,22 @@ _V2_BODY: dict[str, Any] = {
 }
 
 
+# Health and readiness answer with a status and no body (the protocol's HTTP/REST health API).
+_EMPTY_200: dict[int | str, dict[str, Any]] = {200: {"description": "yes (no body)", "content": {}}}
+
+
 def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
     """Add the v2 routes to ``app``; domain errors propagate to the app's one exception handler."""
 
-    @app.get("/v2/health/live", summary="v2: the server process is up")
+    @app.get("/v2/health/live", summary="v2: the server process is up", responses=_EMPTY_200, response_class=Response)
     async def live() -> Response:
         return Response(status_code=200)
 
-    @app.get("/v2/health/ready", summary="v2: at least one model is loaded and the server is not draining")
+    @app.get(
+        "/v2/health/ready", summary="v2: at least one model is loaded and the server is not draining",
+        responses={**_EMPTY_200, 503: {"description": "not ready: no model loaded yet, or draining", "content": {}}},
+        response_class=Response,
+    )  # fmt: skip
     async def ready() -> Response:
         return Response(status_code=200 if core.ready else 503)
 
@@ -65,12 +73,17 @@ def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
     async def model_version(name: str, version: str) -> dict[str, Any]:
         return model_metadata(core, name, parse_version(version))
 
-    @app.get("/v2/models/{name}/ready", summary="v2: model readiness")
+    @app.get("/v2/models/{name}/ready", summary="v2: model readiness", responses=_EMPTY_200, response_class=Response)
     async def model_ready(name: str) -> Response:
         core.resolve(name)
         return Response(status_code=200)
 
-    @app.get("/v2/models/{name}/versions/{version}/ready", summary="v2: readiness of one version")
+    @app.get(
+        "/v2/models/{name}/versions/{version}/ready",
+        summary="v2: readiness of one version",
+        responses=_EMPTY_200,
+        response_class=Response,
+    )
     async def version_ready(name: str, version: str) -> Response:
         core.resolve(name, parse_version(version))
         return Response(status_code=200)
