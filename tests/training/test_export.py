@@ -15,6 +15,7 @@ import torch
 
 from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from mp_rbfn.training.learning.export import ExportError, check_parity, export_onnx, random_domain_queries
+from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
 from mp_rbfn.training.learning.publish import publish_run
 from mp_rbfn.training.learning.train import TrainResult, predict
 
@@ -66,6 +67,7 @@ def test_publish_writes_consecutive_verified_versions(trained_run: TrainResult, 
     assert manifest["metrics"]["test"]["position_m"] == pytest.approx(trained_run.metrics["position_m"])
     assert manifest["training_data"]["size"] == trained_run.data_summary["size"]
     assert manifest["architecture"]["boundary"] == "exact" and manifest["io"]["input"]["name"] == "queries"
+    assert manifest["io"]["graph"] == "folded" and manifest["metrics"]["onnx_parity_max_abs"] <= 1e-4
     assert manifest["library_versions"]["torch"] == torch.__version__
     json.dumps(manifest)  # plain JSON all the way down
 
@@ -102,3 +104,61 @@ def test_bad_arguments_get_a_clear_error(args: list[str], message: str, tmp_path
         [sys.executable, "-m", "mp_rbfn.cli", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path
     )
     assert done.returncode == 2 and message in done.stderr, done.stderr
+
+
+def _random_model(kernel: str, boundary: str, seed: int = 0) -> TrajectoryModel:
+    """An untrained MP-RBFN with data-fitted statistics and a random head (folding must not care)."""
+    torch.manual_seed(seed)
+    model = TrajectoryModel(ModelConfig(architecture="mp-rbfn", kernel=kernel, boundary=boundary, latent=64))  # type: ignore[arg-type]
+    q = torch.from_numpy(random_domain_queries(2000, seed))
+    model.fit_statistics(q, model.guess(q) + 0.3 * torch.randn(2000, 31, 5), seed)
+    with torch.no_grad():
+        model.head.weight.normal_(0.0, 0.05)
+    return model.eval()
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "inverse_quadratic", "inverse_multiquadric"])
+@pytest.mark.parametrize("boundary", ["exact", "interp", "none"])
+def test_the_folded_graph_computes_the_model_in_five_kernels(kernel: str, boundary: str) -> None:
+    model = _random_model(kernel, boundary)
+    graph = export_onnx(model)
+    ops = [node.op_type for node in onnx.load_from_string(graph).graph.node]
+    assert ops[:2] == ["Gemm", "Mul"] and ops[-3:] == ["Gemm", "Gemm", "Reshape"] and len(ops) <= 8
+    assert check_parity(model, graph, n=2000) <= 1e-4  # against the float64 model
+    if boundary == "exact":  # the fixed samples are the boundary values exactly, not to within rounding
+        q = random_domain_queries(500, seed=3)
+        got = ort.InferenceSession(graph).run(None, {"queries": q})[0]
+        np.testing.assert_array_equal(got[:, 0, 2], q[:, 0])  # v(0) = v0
+        np.testing.assert_array_equal(got[:, 0, 3], q[:, 1])  # delta(0) = delta0
+        np.testing.assert_array_equal(got[:, -1, 0], q[:, 2])  # x(T), y(T), theta(T)
+        np.testing.assert_array_equal(got[:, -1, 1], q[:, 3])
+        np.testing.assert_array_equal(got[:, -1, 4], q[:, 4])
+        np.testing.assert_array_equal(got[:, 0, [0, 1, 4]], 0.0)
+
+
+def test_the_baselines_are_traced_and_a_fold_that_fails_parity_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mp_rbfn.training.learning import export
+
+    mlp = TrajectoryModel(ModelConfig(architecture="mlp-tanh", latent=32)).eval()
+    assert export.verified_export(mlp)[2] == "traced"
+    model = _random_model("gaussian", "exact")
+    assert export.verified_export(model)[2] == "folded"
+    real = export.folded_weights
+
+    def off_by_a_millimetre(m: TrajectoryModel) -> dict[str, np.ndarray]:
+        weights = real(m)
+        weights["c"] = weights["c"] + np.float32(1e-3)
+        return weights
+
+    monkeypatch.setattr(export, "folded_weights", off_by_a_millimetre)
+    graph, parity, kind = export.verified_export(model)
+    assert kind == "traced" and parity <= 1e-4
+    assert [n.op_type for n in onnx.load_from_string(graph).graph.node] != [
+        "Gemm",
+        "Mul",
+        "Neg",
+        "Exp",
+        "Gemm",
+        "Gemm",
+        "Reshape",
+    ]

@@ -21,7 +21,7 @@ from mp_rbfn.kernel.contract import (
     VEHICLE,
 )
 from mp_rbfn.service.registry import ModelVersion, publish
-from mp_rbfn.training.learning.export import OPSET, check_parity, export_onnx
+from mp_rbfn.training.learning.export import OPSET, verified_export
 from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
 from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, load_model
 
@@ -73,7 +73,7 @@ def library_versions() -> dict[str, str]:
     return versions
 
 
-def build_manifest(run: dict[str, Any], parity: float, n_parameters: int) -> dict[str, Any]:
+def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph: str = "traced") -> dict[str, Any]:
     config = run["config"]
     metrics = run["test"]
     return {
@@ -83,6 +83,7 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int) -> dic
             "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(QUERY_FIELDS)]},
             "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": ["N", len(TIME_GRID), len(STATE_ORDER)]},
             "opset": OPSET,
+            "graph": graph,  # "folded" (mp_rbfn.training.learning.export's five kernels) or "traced"
         },
         "query_fields": list(QUERY_FIELDS),
         "time_grid_s": [round(float(t), 6) for t in TIME_GRID],
@@ -121,9 +122,8 @@ def publish_run(
     except FileNotFoundError:
         raise TrainingError(f"{run_dir}: no {METRICS_FILE}; train to the end first (mp-rbfn train)") from None
     model = load_model(run_dir / MODEL_FILE)
-    onnx_bytes = export_onnx(model)
-    parity = check_parity(model, onnx_bytes)
-    manifest = build_manifest(run, parity, model.n_parameters())
+    onnx_bytes, parity, graph = verified_export(model)
+    manifest = build_manifest(run, parity, model.n_parameters(), graph)
     if feasibility is not None:
         manifest["feasibility"] = {"model": feasibility[0], "version": feasibility[1]}
     published = publish(models_dir, name, onnx_bytes, manifest)
