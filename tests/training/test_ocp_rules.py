@@ -68,8 +68,10 @@ def test_the_path_bounds_at_every_node(ocp: JerkOptimalOcp) -> None:
 def test_the_path_bounds_follow_the_vehicle() -> None:
     from mp_rbfn.kernel.contract import VehicleParams
 
-    other = JerkOptimalOcp("ipopt", VehicleParams(delta_max_rad=0.5, v_max_m_s=20.0, a_min_m_s2=-8.0,
-                                                  j_long_max_m_s3=5.0, v_delta_max_rad_s=0.2, v_min_m_s=1.0))  # fmt: skip
+    vehicle = VehicleParams(
+        delta_max_rad=0.5, v_max_m_s=20.0, a_min_m_s2=-8.0, j_long_max_m_s3=5.0, v_delta_max_rad_s=0.2, v_min_m_s=1.0
+    )
+    other = JerkOptimalOcp("ipopt", vehicle)
     lbx, ubx = other.bounds(QUERY)
     ix, iu = other.state_index[1:-1], other.control_index
     assert (ubx[ix[:, IDELTA]] == 0.5).all() and (lbx[ix[:, IDELTA]] == -0.5).all()
@@ -113,7 +115,7 @@ def test_a_solve_reports_what_the_solver_did(ocp: JerkOptimalOcp) -> None:
     np.testing.assert_array_equal(sol.query, QUERY)
     np.testing.assert_allclose(sol.trajectory()[[0, -1]], [[0, 0, 15, 0.05, 0], [45, 2, sol.states[-1, IV], 0, 0.16]],
                                atol=1e-9)  # fmt: skip
-    warm = ocp.solve(QUERY + [0.0, 0.0, 0.5, 0.0, 0.0], warm_start=sol)
+    warm = ocp.solve(QUERY + np.array([0.0, 0.0, 0.5, 0.0, 0.0]), warm_start=sol)
     assert warm.attempt == "fatrop-warm" and warm.feasible and warm.iterations < sol.iterations + 5
     assert warm.states[-1, IX] == pytest.approx(45.5, abs=1e-7)
     ipopt = JerkOptimalOcp("ipopt", max_iter=100).solve(QUERY)
