@@ -26,6 +26,9 @@ x-server: &server
     dockerfile: docker/server.Dockerfile
   environment:
     MPRBFN_MODELS_DIR: /srv/models
+    # All of the container's interfaces (the server's own default is loopback); the ports below publish on the
+    # host's loopback only. To publish wider, set a bearer token (MPRBFN_AUTH_TOKEN) and, ideally, TLS.
+    MPRBFN_HOST: 0.0.0.0
     # onnxruntime threads: the CPU limit below (the default, os.cpu_count(), sees the host's cores).
     MPRBFN_THREADS: "2"
   volumes:
@@ -60,8 +63,8 @@ services:
   server:
     <<: *server
     ports:
-      - "8000:8000"    # REST, /docs, /metrics, /v2
-      - "50051:50051"  # gRPC
+      - "127.0.0.1:8000:8000"    # REST, /docs, /metrics, /v2
+      - "127.0.0.1:50051:50051"  # gRPC
     deploy:
       resources:
         limits: *server-limits
@@ -146,8 +149,8 @@ services:
     image: nginx:1.28-alpine
     profiles: [scale]
     ports:
-      - "8080:8000"    # REST, round-robin over the replicas
-      - "50052:50051"  # gRPC (HTTP/2, grpc_pass)
+      - "127.0.0.1:8080:8000"    # REST, round-robin over the replicas
+      - "127.0.0.1:50052:50051"  # gRPC (HTTP/2, grpc_pass)
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
     depends_on:

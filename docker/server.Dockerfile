@@ -3,8 +3,9 @@
 # FastAPI, gRPC: no torch, no casadi) and the repository's default model. Build from the repository root:
 #
 #   docker build -f docker/server.Dockerfile -t mp-rbfn-server .
-#   docker run --rm -p 8000:8000 -p 50051:50051 mp-rbfn-server                 # flags may follow: --threads 2
-#   docker run --rm -p 8000:8000 -p 50051:50051 -v "$PWD/models:/srv/models:ro" mp-rbfn-server   # your registry
+#   docker run --rm -p 127.0.0.1:8000:8000 -p 127.0.0.1:50051:50051 mp-rbfn-server   # flags may follow: --threads 2
+#   docker run --rm -p 127.0.0.1:8000:8000 -p 127.0.0.1:50051:50051 -v "$PWD/models:/srv/models:ro" mp-rbfn-server
+#   docker run --rm -p 8000:8000 -p 50051:50051 -e MPRBFN_AUTH_TOKEN=... mp-rbfn-server     # all interfaces: a token
 #
 # Every `mp-rbfn serve` flag is also an environment variable MPRBFN_<FLAG> (mp_rbfn/service/settings.py).
 
@@ -53,10 +54,13 @@ COPY --from=builder /opt/venv /opt/venv
 # the first time; a bind mount hides it.
 COPY --chown=10001:10001 models/ /srv/models/
 
+# The server binds loopback by default; in a container it must listen on the container's interfaces (what
+# reaches them is the publisher's choice: docker run -p 127.0.0.1:8000:8000, compose's ports).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    MPRBFN_MODELS_DIR=/srv/models
+    MPRBFN_MODELS_DIR=/srv/models \
+    MPRBFN_HOST=0.0.0.0
 VOLUME ["/srv/models"]
 WORKDIR /home/mprbfn
 USER 10001:10001

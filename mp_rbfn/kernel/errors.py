@@ -71,6 +71,13 @@ class UnsupportedMediaTypeError(MpRbfnError):
     grpc_code = "INVALID_ARGUMENT"
 
 
+class UnauthenticatedError(MpRbfnError):
+    """A request without the bearer token the server requires (or with another one)."""
+
+    http_status = 401
+    grpc_code = "UNAUTHENTICATED"
+
+
 class ServerShuttingDownError(MpRbfnError):
     """The server is draining and accepts no new work."""
 

@@ -75,6 +75,11 @@ def register(sub: Any) -> None:
         "--version", type=int, default=None, help="pin a version (default: the model's default, promoted or newest)"
     )
     predict.add_argument("--json", action="store_true", help="print the single query's answer as JSON")
+    predict.add_argument(
+        "--token-file", type=Path, default=None,
+        help="a file holding the server's bearer token (default: the environment's MPRBFN_AUTH_TOKEN, if set)",
+    )  # fmt: skip
+    predict.add_argument("--root-cert", type=Path, default=None, help="PEM CA certificate to trust for an https URL")
     predict.set_defaults(handler=run_predict)
 
     promote = sub.add_parser(
@@ -116,6 +121,16 @@ def run_serve(args: argparse.Namespace) -> int:
     return server.main(settings)
 
 
+def _client_token(token_file: Path | None) -> str | None:
+    """The bearer token a client sends: the file's first line, else MPRBFN_AUTH_TOKEN, else none."""
+    import os
+
+    if token_file is not None:
+        lines = token_file.read_text().splitlines()
+        return lines[0].strip() if lines else None
+    return os.environ.get("MPRBFN_AUTH_TOKEN") or None
+
+
 def run_predict(args: argparse.Namespace) -> int:
     import logging
 
@@ -138,7 +153,7 @@ def run_predict(args: argparse.Namespace) -> int:
         raise InvalidQueryError(f"a query is 5 numbers (V0 DELTA0 XF YF THETAF), got {len(args.query)}")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # no INFO line per request
     try:
-        with RestClient(args.url) as client:
+        with RestClient(args.url, token=_client_token(args.token_file), root_cert=args.root_cert) as client:
             result = client.predict(queries, model=args.model, version=args.version)
     except httpx.TransportError as exc:
         raise ServerUnreachableError(

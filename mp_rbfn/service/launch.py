@@ -9,7 +9,7 @@ Used by the service tests and by ``mp-rbfn demo`` when no running server is give
         server.stop()
 
 Both ports are 0 (the OS picks free ones); the addresses are parsed from the server's log line
-``serving REST on http://H:P and gRPC on H:P``. The server's log (stderr) is kept in ``log``.
+``serving REST on http[s]://H:P and gRPC on H:P``. The server's log (stderr) is kept in ``log``.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-_READY = re.compile(r"serving REST on http://([\d.]+):(\d+) and gRPC on ([\d.]+):(\d+)")
+_READY = re.compile(r"serving REST on (https?)://([\d.]+):(\d+) and gRPC on ([\d.]+):(\d+)")
 
 # Loopback, free ports, one onnxruntime thread, a fast registry poll; later flags override these.
 DEFAULT_FLAGS: tuple[str, ...] = (
@@ -95,4 +95,4 @@ def start_server(
             raise RuntimeError("server did not start:\n" + "".join(lines))
         time.sleep(0.05)
     m = found[0]
-    return ServerProcess(proc, f"http://{m[1]}:{m[2]}", f"{m[3]}:{m[4]}", lines)
+    return ServerProcess(proc, f"{m[1]}://{m[2]}:{m[3]}", f"{m[4]}:{m[5]}", lines)

@@ -15,9 +15,11 @@ import socket
 from collections.abc import Generator
 
 import uvicorn
+from starlette.types import ASGIApp
 
 from mp_rbfn.service.core.dataplane import InferenceCore
 from mp_rbfn.service.settings import ServeSettings
+from mp_rbfn.service.transports.auth import BearerAuth
 from mp_rbfn.service.transports.rest import BodyLimit, create_app
 
 log = logging.getLogger(__name__)
@@ -38,7 +40,11 @@ def _listen(host: str, port: int) -> socket.socket:
     # Accepted sockets inherit TCP_NODELAY (Linux): without it a response sent in two writes (headers, body)
     # waits for the client's delayed ACK, ~40 ms per small request (docs/benchmarks.md, "Service").
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    sock.bind((host, port))
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"cannot listen for REST on {host}:{port}: {exc.strerror or exc}") from None
     sock.listen(2048)
     sock.setblocking(False)
     return sock
@@ -51,11 +57,14 @@ async def run(settings: ServeSettings) -> int:
     await core.start()
     if not core.describe_models():
         log.warning("no model could be loaded from %s; waiting for one to be published", settings.models_dir)
-    app = BodyLimit(create_app(core), settings.max_body_bytes)
+    app: ASGIApp = BodyLimit(create_app(core), settings.max_body_bytes)
+    if settings.token:
+        app = BearerAuth(app, settings.token)  # outside the body limit: refused before any body is read
     sock = _listen(settings.host, settings.http_port)
     config = uvicorn.Config(
         app, lifespan="off", access_log=False, log_config=None,
         timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None, timeout_keep_alive=30,
+        ssl_certfile=settings.tls_cert, ssl_keyfile=settings.tls_key,
     )  # fmt: skip
     http = _Uvicorn(config)
     grpc_server, grpc_port = await start_grpc_server(core, settings)
@@ -67,7 +76,9 @@ async def run(settings: ServeSettings) -> int:
     while not http.started and not http_task.done():
         await asyncio.sleep(0.01)
     http_port = sock.getsockname()[1]
-    log.info("serving REST on http://%s:%d and gRPC on %s:%d", settings.host, http_port, settings.host, grpc_port)
+    scheme = "https" if settings.tls else "http"
+    log.info("serving REST on %s://%s:%d and gRPC on %s:%d", scheme, settings.host, http_port, settings.host, grpc_port)
+    _log_access(settings)
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait({http_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
     log.info("shutting down: no new requests, %.0f s for in-flight ones", settings.shutdown_grace_s)
@@ -78,6 +89,17 @@ async def run(settings: ServeSettings) -> int:
     stopper.cancel()
     log.info("stopped")
     return 0
+
+
+def _log_access(settings: ServeSettings) -> None:
+    log.info(
+        "access: TLS %s, bearer token %s, gRPC reflection %s, /docs %s", "on" if settings.tls else "off",
+        "required (health open)" if settings.token else "off", "on" if settings.grpc_reflection else "off",
+        "on" if settings.docs else "off",
+    )  # fmt: skip
+    loopback = settings.host in ("localhost", "::1") or settings.host.startswith("127.")
+    if not loopback and not settings.token:
+        log.warning("listening on %s without a bearer token: anyone who reaches it may use it", settings.host)
 
 
 def main(settings: ServeSettings) -> int:

@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, PrivateAttr, SecretStr, ValidationError, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
@@ -18,6 +18,7 @@ from mp_rbfn.kernel.errors import SettingsError
 
 class ServeSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MPRBFN_", extra="forbid")
+    _token: str | None = PrivateAttr(None)
 
     models_dir: Path = Field(REPO_MODELS_DIR, description="the model registry: <dir>/<name>/<version>/")
     default_model: str = Field("mp-rbfn", description="the model of requests that name none")
@@ -26,9 +27,21 @@ class ServeSettings(BaseSettings):
         description="the feasibility classifier (p_feasible) of trajectory versions whose manifest pins none; "
         "'' for none",
     )
-    host: str = Field("0.0.0.0", description="interface to listen on (both servers)")
+    host: str = Field(
+        "127.0.0.1", description="interface to listen on (both servers); loopback unless told (containers: 0.0.0.0)"
+    )
     http_port: int = Field(8000, ge=0, le=65535, description="REST port (0: pick a free one)")
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: pick a free one)")
+    # Access: with a token every REST request and gRPC call but health needs "Authorization: Bearer <token>".
+    auth_token: SecretStr | None = Field(
+        None, description="bearer token required on every route but health (a flag shows in ps: prefer the "
+        "environment or --auth-token-file)",
+    )  # fmt: skip
+    auth_token_file: Path | None = Field(None, description="file holding the bearer token (its first line)")
+    tls_cert: Path | None = Field(None, description="PEM certificate (chain): TLS on REST and gRPC, with --tls-key")
+    tls_key: Path | None = Field(None, description="PEM private key of --tls-cert")
+    grpc_reflection: bool = Field(True, description="serve gRPC server reflection")
+    docs: bool = Field(True, description="serve /docs, /redoc and /openapi.json")
     threads: int = Field(max(1, os.cpu_count() or 1), ge=1, le=256, description="onnxruntime intra-op threads")
     runners: int = Field(1, ge=1, le=64, description="concurrent onnxruntime calls per model version")
     # Off by default: on 2 cores it gave no consistent gain for 50-query requests (docs/benchmarks.md, "Service").
@@ -47,6 +60,33 @@ class ServeSettings(BaseSettings):
         if self.http_port and self.http_port == self.grpc_port:
             raise ValueError(f"http_port and grpc_port are both {self.http_port}")
         return self
+
+    @model_validator(mode="after")
+    def _access(self) -> ServeSettings:
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together (TLS needs both)")
+        for path in (self.tls_cert, self.tls_key, self.auth_token_file):
+            if path is not None and not path.is_file():
+                raise ValueError(f"{path} is not a readable file")
+        if self.auth_token is not None and self.auth_token_file is not None:
+            raise ValueError("give auth_token or auth_token_file, not both")
+        if self.auth_token_file is not None:
+            lines = self.auth_token_file.read_text().splitlines()
+            self._token = lines[0].strip() if lines else ""
+        elif self.auth_token is not None:
+            self._token = self.auth_token.get_secret_value().strip()
+        if self._token is not None and len(self._token) < 16:
+            raise ValueError("the bearer token must be at least 16 characters")
+        return self
+
+    @property
+    def token(self) -> str | None:
+        """The bearer token clients must send (from auth_token or auth_token_file), None: no authentication."""
+        return self._token
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
 
     @property
     def max_body_bytes(self) -> int:

@@ -124,11 +124,18 @@ def test_the_servers_follow_the_settings_defaults(
     assert svc["restart"] == "unless-stopped"
     limits = svc["deploy"]["resources"]["limits"]
     assert float(limits["cpus"]) > 0 and re.fullmatch(r"\d+[kKmMgG]?[bB]?", str(limits["memory"]))
+    assert settings.host == "0.0.0.0"  # the container's interfaces; what reaches them is the ports' choice
     if name == "server":
-        published = {tuple(map(int, p.split(":"))) for p in svc["ports"]}
-        assert published == {(HTTP_PORT, HTTP_PORT), (GRPC_PORT, GRPC_PORT)}
+        published = {_published(p) for p in svc["ports"]}
+        assert published == {("127.0.0.1", HTTP_PORT, HTTP_PORT), ("127.0.0.1", GRPC_PORT, GRPC_PORT)}
     else:
         assert "ports" not in svc and "container_name" not in svc and svc["deploy"]["replicas"] >= 2
+
+
+def _published(port: str) -> tuple[str, int, int]:
+    """A compose port mapping "[HOST_IP:]HOST:CONTAINER" as (host ip, "" for all interfaces, host, container)."""
+    *ip, host, container = port.split(":")
+    return (ip[0] if ip else "", int(host), int(container))
 
 
 def test_nginx_balances_http_and_grpc_over_the_replicas(compose: dict[str, Any]) -> None:
@@ -140,7 +147,8 @@ def test_nginx_balances_http_and_grpc_over_the_replicas(compose: dict[str, Any])
     conf = re.sub(r"#.*", "", conf)
     listens = set(map(int, re.findall(r"\blisten\s+(\d+)", conf)))
     assert listens == {HTTP_PORT, GRPC_PORT}
-    assert {int(p.split(":")[1]) for p in nginx["ports"]} == listens
+    assert {_published(p)[2] for p in nginx["ports"]} == listens
+    assert {_published(p)[0] for p in nginx["ports"]} == {"127.0.0.1"}  # the host's loopback only
     assert set(re.findall(r"\bserver\s+server-replica:(\d+)", conf)) == {str(HTTP_PORT), str(GRPC_PORT)}
     assert re.search(r"grpc_pass\s+grpc://", conf) and re.search(r"\bhttp2\s+on;", conf)
     body_mb = int(re.search(r"client_max_body_size\s+(\d+)m;", conf).group(1))  # type: ignore[union-attr]

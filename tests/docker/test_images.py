@@ -70,6 +70,8 @@ def test_both_images_run_as_the_same_non_root_user_with_the_default_model(path: 
     copy = next(n for n, i in enumerate(final) if i.keyword == "COPY" and "/srv/models" in i.args)
     assert copy < volume  # content of a VOLUME is fixed where it is declared
     assert env_of(final)["MPRBFN_MODELS_DIR"] == "/srv/models" and "/srv/models" in exec_form(only(final, "VOLUME"))
+    if path == SERVER_DOCKERFILE:  # the server's default is loopback; its image sets its own bind
+        assert env_of(final)["MPRBFN_HOST"] == "0.0.0.0"
     assert any(i.keyword == "COPY" and i.args == "--from=builder /opt/venv /opt/venv" for i in final)
     assert env_of(final)["PATH"].startswith("/opt/venv/bin:")
     assert (ROOT / "models").is_dir() and list((ROOT / "models").glob("*/*/manifest.json")), "no default model"

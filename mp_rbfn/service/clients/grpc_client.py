@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import queue
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -36,6 +37,22 @@ _CODE_NAMES = {code.value[0]: code.name for code in grpc.StatusCode}
 def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, int]]:
     """The server's limits mirrored: send what it receives at most, receive any size (large answers)."""
     return [("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", -1)]
+
+
+def open_channel(
+    target: str, options: list[tuple[str, int]], root_cert: str | Path | None = None, tls: bool = False
+) -> grpc.Channel:
+    """A channel to ``target``: TLS trusting ``root_cert`` (a PEM file) or, with ``tls``, the system's CAs;
+    else plaintext."""
+    if root_cert is None and not tls:
+        return grpc.insecure_channel(target, options=options)
+    roots = Path(root_cert).read_bytes() if root_cert is not None else None
+    return grpc.secure_channel(target, grpc.ssl_channel_credentials(root_certificates=roots), options=options)
+
+
+def auth_metadata(token: str | None) -> tuple[tuple[str, str], ...] | None:
+    """The call metadata that carries a bearer token (None without one)."""
+    return (("authorization", f"Bearer {token}"),) if token else None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -121,8 +138,11 @@ class GrpcClient:
     """The domain API (``mprbfn.v1.MotionPrimitives``) over one channel, numpy in and out.
 
     ``target``: HOST:PORT; ``timeout_s``: the deadline of each unary call; ``max_message_bytes``: the largest
-    request sent (the server's --max-body-mb). For a planner that replans in a loop, ``stream()`` opens one
-    long-lived bidirectional stream (the lowest latency per step; see ``docs/planner-guide.md``).
+    request sent (the server's --max-body-mb); ``token``: the bearer token of a server started with one (sent
+    as ``authorization`` metadata on every call); ``root_cert``: a PEM file of the CA (or the self-signed
+    certificate) to trust: the channel uses TLS; ``tls``: TLS with the system's CAs. For a planner that replans in
+    a loop, ``stream()`` opens one long-lived bidirectional stream (the lowest latency per step; see
+    ``docs/planner-guide.md``).
 
     >>> with GrpcClient("localhost:50051") as c:
     ...     r = c.predict([10, 0, 30, 2, 0.16])            # one flat query, or [N, 5], or dicts
@@ -135,10 +155,14 @@ class GrpcClient:
         target: str = "localhost:50051",
         timeout_s: float = 30.0,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        token: str | None = None,
+        root_cert: str | Path | None = None,
+        tls: bool = False,
     ) -> None:
-        self._channel = grpc.insecure_channel(target, options=channel_options(max_message_bytes))
+        self._channel = open_channel(target, channel_options(max_message_bytes), root_cert, tls)
         self._stub = mpgrpc.MotionPrimitivesStub(self._channel)
         self.timeout_s = timeout_s
+        self._metadata = auth_metadata(token)
 
     def __enter__(self) -> GrpcClient:
         return self
@@ -160,7 +184,8 @@ class GrpcClient:
         """Trajectories for ``queries``; the arguments are ``RestClient.predict``'s."""
         request = predict_request(queries, model, version, origin, strict)
         try:
-            return trajectories_of(self._stub.Predict(request, timeout=self.timeout_s), with_queries=False)
+            answer = self._stub.Predict(request, timeout=self.timeout_s, metadata=self._metadata)
+            return trajectories_of(answer, with_queries=False)
         except grpc.RpcError as exc:
             raise _error(exc) from None
 
@@ -180,13 +205,14 @@ class GrpcClient:
         """The candidate grid at (v0, delta0); the arguments are ``RestClient.grid``'s."""
         request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
         try:
-            return trajectories_of(self._stub.PredictGrid(request, timeout=self.timeout_s), with_queries=True)
+            answer = self._stub.PredictGrid(request, timeout=self.timeout_s, metadata=self._metadata)
+            return trajectories_of(answer, with_queries=True)
         except grpc.RpcError as exc:
             raise _error(exc) from None
 
     def stream(self, timeout_s: float | None = None) -> PredictStream:
         """A streaming session (a context manager); ``timeout_s`` bounds the whole stream (default: none)."""
-        return PredictStream(self._stub, timeout_s)
+        return PredictStream(self._stub, timeout_s, self._metadata)
 
 
 class PredictStream:
@@ -196,12 +222,17 @@ class PredictStream:
     request_id of each answer is still checked. Not thread-safe: one session per thread.
     """
 
-    def __init__(self, stub: mpgrpc.MotionPrimitivesStub, timeout_s: float | None = None) -> None:
+    def __init__(
+        self,
+        stub: mpgrpc.MotionPrimitivesStub,
+        timeout_s: float | None = None,
+        metadata: tuple[tuple[str, str], ...] | None = None,
+    ) -> None:
         # grpc reads the request iterator on its own thread; a queue hands it one request at a time and
         # None ends the request stream (the client's half-close).
         self._requests: queue.Queue[mppb.StreamRequest | None] = queue.Queue()
         self._responses: Iterator[mppb.StreamResponse] = stub.PredictStream(
-            iter(self._requests.get, None), timeout=timeout_s
+            iter(self._requests.get, None), timeout=timeout_s, metadata=metadata
         )
         self._ids = itertools.count(1)
         self._closed = False

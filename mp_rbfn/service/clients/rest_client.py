@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -81,9 +82,12 @@ def origin_dict(origin: tuple[float, float, float] | None) -> dict[str, float] |
 class RestClient:
     """The REST API (``/v1``) with numpy in and out.
 
-    ``url``: the server's base URL; ``timeout_s``: per request; ``binary_threshold``: batches of at least this
-    many queries travel as raw float32 instead of JSON. Answers always come back as raw float32. A server
-    error raises ``ServiceError(status, message)``; a server that is not there raises ``httpx.ConnectError``.
+    ``url``: the server's base URL (``https://`` for a server with TLS); ``timeout_s``: per request;
+    ``binary_threshold``: batches of at least this many queries travel as raw float32 instead of JSON;
+    ``token``: the bearer token of a server started with one; ``root_cert``: a PEM file of the CA (or the
+    self-signed certificate) to trust for ``https://`` (default: the system's CAs). Answers always come back as
+    raw float32. A server error raises ``ServiceError(status, message)`` (401: no or a wrong token); a server that
+    is not there raises ``httpx.ConnectError``.
 
     >>> with RestClient("http://localhost:8000") as c:
     ...     r = c.predict([10, 0, 30, 2, 0.16])              # one flat query, or [N, 5], or dicts
@@ -91,10 +95,23 @@ class RestClient:
     ...     fan = c.grid(v0=15, delta0=0.02, feasible_only=True, origin=(100.0, -3.5, 0.1))
     """
 
-    def __init__(self, url: str = "http://localhost:8000", timeout_s: float = 30.0, binary_threshold: int = 256):
+    def __init__(
+        self,
+        url: str = "http://localhost:8000",
+        timeout_s: float = 30.0,
+        binary_threshold: int = 256,
+        token: str | None = None,
+        root_cert: str | Path | None = None,
+    ) -> None:
+        import ssl
+
         import httpx
 
-        self._http = httpx.Client(base_url=url, timeout=timeout_s)
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        verify: ssl.SSLContext | bool = True
+        if root_cert is not None:
+            verify = ssl.create_default_context(cafile=str(root_cert))
+        self._http = httpx.Client(base_url=url, timeout=timeout_s, headers=headers, verify=verify)
         self.binary_threshold = binary_threshold
 
     def __enter__(self) -> RestClient:

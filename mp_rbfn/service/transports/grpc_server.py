@@ -50,6 +50,7 @@ from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
 from mp_rbfn.service.grpc_gen.inference import model_config_pb2 as configpb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.settings import ServeSettings
+from mp_rbfn.service.transports.auth import GrpcBearerAuth
 
 log = logging.getLogger(__name__)
 
@@ -380,12 +381,14 @@ _HEALTH: weakref.WeakKeyDictionary[Any, HealthReporter] = weakref.WeakKeyDiction
 
 async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tuple[grpc.aio.Server, int]:
     """Serve all four services on settings.host:settings.grpc_port; returns the server and the bound port."""
+    token = settings.token
     server = grpc.aio.server(
+        interceptors=[GrpcBearerAuth(token)] if token else None,  # health stays open (transports/auth.py)
         options=[
             ("grpc.max_receive_message_length", settings.max_body_bytes),
             ("grpc.max_send_message_length", -1),  # a 100 000-query answer is 62 MB: never refuse our own reply
             ("grpc.so_reuseport", 0),  # a port already in use is an error, not a second server sharing it
-        ]
+        ],
     )
     server.add_generic_rpc_handlers(
         (
@@ -399,16 +402,31 @@ async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tup
     # pool, so copy them over to have every listed service describable.
     add_file(health_pb2.DESCRIPTOR)
     add_file(reflection_pb2.DESCRIPTOR)
-    reflection.enable_server_reflection(SERVICES, server, pool=POOL)
+    if settings.grpc_reflection:
+        reflection.enable_server_reflection(SERVICES, server, pool=POOL)
     address = f"{settings.host}:{settings.grpc_port}"
-    try:
-        port = server.add_insecure_port(address)
-    except RuntimeError as exc:
-        raise OSError(f"cannot listen for gRPC on {address}: {exc}") from None
+    port = _bind(server, address, settings)
+    if port is None:
+        # Stopped and dropped here: a server left to the traceback's frames is finalized after the event loop
+        # closed, which printed a stray "Error in sys.excepthook" at exit.
+        await server.stop(None)
+        del server
+        raise OSError(f"cannot listen for gRPC on {address}: the address is in use or not available")
     await reporter.start()  # before the first call: the stock servicer starts out reporting "" SERVING
     await server.start()
     _HEALTH[server] = reporter
     return server, port
+
+
+def _bind(server: grpc.aio.Server, address: str, settings: ServeSettings) -> int | None:
+    """The port bound at ``address`` (TLS with settings' certificate and key), None if it cannot be bound."""
+    try:
+        if settings.tls_cert is not None and settings.tls_key is not None:
+            pair = (settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())
+            return int(server.add_secure_port(address, grpc.ssl_server_credentials([pair])))
+        return int(server.add_insecure_port(address))
+    except RuntimeError:
+        return None
 
 
 async def stop_grpc_server(server: grpc.aio.Server, grace_s: float) -> None:

@@ -278,7 +278,7 @@ def create_app(core: InferenceCore) -> FastAPI:
     # 307 to it); a path with a trailing slash is a 404 like any unknown path.
     app = FastAPI(
         title="mp-rbfn", version=__version__, description=API_DESCRIPTION, docs_url=None, redoc_url=None,
-        redirect_slashes=False,
+        redirect_slashes=False, openapi_url="/openapi.json" if core.settings.docs else None,
     )  # fmt: skip
     app.openapi = lambda: app.openapi_schema or _cache_openapi(app)  # type: ignore[method-assign]
 
@@ -379,7 +379,8 @@ def create_app(core: InferenceCore) -> FastAPI:
     async def metrics() -> Response:
         return Response(core.metrics.exposition(), media_type=core.metrics.content_type)
 
-    _register_docs(app)
+    if core.settings.docs:  # --no-docs: no /docs, /redoc, /openapi.json
+        _register_docs(app)
     register_v2_routes(app, core)
     return app
 
