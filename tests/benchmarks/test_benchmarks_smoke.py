@@ -21,6 +21,8 @@ RATIO = re.compile(r"\d+\.\d+x")
 EXPECTED: dict[str, list[str]] = {
     "bench_inference": ["| trajectories | threads | ort median", "| 50 | 1 |", "| 1,000 | 2 |", "ort/torch", "ort/gemm",
                         "Fixed cost of a call", "onnxruntime's profile"],
+    "bench_graph": ["| trajectories | threads | traced | folded |", "| 50 | 1 |", "| 1,000 | 2 |",
+                    "best folded / gemm (ort)", "Target: folded 1,000 queries"],
     "bench_spinning": ["`session.intra_op.allow_spinning`", "| 1 (default, the server's) |", "| 0 |",
                        "Spinning on / off"],
     "bench_serialisation": ["| JSON: server encode (orjson numpy) |", "| raw: server decode", "| gRPC: client decode",
