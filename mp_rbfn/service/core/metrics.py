@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
@@ -59,6 +61,12 @@ class Metrics:
             "mprbfn_grid_dropped_total", "Grid queries dropped by feasible_only, by reason",
             ("model", "version", "reason"), registry=self.registry,
         )  # fmt: skip
+
+    def forget(self, model: str) -> None:
+        """Drop a vanished model's newest and default version gauges (a stale value would still be scraped)."""
+        for gauge in (self.newest_version, self.default_version):
+            with contextlib.suppress(KeyError):
+                gauge.remove(model)
 
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

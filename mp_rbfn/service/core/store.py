@@ -101,6 +101,12 @@ class ModelStore:
                         changed = True
                 if loaded:
                     new[name] = loaded
+            gone = sorted(set(current) - set(new))
+            for name in gone:
+                log.warning(
+                    "model %s is gone from the registry: versions %s unloaded; requests for it now get 404",
+                    name, sorted(current[name]),
+                )  # fmt: skip
             changed |= set(new) != set(current)
             defaults = self._read_defaults(new)
             if changed or defaults != self._defaults:
@@ -109,6 +115,9 @@ class ModelStore:
                     if before is None or (before.version, before.why) != (default.version, default.why):
                         log.info("default of %s: version %d (%s)", name, default.version, default.why)
                 self._snapshot, self._defaults = new, defaults  # the atomic switch (one bytecode each)
+                for name in gone:  # no stale gauges: nothing loaded, no newest or default version
+                    self.metrics.loaded_versions.labels(name).set(0)
+                    self.metrics.forget(name)
                 for name, versions in new.items():
                     self.metrics.loaded_versions.labels(name).set(len(versions))
                     self.metrics.newest_version.labels(name).set(max(versions))

@@ -21,6 +21,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mp_rbfn import __version__
@@ -292,6 +293,13 @@ def create_app(core: InferenceCore) -> FastAPI:
         log.error("internal error on %s %s", request.method, request.url.path, exc_info=exc)
         return JSONResponse({"error": "internal server error (logged)"}, status_code=500)
 
+    @app.exception_handler(ClientDisconnect)
+    async def _gone(request: Request, exc: ClientDisconnect) -> Response:
+        # The client closed the connection before its body arrived: nobody reads an answer, and it is no bug.
+        core.metrics.failures.labels("rest", "disconnected").inc()
+        log.info("client %s went away during %s %s; dropped", _peer(request), request.method, request.url.path)
+        return Response(status_code=400)
+
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         # The router's own 404 / 405 (and any HTTPException): {"error": ...} like every other error.
@@ -383,6 +391,11 @@ def create_app(core: InferenceCore) -> FastAPI:
         _register_docs(app)
     register_v2_routes(app, core)
     return app
+
+
+def _peer(request: Request) -> str:
+    client = request.client
+    return f"{client.host}:{client.port}" if client else "?"
 
 
 def _cache_openapi(app: FastAPI) -> dict[str, Any]:
