@@ -9,7 +9,9 @@ uninterrupted one (the manifest's content hash says so).
 
 Workers are local processes (``concurrent.futures.ProcessPoolExecutor``) or a Dask cluster
 (``distributed.Client(...).get_executor()``): both are ``concurrent.futures.Executor``s, so the same
-code drives them.
+code drives them. Local workers die with the coordinator, however it ends (SIGKILL and SIGTERM included):
+each asks the kernel for SIGKILL when its parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``) and also watches
+its parent from a thread (other systems), so a killed run leaves no solver running beside the resumed one.
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ from __future__ import annotations
 import concurrent.futures as cf
 import json
 import logging
+import os
+import signal
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -277,8 +283,40 @@ def make_executor(workers: int, scheduler: str | None) -> Iterator[tuple[cf.Exec
     # spawn, not fork: a forked worker would inherit the run's lock and keep it after a killed run.
     import multiprocessing
 
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with cf.ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent,
+        initargs=(os.getpid(),),
+    ) as pool:  # fmt: skip
         yield pool, workers
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+_PARENT_POLL_S = 1.0
+
+
+def die_with_parent(parent: int) -> None:
+    """Run in each local worker at start: end this process when ``parent`` (the coordinator) is gone.
+
+    Linux: the kernel sends SIGKILL the moment the parent dies (``prctl(PR_SET_PDEATHSIG)``; a solve in C never
+    sees Python code run). Everywhere, a daemon thread polls the parent too. A parent already gone: exit now.
+    """
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import ctypes.util
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d); the worker watches its parent", ctypes.get_errno())
+    if os.getppid() != parent:  # the coordinator died before the line above took effect
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent,), name="watch-parent", daemon=True).start()
+
+
+def _watch_parent(parent: int) -> None:
+    while True:
+        time.sleep(_PARENT_POLL_S)
+        if os.getppid() != parent:
+            os.kill(os.getpid(), signal.SIGKILL)
 
 
 @dataclass
