@@ -26,15 +26,36 @@ MANIFEST = {
 }  # fmt: skip
 
 
-def _hammer(url: str, stop: threading.Event, results: list[tuple[int, int | None]], version: int | None) -> None:
+# One load thread's record: (outcome, version) per request in the order it sent them; outcome is the HTTP status
+# (200 for a gRPC answer) or the repr of the exception a request raised (a reset, a timeout, a gRPC error), so a
+# failing request is recorded and never kills its thread silently.
+Record = list[tuple[object, int | None]]
+
+
+def _hammer_rest(url: str, stop: threading.Event, out: Record, version: int | None) -> None:
     q = sample_queries(20).tolist()
     with httpx.Client(base_url=url, timeout=30) as client:
         while not stop.is_set():
             body: dict[str, object] = {"queries": q}
             if version is not None:
                 body["version"] = version
-            r = client.post("/v1/trajectories", json=body)
-            results.append((r.status_code, r.json().get("version")))
+            try:
+                r = client.post("/v1/trajectories", json=body)
+                out.append((r.status_code, r.json().get("version")))
+            except Exception as exc:  # recorded: the test fails on it
+                out.append((repr(exc), None))
+
+
+def _hammer_grpc(target: str, stop: threading.Event, out: Record, version: int | None) -> None:
+    from mp_rbfn.service.clients.grpc_client import GrpcClient
+
+    q = sample_queries(20)
+    with GrpcClient(target, timeout_s=30) as client:
+        while not stop.is_set():
+            try:
+                out.append((200, client.predict(q, version=version).version))
+            except Exception as exc:
+                out.append((repr(exc), None))
 
 
 def _wait_for(predicate: object, timeout: float = 20.0) -> None:
@@ -44,28 +65,43 @@ def _wait_for(predicate: object, timeout: float = 20.0) -> None:
         time.sleep(0.05)
 
 
-def test_a_new_version_is_picked_up_under_load_without_a_failed_request(tmp_path: Path) -> None:
+@pytest.mark.parametrize("flags", [(), ("--batching",)], ids=["plain", "batching"])
+def test_a_new_version_is_picked_up_under_load_without_a_failed_request(tmp_path: Path, flags: tuple[str]) -> None:
     publish_small(tmp_path, seed=1)
-    server = start_server(tmp_path)
+    server = start_server(tmp_path, *flags)
     try:
-        stop, results, pinned = threading.Event(), [], []
-        threads = [threading.Thread(target=_hammer, args=(server.http_url, stop, results, None)) for _ in range(4)]
-        threads.append(threading.Thread(target=_hammer, args=(server.http_url, stop, pinned, 1)))
+        stop = threading.Event()
+        loads: dict[str, Record] = {f"{kind}-{i}": [] for kind in ("rest", "grpc") for i in range(2)}
+        pinned: dict[str, Record] = {"rest-pinned": [], "grpc-pinned": []}
+        threads = []
+        for name, record in {**loads, **pinned}.items():
+            hammer = _hammer_rest if name.startswith("rest") else _hammer_grpc
+            target = server.http_url if name.startswith("rest") else server.grpc_target
+            version = 1 if name.endswith("pinned") else None
+            threads.append(threading.Thread(target=hammer, args=(target, stop, record, version), name=name))
         for t in threads:
             t.start()
-        _wait_for(lambda: len(results) > 50)
+        _wait_for(lambda: all(len(r) > 10 for r in loads.values()))
         publish_small(tmp_path, seed=2)
-        _wait_for(lambda: results and results[-1][1] == 2)
-        time.sleep(0.3)
+        # every unpinned load thread sees the new version, then keeps getting it
+        _wait_for(lambda: all(r and r[-1][1] == 2 for r in loads.values()))
+        counts = {name: len(r) for name, r in loads.items()}
+        _wait_for(lambda: all(len(r) >= counts[name] + 10 for name, r in loads.items()))
         stop.set()
         for t in threads:
-            t.join()
-        statuses = {s for s, _ in results + pinned}
-        assert statuses == {200}
-        versions = [v for _, v in results]
-        switch = versions.index(2)
-        assert set(versions[:switch]) == {1} and versions.count(2) >= 1
-        assert {v for _, v in pinned} == {1}  # a pinned version keeps answering
+            t.join(timeout=60)
+            assert not t.is_alive(), t.name
+        for name, record in {**loads, **pinned}.items():
+            outcomes = {outcome for outcome, _ in record}
+            assert outcomes == {200}, (name, outcomes - {200})
+        for name, record in loads.items():
+            versions = [v for _, v in record]
+            switch = versions.index(2)
+            # before the switch only version 1; after it, never version 1 again
+            assert set(versions[:switch]) == {1} and set(versions[switch:]) == {2}, name
+            assert len(versions) - switch >= 10, name
+        for name, record in pinned.items():
+            assert {v for _, v in record} == {1} and len(record) > 10, name  # a pinned version keeps answering
         assert "loaded model mp-rbfn version 2" in server.log_text()
     finally:
         assert server.stop() == 0
@@ -92,39 +128,55 @@ def test_a_version_that_fails_to_load_leaves_the_current_one_serving(tmp_path: P
         assert server.stop() == 0
 
 
-def test_sigterm_finishes_in_flight_requests_and_exits_zero(tmp_path: Path) -> None:
+def test_sigterm_finishes_in_flight_requests_refuses_new_ones_and_exits_zero(tmp_path: Path) -> None:
     publish_small(tmp_path, seed=1)
     server = start_server(tmp_path)
     q = sample_queries(20_000).tobytes()
-    half_sent, signal_sent = threading.Event(), threading.Event()
-    outcome: list[int] = []
+    half_sent, release = threading.Event(), threading.Event()
+    outcome: list[tuple[int, int]] = []  # (status, body length), asserted in the test's own thread
+    errors: list[str] = []
 
     def body() -> Iterator[bytes]:
-        # Half the body, then wait for SIGTERM: the request is certainly in flight when the signal arrives.
+        # Half the body, then wait until the test has checked the draining server: the request is certainly in
+        # flight when the signal arrives and still in flight while new requests are tried.
         yield q[: len(q) // 2]
         half_sent.set()
-        assert signal_sent.wait(timeout=30)
-        time.sleep(0.2)
+        release.wait(timeout=60)
         yield q[len(q) // 2 :]
 
     def in_flight_request() -> None:
         binary = {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
                   "Content-Length": str(len(q))}  # fmt: skip
-        r = httpx.post(f"{server.http_url}/v1/trajectories", content=body(), timeout=60, headers=binary)
-        outcome.append(r.status_code)
-        assert len(r.content) == 20_000 * (31 * 5 * 4 + 1 + 4 + 4)  # + in_domain, p_feasible, violation
+        try:
+            r = httpx.post(f"{server.http_url}/v1/trajectories", content=body(), timeout=60, headers=binary)
+            outcome.append((r.status_code, len(r.content)))
+        except Exception as exc:
+            errors.append(repr(exc))
 
     worker = threading.Thread(target=in_flight_request)
     worker.start()
-    assert half_sent.wait(timeout=30)
-    server.proc.send_signal(signal.SIGTERM)
-    signal_sent.set()
-    worker.join(timeout=60)
-    assert outcome == [200]
+    try:
+        assert half_sent.wait(timeout=30)
+        server.proc.send_signal(signal.SIGTERM)
+        _wait_for(lambda: "shutting down" in server.log_text())
+        # while the request above is still in flight (and the process alive), nothing new is accepted
+        assert server.proc.poll() is None
+        with pytest.raises(httpx.TransportError):
+            httpx.post(f"{server.http_url}/v1/trajectories", json={"queries": [[10, 0, 30, 0, 0]]}, timeout=5)
+        from mp_rbfn.service.clients.grpc_client import GrpcClient
+        from mp_rbfn.service.clients.rest_client import ServiceError
+
+        with GrpcClient(server.grpc_target, timeout_s=5) as client, pytest.raises(ServiceError) as refused:
+            client.predict([[10, 0, 30, 0, 0]])
+        assert refused.value.status in ("UNAVAILABLE", "DEADLINE_EXCEEDED", "CANCELLED"), refused.value
+        assert server.proc.poll() is None  # still draining the request in flight
+    finally:
+        release.set()
+        worker.join(timeout=60)
+    assert errors == []
+    assert outcome == [(200, 20_000 * (31 * 5 * 4 + 1 + 4 + 4))]  # trajectories + in_domain, p_feasible, violation
     assert server.proc.wait(timeout=60) == 0
-    assert "shutting down" in server.log_text() and "stopped" in server.log_text()
-    with pytest.raises(httpx.ConnectError):  # and it accepts nothing new
-        httpx.get(f"{server.http_url}/v2/health/live", timeout=5)
+    assert "stopped" in server.log_text()
 
 
 # ----------------------------------------------------------------------------------------------
