@@ -87,3 +87,17 @@ class ServerShuttingDownError(MpRbfnError):
 
 class SettingsError(MpRbfnError, ValueError):
     """Invalid server configuration (flags or environment), found at start."""
+
+
+class RequestTimeoutError(MpRbfnError):
+    """A client that did not send its request (headers or body) within the server's timeout."""
+
+    http_status = 408
+    grpc_code = "DEADLINE_EXCEEDED"
+
+
+class ServerBusyError(MpRbfnError):
+    """More requests at once than the server's concurrency limit: retry shortly."""
+
+    http_status = 503
+    grpc_code = "RESOURCE_EXHAUSTED"

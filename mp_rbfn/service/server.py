@@ -17,9 +17,12 @@ from collections.abc import Generator
 import uvicorn
 from starlette.types import ASGIApp
 
+from mp_rbfn.kernel.errors import SettingsError
 from mp_rbfn.service.core.dataplane import InferenceCore
+from mp_rbfn.service.core.memory import bound_heap
 from mp_rbfn.service.settings import ServeSettings
 from mp_rbfn.service.transports.auth import BearerAuth
+from mp_rbfn.service.transports.http_limits import RequestLimits, limited_h11
 from mp_rbfn.service.transports.rest import BodyLimit, create_app
 
 log = logging.getLogger(__name__)
@@ -53,6 +56,11 @@ def _listen(host: str, port: int) -> socket.socket:
 async def run(settings: ServeSettings) -> int:
     from mp_rbfn.service.transports.grpc_server import start_grpc_server, stop_grpc_server
 
+    if not settings.models_dir.is_dir() and not settings.wait_for_models:
+        raise SettingsError(
+            f"the models directory {settings.models_dir} does not exist; publish a model there, point "
+            "--models-dir at a registry, or pass --wait-for-models to start and wait for one"
+        )
     core = InferenceCore(settings)
     await core.start()
     if not core.describe_models():
@@ -60,10 +68,12 @@ async def run(settings: ServeSettings) -> int:
     app: ASGIApp = BodyLimit(create_app(core), settings.max_body_bytes)
     if settings.token:
         app = BearerAuth(app, settings.token)  # outside the body limit: refused before any body is read
+    app = RequestLimits(app, settings.max_concurrent_requests, settings.body_timeout_s)
     sock = _listen(settings.host, settings.http_port)
     config = uvicorn.Config(
         app, lifespan="off", access_log=False, log_config=None,
-        timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None, timeout_keep_alive=30,
+        timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None,
+        http=limited_h11(settings.max_connections, settings.header_timeout_s, settings.idle_timeout_s),
         ssl_certfile=settings.tls_cert, ssl_keyfile=settings.tls_key,
     )  # fmt: skip
     http = _Uvicorn(config)
@@ -104,4 +114,5 @@ def _log_access(settings: ServeSettings) -> None:
 
 def main(settings: ServeSettings) -> int:
     logging.getLogger().setLevel(settings.log_level.upper())
+    bound_heap()  # large request buffers go back to the system when freed (core/memory.py)
     return asyncio.run(run(settings))

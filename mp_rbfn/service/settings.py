@@ -53,6 +53,27 @@ class ServeSettings(BaseSettings):
     strict: bool = Field(False, description="reject queries outside the model's input domain by default")
     poll_interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="registry scan period for new versions")
     shutdown_grace_s: float = Field(30.0, ge=0.0, description="time in-flight requests get after SIGTERM")
+    # Memory and load: the limits a hostile or unlucky client would otherwise exhaust (docs/benchmarks.md, "Memory").
+    chunk_queries: int = Field(
+        8192, ge=1, description="most queries per onnxruntime call: larger batches run in chunks (bounds memory)"
+    )
+    max_loaded_versions: int = Field(
+        2, ge=0, description="versions of a model kept loaded besides its default (the most recently used); "
+        "others load when pinned, evicting the least recently used; 0: pinning another version is refused",
+    )  # fmt: skip
+    max_connections: int = Field(1000, ge=1, description="open REST connections; more are answered 503 and closed")
+    max_concurrent_requests: int = Field(
+        256, ge=1, description="REST requests and gRPC calls handled at once; more get 503 / RESOURCE_EXHAUSTED"
+    )
+    header_timeout_s: float = Field(10.0, gt=0.0, description="time a REST client has for a request's headers [s]")
+    body_timeout_s: float = Field(30.0, gt=0.0, description="time a REST client has for a request's body [s]")
+    idle_timeout_s: float = Field(30.0, gt=0.0, description="an idle REST keep-alive connection is closed after [s]")
+    grpc_keepalive_s: float = Field(60.0, gt=0.0, description="gRPC keepalive ping period of a connection [s]")
+    grpc_keepalive_timeout_s: float = Field(20.0, gt=0.0, description="a gRPC ping unanswered this long closes [s]")
+    grpc_max_idle_s: float = Field(300.0, gt=0.0, description="a gRPC connection without calls is closed after [s]")
+    wait_for_models: bool = Field(
+        False, description="start even if the models directory is missing (not ready until a model appears)"
+    )
     log_level: str = Field("info", pattern="^(debug|info|warning|error)$", description="log level")
 
     @model_validator(mode="after")

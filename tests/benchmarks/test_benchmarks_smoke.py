@@ -37,6 +37,7 @@ EXPECTED: dict[str, list[str]] = {
     "bench_ocp_fallback": ["| fixture feasible |", "| fixture 'infeasible' |", "| the issue's 4 grid queries |",
                            "| chain |", "Median per feasible solve, chain / baseline", "extra cost of the chain"],
     "bench_versions": ["| version | threads | queries | median [ms] | ratio to first |", "| mp-rbfn/1 | 2 | 500 |"],
+    "bench_load": ["| rest-binary | 1 |", "| rest-binary | 128 |", "| grpc-unary | 32 |", "req/s at concurrency 128"],
     "bench_generate": ["| feasible MPs |", "feasible MPs per second", "projected whole grid", "full-occupancy"],
 }  # fmt: skip
 

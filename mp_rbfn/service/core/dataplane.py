@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
+import functools
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -24,12 +26,20 @@ from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID, valida
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError, MpRbfnError, ServerShuttingDownError
 from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
+from mp_rbfn.service.core.memory import heap_trimmer
 from mp_rbfn.service.core.metrics import Metrics
 from mp_rbfn.service.core.sessions import FEASIBILITY, DynamicBatcher, LoadedModel
 from mp_rbfn.service.core.store import ModelStore
 from mp_rbfn.service.settings import ServeSettings
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+# Batches from this size on are checked, framed and (by the transports) decoded and encoded on a worker thread:
+# below it the thread hop (~0.1 ms) costs more than the work, above it the work would hold the event loop (a
+# 100 000-query batch held it for seconds, every other client and the health checks waited; issue 13).
+OFF_LOOP_ROWS = 2048
+_TRIM_ROUNDS = 3  # seconds after a large request in which the heap is trimmed, once a second (encoding ends later)
 
 
 @dataclass(frozen=True)
@@ -59,18 +69,25 @@ class InferenceCore:
         self.settings = settings
         self.metrics = metrics or Metrics()
         self.executor = cf.ThreadPoolExecutor(max_workers=settings.runners + 1, thread_name_prefix="ort")
-        self.store = ModelStore(settings.models_dir, settings.threads, self.metrics)
+        # Decoding, validation, grids and encoding of large requests: their own threads, so they never queue
+        # behind onnxruntime calls (nor those behind them).
+        self.codec = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="codec")
+        self.store = ModelStore(settings.models_dir, settings.threads, self.metrics, settings.chunk_queries)
         self.store.batcher_factory = self._make_batcher
-        self.stopping = False  # the transports stopped accepting: report not ready
+        # Set when the transports stop accepting: the server reports not ready and idle streams end.
+        self.closing = asyncio.Event()
         self.draining = False  # the core refuses new work
         self.in_flight = 0
         self._watcher: asyncio.Task[None] | None = None
+        self._trimmer: asyncio.Task[None] | None = None
+        self._trim_rounds = 0  # > 0: a large request ended recently, trim the heap
 
     # -- lifecycle --------------------------------------------------------------------------------
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         await loop.run_in_executor(self.executor, self.store.refresh)
         self._watcher = asyncio.create_task(self.store.watch(self.settings.poll_interval_s, self.executor))
+        self._trimmer = asyncio.create_task(self._trim_heap())
 
     async def drain(self, grace_s: float) -> None:
         """Refuse new work, wait up to ``grace_s`` for in-flight requests, stop the watcher."""
@@ -78,9 +95,44 @@ class InferenceCore:
         deadline = time.monotonic() + grace_s
         while self.in_flight and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
-        if self._watcher:
-            self._watcher.cancel()
+        for task in (self._watcher, self._trimmer):
+            if task:
+                task.cancel()
         self.executor.shutdown(wait=False)
+        self.codec.shutdown(wait=False)
+
+    async def off_loop(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` on a codec thread: for work on large requests that would otherwise hold the event loop."""
+        return await asyncio.get_running_loop().run_in_executor(self.codec, functools.partial(fn, *args))
+
+    async def _maybe_off_loop(self, rows: int, fn: Callable[..., T], *args: Any) -> T:
+        return await self.off_loop(fn, *args) if rows >= OFF_LOOP_ROWS else fn(*args)
+
+    def large_request_done(self) -> None:
+        """A request of at least ``chunk_queries`` ended: trim the heap over the next seconds."""
+        self._trim_rounds = _TRIM_ROUNDS
+
+    async def _trim_heap(self) -> None:
+        # Large buffers are unmapped when freed (core.memory.bound_heap); the many small ones of a large request
+        # (the rows of a JSON body, answer pieces) leave free heap pages, which malloc_trim hands back (a few ms, on
+        # a codec thread); only after large requests, so small ones never pay for it.
+        trim = heap_trimmer()
+        while trim is not None:
+            await asyncio.sleep(1.0)
+            if self._trim_rounds > 0:
+                self._trim_rounds -= 1
+                await self.off_loop(trim, 0)
+
+    @property
+    def stopping(self) -> bool:
+        return self.closing.is_set()
+
+    @stopping.setter
+    def stopping(self, value: bool) -> None:
+        if value:
+            self.closing.set()
+        else:
+            self.closing.clear()
 
     @property
     def ready(self) -> bool:
@@ -114,7 +166,7 @@ class InferenceCore:
         """Trajectories for a batch of queries [N, 5]; raises a domain error naming what is wrong."""
         with self._request(transport) as scope:
             loaded = self.store.get(model or self.settings.default_model, version)
-            batch = self._check(queries)
+            batch = await self._maybe_off_loop(_rows(queries), self._check, queries)
             result = await self._run(loaded, batch, origin, self.settings.strict if strict is None else strict)
             return scope.answered(result)
 
@@ -134,7 +186,7 @@ class InferenceCore:
         with self._request(transport) as scope:
             loaded = self.store.get(model or self.settings.default_model, version)
             validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
-            batch = spec.queries(loaded.domain, self.settings.max_queries)
+            batch = await self.off_loop(spec.queries, loaded.domain, self.settings.max_queries)
             if len(batch) == 0:
                 raise InvalidQueryError(
                     f"the grid for v0={spec.v0}, delta0={spec.delta0} has no point in the model's domain"
@@ -163,7 +215,7 @@ class InferenceCore:
     async def _run(
         self, loaded: LoadedModel, batch: np.ndarray, origin: Pose | None, strict: bool, feasible_only: bool = False
     ) -> Prediction:
-        in_domain = loaded.domain.contains(batch)
+        in_domain = await self._maybe_off_loop(len(batch), loaded.domain.contains, batch)
         if strict and not in_domain.all():
             bad = np.nonzero(~in_domain)[0]
             raise InvalidQueryError(
@@ -186,8 +238,7 @@ class InferenceCore:
         out = await self._trajectories(loaded, batch) if len(batch) else np.zeros((0, 31, 5), np.float32)
         if p_feasible is None:
             p_feasible = await loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
-        violation = await loop.run_in_executor(self.executor, kinematic_violation, out)
-        _check_finite(batch, out, violation)
+        violation = await self._maybe_off_loop(len(out), _checked_violation, batch, out, self.settings.chunk_queries)
         if feasible_only:
             keep = violation <= KINEMATIC_TOLERANCE
             dropped["kinematic_violation"] = int(len(batch) - keep.sum())
@@ -200,7 +251,7 @@ class InferenceCore:
                     out[keep],
                 )
         if origin is not None:
-            out = to_global(out if out.flags.writeable else out.copy(), origin)
+            out = await self._maybe_off_loop(len(out), to_global, out if out.flags.writeable else out.copy(), origin)
         labels = (loaded.name, str(loaded.version))
         self.metrics.trajectories.labels(*labels).inc(len(batch))
         self.metrics.request_size.labels(*labels).observe(len(batch))
@@ -302,6 +353,21 @@ class InferenceCore:
         }
 
 
+def _rows(queries: Any) -> int:
+    """The number of queries of a batch before it is validated (0 when that is not cheap to tell)."""
+    return len(queries) if isinstance(queries, np.ndarray | list | tuple) else 0
+
+
+def _checked_violation(batch: np.ndarray, trajectories: np.ndarray, chunk: int) -> np.ndarray:
+    """kinematic_violation in chunks of ``chunk`` trajectories (its float32 temporaries are ~10x the input: ~1 GB
+    for 100 000 at once), then the finiteness check."""
+    violation = np.empty(len(trajectories), dtype=np.float32)
+    for start in range(0, len(trajectories), chunk):
+        violation[start : start + chunk] = kinematic_violation(trajectories[start : start + chunk])
+    _check_finite(batch, trajectories, violation)
+    return violation
+
+
 def _check_finite(batch: np.ndarray, trajectories: np.ndarray, violation: np.ndarray) -> None:
     """An answer is finite or not given: a query far outside the domain (xf = 1e30) can overflow the network's
     float32 arithmetic, and NaN would go out as JSON null."""
@@ -323,9 +389,11 @@ class _RequestScope:
     def __enter__(self) -> _RequestScope:
         self.core.in_flight += 1
         self.start = time.perf_counter()
+        self.rows = 0
         return self
 
     def answered(self, result: Prediction) -> Prediction:
+        self.rows = len(result.queries)
         labels = (result.model, str(result.version), self.transport)
         self.core.metrics.requests.labels(*labels).inc()
         self.core.metrics.latency.labels(*labels).observe(time.perf_counter() - self.start)
@@ -333,6 +401,8 @@ class _RequestScope:
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
         self.core.in_flight -= 1
+        if self.rows >= self.core.settings.chunk_queries:
+            self.core.large_request_done()
         metrics = self.core.metrics
         if exc is None:
             return

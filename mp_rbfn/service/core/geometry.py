@@ -20,6 +20,7 @@ from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
 
 _GRID = SamplingGrid()
 _EPS = 1e-6
+_GRID_SLAB = 65_536  # grid points built and filtered at a time (~6 MB of float64 temporaries)
 _MAX_STEPS = 1e15  # per range: far above any limit on queries, far below where floats stop counting
 
 
@@ -174,16 +175,30 @@ class GridSpec:
         total = int(np.prod([float(r.count(name)) for name, r in ranges.items()]))
         if total > 50 * max_queries:  # counted before anything is allocated
             raise BatchTooLargeError(f"the grid has {total} points; narrow the ranges (limit {max_queries} queries)")
-        xf, yf, thetaf = (r.values(name) for name, r in ranges.items())
-        gx, gy, gt = np.meshgrid(xf, yf, thetaf, indexing="ij")
-        q = np.empty((total, 5), dtype=np.float32)
-        q[:, 0], q[:, 1] = self.v0, self.delta0
-        q[:, 2], q[:, 3], q[:, 4] = gx.ravel(), gy.ravel(), gt.ravel()
-        if self.in_domain_only:
-            # Reachability only: the start state is the caller's, so the training data's steering support at
-            # that speed would keep all or none of the fan. The answer's in_domain flags still apply it.
-            q = q[domain.contains(q, data_support=False)]
-        return q
+        if not self.in_domain_only and total > max_queries:  # every point would be answered
+            raise BatchTooLargeError(f"the grid has {total} points; the limit is {max_queries} queries")
+        axes = [r.values(name) for name, r in ranges.items()]
+        shape = tuple(len(a) for a in axes)
+        # Built and filtered in slabs of _GRID_SLAB points: a 5 M-point rectangle (the most a request may name) is
+        # never held whole (it took ~500 MB in float64 in one piece), only what is kept (<= max_queries) is.
+        kept: list[np.ndarray] = []
+        n_kept = 0
+        for start in range(0, total, _GRID_SLAB):
+            ix, iy, it = np.unravel_index(np.arange(start, min(start + _GRID_SLAB, total)), shape)
+            q = np.empty((len(ix), 5), dtype=np.float32)
+            q[:, 0], q[:, 1] = self.v0, self.delta0
+            q[:, 2], q[:, 3], q[:, 4] = axes[0][ix], axes[1][iy], axes[2][it]
+            if self.in_domain_only:
+                # Reachability only: the start state is the caller's, so the training data's steering support at
+                # that speed would keep all or none of the fan. The answer's in_domain flags still apply it.
+                q = q[domain.contains(q, data_support=False)]
+            kept.append(q)
+            n_kept += len(q)
+            if n_kept > max_queries:
+                raise BatchTooLargeError(
+                    f"the grid keeps more than {max_queries} of its {total} points (the limit); narrow the ranges"
+                )
+        return np.concatenate(kept) if len(kept) != 1 else kept[0]
 
 
 def _symmetric(reach: float, step: float) -> Range:

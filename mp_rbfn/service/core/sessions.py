@@ -27,6 +27,11 @@ _WARMUP_QUERY = np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], dtype=np.float32)
 TRAJECTORIES = "trajectories"
 FEASIBILITY = "feasibility"
 FEASIBILITY_OUTPUT = "p_feasible"
+# Queries per onnxruntime call of a large request. onnxruntime's memory scales with the rows of one call (the
+# hidden layer of a 1024-unit model is 4 kB a query, and the arena keeps its high-water mark): 100 000 queries in
+# one call grew it by ~2 GB and kept it; 8 192 per call peak at ~+200 MB and cost no measurable time
+# (docs/benchmarks.md, "Memory").
+DEFAULT_CHUNK_QUERIES = 8192
 
 
 def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
@@ -41,6 +46,16 @@ def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
     return ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
 
 
+def _shrink_options() -> Any:
+    """Run options that hand the CPU arena's free chunks back at the end of the call (the last chunk of a large
+    request): small requests keep the arena warm, a large one does not leave its high-water mark behind."""
+    import onnxruntime as ort
+
+    options = ort.RunOptions()
+    options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+    return options
+
+
 @dataclass
 class LoadedModel:
     """One verified, warmed-up version; immutable once built (swapping versions swaps these objects)."""
@@ -53,9 +68,10 @@ class LoadedModel:
     batcher: DynamicBatcher | None = field(default=None, repr=False)
     kind: str = TRAJECTORIES
     threshold: float | None = None  # feasibility classifiers: p_feasible >= threshold is "feasible"
+    chunk_queries: int = DEFAULT_CHUNK_QUERIES  # most rows of one onnxruntime call (larger batches are split)
 
     @staticmethod
-    def load(published: ModelVersion, intra_op_threads: int) -> LoadedModel:
+    def load(published: ModelVersion, intra_op_threads: int, chunk_queries: int = DEFAULT_CHUNK_QUERIES) -> LoadedModel:
         """Build the session and run one query through it: a graph that cannot answer is not served."""
         kind = str(published.manifest.get("kind", TRAJECTORIES))
         if kind not in (TRAJECTORIES, FEASIBILITY):
@@ -77,13 +93,28 @@ class LoadedModel:
             threshold = float(threshold)
         domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
         return LoadedModel(published.name, published.version, published.manifest, session, domain, None, kind,
-                           threshold)  # fmt: skip
+                           threshold, chunk_queries)  # fmt: skip
 
     def run(self, queries: np.ndarray) -> np.ndarray:
-        """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL."""
+        """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.
+
+        Batches over ``chunk_queries`` run in chunks written into one output array, so onnxruntime's working memory
+        is that of one chunk; the last chunk shrinks the arena back."""
         output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
-        out: np.ndarray = self.session.run([output], {INPUT_NAME: queries})[0]
-        return out
+        n, step = len(queries), self.chunk_queries
+        if n <= step:
+            out: np.ndarray = self.session.run([output], {INPUT_NAME: queries})[0]
+            return out
+        first = self.session.run([output], {INPUT_NAME: queries[:step]})[0]
+        result = np.empty((n, *first.shape[1:]), dtype=first.dtype)
+        result[:step] = first
+        del first
+        for start in range(step, n, step):
+            last = start + step >= n
+            options = _shrink_options() if last else None
+            result[start : start + step] = self.session.run([output], {INPUT_NAME: queries[start : start + step]},
+                                                            options)[0]  # fmt: skip
+        return result
 
 
 class DynamicBatcher:

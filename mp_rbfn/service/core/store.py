@@ -21,7 +21,13 @@ from pathlib import Path
 
 from mp_rbfn.kernel.errors import CorruptModelError, ModelNotFoundError, ModelNotReadyError
 from mp_rbfn.service.core.metrics import Metrics
-from mp_rbfn.service.core.sessions import FEASIBILITY, TRAJECTORIES, DynamicBatcher, LoadedModel
+from mp_rbfn.service.core.sessions import (
+    DEFAULT_CHUNK_QUERIES,
+    FEASIBILITY,
+    TRAJECTORIES,
+    DynamicBatcher,
+    LoadedModel,
+)
 from mp_rbfn.service.registry import MANIFEST_FILE, MODEL_FILE, DefaultVersion, Registry
 
 log = logging.getLogger(__name__)
@@ -31,9 +37,12 @@ BatcherFactory = Callable[[LoadedModel], DynamicBatcher | None]
 
 
 class ModelStore:
-    def __init__(self, models_dir: Path, intra_op_threads: int, metrics: Metrics) -> None:
+    def __init__(
+        self, models_dir: Path, intra_op_threads: int, metrics: Metrics, chunk_queries: int = DEFAULT_CHUNK_QUERIES
+    ) -> None:
         self.registry = Registry(models_dir)
         self.intra_op_threads = intra_op_threads
+        self.chunk_queries = chunk_queries
         self.metrics = metrics
         self._snapshot: Snapshot = {}
         self._defaults: dict[str, DefaultVersion] = {}  # replaced in one assignment with the snapshot
@@ -147,7 +156,7 @@ class ModelStore:
             return False  # failed before and unchanged since: don't retry every poll
         try:
             published = self.registry.load(name, version)
-            model = LoadedModel.load(published, self.intra_op_threads)
+            model = LoadedModel.load(published, self.intra_op_threads, self.chunk_queries)
         except CorruptModelError as exc:
             return self._load_failed(name, version, stamps, str(exc))
         except Exception as exc:  # onnxruntime rejects the graph, warm-up fails, ...: never take the server down

@@ -35,7 +35,7 @@ from mp_rbfn.kernel.errors import (
     ModelNotReadyError,
     MpRbfnError,
 )
-from mp_rbfn.service.core.dataplane import InferenceCore, Prediction
+from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore, Prediction
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.core.v2 import (
     check_output_name,
@@ -89,8 +89,19 @@ def parse(message_type: type[M], data: bytes) -> M:
     return message
 
 
-def _serialize(message: Message) -> bytes:
-    return message.SerializeToString()
+def _serialize(message: Message | bytes) -> bytes:
+    return message if isinstance(message, bytes) else message.SerializeToString()
+
+
+# Answers from this size on are serialized on a worker thread: a 100 000-query answer is 68 MB, and its copies
+# (bytes fields, the serialized message) held the event loop ~100 ms while it served every other call.
+_SERIALIZE_OFF_LOOP_BYTES = 1 << 20
+
+
+async def _serialized(message: Message) -> Message | bytes:
+    if message.ByteSize() < _SERIALIZE_OFF_LOOP_BYTES:
+        return message
+    return await asyncio.to_thread(message.SerializeToString)
 
 
 def _f32(array: np.ndarray) -> bytes:
@@ -104,9 +115,9 @@ Answer = Callable[[bytes], Awaitable[Message]]
 def _unary(message_type: type[Message], behavior: Unary) -> grpc.RpcMethodHandler:
     """A unary handler: parse, delegate, and turn any exception into the call's status."""
 
-    async def handle(data: bytes, context: grpc.aio.ServicerContext) -> Message:
+    async def handle(data: bytes, context: grpc.aio.ServicerContext) -> Message | bytes:
         try:
-            return await behavior(parse(message_type, data))
+            return await _serialized(await behavior(parse(message_type, data)))
         except Exception as exc:
             code, message = status_of(exc)
         await context.abort(code, message)
@@ -115,13 +126,31 @@ def _unary(message_type: type[Message], behavior: Unary) -> grpc.RpcMethodHandle
     return grpc.unary_unary_rpc_method_handler(handle, response_serializer=_serialize)
 
 
-def _stream(answer: Answer) -> grpc.RpcMethodHandler:
+def _stream(answer: Answer, closing: asyncio.Event) -> grpc.RpcMethodHandler:
     """A bidirectional handler: one answer per request, in order. ``answer`` turns failures into an error
-    message of its protocol, so a bad request never ends the stream."""
+    message of its protocol, so a bad request never ends the stream. Once ``closing`` is set (the server
+    stops) a stream waiting for its next request ends (status OK), so idle planners' streams do not hold the
+    shutdown for its whole grace period; a request being answered is finished first."""
 
-    async def handle(requests: AsyncIterator[bytes], context: grpc.aio.ServicerContext) -> AsyncIterator[Message]:
-        async for data in requests:
-            yield await answer(data)
+    async def handle(
+        requests: AsyncIterator[bytes], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[Message | bytes]:
+        stop = asyncio.ensure_future(closing.wait())
+        it = aiter(requests)
+        try:
+            while True:
+                data = asyncio.ensure_future(anext(it))
+                await asyncio.wait((data, stop), return_when=asyncio.FIRST_COMPLETED)
+                if not data.done():  # closing while idle
+                    data.cancel()
+                    return
+                try:
+                    message = data.result()
+                except StopAsyncIteration:
+                    return
+                yield await _serialized(await answer(message))
+        finally:
+            stop.cancel()
 
     return grpc.stream_stream_rpc_method_handler(handle, response_serializer=_serialize)
 
@@ -142,7 +171,7 @@ class InferenceServicer:
             "ModelMetadata": _unary(v2pb.ModelMetadataRequest, self.model_metadata),
             "ModelConfig": _unary(v2pb.ModelConfigRequest, self.model_config),
             "ModelInfer": _unary(v2pb.ModelInferRequest, self.model_infer),
-            "ModelStreamInfer": _stream(self.stream_answer),
+            "ModelStreamInfer": _stream(self.stream_answer, self.core.closing),
         }
 
     async def server_live(self, request: v2pb.ServerLiveRequest) -> v2pb.ServerLiveResponse:
@@ -252,7 +281,7 @@ class MotionPrimitivesServicer:
         return {
             "Predict": _unary(mppb.PredictRequest, self.predict),
             "PredictGrid": _unary(mppb.GridRequest, self.predict_grid),
-            "PredictStream": _stream(self.stream_answer),
+            "PredictStream": _stream(self.stream_answer, self.core.closing),
         }
 
     async def predict(self, request: mppb.PredictRequest) -> mppb.PredictResponse:
@@ -260,7 +289,7 @@ class MotionPrimitivesServicer:
             _queries(request), model=request.model or None, version=_version(request.version),
             origin=_origin(request), strict=request.strict if request.HasField("strict") else None, transport="grpc",
         )  # fmt: skip
-        return _prediction(result, request.request_id, with_queries=False)
+        return await _maybe_off_loop(self.core, result, request.request_id, with_queries=False)
 
     async def predict_grid(self, request: mppb.GridRequest) -> mppb.PredictResponse:
         spec = GridSpec(
@@ -271,7 +300,7 @@ class MotionPrimitivesServicer:
             spec, model=request.model or None, version=_version(request.version), origin=_origin(request),
             feasible_only=request.feasible_only, transport="grpc",
         )  # fmt: skip
-        return _prediction(result, request.request_id, with_queries=True)
+        return await _maybe_off_loop(self.core, result, request.request_id, with_queries=True)
 
     async def stream_answer(self, data: bytes) -> mppb.StreamResponse:
         request_id = ""
@@ -320,6 +349,15 @@ def _range(request: mppb.GridRequest, field: str) -> Range | None:
         return None  # unset: the paper's sampling grid
     r = getattr(request, field)
     return Range(r.min, r.max, r.step)
+
+
+async def _maybe_off_loop(
+    core: InferenceCore, result: Prediction, request_id: str, with_queries: bool
+) -> mppb.PredictResponse:
+    """``_prediction``, on a codec thread for large answers (its bytes fields are copies of the arrays)."""
+    if len(result.trajectories) < OFF_LOOP_ROWS:
+        return _prediction(result, request_id, with_queries)
+    return await core.off_loop(_prediction, result, request_id, with_queries)
 
 
 def _prediction(result: Prediction, request_id: str, with_queries: bool) -> mppb.PredictResponse:
@@ -384,7 +422,17 @@ async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tup
     token = settings.token
     server = grpc.aio.server(
         interceptors=[GrpcBearerAuth(token)] if token else None,  # health stays open (transports/auth.py)
+        # Calls beyond it are answered RESOURCE_EXHAUSTED at once (an open stream counts as one call).
+        maximum_concurrent_rpcs=settings.max_concurrent_requests,
         options=[
+            ("grpc.max_allowed_incoming_connections", settings.max_connections),
+            # Keepalive pings find dead peers (a planner that lost its network holds a stream otherwise); a
+            # connection without any call for grpc_max_idle_s is closed (an idle stream is a call: it stays).
+            ("grpc.keepalive_time_ms", int(settings.grpc_keepalive_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(settings.grpc_keepalive_timeout_s * 1000)),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.max_pings_without_data", 0),
+            ("grpc.max_connection_idle_ms", int(settings.grpc_max_idle_s * 1000)),
             ("grpc.max_receive_message_length", settings.max_body_bytes),
             ("grpc.max_send_message_length", -1),  # a 100 000-query answer is 62 MB: never refuse our own reply
             ("grpc.so_reuseport", 0),  # a port already in use is an error, not a second server sharing it

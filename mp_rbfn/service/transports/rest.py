@@ -17,7 +17,7 @@ import orjson
 from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -27,14 +27,16 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from mp_rbfn import __version__
 from mp_rbfn.kernel.atomic import npz_bytes
 from mp_rbfn.kernel.errors import (
+    BatchTooLargeError,
     MalformedRequestError,
     MpRbfnError,
     NotAcceptableError,
     PayloadTooLargeError,
     UnsupportedMediaTypeError,
 )
-from mp_rbfn.service.core.dataplane import InferenceCore, Prediction
+from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore, Prediction
 from mp_rbfn.service.core.geometry import Pose
+from mp_rbfn.service.transports import large
 from mp_rbfn.service.transports.rest_v2 import register_v2_routes
 from mp_rbfn.service.transports.schemas import (
     JSON,
@@ -55,6 +57,9 @@ from mp_rbfn.service.transports.schemas import (
 log = logging.getLogger(__name__)
 
 _RESPONSE_TYPES = (JSON, RAW, NPY, NPZ)
+_LAYOUT = "trajectories,in_domain,p_feasible,kinematic_violation"
+# JSON bodies from this size on (~1 000 queries) are parsed on a codec thread, in pieces (transports.large).
+_LARGE_BODY_BYTES = 64 * 1024
 DOCS_STATIC = "/docs-static"
 
 
@@ -162,7 +167,7 @@ def _load_npy(body: bytes) -> np.ndarray:
     return arr.reshape(shape, order="F" if fortran else "C")
 
 
-def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Response:
+def _headers(result: Prediction, with_queries: bool) -> dict[str, str]:
     headers = {
         "X-Model": result.model,
         "X-Model-Version": str(result.version),
@@ -174,6 +179,11 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
         headers["X-Feasibility"] = f"{info.model}/{info.version};threshold={info.threshold!r}"
     if with_queries:
         headers["X-Dropped"] = ",".join(f"{k}={v}" for k, v in result.dropped.items())
+    return headers
+
+
+def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Response:
+    headers = _headers(result, with_queries)
     if media == JSON:
         payload: dict[str, Any] = {"model": result.model, "version": result.version, **InferenceCore.contract()}
         del payload["query_fields"]
@@ -207,6 +217,46 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
     arrays = {"trajectories": result.trajectories, "in_domain": result.in_domain, "queries": result.queries,
               "p_feasible": result.p_feasible, "kinematic_violation": result.kinematic_violation}  # fmt: skip
     return Response(npz_bytes(arrays), media_type=media, headers=headers)
+
+
+async def respond(core: InferenceCore, result: Prediction, media: str, with_queries: bool) -> Response:
+    """``encode_prediction``, or for a large answer its encoding off the event loop: JSON and raw streamed piece by
+    piece (``transports.large``), .npy and .npz built on a codec thread."""
+    if len(result.trajectories) < OFF_LOOP_ROWS:
+        return encode_prediction(result, media, with_queries)
+    if media not in (JSON, RAW):
+        return await core.off_loop(encode_prediction, result, media, with_queries)
+    headers = _headers(result, with_queries)
+    if media == RAW:
+        parts = [result.trajectories, result.in_domain.view(np.uint8), result.p_feasible, result.kinematic_violation]
+        if with_queries:
+            parts.insert(0, result.queries)
+        headers["X-Layout"] = ("queries," if with_queries else "") + _LAYOUT
+        headers["Content-Length"] = str(large.raw_length(parts))
+        return StreamingResponse(large.stream_raw(parts), media_type=RAW, headers=headers)
+    head: dict[str, Any] = {"model": result.model, "version": result.version, **InferenceCore.contract()}
+    del head["query_fields"]
+    if with_queries:
+        head["dropped"] = result.dropped
+    arrays = {"queries": result.queries} if with_queries else {}
+    arrays["trajectories"] = result.trajectories
+    f = result.feasibility
+    feasibility = None if f is None else {"model": f.model, "version": f.version, "threshold": f.threshold}
+    tail = {"in_domain": result.in_domain, "p_feasible": result.p_feasible,
+            "kinematic_violation": result.kinematic_violation, "feasibility": feasibility}  # fmt: skip
+    return StreamingResponse(large.stream_json(head, arrays, tail), media_type=JSON, headers=headers)
+
+
+async def read_json_body(request: Request, max_queries: int) -> bytes:
+    """The body, its queries estimated as it arrives (``large.count_queries``): an oversize batch is a 413 before
+    anything parses it. The whole body is read first, so the client gets the answer rather than a reset."""
+    chunks: list[bytes] = []
+    openers = 0
+    async for chunk in request.stream():
+        openers += large.count_queries(chunk)
+        chunks.append(chunk)
+    large.refuse_if_too_many(openers, max_queries)
+    return b"".join(chunks)
 
 
 def _concat_bytes(arrays: list[np.ndarray]) -> memoryview:
@@ -324,10 +374,19 @@ def create_app(core: InferenceCore) -> FastAPI:
     async def trajectories(request: Request) -> Response:
         media = negotiate(request.headers.get("accept"))
         content_type = (request.headers.get("content-type") or JSON).split(";")[0].strip().lower()
-        body = await request.body()
-        if content_type == JSON:
+        limit = core.settings.max_queries
+        declared = request.headers.get("content-length", "")
+        if content_type == RAW and declared.isdigit() and int(declared) > 20 * limit:  # 20 bytes a query
+            raise BatchTooLargeError(f"{int(declared)} bytes hold {int(declared) // 20} queries; the limit is {limit}")
+        body = await (read_json_body(request, limit) if content_type == JSON else request.body())
+        queries: Any
+        if content_type == JSON and len(body) >= _LARGE_BODY_BYTES:
+            req, queries = await core.off_loop(large.parse_queries_json, TrajectoriesBody, body, limit,
+                                               _validation_message)  # fmt: skip
+        elif content_type == JSON:
             req = parse_body(TrajectoriesBody, body)
-            queries: Any = req.rows()
+            queries = req.rows()
+        if content_type == JSON:
             model, version, origin, strict = (
                 req.model,
                 req.version,
@@ -342,7 +401,7 @@ def create_app(core: InferenceCore) -> FastAPI:
         result = await core.predict(
             queries, model=model, version=version, origin=origin, strict=strict, transport="rest"
         )
-        return encode_prediction(result, media, with_queries=False)
+        return await respond(core, result, media, with_queries=False)
 
     @app.post(
         "/v1/trajectories/grid",
@@ -360,7 +419,7 @@ def create_app(core: InferenceCore) -> FastAPI:
             req.spec(), model=req.model, version=req.version, origin=req.origin.pose() if req.origin else None,
             feasible_only=req.feasible_only, transport="rest",
         )  # fmt: skip
-        return encode_prediction(result, media, with_queries=True)
+        return await respond(core, result, media, with_queries=True)
 
     @app.get("/v1/models", summary="Served models, their versions and defaults", response_model=ModelsResponse)
     async def models() -> dict[str, Any]:

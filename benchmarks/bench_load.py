@@ -1,0 +1,123 @@
+"""Load: requests/s and latency at concurrency 1, 8, 32 and 128, REST and gRPC, against a real server on loopback.
+
+One ``mp-rbfn serve --threads 2`` subprocess (shipped defaults: no batching, the default connection and concurrency
+limits) and, in this process, an asyncio client per transport with C requests always outstanding: REST raw float32
+both ways over C keep-alive connections (httpx), gRPC unary ``Predict`` over one channel (grpc.aio). Each request
+is ``--queries`` in-domain queries (50: one planner's batch). Every cell is bounded in time (``--cell-s``) and count
+(``--max-requests``); the client shares the 2 cores with the server, so these are the figures of the pair.
+
+    .venv/bin/python benchmarks/bench_load.py [--quick] [--write-docs]
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any
+
+import common
+import numpy as np
+
+CONCURRENCY = (1, 8, 32, 128)
+RAW = "application/octet-stream"
+
+
+async def _load(
+    call: Callable[[], Awaitable[bool]], concurrency: int, seconds: float, max_requests: int
+) -> dict[str, Any]:
+    """``concurrency`` workers calling ``call`` back to back until ``seconds`` or ``max_requests`` in all."""
+    latencies: list[float] = []
+    errors = 0
+    started = 0
+    deadline = time.perf_counter() + seconds
+
+    async def worker() -> None:
+        nonlocal errors, started
+        while started < max_requests and time.perf_counter() < deadline:
+            started += 1
+            t = time.perf_counter()
+            ok = await call()
+            latencies.append(time.perf_counter() - t)
+            errors += not ok
+
+    start = time.perf_counter()
+    await asyncio.gather(*(worker() for _ in range(concurrency)))
+    elapsed = time.perf_counter() - start
+    return {"requests": len(latencies), "errors": errors, "rps": len(latencies) / elapsed,
+            "p50": common.pct(latencies, 50), "p99": common.pct(latencies, 99)}  # fmt: skip
+
+
+async def _measure(server: Any, q: np.ndarray, seconds: float, max_requests: int) -> list[list[object]]:
+    import grpc
+    import httpx
+
+    from mp_rbfn.service.clients.grpc_client import predict_request
+    from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
+
+    body = q.astype("<f4").tobytes()
+    expected = len(q) * 31 * 5 * 4
+    rows: list[list[object]] = []
+    limits = httpx.Limits(max_connections=max(CONCURRENCY), max_keepalive_connections=max(CONCURRENCY))
+    async with (
+        httpx.AsyncClient(base_url=server.http_url, timeout=60, limits=limits) as http,
+        grpc.aio.insecure_channel(server.grpc_target) as channel,
+    ):
+        stub = mpgrpc.MotionPrimitivesStub(channel)
+        request = predict_request(q)
+
+        async def rest() -> bool:
+            r = await http.post("/v1/trajectories", content=body, headers={"content-type": RAW, "accept": RAW})
+            return r.status_code == 200 and len(r.content) >= expected
+
+        async def grpc_call() -> bool:
+            try:
+                response = await stub.Predict(request, timeout=60)
+            except grpc.aio.AioRpcError:
+                return False
+            return response.n == len(q)
+
+        for name, call in (("rest-binary", rest), ("grpc-unary", grpc_call)):
+            await _load(call, 8, min(seconds, 1.0), 50)  # warm-up: connections open, sessions hot
+            for c in CONCURRENCY:
+                r = await _load(call, c, seconds, max_requests)
+                common.log(
+                    f"  {name:11s} c={c:3d}: {r['rps']:8.1f} req/s, p50 {r['p50']:.2f} ms, p99 {r['p99']:.2f} ms"
+                )
+                rows.append([name, c, r["requests"], r["errors"], common.fmt(r["rps"], 1), common.fmt(r["p50"]),
+                             common.fmt(r["p99"]), common.count(r["rps"] * len(q))])  # fmt: skip
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = common.parser("bench_load.py", (__doc__ or "").split("\n")[0])
+    p.add_argument("--cell-s", type=float, default=4.0, help="seconds of load per transport and concurrency")
+    p.add_argument("--max-requests", type=int, default=20_000, help="most requests per transport and concurrency")
+    p.add_argument("--queries", type=int, default=50, help="queries per request")
+    args = p.parse_args(argv)
+    seconds, max_requests = (0.3, 200) if args.quick else (args.cell_s, args.max_requests)
+    q = common.queries(args.queries, args.seed)
+    with common.start_server() as server:
+        rows = asyncio.run(_measure(server, q, seconds, max_requests))
+    lines = common.header(argv, args.quick, ["httpx", "grpc", "onnxruntime", "uvicorn"])
+    lines += [
+        f"Server: `mp-rbfn serve --threads {common.SERVER_THREADS}` (defaults). {args.queries}-query requests, "
+        f"C always outstanding, each cell up to {seconds:g} s or {max_requests:,} requests; the client runs on the "
+        "same 2 cores. "
+        "*errors*: answers other than 200 / OK (the concurrency limit answers 503 / RESOURCE_EXHAUSTED).",
+        "",
+    ]
+    lines += common.table(["transport", "concurrency", "requests", "errors", "req/s", "p50 ms", "p99 ms",
+                           "trajectories/s"], rows)  # fmt: skip
+    scale = []
+    for name in ("rest-binary", "grpc-unary"):
+        by_c = {int(str(r[1])): float(str(r[4])) for r in rows if r[0] == name}
+        scale.append(f"{name} {by_c[max(CONCURRENCY)] / by_c[1]:.2f}x" if by_c.get(1) else f"{name} n/a")
+    lines += ["", f"req/s at concurrency {max(CONCURRENCY)} / at 1: " + ", ".join(scale) + "."]
+    return common.finish(args, "bench_load", lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

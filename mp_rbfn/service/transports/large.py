@@ -1,0 +1,113 @@
+"""Large REST requests and answers without holding the event loop or the memory of a whole encoding.
+
+The event loop also answers every other client and the health checks, so work proportional to a batch runs
+on the core's codec threads (``InferenceCore.off_loop``), split into pieces of a few milliseconds: a C call
+such as one ``orjson.dumps`` or one pydantic validation holds the GIL from start to end, so one call over a
+100 000-query batch would stall the loop for its whole length even on another thread.
+
+- ``count_queries``: while the body arrives, a cheap upper estimate of its queries, so an oversize batch is
+  refused (413) before it is parsed;
+- ``parse_queries_json``: the JSON body's envelope with pydantic, its queries in pieces;
+- ``stream_json`` / ``stream_raw``: the answer written piece by piece as the client reads it (a 100 000-query
+  JSON answer is ~170 MB; whole, it and its copies took ~1 GB).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar, cast
+
+import numpy as np
+import orjson
+from pydantic import BaseModel, TypeAdapter, ValidationError
+
+from mp_rbfn.kernel.errors import BatchTooLargeError, MalformedRequestError
+
+PIECE_QUERIES = 4096  # queries validated per step: ~2-5 ms of one C call each
+_JSON_PIECE = 1024  # trajectories encoded per step: ~1.7 MB of JSON, a few ms of one orjson call
+_RAW_PIECE_BYTES = 4 << 20  # raw answers go out 4 MiB at a time (views of the arrays, no copies)
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+def count_queries(chunk: bytes) -> int:
+    """Opening brackets and braces in a piece of a JSON body. A valid body of N queries holds at most N + 3 of them
+    (the object, the list, one per query, the origin) and no string may hold one (names are [a-z0-9._-]), so
+    a total above ``max_queries + 3`` is more queries than the limit, whatever the rest of the body says."""
+    return chunk.count(b"[") + chunk.count(b"{")
+
+
+def refuse_if_too_many(openers: int, max_queries: int) -> None:
+    if openers - 3 > max_queries:
+        raise BatchTooLargeError(
+            f"the body holds about {openers - 3} queries (counted before parsing); the limit is {max_queries}"
+        )
+
+
+def parse_queries_json(
+    model: type[ModelT], body: bytes, max_queries: int, message: Callable[[Any], str]
+) -> tuple[ModelT, np.ndarray]:
+    """A body of ``model`` (whose ``queries`` field is a list of rows or objects with ``row()``) and its queries as
+    float64 [N, 5]; the envelope is validated by pydantic as usual, the queries in pieces. ``message`` turns
+    pydantic's errors into the error text (locations as if the body had been validated whole). Blocking."""
+    try:
+        raw = orjson.loads(body)
+    except orjson.JSONDecodeError as exc:
+        raise MalformedRequestError(f"the body is not valid JSON: {exc}") from None
+    rows = raw.get("queries") if isinstance(raw, dict) else None
+    if not isinstance(rows, list):  # not the fast shape: pydantic reports what is wrong
+        _validate(model, raw, message)
+        raise MalformedRequestError("queries: a list of queries is required")
+    if len(rows) > max_queries:  # exact, before any validation
+        raise BatchTooLargeError(f"{len(rows)} queries in one request; the limit is {max_queries}")
+    envelope = _validate(model, {**raw, "queries": []}, message)
+    adapter = _queries_adapter(model)
+    out = np.empty((len(rows), 5), dtype=np.float64)
+    for start in range(0, len(rows), PIECE_QUERIES):
+        try:
+            piece = adapter.validate_python(rows[start : start + PIECE_QUERIES])
+        except ValidationError as exc:
+            errors = [{**e, "loc": ("queries", start + int(e["loc"][0]), *e["loc"][1:])} for e in exc.errors()]
+            raise MalformedRequestError(message(errors)) from None
+        out[start : start + len(piece)] = [q if isinstance(q, list) else q.row() for q in piece]
+    return envelope, out
+
+
+@functools.cache
+def _queries_adapter(model: type[BaseModel]) -> TypeAdapter[list[Any]]:
+    """The validator of a body's ``queries`` field alone (built once: building it takes milliseconds)."""
+    return TypeAdapter(cast(Any, model.model_fields["queries"].annotation))
+
+
+def _validate(model: type[ModelT], raw: Any, message: Callable[[Any], str]) -> ModelT:
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        raise MalformedRequestError(message(exc.errors())) from None
+
+
+def stream_json(head: dict[str, Any], arrays: dict[str, np.ndarray], tail: dict[str, Any]) -> Iterator[bytes]:
+    """``{**head, **arrays, **tail}`` as JSON, in pieces: the big arrays (first axis = query) _JSON_PIECE rows at a
+    time. Non-finite floats are written as null, as orjson writes them. Starlette runs each step on a worker thread."""
+    yield orjson.dumps(head)[:-1]  # without its closing brace
+    for name, array in arrays.items():
+        yield b"," + orjson.dumps(name) + b":["
+        for start in range(0, len(array), _JSON_PIECE):
+            piece = orjson.dumps(np.ascontiguousarray(array[start : start + _JSON_PIECE]),
+                                 option=orjson.OPT_SERIALIZE_NUMPY)  # fmt: skip
+            yield (b"," if start else b"") + piece[1:-1]
+        yield b"]"
+    yield b"," + orjson.dumps(tail, option=orjson.OPT_SERIALIZE_NUMPY)[1:]
+
+
+def raw_length(arrays: list[np.ndarray]) -> int:
+    return sum(a.nbytes for a in arrays)
+
+
+def stream_raw(arrays: list[np.ndarray]) -> Iterator[memoryview]:
+    """The arrays' little-endian bytes back to back, as views of the arrays (no copy on little-endian hosts)."""
+    for a in arrays:
+        data = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).data.cast("B")
+        for start in range(0, len(data), _RAW_PIECE_BYTES):
+            yield data[start : start + _RAW_PIECE_BYTES]

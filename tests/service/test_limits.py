@@ -1,0 +1,294 @@
+"""The server under hostile or heavy load (issue 13): bounded and released memory, an event loop that keeps
+answering health checks while a maximum-size request is handled, oversize batches refused before parsing,
+header / body / idle timeouts, connection and concurrency limits, idle gRPC streams that do not hold the
+shutdown, and a missing models directory. Real servers on loopback, RSS read from /proc."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+import orjson
+import pytest
+
+from mp_rbfn.kernel.contract import REPO_MODELS_DIR
+from mp_rbfn.service.clients.grpc_client import GrpcClient
+from mp_rbfn.service.launch import MP_RBFN
+from tests.service.conftest import Server, sample_queries, start_server
+
+MAX_QUERIES = 100_000  # the shipped default: the largest request a client may send
+RAW = {"content-type": "application/octet-stream", "accept": "application/octet-stream"}
+
+
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no {field} in /proc/{pid}/status")
+
+
+# ----------------------------------------------------------------------------------------------
+# Memory and the event loop: the shipped model, maximum-size requests
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def big_server() -> Iterator[Server]:
+    """The shipped models (a 1 024-unit RBF network and the classifier) with the default limits."""
+    with start_server(REPO_MODELS_DIR, "--threads", "2") as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def big_queries() -> np.ndarray:
+    return sample_queries(MAX_QUERIES, seed=3)
+
+
+@pytest.mark.timeout(300)
+def test_memory_of_maximum_size_requests_is_bounded_and_released(big_server: Server, big_queries: np.ndarray) -> None:
+    """Target: peak RSS <= 600 MB above idle, back within 50 MB of idle afterwards (before: +2.4 GB, kept)."""
+    pid = big_server.proc.pid
+    with httpx.Client(base_url=big_server.http_url, timeout=300) as client:
+        client.post("/v1/trajectories", json={"queries": big_queries[:10].tolist()}).raise_for_status()
+        time.sleep(1.0)
+        idle = rss_mb(pid)
+        json_body = orjson.dumps({"queries": big_queries.astype(np.float64).round(5).tolist()})
+        for content, headers in ((big_queries.tobytes(), RAW), (json_body, {"content-type": "application/json"})):
+            for _ in range(2):  # a second request must not add to the first
+                with client.stream("POST", "/v1/trajectories", content=content, headers=headers) as r:
+                    assert r.status_code == 200
+                    size = sum(len(piece) for piece in r.iter_bytes())
+                assert size > 60e6  # the whole answer came back
+        peak = rss_mb(pid, "VmHWM")
+        deadline = time.monotonic() + 10.0  # the heap is trimmed within ~3 s of a large request
+        while (after := rss_mb(pid)) > idle + 50 and time.monotonic() < deadline:
+            time.sleep(0.5)
+    assert peak - idle <= 600, f"peak {peak:.0f} MB, idle {idle:.0f} MB"
+    assert after - idle <= 50, f"{after:.0f} MB after the requests, idle {idle:.0f} MB"
+
+
+def _probe(url: str, grpc_target: str, stop: object, out: object) -> None:
+    """Health round trips (REST ready, gRPC Check) every 5 ms until ``stop``; in its own process, so that
+    this test's client work (encoding 100 000 queries) shares no GIL with it."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    rest: list[float] = []
+    grpc_: list[float] = []
+    with grpc.insecure_channel(grpc_target) as channel, httpx.Client(base_url=url, timeout=30) as client:
+        check = health_pb2_grpc.HealthStub(channel).Check
+        while not stop.is_set():  # type: ignore[attr-defined]
+            t = time.perf_counter()
+            client.get("/v2/health/ready").raise_for_status()
+            rest.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            check(health_pb2.HealthCheckRequest(), timeout=30)
+            grpc_.append(time.perf_counter() - t)
+            time.sleep(0.005)
+    out.put((rest, grpc_))  # type: ignore[attr-defined]
+
+
+def _health_p99_ms(server: Server, during: object, seconds: float | None = None) -> tuple[float, float, int]:
+    ctx = mp.get_context("spawn")
+    stop, out = ctx.Event(), ctx.Queue()
+    proc = ctx.Process(target=_probe, args=(server.http_url, server.grpc_target, stop, out))
+    proc.start()
+    try:
+        time.sleep(2.0)  # the probe process is up and polling
+        if seconds is not None:
+            time.sleep(seconds)
+        else:
+            during()  # type: ignore[operator]
+    finally:
+        stop.set()
+        rest, grpc_ = out.get(timeout=60)
+        proc.join(timeout=30)
+    return 1e3 * float(np.percentile(rest, 99)), 1e3 * float(np.percentile(grpc_, 99)), len(rest)
+
+
+@pytest.mark.timeout(300)
+def test_health_answers_while_a_maximum_size_request_is_handled(big_server: Server, big_queries: np.ndarray) -> None:
+    """Target: health p99 <= 50 ms during a 100 000-query JSON request (before: stalled 4-16 s). On a loaded
+    machine the bound is max(50 ms, 4x the idle p99 measured just before), so scheduling noise alone never fails it."""
+    body = orjson.dumps({"queries": big_queries.astype(np.float64).round(5).tolist()})
+
+    def big_requests() -> None:
+        with httpx.Client(base_url=big_server.http_url, timeout=300) as client:
+            for _ in range(2):
+                r = client.post("/v1/trajectories", content=body, headers={"content-type": "application/json"})
+                assert r.status_code == 200
+            with GrpcClient(big_server.grpc_target, timeout_s=300, max_message_bytes=64 << 20) as g:
+                assert g.predict(big_queries).trajectories.shape == (MAX_QUERIES, 31, 5)
+
+    idle_rest, idle_grpc, _ = _health_p99_ms(big_server, None, seconds=2.0)
+    rest, grpc_, n = _health_p99_ms(big_server, big_requests)
+    assert n > 50, f"only {n} health checks during the requests"
+    assert rest <= max(50.0, 4 * idle_rest), f"REST health p99 {rest:.1f} ms (idle {idle_rest:.1f} ms)"
+    assert grpc_ <= max(50.0, 4 * idle_grpc), f"gRPC health p99 {grpc_:.1f} ms (idle {idle_grpc:.1f} ms)"
+
+
+def test_oversize_batches_are_refused_before_parsing(big_server: Server) -> None:
+    one = b"[10,0,30,2,0.16]"
+    body = b'{"queries":[' + b",".join([one] * (MAX_QUERIES + 1)) + b"]}"
+    with httpx.Client(base_url=big_server.http_url, timeout=60) as client:
+        r = client.post("/v1/trajectories", content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 413 and "counted before parsing" in r.json()["error"], r.text
+        raw = np.zeros((MAX_QUERIES + 1, 5), np.float32).tobytes()
+        r = client.post("/v1/trajectories", content=raw, headers=RAW)
+        assert r.status_code == 413 and "bytes hold 100001 queries" in r.json()["error"], r.text
+        at_limit = b'{"queries":[' + b",".join([one] * MAX_QUERIES) + b"]}"  # the limit itself is served
+        assert (
+            client.post(
+                "/v1/trajectories", content=at_limit, headers=RAW | {"content-type": "application/json"}
+            ).status_code
+            == 200
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# Timeouts and limits (a small model; seconds-long timeouts)
+# ----------------------------------------------------------------------------------------------
+TIMEOUT_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def limited(models_dir: Path) -> Iterator[Server]:
+    flags = ("--header-timeout-s", str(TIMEOUT_S), "--body-timeout-s", str(TIMEOUT_S),
+             "--idle-timeout-s", str(TIMEOUT_S), "--max-concurrent-requests", "1")  # fmt: skip
+    with start_server(models_dir, *flags) as srv:
+        yield srv
+
+
+def _connect(server: Server) -> socket.socket:
+    host, port = server.http_url.removeprefix("http://").split(":")
+    return socket.create_connection((host, int(port)), timeout=10)
+
+
+def _read_all(sock: socket.socket) -> bytes:
+    """Everything until the server closes the connection (socket timeout 10 s: longer fails the test)."""
+    out = b""
+    while chunk := sock.recv(65536):
+        out += chunk
+    return out
+
+
+def _closed_after(sock: socket.socket) -> tuple[bytes, float]:
+    start = time.monotonic()
+    data = _read_all(sock)
+    return data, time.monotonic() - start
+
+
+@pytest.mark.parametrize("sent", [b"", b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n"], ids=["silent", "slow-headers"])
+def test_header_timeout(limited: Server, sent: bytes) -> None:
+    with _connect(limited) as sock:
+        sock.sendall(sent)
+        data, waited = _closed_after(sock)
+    assert data.startswith(b"HTTP/1.1 408 "), data
+    assert b"did not arrive" in data
+    assert TIMEOUT_S * 0.8 <= waited <= TIMEOUT_S + 5
+
+
+def test_body_timeout(limited: Server) -> None:
+    with _connect(limited) as sock:
+        sock.sendall(b"POST /v1/trajectories HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+                     b"content-length: 100\r\n\r\n{\"queries\": [")  # fmt: skip
+        data, waited = _closed_after(sock)
+    assert data.startswith(b"HTTP/1.1 408 "), data
+    assert b"request body did not arrive" in data
+    assert waited <= TIMEOUT_S + 5
+
+
+def test_idle_keep_alive_connections_are_closed(limited: Server) -> None:
+    with _connect(limited) as sock:
+        sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
+        data, waited = _closed_after(sock)
+    assert data.startswith(b"HTTP/1.1 200 "), data
+    assert TIMEOUT_S * 0.8 <= waited <= TIMEOUT_S + 5
+
+
+def test_concurrency_limit_answers_503_and_spares_health(limited: Server) -> None:
+    """One request in flight (the limit): a slow body holds the slot, the next request gets a clear 503."""
+    with _connect(limited) as slow:
+        slow.sendall(b"POST /v1/trajectories HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+                     b"content-length: 100\r\n\r\n{")  # fmt: skip
+        time.sleep(0.2)
+        with httpx.Client(base_url=limited.http_url, timeout=10) as client:
+            r = client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]})
+            assert r.status_code == 503 and "requests in flight" in r.json()["error"], r.text
+            assert r.headers["retry-after"] == "1"
+            assert client.get("/v2/health/ready").status_code == 200
+        _read_all(slow)  # its body timeout frees the slot
+    with httpx.Client(base_url=limited.http_url, timeout=10) as client:
+        assert client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]}).status_code == 200
+
+
+def test_grpc_concurrency_limit(limited: Server) -> None:
+    with GrpcClient(limited.grpc_target) as client, client.stream() as stream:
+        stream.predict([10, 0, 30, 2, 0.16])  # the open stream is the one call in flight
+        with pytest.raises(Exception, match="RESOURCE_EXHAUSTED"):
+            client.predict([10, 0, 30, 2, 0.16])
+    with GrpcClient(limited.grpc_target) as client:
+        assert client.predict([10, 0, 30, 2, 0.16]).trajectories.shape == (1, 31, 5)
+
+
+def test_connection_limit(models_dir: Path) -> None:
+    with start_server(models_dir, "--max-connections", "4") as srv:
+        held = [_connect(srv) for _ in range(4)]
+        try:
+            time.sleep(0.2)
+            with _connect(srv) as extra:
+                extra.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
+                data = _read_all(extra)
+            assert data.startswith(b"HTTP/1.1 503 ") and b"too many open connections" in data, data
+        finally:
+            for sock in held:
+                sock.close()
+        time.sleep(0.2)
+        assert httpx.get(srv.http_url + "/v2/health/live", timeout=10).status_code == 200
+
+
+# ----------------------------------------------------------------------------------------------
+# Shutdown and start
+# ----------------------------------------------------------------------------------------------
+def test_idle_grpc_streams_do_not_hold_the_shutdown(models_dir: Path) -> None:
+    srv = start_server(models_dir, "--shutdown-grace-s", "30")
+    try:
+        with GrpcClient(srv.grpc_target) as client:
+            stream = client.stream()
+            stream.predict([10, 0, 30, 2, 0.16])  # then idle, as a planner between steps
+            ended = threading.Event()
+
+            def wait_for_end() -> None:
+                try:
+                    stream.predict([10, 0, 30, 2, 0.16])
+                except Exception:
+                    ended.set()
+
+            start = time.monotonic()
+            srv.proc.send_signal(15)
+            assert srv.proc.wait(timeout=20) == 0
+            took = time.monotonic() - start
+            threading.Thread(target=wait_for_end, daemon=True).start()
+            assert ended.wait(10)
+    finally:
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+    assert took < 10, f"shutdown took {took:.1f} s with an idle stream open (grace 30 s)"
+
+
+def test_missing_models_directory_fails_at_start_unless_asked_to_wait(tmp_path: Path) -> None:
+    missing = tmp_path / "nowhere"
+    cmd = [sys.executable, *MP_RBFN, "serve", "--models-dir", str(missing), "--host", "127.0.0.1",
+           "--http-port", "0", "--grpc-port", "0"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "does not exist" in proc.stderr and "--wait-for-models" in proc.stderr
+    with start_server(missing, "--wait-for-models") as srv:
+        assert httpx.get(srv.http_url + "/v2/health/ready", timeout=10).status_code == 503
+        assert httpx.get(srv.http_url + "/v2/health/live", timeout=10).status_code == 200
