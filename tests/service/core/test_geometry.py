@@ -322,8 +322,9 @@ def test_the_default_grid_is_the_paper_grid_inside_the_annulus() -> None:
 
 
 def test_a_grid_over_the_limit_is_refused_before_it_is_built() -> None:
-    spec = GridSpec(v0=10.0, delta0=0.0, xf=Range(0, 99, 1), yf=Range(0, 9, 1), thetaf=Range(0, 0, 1))
-    assert len(spec.queries(DOMAIN, 20)) <= 1000  # 1000 points = 50 x 20: allowed
+    # thetaf 2 rad: outside the domain, so nothing is kept and only the rectangle's size counts
+    spec = GridSpec(v0=10.0, delta0=0.0, xf=Range(0, 99, 1), yf=Range(0, 9, 1), thetaf=Range(2, 2, 1))
+    assert len(spec.queries(DOMAIN, 20)) == 0  # 1000 points = 50 x 20: allowed
     with pytest.raises(BatchTooLargeError, match="1000 points"):
         spec.queries(DOMAIN, 19)
 
@@ -373,3 +374,73 @@ def _enumerate(r: Range) -> list[float]:
         out.append(r.min + k * r.step)
         k += 1
     return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Edges exactly on the slack, pose and range limits, names in errors (each kills a mutant of scripts/mutation.sh)
+# ---------------------------------------------------------------------------------------------------------------
+def test_the_slack_itself_is_inside() -> None:
+    domain = InputDomain(v0_m_s=(10.0, 12.0), a_max_lat_m_s2=100.0)
+    assert one(domain, at_radius(12.0 + 1e-6, 0.0, 30.0)) and one(domain, at_radius(10.0 - 1e-6, 0.0, 30.0))
+    for v0 in (5.0, 20.0):
+        assert one(DOMAIN, [v0, 0.0, float(r_max(v0)) + 1e-6, 0.0, 0.0])
+        assert one(DOMAIN, [v0, 0.0, float(r_min(v0)) - 1e-6, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("pose", "message"),
+    [
+        ((float("nan"), 0.0, 0.0), r"origin \(nan, 0.0, 0.0\) must be finite"),
+        ((0.0, float("inf"), 0.0), "must be finite"),
+        ((0.0, 0.0, float("-inf")), "must be finite"),
+        ((1e9 * (1 + 1e-12), 0.0, 0.0), r"out of range: \|x\|, \|y\| <= 1e\+09 m, \|theta\| <= 1000 rad"),
+        ((0.0, -1.0000001e9, 0.0), "out of range"),
+        ((0.0, 0.0, 1000.0001), "out of range"),
+    ],
+)
+def test_origin_poses_are_bounded(pose: tuple[float, float, float], message: str) -> None:
+    with pytest.raises(InvalidQueryError, match=message):
+        Pose(*pose)
+
+
+def test_origin_poses_at_their_limits_are_accepted() -> None:
+    assert Pose(1e9, -1e9, 1000.0).theta == 1000.0
+    assert Pose(-1e9, 1e9, -1000.0).x == -1e9
+    assert Pose(1e10 * 0, 0.0, 999.0).theta == 999.0
+
+
+def test_range_limits() -> None:
+    f32 = float(np.finfo(np.float32).max)
+    assert Range(0.0, f32, f32 / 4).count("xf") == 5
+    with pytest.raises(InvalidQueryError, match=r"^xf: .* exceeds the float32 range of a query$"):
+        Range(0.0, f32 * 1.0001, 1.0).count("xf")
+    with pytest.raises(InvalidQueryError, match="float32 range"):
+        Range(-f32 * 1.0001, 0.0, 1.0).count("xf")
+    assert Range(0.0, 1e15 - 2, 1.0).count("yf") == 10**15 - 1
+    with pytest.raises(BatchTooLargeError, match=r"^yf: 0.0..1000000000000000.0 step 1.0 has more than 1e\+15 points"):
+        Range(0.0, 1e15, 1.0).count("yf")
+    with pytest.raises(BatchTooLargeError, match="more than"):
+        Range(-f32, f32, 1e-30).count("yf")
+
+
+def test_grid_errors_name_the_range() -> None:
+    for field in ("xf", "yf", "thetaf"):
+        bad = {field: Range(1.0, 0.0, 1.0)}
+        with pytest.raises(InvalidQueryError, match=f"^{field}: need step > 0"):
+            GridSpec(v0=10.0, delta0=0.0, **bad).queries(DOMAIN, 10_000)  # type: ignore[arg-type]
+
+
+def test_the_grid_limit_is_fifty_times_the_query_limit() -> None:
+    spec = GridSpec(v0=10.0, delta0=0.0, xf=Range(0, 100, 1), yf=Range(0, 9, 1), thetaf=Range(2, 2, 1))
+    with pytest.raises(BatchTooLargeError, match="1010 points"):
+        spec.queries(DOMAIN, 20)  # 1010 > 50 x 20
+    assert len(spec.queries(DOMAIN, 21)) == 0
+
+
+def test_grids_filter_by_reachability_not_by_the_data_support() -> None:
+    # a model whose data never started at 10 m/s: in_domain is false for its whole fan, yet the grid keeps the
+    # reachable end poses (the answer's in_domain flags say the rest)
+    domain = InputDomain(steering=steering_support(np.array([[20.0, 0.0, 50.0, 0.0, 0.0]])), extent={"xf": (40, 60)})
+    q = GridSpec(v0=10.0, delta0=0.0).queries(domain, 100_000)
+    assert len(q) == len(GridSpec(v0=10.0, delta0=0.0).queries(DOMAIN, 100_000)) > 100
+    assert not domain.contains(q).any()
