@@ -164,3 +164,27 @@ def test_validate_queries_takes_the_vehicle_limits() -> None:
         validate_queries([11.0, 0, 0, 0, 0], slow)
     with pytest.raises(InvalidQueryError, match=r"steering limit 0\.5"):
         validate_queries([1.0, 0.6, 0, 0, 0], slow)
+
+
+def test_the_slack_edges_are_inside() -> None:
+    assert initial_state_admissible(0.0, 1.0 * (1.0 + 1e-9))
+    assert not initial_state_admissible(10.0, 0.3, VehicleParams(wheelbase_m=1.3))  # the vehicle's wheelbase counts
+    assert initial_state_admissible(10.0, 0.3, VehicleParams(wheelbase_m=10.0))
+
+
+def test_steering_support_at_the_ends_of_the_speed_range() -> None:
+    # data only in bin 2 (1.0..1.5 m/s): a standstill query (bin 0) sees bins 0 and 1 only
+    low = steering_support(np.array([[1.2, 0.0, 0, 0, 0]]))
+    assert within_steering_support(np.array([0.0, 0.6]), np.array([0.0, 0.0]), low).tolist() == [False, True]
+    # data only in bin 53: the top speed (bin 55) sees bins 54 and 55 only
+    high = steering_support(np.array([[26.7, 0.0, 0, 0, 0]]))
+    assert within_steering_support(np.array([27.9, 27.2]), np.array([0.0, 0.0]), high).tolist() == [False, True]
+    # at the first and last bins the range is the data's, not unbounded
+    ends = steering_support(np.array([[0.1, 0.0, 0, 0, 0], [0.2, 0.05, 0, 0, 0], [27.9, 0.0, 0, 0, 0]]))
+    got = within_steering_support(np.array([0.0, 0.0, 27.9, 27.9]), np.array([0.05, 0.5, 0.0, 0.5]), ends)
+    assert got.tolist() == [True, False, True, False]
+
+
+def test_the_empty_batch_message_is_exact() -> None:
+    with pytest.raises(InvalidQueryError, match=r"^no queries: the batch is empty$"):
+        validate_queries(np.zeros((0, 5)))

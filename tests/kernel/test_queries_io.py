@@ -71,3 +71,8 @@ def test_npy_of_the_wrong_shape(tmp_path: Path) -> None:
     np.save(path, np.zeros((2, 4)))
     with pytest.raises(InvalidQueryError, match=r"got \[2, 4\]"):
         load_queries(path)
+
+
+def test_everything_after_the_first_hash_is_a_comment(tmp_path: Path) -> None:
+    path = write(tmp_path, "q.csv", "1,0,2,3,0 # a comment # with a second hash\n")
+    assert load_queries(path).tolist() == [[1, 0, 2, 3, 0]]

@@ -131,3 +131,25 @@ def test_empty_batches_two_sample_trajectories_and_non_finite_input() -> None:
     bad[0, 5, 2] = np.inf
     both = np.concatenate([bad, trajectory(np.full(31, 10.0))])
     assert kinematic_violation(both).tolist() == [np.inf, 0.0]
+
+
+def test_small_accelerations_are_power_limited_above_v_s() -> None:
+    # a = 1.4 m/s^2 from 24 m/s (node a 0.9, nearest 0) with 98 % of the lateral limit at every sample: the power
+    # limit a_long_bar = 11.5 * 7.4 / v makes the longitudinal share (0.9 v / 85.1)^2, worst at the last sample
+    v = 24.0 + 1.4 * T
+    delta = np.arctan(0.98 * 4.9 * 2.6 / v**2)
+    got = violation_terms(trajectory(v, delta))["gg_ellipse"][0]
+    want = np.sqrt((0.9 * v[-1] / (7.4 * 11.5)) ** 2 + 0.98**2) - 1
+    assert got == pytest.approx(want, rel=1e-3) and want > 0.02
+
+
+def test_terms_are_per_trajectory_and_scaled_by_the_vehicle() -> None:
+    slow = trajectory(np.full(31, 5.0))
+    slow[0, 7, 2] = -2.8
+    both = np.concatenate([slow, trajectory(np.full(31, 5.0))])
+    assert violation_terms(both)["speed"].tolist() == pytest.approx([0.1, 0.0])
+    delta = np.full(31, 0.6)
+    terms = violation_terms(trajectory(np.zeros(31), delta), VehicleParams(delta_max_rad=0.5))
+    assert terms["steering"][0] == pytest.approx(0.2, rel=1e-5)
+    v = 15.0 + 0.5 * 30.0 * T**2  # jerk 30 m/s^3 against a bound of 20: 50 % over
+    assert violation_terms(trajectory(v), VehicleParams(j_long_max_m_s3=20.0))["jerk"][0] == pytest.approx(0.5, 1e-3)
