@@ -4,8 +4,11 @@ switches for gRPC reflection and /docs."""
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -186,3 +189,15 @@ def test_the_reflection_and_docs_switches(secured: Server, certificate: tuple[Pa
         health = health_pb2_grpc.HealthStub(channel)
         assert health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == SERVING
     assert "access: TLS on, bearer token required (health open), gRPC reflection off, /docs off" in secured.log_text()
+
+
+def test_mp_rbfn_predict_sends_the_token(guarded: Server, token_file: Path) -> None:
+    cmd = [sys.executable, "-m", "mp_rbfn.cli", "predict", *map(str, GOOD), "--url", guarded.http_url, "--json"]
+    env = {k: v for k, v in os.environ.items() if k != "MPRBFN_AUTH_TOKEN"}
+    refused = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+    assert refused.returncode == 2 and "401" in refused.stderr and "bearer token" in refused.stderr, refused.stderr
+    answered = subprocess.run([*cmd, "--token-file", str(token_file)], capture_output=True, text=True, timeout=60)
+    assert answered.returncode == 0, answered.stderr
+    assert len(json.loads(answered.stdout)["trajectory"]) == 31
+    from_env = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env={**env, "MPRBFN_AUTH_TOKEN": TOKEN})
+    assert from_env.returncode == 0, from_env.stderr
