@@ -23,6 +23,8 @@ EXPECTED: dict[str, list[str]] = {
                         "Fixed cost of a call", "onnxruntime's profile"],
     "bench_graph": ["| trajectories | threads | traced | folded |", "| 50 | 1 |", "| 1,000 | 2 |",
                     "best folded / gemm (ort)", "Target: folded 1,000 queries"],
+    "bench_quantisation": ["| fp32 (served) |", "| int8 weights per channel |", "added position, mean [m]",
+                           "Target: a variant at"],
     "bench_spinning": ["`session.intra_op.allow_spinning`", "| 1 (default, the server's) |", "| 0 |",
                        "Spinning on / off"],
     "bench_serialisation": ["| JSON: server encode (orjson numpy) |", "| raw: server decode", "| gRPC: client decode",
@@ -37,7 +39,8 @@ EXPECTED: dict[str, list[str]] = {
     "bench_ocp_fallback": ["| fixture feasible |", "| fixture 'infeasible' |", "| the issue's 4 grid queries |",
                            "| chain |", "Median per feasible solve, chain / baseline", "extra cost of the chain"],
     "bench_versions": ["| version | threads | queries | median [ms] | ratio to first |", "| mp-rbfn/1 | 2 | 500 |"],
-    "bench_load": ["| rest-binary | 1 |", "| rest-binary | 128 |", "| grpc-unary | 32 |", "req/s at concurrency 128"],
+    "bench_load": ["| rest-binary | 1 |", "| rest-binary | 128 |", "| grpc-unary | 32 |", "req/s at concurrency 128",
+                   "| peak above idle (VmHWM) |", "| gRPC health p99, idle / during |"],
     "bench_generate": ["| feasible MPs |", "feasible MPs per second", "projected whole grid", "full-occupancy"],
 }  # fmt: skip
 
