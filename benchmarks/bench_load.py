@@ -1,10 +1,15 @@
-"""Load: requests/s and latency at concurrency 1, 8, 32 and 128, REST and gRPC, against a real server on loopback.
+"""Load: requests/s and latency at concurrency 1, 8, 32 and 128, REST and gRPC, against a real server on loopback;
+memory and health latency around maximum-size requests.
 
 One ``mp-rbfn serve --threads 2`` subprocess (shipped defaults: no batching, the default connection and concurrency
 limits) and, in this process, an asyncio client per transport with C requests always outstanding: REST raw float32
 both ways over C keep-alive connections (httpx), gRPC unary ``Predict`` over one channel (grpc.aio). Each request
 is ``--queries`` in-domain queries (50: one planner's batch). Every cell is bounded in time (``--cell-s``) and count
 (``--max-requests``); the client shares the 2 cores with the server, so these are the figures of the pair.
+
+Then, on the same server, ``--big`` queries (the default ``--max-queries``, 100 000) twice as raw float32 and twice
+as JSON, while another process polls REST ``/v2/health/ready`` and gRPC ``Health/Check`` every 5 ms: the server's
+RSS (``/proc``: idle, peak ``VmHWM``, 3 s after) and the health round trips, idle and during the requests.
 
     .venv/bin/python benchmarks/bench_load.py [--quick] [--write-docs]
 """
@@ -22,6 +27,109 @@ import numpy as np
 
 CONCURRENCY = (1, 8, 32, 128)
 RAW = "application/octet-stream"
+TARGET_PEAK_MB = 600.0  # peak RSS above idle for a maximum-size request
+TARGET_AFTER_MB = 50.0  # RSS above idle afterwards
+TARGET_HEALTH_MS = 50.0  # health p99 while one is handled
+
+
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    from pathlib import Path
+
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _probe(url: str, grpc_target: str, stop: Any, out: Any) -> None:
+    """Health round trips every 5 ms until ``stop`` (its own process: no GIL shared with the big requests' client)."""
+    import grpc
+    import httpx
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    rest: list[float] = []
+    grpc_: list[float] = []
+    with grpc.insecure_channel(grpc_target) as channel, httpx.Client(base_url=url, timeout=60) as client:
+        check = health_pb2_grpc.HealthStub(channel).Check
+        while not stop.is_set():
+            t = time.perf_counter()
+            client.get("/v2/health/ready")
+            rest.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            check(health_pb2.HealthCheckRequest(), timeout=60)
+            grpc_.append(time.perf_counter() - t)
+            time.sleep(0.005)
+    out.put((rest, grpc_))
+
+
+def _health(server: Any, during: Callable[[], None]) -> tuple[float, float, int]:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    stop, out = ctx.Event(), ctx.Queue()
+    proc = ctx.Process(target=_probe, args=(server.http_url, server.grpc_target, stop, out))
+    proc.start()
+    try:
+        time.sleep(2.0)  # the probe is polling
+        during()
+    finally:
+        stop.set()
+        rest, grpc_ = out.get(timeout=120)
+        proc.join(timeout=60)
+    return common.pct(rest, 99), common.pct(grpc_, 99), len(rest)
+
+
+def _memory(server: Any, n: int, seed: int) -> list[str]:
+    import httpx
+    import orjson
+
+    q = common.queries(n, seed)
+    bodies = [(q.astype("<f4").tobytes(), {"content-type": RAW, "accept": RAW})] * 2
+    bodies += [
+        (orjson.dumps({"queries": q.astype(np.float64).round(5).tolist()}), {"content-type": "application/json"})
+    ] * 2
+    pid = server.proc.pid
+    times: list[float] = []
+
+    def big() -> None:
+        with httpx.Client(base_url=server.http_url, timeout=600) as client:
+            for body, headers in bodies:
+                t = time.perf_counter()
+                with client.stream("POST", "/v1/trajectories", content=body, headers=headers) as r:
+                    r.raise_for_status()
+                    for _ in r.iter_bytes():
+                        pass
+                times.append(time.perf_counter() - t)
+
+    time.sleep(1.0)
+    idle = rss_mb(pid)
+    idle_rest, idle_grpc, _ = _health(server, lambda: time.sleep(2.0))
+    rest, grpc_, polls = _health(server, big)
+    peak = rss_mb(pid, "VmHWM")
+    time.sleep(3.0)
+    after = rss_mb(pid)
+    common.log(f"  memory: idle {idle:.0f} MB, peak +{peak - idle:.0f}, after +{after - idle:.0f}; health p99 "
+               f"REST {rest:.1f} ms, gRPC {grpc_:.1f} ms")  # fmt: skip
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    lines = ["", f"Maximum-size requests: {n:,} queries, twice raw float32 and twice JSON "
+             f"({len(bodies[2][0]) / 1e6:.1f} MB body), back to back; {polls} health polls meanwhile.", ""]  # fmt: skip
+    lines += common.table(["figure", "value", "target"], [
+        ["server RSS idle", f"{idle:.0f} MB", ""],
+        ["peak above idle (VmHWM)", f"{peak - idle:.0f} MB",
+         f"<= {TARGET_PEAK_MB:.0f} MB: {verdict(peak - idle <= TARGET_PEAK_MB)}"],
+        ["3 s after, above idle", f"{after - idle:.0f} MB",
+         f"<= {TARGET_AFTER_MB:.0f} MB: {verdict(after - idle <= TARGET_AFTER_MB)}"],
+        ["request time raw / JSON (s, each)", " / ".join(f"{t:.2f}" for t in times), ""],
+        ["REST health p99, idle / during", f"{common.fmt(idle_rest)} / {common.fmt(rest)} ms",
+         f"<= {TARGET_HEALTH_MS:.0f} ms: {verdict(rest <= TARGET_HEALTH_MS)}"],
+        ["gRPC health p99, idle / during", f"{common.fmt(idle_grpc)} / {common.fmt(grpc_)} ms",
+         f"<= {TARGET_HEALTH_MS:.0f} ms: {verdict(grpc_ <= TARGET_HEALTH_MS)}"],
+        ["health p99 during / idle", f"REST {rest / idle_rest:.2f}x, gRPC {grpc_ / idle_grpc:.2f}x", ""],
+    ])  # fmt: skip
+    return lines
 
 
 async def _load(
@@ -96,11 +204,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--cell-s", type=float, default=4.0, help="seconds of load per transport and concurrency")
     p.add_argument("--max-requests", type=int, default=20_000, help="most requests per transport and concurrency")
     p.add_argument("--queries", type=int, default=50, help="queries per request")
+    p.add_argument("--big", type=int, default=100_000, help="queries of the maximum-size requests (memory, health)")
     args = p.parse_args(argv)
     seconds, max_requests = (0.3, 200) if args.quick else (args.cell_s, args.max_requests)
     q = common.queries(args.queries, args.seed)
     with common.start_server() as server:
         rows = asyncio.run(_measure(server, q, seconds, max_requests))
+        memory = _memory(server, 10_000 if args.quick else args.big, args.seed)
     lines = common.header(argv, args.quick, ["httpx", "grpc", "onnxruntime", "uvicorn"])
     lines += [
         f"Server: `mp-rbfn serve --threads {common.SERVER_THREADS}` (defaults). {args.queries}-query requests, "
@@ -116,6 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         by_c = {int(str(r[1])): float(str(r[4])) for r in rows if r[0] == name}
         scale.append(f"{name} {by_c[max(CONCURRENCY)] / by_c[1]:.2f}x" if by_c.get(1) else f"{name} n/a")
     lines += ["", f"req/s at concurrency {max(CONCURRENCY)} / at 1: " + ", ".join(scale) + "."]
+    lines += memory
     return common.finish(args, "bench_load", lines)
 
 

@@ -17,8 +17,9 @@ class ServerUnreachableError(MpRbfnError):
 
 SERVE_HELP = """\
 Serve every version of every model in the models directory over REST and gRPC: a request that pins a
-version gets it; an unpinned request gets the model's default, its promoted version (mp-rbfn promote),
-or its newest when nothing was ever promoted. New versions published while the server runs are loaded
+version gets it (loaded on demand; the --max-loaded-versions most recently pinned stay loaded); an unpinned
+request gets the model's default, its promoted version (mp-rbfn promote), or its newest when nothing was
+ever promoted. New versions published while the server runs are loaded
 in the background (publishing never changes the default); a promotion takes effect within one poll.
 Every flag can also be set by an environment variable MPRBFN_<FLAG>
 (e.g. MPRBFN_HTTP_PORT=8080); flags win. SIGTERM drains in-flight requests and exits 0.

@@ -292,3 +292,31 @@ def test_missing_models_directory_fails_at_start_unless_asked_to_wait(tmp_path: 
     with start_server(missing, "--wait-for-models") as srv:
         assert httpx.get(srv.http_url + "/v2/health/ready", timeout=10).status_code == 503
         assert httpx.get(srv.http_url + "/v2/health/live", timeout=10).status_code == 200
+
+
+# ----------------------------------------------------------------------------------------------
+# Loaded versions: the default plus the N most recently used
+# ----------------------------------------------------------------------------------------------
+def _loaded(server: Server) -> float:
+    text = httpx.get(server.http_url + "/metrics", timeout=10).text
+    return sum(float(line.split()[-1]) for line in text.splitlines()
+               if line.startswith('mprbfn_model_versions_loaded{model="mp-rbfn"}'))  # fmt: skip
+
+
+def test_loaded_versions_are_bounded(tmp_path: Path) -> None:
+    from tests.service.conftest import publish_small
+
+    for seed in range(1, 5):
+        publish_small(tmp_path, seed=seed)  # versions 1..4; the default is the newest, 4
+    with start_server(tmp_path, "--max-loaded-versions", "1") as srv, httpx.Client(base_url=srv.http_url) as client:
+        assert client.get("/v1/models/mp-rbfn").json()["versions"] == [1, 2, 3, 4]
+        assert _loaded(srv) == 1  # only the default at start
+        for version in (1, 2, 3, 1, 2, 4, 3):
+            r = client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]], "version": version})
+            assert r.status_code == 200 and r.json()["version"] == version, r.text
+            assert _loaded(srv) <= 2, f"after pinning version {version}"
+        assert "unloaded (not used recently" in srv.log_text()
+    with start_server(tmp_path, "--max-loaded-versions", "0") as srv, httpx.Client(base_url=srv.http_url) as client:
+        r = client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]], "version": 2})
+        assert r.status_code == 404 and "--max-loaded-versions 0" in r.json()["error"], r.text
+        assert client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]}).json()["version"] == 4

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
+import contextlib
 import functools
 import logging
 import time
@@ -28,8 +29,8 @@ from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
 from mp_rbfn.service.core.memory import heap_trimmer
 from mp_rbfn.service.core.metrics import Metrics
-from mp_rbfn.service.core.sessions import FEASIBILITY, DynamicBatcher, LoadedModel
-from mp_rbfn.service.core.store import ModelStore
+from mp_rbfn.service.core.sessions import FEASIBILITY, TRAJECTORIES, DynamicBatcher, LoadedModel
+from mp_rbfn.service.core.store import ModelStore, VersionNotLoadedError
 from mp_rbfn.service.settings import ServeSettings
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,9 @@ class InferenceCore:
         # Decoding, validation, grids and encoding of large requests: their own threads, so they never queue
         # behind onnxruntime calls (nor those behind them).
         self.codec = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="codec")
-        self.store = ModelStore(settings.models_dir, settings.threads, self.metrics, settings.chunk_queries)
+        self.store = ModelStore(
+            settings.models_dir, settings.threads, self.metrics, settings.chunk_queries, settings.max_loaded_versions
+        )
         self.store.batcher_factory = self._make_batcher
         # Set when the transports stop accepting: the server reports not ready and idle streams end.
         self.closing = asyncio.Event()
@@ -165,7 +168,7 @@ class InferenceCore:
     ) -> Prediction:
         """Trajectories for a batch of queries [N, 5]; raises a domain error naming what is wrong."""
         with self._request(transport) as scope:
-            loaded = self.store.get(model or self.settings.default_model, version)
+            loaded = await self._get(model or self.settings.default_model, version)
             batch = await self._maybe_off_loop(_rows(queries), self._check, queries)
             result = await self._run(loaded, batch, origin, self.settings.strict if strict is None else strict)
             return scope.answered(result)
@@ -184,7 +187,7 @@ class InferenceCore:
         p_feasible reaches the threshold and whose trajectory's kinematic_violation is within
         KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others)."""
         with self._request(transport) as scope:
-            loaded = self.store.get(model or self.settings.default_model, version)
+            loaded = await self._get(model or self.settings.default_model, version)
             validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
             batch = await self.off_loop(spec.queries, loaded.domain, self.settings.max_queries)
             if len(batch) == 0:
@@ -225,6 +228,10 @@ class InferenceCore:
             )
         loop = asyncio.get_running_loop()
         classifier = self.classifier_for(loaded)
+        if classifier is None and (pin := _pinned_classifier(loaded)) is not None:  # not loaded now: load it
+            with contextlib.suppress(MpRbfnError):  # not served: p_feasible is NaN, as without a classifier
+                await self._get(pin[0], pin[1], FEASIBILITY)
+            classifier = self.classifier_for(loaded)
         info = None
         if classifier is not None:
             info = Feasibility(classifier.name, classifier.version, classifier.threshold or 0.0)
@@ -274,6 +281,15 @@ class InferenceCore:
             return np.full(len(batch), np.nan, dtype=np.float32)
         return classifier.run(batch)
 
+    async def _get(self, name: str, version: int | None, kind: str = TRAJECTORIES) -> LoadedModel:
+        """``store.get``; a published version that is not loaded now is loaded off the event loop."""
+        try:
+            return self.store.get(name, version, kind)
+        except VersionNotLoadedError:
+            assert version is not None  # defaults are always loaded
+            loop = asyncio.get_running_loop()
+            return await loop.run_in_executor(self.executor, self.store.load_pinned, name, version, kind)
+
     def classifier_for(self, loaded: LoadedModel) -> LoadedModel | None:
         """The feasibility classifier of a trajectory version: the one its manifest pins (``feasibility``:
         ``{"model": name, "version"?: int}``), else the default of ``settings.feasibility_model``; None when
@@ -302,7 +318,8 @@ class InferenceCore:
     def describe_models(self) -> list[dict[str, Any]]:
         snapshot = self.store.snapshot
         out = []
-        for name, versions in sorted(snapshot.items()):
+        for name in sorted(snapshot):
+            versions = self.versions(name)
             default = self.store.default(name)
             out.append({
                 "name": name, "kind": self.store.kind(name), "versions": sorted(versions), "newest": max(versions),
@@ -311,19 +328,27 @@ class InferenceCore:
         return out
 
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
-        return self.store.get(name, version, kind=None).manifest
+        try:
+            return self.store.get(name, version, kind=None).manifest
+        except VersionNotLoadedError:  # published, not loaded now: read from the registry
+            assert version is not None
+            return self.store.manifest(name, version)
 
     def resolve(self, name: str, version: int | None = None) -> tuple[str, int]:
         """(name, version) that a request for ``name`` (and ``version``, or the default) is served by.
 
         Raises ModelNotFoundError / ModelNotReadyError: transports check readiness and names with this.
         """
-        loaded = self.store.get(name, version)
+        try:
+            loaded = self.store.get(name, version)
+        except VersionNotLoadedError:  # served: a request pinning it loads it
+            assert version is not None
+            return name, version
         return loaded.name, loaded.version
 
     def versions(self, name: str) -> list[int]:
-        """The loaded versions of ``name``, ascending ([] for an unknown model)."""
-        return sorted(self.store.snapshot.get(name, {}))
+        """The served versions of ``name`` (loaded now or when pinned), ascending ([] for an unknown model)."""
+        return self.store.available(name) if name in self.store.snapshot else []
 
     def describe_model(self, name: str) -> dict[str, Any]:
         """A model's versions, its default (the version an unpinned request gets, and why: ``promoted`` or
@@ -351,6 +376,14 @@ class InferenceCore:
             "states": list(STATE_ORDER),
             "query_fields": list(QUERY_FIELDS),
         }
+
+
+def _pinned_classifier(loaded: LoadedModel) -> tuple[str, int] | None:
+    """The (model, version) of the feasibility classifier a trajectory version's manifest pins, if it pins one."""
+    pin = loaded.manifest.get("feasibility")
+    if isinstance(pin, dict) and isinstance(pin.get("model"), str) and isinstance(pin.get("version"), int):
+        return pin["model"], pin["version"]
+    return None
 
 
 def _rows(queries: Any) -> int:

@@ -8,6 +8,11 @@ skipped until its files change; whatever was serving keeps serving.
 The unpinned default of each model follows the registry's version policy (``Registry.default``: the
 promoted version, else the newest), re-read on every refresh, so ``mp-rbfn promote`` takes effect within
 one poll interval without a restart; the switch is logged.
+
+Loaded are, per model, its default and at most ``max_loaded`` other versions, the most recently used (Triton's
+version policy): a request pinning another published version loads it (``load_pinned``, off the event loop)
+and evicts the least recently used; with ``max_loaded`` 0 such a request is refused. A 100 000-query request
+grows a session by ~200 MB while it runs, and pinning 1, 2, 3, 4, 1, 2 once kept six sessions (6.2 GB).
 """
 
 from __future__ import annotations
@@ -16,8 +21,10 @@ import asyncio
 import concurrent.futures as cf
 import logging
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from mp_rbfn.kernel.errors import CorruptModelError, ModelNotFoundError, ModelNotReadyError
 from mp_rbfn.service.core.metrics import Metrics
@@ -28,7 +35,7 @@ from mp_rbfn.service.core.sessions import (
     DynamicBatcher,
     LoadedModel,
 )
-from mp_rbfn.service.registry import MANIFEST_FILE, MODEL_FILE, DefaultVersion, Registry
+from mp_rbfn.service.registry import MANIFEST_FILE, MODEL_FILE, DefaultVersion, Registry, read_manifest
 
 log = logging.getLogger(__name__)
 
@@ -36,13 +43,25 @@ Snapshot = dict[str, dict[int, LoadedModel]]
 BatcherFactory = Callable[[LoadedModel], DynamicBatcher | None]
 
 
+class VersionNotLoadedError(ModelNotReadyError):
+    """A published version that is not loaded now: ``ModelStore.load_pinned`` loads it."""
+
+
 class ModelStore:
     def __init__(
-        self, models_dir: Path, intra_op_threads: int, metrics: Metrics, chunk_queries: int = DEFAULT_CHUNK_QUERIES
+        self,
+        models_dir: Path,
+        intra_op_threads: int,
+        metrics: Metrics,
+        chunk_queries: int = DEFAULT_CHUNK_QUERIES,
+        max_loaded: int = 2,
     ) -> None:
         self.registry = Registry(models_dir)
         self.intra_op_threads = intra_op_threads
         self.chunk_queries = chunk_queries
+        self.max_loaded = max_loaded  # loaded versions per model besides its default
+        self._available: dict[str, list[int]] = {}  # published versions that load (or were not tried), ascending
+        self._used: dict[tuple[str, int], float] = {}  # -> monotonic time of the last request that got it
         self.metrics = metrics
         self._snapshot: Snapshot = {}
         self._defaults: dict[str, DefaultVersion] = {}  # replaced in one assignment with the snapshot
@@ -87,8 +106,57 @@ class ModelStore:
                 )
             return versions[chosen]
         if version not in versions:
-            raise ModelNotFoundError(f"model {name!r} has no version {version} (versions: {sorted(versions)})")
+            available = self._available.get(name, sorted(versions))
+            if version in available:
+                raise VersionNotLoadedError(f"model {name!r} version {version} is not loaded")
+            raise ModelNotFoundError(f"model {name!r} has no version {version} (versions: {available})")
+        self._used[(name, version)] = time.monotonic()
         return versions[version]
+
+    def available(self, name: str) -> list[int]:
+        """The published versions of ``name`` that are served (loaded now or on demand), ascending."""
+        return list(self._available.get(name, sorted(self._snapshot.get(name, {}))))
+
+    def manifest(self, name: str, version: int) -> dict[str, Any]:
+        """A served version's manifest, without loading it."""
+        loaded = self._snapshot.get(name, {}).get(version)
+        if loaded is not None:
+            return loaded.manifest
+        if version not in self._available.get(name, []):
+            raise ModelNotFoundError(f"model {name!r} has no version {version} (versions: {self.available(name)})")
+        return read_manifest(self.registry.root / name / str(version))
+
+    def load_pinned(self, name: str, version: int, kind: str | None = TRAJECTORIES) -> LoadedModel:
+        """Load a published version a request pinned, evicting the least recently used beyond ``max_loaded``.
+        Blocking (run it off the event loop)."""
+        if self.max_loaded == 0:
+            default = self._defaults.get(name)
+            raise ModelNotFoundError(
+                f"model {name!r} version {version} is published but not served: this server keeps only each model's "
+                f"default loaded (--max-loaded-versions 0); leave the version out or pin the default "
+                f"({default.version if default else 'none'})"
+            )
+        with self._lock:
+            try:
+                return self.get(name, version, kind)  # loaded meanwhile by another request
+            except VersionNotLoadedError:
+                pass
+            loaded = dict(self._snapshot.get(name, {}))
+            if not self._try_load(name, version, loaded):
+                raise ModelNotReadyError(f"model {name!r} version {version} failed to load (see the server log)")
+            self._used[(name, version)] = time.monotonic()
+            self._evict(name, loaded, self._defaults.get(name))
+            self._snapshot = {**self._snapshot, name: loaded}
+            self.metrics.loaded_versions.labels(name).set(len(loaded))
+            return self.get(name, version, kind)
+
+    def _evict(self, name: str, loaded: dict[int, LoadedModel], default: DefaultVersion | None) -> None:
+        """Drop the least recently used versions beyond the default and ``max_loaded`` others (in place)."""
+        others = [v for v in loaded if default is None or v != default.version]
+        others.sort(key=lambda v: self._used.get((name, v), 0.0), reverse=True)
+        for version in others[self.max_loaded :]:
+            del loaded[version]
+            log.info("model %s version %d unloaded (not used recently; loads again when pinned)", name, version)
 
     # -- loading ----------------------------------------------------------------------------------
     def refresh(self) -> bool:
@@ -97,6 +165,7 @@ class ModelStore:
             current = self._snapshot
             changed = False
             new: Snapshot = {}
+            available: dict[str, list[int]] = {}
             for name in self.registry.model_names():
                 on_disk = self.registry.versions(name)
                 loaded = dict(current.get(name, {}))
@@ -105,9 +174,8 @@ class ModelStore:
                         log.info("model %s version %d removed from the registry; unloaded", name, version)
                         del loaded[version]
                         changed = True
-                for version in on_disk:
-                    if version not in loaded and self._try_load(name, version, loaded):
-                        changed = True
+                changed |= self._load_default(name, on_disk, loaded)
+                available[name] = [v for v in on_disk if v in loaded or not self._failed_before(name, v)]
                 if loaded:
                     new[name] = loaded
             gone = sorted(set(current) - set(new))
@@ -118,6 +186,11 @@ class ModelStore:
                 )  # fmt: skip
             changed |= set(new) != set(current)
             defaults = self._read_defaults(new)
+            for name, loaded in new.items():  # the default is known now: the others beyond max_loaded go
+                kept = set(loaded)
+                self._evict(name, loaded, defaults.get(name))
+                changed |= set(loaded) != kept
+            self._available = available
             if changed or defaults != self._defaults:
                 for name, default in defaults.items():
                     before = self._defaults.get(name)
@@ -129,7 +202,7 @@ class ModelStore:
                     self.metrics.forget(name)
                 for name, versions in new.items():
                     self.metrics.loaded_versions.labels(name).set(len(versions))
-                    self.metrics.newest_version.labels(name).set(max(versions))
+                    self.metrics.newest_version.labels(name).set(max(available[name] or versions))
                     self.metrics.default_version.labels(name).set(defaults[name].version)
                     if changed:
                         log.info("serving %s versions %s (newest %d)", name, sorted(versions), max(versions))
@@ -149,6 +222,29 @@ class ModelStore:
             except ModelNotFoundError:
                 out[name] = DefaultVersion(max(versions), "newest")
         return out
+
+    def _load_default(self, name: str, on_disk: list[int], loaded: dict[int, LoadedModel]) -> bool:
+        """Load the version unpinned requests will get (in place); True when one was loaded. Promoted: that
+        version; else the newest that loads (a newer one that fails does not take over)."""
+        try:
+            default = self.registry.default(name)
+            promoted = default.version if default.why == "promoted" else None
+        except CorruptModelError:  # an unreadable default.json: keep the last one we had (logged by refresh)
+            previous = self._defaults.get(name)
+            promoted = previous.version if previous is not None and previous.why == "promoted" else None
+        except ModelNotFoundError:
+            promoted = None
+        if promoted is not None:
+            return promoted in on_disk and promoted not in loaded and self._try_load(name, promoted, loaded)
+        for version in sorted(on_disk, reverse=True):
+            if version in loaded:
+                return False
+            if self._try_load(name, version, loaded):
+                return True
+        return False
+
+    def _failed_before(self, name: str, version: int) -> bool:
+        return self._failed.get((name, version)) == self._stamps(name, version)
 
     def _try_load(self, name: str, version: int, into: dict[int, LoadedModel]) -> bool:
         stamps = self._stamps(name, version)

@@ -232,16 +232,18 @@ _ERRORS = {
     413: "more queries than --max-queries, or a body over --max-body-mb",
     415: "a Content-Type the route does not read",
     500: "a published version whose files fail their checksum, or a bug (logged)",
-    503: "no version of the model is loaded yet, or the server is draining (retry elsewhere)",
+    408: "the request's headers or body did not arrive within --header-timeout-s / --body-timeout-s",
+    503: "no version of the model is loaded yet, the server is draining (retry elsewhere), or more requests are in "
+    "flight than --max-concurrent-requests (Retry-After: 1)",
 }
 ROUTE_ERRORS: dict[str, tuple[int, ...]] = {
-    "/v1/trajectories": (400, 404, 406, 413, 415, 500, 503),
-    "/v1/trajectories/grid": (400, 404, 406, 413, 500, 503),
+    "/v1/trajectories": (400, 404, 406, 408, 413, 415, 500, 503),
+    "/v1/trajectories/grid": (400, 404, 406, 408, 413, 500, 503),
     "/v1/models": (),
     "/v1/models/{name}": (404, 503),
     "/v1/models/{name}/versions/{version}": (400, 404, 503),
-    "/v2/models/{name}/infer": (400, 404, 413, 500, 503),
-    "/v2/models/{name}/versions/{version}/infer": (400, 404, 413, 500, 503),
+    "/v2/models/{name}/infer": (400, 404, 408, 413, 500, 503),
+    "/v2/models/{name}/versions/{version}/infer": (400, 404, 408, 413, 500, 503),
     "/v2/models/{name}": (404, 503),
     "/v2/models/{name}/versions/{version}": (404, 503),
     "/v2/models/{name}/ready": (404, 503),
