@@ -264,3 +264,30 @@ def test_promote_checks_the_candidate_first(tmp_path: Path) -> None:
     assert not (tmp_path / "m" / DEFAULT_FILE).exists()
     with pytest.raises(RegistryError, match="model name"):
         promote(tmp_path, "bad name", 1)
+
+
+def test_publish_creates_a_missing_registry_and_returns_the_new_version(tmp_path: Path) -> None:
+    root = tmp_path / "a" / "b"
+    assert publish(root, "m", b"1", manifest(GOOD)).version == 1
+    publish(root, "m", b"2", manifest(GOOD))
+    promote(root, "m", 1)
+    third = publish(root, "m", b"3", manifest(GOOD))  # the published version, not the (promoted) default
+    assert (third.version, third.onnx_bytes) == (3, b"3")
+
+
+def test_a_version_directory_in_the_way_is_never_overwritten(tmp_path: Path) -> None:
+    publish(tmp_path, "m", b"1", manifest(GOOD))
+    (tmp_path / "m" / "2").write_text("not a directory: not a version, but in the way")
+    with pytest.raises(RegistryError, match=r"/m/2 already exists; versions are never overwritten$"):
+        publish(tmp_path, "m", b"2", manifest(GOOD))
+    assert (tmp_path / "m" / "2").read_text().startswith("not a directory")
+    assert sorted(p.name for p in (tmp_path / "m").iterdir()) == [".publish.lock", "1", "2"]  # staging removed
+
+
+def test_every_worse_metric_is_named_in_the_refusal(tmp_path: Path) -> None:
+    publish(tmp_path, "m", b"1", manifest(GOOD))
+    publish(tmp_path, "m", b"2", manifest({k: v * 2 for k, v in GOOD.items()}))
+    promote(tmp_path, "m", 1)
+    with pytest.raises(PromotionRefused) as err:
+        promote(tmp_path, "m", 2)
+    assert ": position_m 0.2 vs 0.1; velocity_m_s 0.4 vs 0.2; heading_rad 0.02 vs 0.01. Pass" in str(err.value)

@@ -195,3 +195,13 @@ def test_mirrored_queries_have_mirrored_solutions(
     np.testing.assert_allclose(mirrored.states, sol.states * MIRROR, atol=1e-5)
     np.testing.assert_allclose(mirrored.controls, sol.controls * [1.0, -1.0], atol=1e-4)
     assert mirrored.cost == pytest.approx(sol.cost, rel=1e-6, abs=1e-9)
+
+
+def test_defaults_time_and_the_iteration_cap() -> None:
+    ocp = JerkOptimalOcp()
+    assert ocp.solver_name == "fatrop" and ocp.max_iter == 35
+    sol = ocp.solve(QUERY)
+    assert 0 < sol.solve_time_s < 10
+    capped = solve_cold(np.array([28.0, 0.0, 3.0, 0.0, 0.0]), max_iter=3)  # unreachable: runs to its cap
+    assert capped.attempts[0].iterations <= 4 and not capped.feasible  # fatrop counts from 0
+    assert all(0 < a.solve_time_s < 10 for a in capped.attempts)

@@ -221,3 +221,24 @@ def test_encode_reply_binary() -> None:
         {"name": "p_feasible", "datatype": "FP32", "shape": [2], "parameters": {"binary_data_size": 8}},
     ]
     assert body[length:] == a.tobytes() + b.astype("<f4").tobytes()
+
+
+def test_problems_are_named_exactly() -> None:
+    bad_shape = {"inputs": [{"name": "queries", "datatype": "FP32", "shape": [2.5, 5], "data": []}]}
+    with pytest.raises(MalformedRequestError) as err:
+        v2.decode_request(bad_shape, b"")
+    assert str(err.value) == "the inference request header: inputs.0.shape.0: Input should be a valid integer"
+    two = {"inputs": [{"name": 1, "datatype": "FP32", "shape": [1, 5], "data": []}], "id": 2}
+    with pytest.raises(MalformedRequestError) as err:
+        v2.decode_request(two, b"")
+    assert str(err.value) == ("the inference request header: id: Input should be a valid string; inputs.0.name: "
+                              "Input should be a valid string")  # fmt: skip
+    with pytest.raises(MalformedRequestError) as err:
+        v2.decode_request([], b"")  # type: ignore[arg-type]
+    assert str(err.value) == "the inference request header: header: must be an object"
+
+
+def test_a_header_without_inputs_is_named_exactly() -> None:
+    with pytest.raises(MalformedRequestError) as err:
+        v2.split_body(b"{}", None)
+    assert str(err.value) == 'the inference request needs "inputs": [{name, shape, datatype, data}]'
