@@ -27,9 +27,10 @@ MODULES=(
   "registry|mp_rbfn/service/registry.py|tests/service/test_registry_policy.py|"
   "v2|mp_rbfn/service/core/v2.py|tests/service/core/test_v2.py|"
   "queries_io|mp_rbfn/kernel/queries_io.py|tests/kernel/test_queries_io.py|"
-  # the OCP's boundary conditions and feasibility rule only: building the NLP (dynamics, cost, solver options) is
-  # checked by the solves of tests/training/test_ocp.py, too slow to run once per mutant
-  "ocp|mp_rbfn/training/ocp.py|tests/training/test_ocp_rules.py|*ocp.x_converged__mutmut_* *ocp.x_solve_cold__mutmut_* *ocp.x__status_text__mutmut_* *ocp.x_cached_ocp__mutmut_* *JerkOptimalOcp*bounds__mutmut_* *JerkOptimalOcp*constraint_violation__mutmut_* *JerkOptimalOcp*__init____mutmut_* *JerkOptimalOcp*solve__mutmut_*"
+  # the OCP's boundary conditions and feasibility rule only (bounds, solve, constraint_violation, converged, the
+  # fallback chain): building the NLP (dynamics, cost, solver options) is checked by the solves of
+  # tests/training/test_ocp.py, too slow to run once per mutant; of those, the fallback-chain tests run here
+  "ocp|mp_rbfn/training/ocp.py|tests/training/test_ocp_rules.py tests/training/test_ocp.py::test_fallback_finds_a_query_the_first_attempt_misses tests/training/test_ocp.py::test_infeasible_query_stays_infeasible_without_a_retry tests/training/test_ocp.py::test_infeasible_query_stays_infeasible_through_every_attempt|*ocp.x_converged__mutmut_* *ocp.x_solve_cold__mutmut_* *ocp.x__status_text__mutmut_* *ocp.x_cached_ocp__mutmut_* *JerkOptimalOcp*bounds__mutmut_* *JerkOptimalOcp*constraint_violation__mutmut_* *JerkOptimalOcp*__init____mutmut_* *JerkOptimalOcp*solve__mutmut_*"
 )
 
 toml_list() {  # words -> a TOML array of strings
@@ -67,7 +68,7 @@ EOF
     return 1
   }
   (cd "$ws" && "$MUTMUT" results --all true) >"$ws/results.txt" 2>&1 || true
-  local killed survived timeout total other
+  local killed survived timeout total other listing=$ws/results.txt
   killed=$(grep -c ': killed$' "$ws/results.txt" || true)
   survived=$(grep -c ': survived$' "$ws/results.txt" || true)
   timeout=$(grep -c ': timeout$' "$ws/results.txt" || true)
@@ -75,14 +76,15 @@ EOF
   if [[ -n $globs ]]; then  # count only the mutants this run selected
     local pattern
     pattern=$(printf '%s\n' $globs | sed -e 's/[.]/\\./g' -e 's/\*/.*/g' | paste -sd'|')
-    grep -E "^ *($pattern):" "$ws/results.txt" >"$ws/selected.txt" || true
-    killed=$(grep -c ': killed$' "$ws/selected.txt" || true)
-    survived=$(grep -c ': survived$' "$ws/selected.txt" || true)
-    timeout=$(grep -c ': timeout$' "$ws/selected.txt" || true)
-    total=$(grep -cE ': [a-z ]+$' "$ws/selected.txt" || true)
+    listing=$ws/selected.txt
+    grep -E "^ *($pattern):" "$ws/results.txt" >"$listing" || true
+    killed=$(grep -c ': killed$' "$listing" || true)
+    survived=$(grep -c ': survived$' "$listing" || true)
+    timeout=$(grep -c ': timeout$' "$listing" || true)
+    total=$(grep -cE ': [a-z ]+$' "$listing" || true)
   fi
   other=$((total - killed - survived - timeout))
-  grep -E ': (survived|no tests|suspicious|skipped)$' "$ws/${globs:+selected}${globs:-results}.txt" || true
+  grep -E ': (survived|no tests|suspicious|skipped|segfault)$' "$listing" || true
   local score
   score=$(python3 -c "print(f'{100 * ($killed + $timeout) / max($total, 1):.1f}')")
   echo "SCORE $name killed=$killed survived=$survived timeout=$timeout other=$other total=$total score=$score% ($((SECONDS - start)) s)"
