@@ -108,6 +108,25 @@ class Polyline:
             v_vertex = np.minimum(v_max, np.sqrt(a_lat_m_s2 / self.curvature))
         return np.interp(s, self.s, v_vertex)
 
+    def approach_speed(
+        self, s_now: float, v_max: float, a_lat_m_s2: float, decel_m_s2: float, ahead_m: float, window_m: float = 5.0
+    ) -> float:
+        """The fastest speed at ``s_now`` [m] from which braking at ``decel_m_s2`` reaches every point within
+        ``ahead_m`` at no more than sqrt(a_lat / kappa): min over those points of sqrt(v_lim^2 + 2 b ds) [m/s],
+        at most ``v_max``. kappa is the heading change over +-``window_m`` of arc divided by its length (a
+        vertex's own curvature overstates a bend drawn with few vertices). A planner whose horizon (3 s) ends
+        before a sharp turn otherwise arrives too fast for any candidate that turns in time to stay on the road."""
+        at = s_now + np.arange(0.0, ahead_m, 1.0)  # [P] 1 m apart
+        unwrapped = np.concatenate(
+            [[self.headings[0]], self.headings[0] + np.cumsum(wrap_angle(np.diff(self.headings)))]
+        )
+        mid = 0.5 * (self.s[:-1] + self.s[1:])  # [V-1] the segments' midpoints carry their headings
+        lo, hi = np.interp(at - window_m, mid, unwrapped), np.interp(at + window_m, mid, unwrapped)
+        kappa = np.abs(hi - lo) / (2.0 * window_m)
+        with np.errstate(divide="ignore"):
+            v_lim = np.minimum(v_max, np.sqrt(a_lat_m_s2 / kappa))
+        return float(np.min(np.sqrt(v_lim**2 + 2.0 * decel_m_s2 * (at - s_now)), initial=v_max))
+
     def point_at(self, s: float) -> tuple[float, float, float]:
         """(x, y, heading) at arc length ``s`` (clipped to the path)."""
         s = float(np.clip(s, 0.0, self.length))

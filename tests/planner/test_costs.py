@@ -51,6 +51,17 @@ def test_left_turn_path_geometry_and_curve_speed() -> None:
     assert straight_path((0.0, 0.0), (100.0, 0.0)).speed_limit(np.array([50.0]), 20.0, 3.5)[0] == 20.0
 
 
+def test_approach_speed_brakes_in_time_for_a_turn_ahead() -> None:
+    path = left_turn_path(approach_m=100.0, radius_m=12.0, exit_m=60.0, step_deg=5.0)
+    in_arc = np.sqrt(3.5 * 12.0)  # 6.48 m/s
+    far, near, inside = (path.approach_speed(s, 20.0, 3.5, 1.5, 60.0) for s in (0.0, 80.0, 110.0))
+    assert far == 20.0  # the turn is beyond the look-ahead
+    # 20 m before the arc: slow enough to brake at 1.5 m/s^2 to the arc's speed 10 m into it, not slower
+    assert in_arc < near <= np.sqrt(in_arc**2 + 2 * 1.5 * 30.0)
+    assert inside == pytest.approx(in_arc, rel=0.02)  # in the arc: its curve speed
+    assert straight_path((0.0, 0.0), (100.0, 0.0)).approach_speed(10.0, 20.0, 3.5, 1.5, 60.0) == 20.0
+
+
 def test_three_discs_cover_the_footprint() -> None:
     fp = Footprint()  # 4.5 m x 1.8 m, centre 1.3 m ahead of the rear axle
     np.testing.assert_allclose(fp.disc_offsets, [-0.2, 1.3, 2.8])

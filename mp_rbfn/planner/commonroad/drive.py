@@ -42,6 +42,8 @@ from mp_rbfn.planner.scenarios import EgoState
 # path is KS-consistent whatever the plan's heading does, and the check only has to keep out plainly wrong
 # candidates (model extrapolation: 0.01-0.04 rad and more).
 DRIVE_RESIDUAL_LIMIT_RAD = 0.03
+APPROACH_DECEL_M_S2 = 1.5  # braking towards a turn ahead [m/s^2]: gentle, well inside the g-g limit
+APPROACH_AHEAD_M = 60.0  # how far ahead the path is searched for turns [m]
 
 
 @dataclass
@@ -204,10 +206,13 @@ def drive(
             state = EgoState(float(x[0]), float(x[1]), float(x[4]), float(x[3]), float(x[2]))
             s_now = float(base.reference.project(np.array([state.x, state.y])).s)
             local = replace(base, reference=local_reference(base.reference, s_now, state.v))
+            # slow down for a sharp turn before it enters the 3 s horizon (APPROACH_DECEL_M_S2, APPROACH_AHEAD_M)
+            approach = base.reference.approach_speed(
+                s_now, problem.desired_speed(t, s_now), base.curve_a_lat_m_s2, APPROACH_DECEL_M_S2, APPROACH_AHEAD_M
+            )
             planner.scenario = replace(
-                local, desired_speed_m_s=problem.desired_speed(t, s_now),
-                ranges=grid_ranges_for(local, state, base.ranges),
-            )  # fmt: skip
+                local, desired_speed_m_s=approach, ranges=grid_ranges_for(local, state, base.ranges)
+            )
             request, _ = clamp_state(state)
             saved = planner.save()
             step, _, _ = planner.step(request, t)
