@@ -444,3 +444,34 @@ def test_grids_filter_by_reachability_not_by_the_data_support() -> None:
     q = GridSpec(v0=10.0, delta0=0.0).queries(domain, 100_000)
     assert len(q) == len(GridSpec(v0=10.0, delta0=0.0).queries(DOMAIN, 100_000)) > 100
     assert not domain.contains(q).any()
+
+
+def test_a_full_rectangle_counts_every_point_against_the_limit() -> None:
+    spec = GridSpec(v0=10.0, delta0=0.0, xf=Range(0, 9, 1), yf=Range(0, 0, 1), thetaf=Range(0, 0, 1),
+                    in_domain_only=False)  # fmt: skip
+    assert len(spec.queries(DOMAIN, 10)) == 10
+    with pytest.raises(BatchTooLargeError, match=r"^the grid has 10 points; the limit is 9 queries$"):
+        spec.queries(DOMAIN, 9)
+
+
+def test_the_kept_points_count_against_the_limit_across_slabs() -> None:
+    # 22 x 10 001 = 220 022 points (xf 0..63 m): four slabs of 65 536; the kept count is summed over all of them
+    spec = GridSpec(v0=10.0, delta0=0.0, yf=Range(-50.0, 50.0, 0.01), thetaf=Range(0, 0, 1))
+    xs = np.arange(int(r_max(10.0) // 3) + 1) * 3.0
+    ys = -50.0 + 0.01 * np.arange(10_001)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    full = np.zeros((gx.size, 5), np.float32)
+    full[:, 0], full[:, 2], full[:, 3] = 10.0, gx.ravel(), gy.ravel()
+    want = full[DOMAIN.contains(full)]
+    assert 100_000 < len(want) < len(full)
+    got = spec.queries(DOMAIN, len(want))
+    np.testing.assert_array_equal(got, want)
+    with pytest.raises(BatchTooLargeError, match=f"^the grid keeps more than {len(want) - 1} of its 220022 points"):
+        spec.queries(DOMAIN, len(want) - 1)
+
+
+def test_an_exactly_full_grid_is_answered() -> None:
+    spec = GridSpec(v0=10.0, delta0=0.0, xf=Range(20, 29, 1), yf=Range(0, 0, 1), thetaf=Range(0, 0, 1))
+    assert len(spec.queries(DOMAIN, 10)) == 10  # all ten reachable: exactly the limit
+    with pytest.raises(BatchTooLargeError, match="keeps more than 9 of its 10 points"):
+        spec.queries(DOMAIN, 9)
