@@ -40,6 +40,10 @@ T = TypeVar("T")
 # below it the thread hop (~0.1 ms) costs more than the work, above it the work would hold the event loop (a
 # 100 000-query batch held it for seconds, every other client and the health checks waited; issue 13).
 OFF_LOOP_ROWS = 2048
+# Batches up to this size run onnxruntime on the event loop itself: a 50-query call takes ~0.2 ms, less than the hop
+# to a worker thread and back, which on a busy machine cost 1-3 ms a request (the woken thread and the loop take
+# turns for the GIL and the cores); 256 queries are ~1 ms of the loop's time.
+INLINE_ROWS = 256
 _TRIM_ROUNDS = 3  # seconds after a large request in which the heap is trimmed, once a second (encoding ends later)
 
 
@@ -243,9 +247,15 @@ class InferenceCore:
             dropped["p_feasible"] = int(len(batch) - keep.sum())
             batch, in_domain, p_feasible = batch[keep], in_domain[keep], p_feasible[keep]
         out = await self._trajectories(loaded, batch) if len(batch) else np.zeros((0, 31, 5), np.float32)
-        if p_feasible is None:
-            p_feasible = await loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
-        violation = await self._maybe_off_loop(len(out), _checked_violation, batch, out, self.settings.chunk_queries)
+        checked = self._maybe_off_loop(len(out), _checked_violation, batch, out, self.settings.chunk_queries)
+        if p_feasible is None and len(batch) > INLINE_ROWS:
+            # the classifier's onnxruntime call and the kinematic check side by side, on their own threads
+            classified = loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
+            probabilities, violation = await asyncio.gather(classified, checked)
+        else:
+            probabilities = self._p_feasible(classifier, batch) if p_feasible is None else p_feasible
+            violation = await checked
+        p_feasible = probabilities
         if feasible_only:
             keep = violation <= KINEMATIC_TOLERANCE
             dropped["kinematic_violation"] = int(len(batch) - keep.sum())
@@ -270,7 +280,11 @@ class InferenceCore:
         if loaded.batcher is not None:
             return await loaded.batcher.submit(batch)
         start = time.perf_counter()
-        out: np.ndarray = await asyncio.get_running_loop().run_in_executor(self.executor, loaded.run, batch)
+        out: np.ndarray
+        if len(batch) <= INLINE_ROWS:
+            out = loaded.run(batch)
+        else:
+            out = await asyncio.get_running_loop().run_in_executor(self.executor, loaded.run, batch)
         self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
         self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
         return out
@@ -404,6 +418,10 @@ def _checked_violation(batch: np.ndarray, trajectories: np.ndarray, chunk: int) 
 def _check_finite(batch: np.ndarray, trajectories: np.ndarray, violation: np.ndarray) -> None:
     """An answer is finite or not given: a query far outside the domain (xf = 1e30) can overflow the network's
     float32 arithmetic, and NaN would go out as JSON null."""
+    with np.errstate(over="ignore", invalid="ignore"):  # a sum that overflows: look at each value below
+        total = trajectories.sum()
+    if np.isfinite(total) and np.isfinite(violation).all():  # one pass: a finite sum has only finite terms
+        return
     bad = ~(np.isfinite(trajectories).all(axis=(1, 2)) & np.isfinite(violation))
     if bad.any():
         row = int(np.argmax(bad))

@@ -36,19 +36,23 @@ def violation_terms(
 ) -> dict[str, np.ndarray]:
     """Per constraint (``TERMS``), the largest normalised violation of each trajectory: [N] float64, >= 0."""
     t = np.asarray(trajectories, dtype=np.float32)
-    vd = np.ascontiguousarray(np.moveaxis(t[..., 2:4], -1, 0))  # [2, N, 31]: contiguous v and delta
+    # Time-major [2, 31, N]: every difference and every reduction over the samples works on contiguous rows of N
+    # values (reducing the 31 samples of each trajectory along the last axis was ~3x slower; the same float32
+    # operations in the same order, so the same values).
+    vd = np.ascontiguousarray(t[..., 2:4].transpose(2, 1, 0))
     v, delta = vd[0], vd[1]
     veh = vehicle
     f32 = np.float32
-    mid_a = np.diff(v, axis=1)
-    mid_a *= f32(1.0 / dt)  # [N, 30]: (a[k] + a[k+1]) / 2
-    jerk = np.diff(mid_a, axis=1)  # [N, 29] * dt: (j[k] + j[k-1]) / 2
-    rate = np.abs(np.diff(delta, axis=1)).max(axis=1) / dt  # [N]
+    mid_a = v[1:] - v[:-1]
+    mid_a *= f32(1.0 / dt)  # [30, N]: (a[k] + a[k+1]) / 2
+    jerk = mid_a[1:] - mid_a[:-1]  # [29, N] * dt: (j[k] + j[k-1]) / 2
+    step = delta[1:] - delta[:-1]
+    rate = np.maximum(step.max(axis=0), -step.min(axis=0)) / dt  # [N]
     # a at each node: within half a step's jerk (dt j_max / 2) of both neighbouring means; take the value of
     # that interval closest to 0 (sound: never more than the OCP solution's |a|), the mean where it is empty.
     half = f32(0.5 * dt * veh.j_long_max_m_s3)
-    before = np.concatenate([mid_a[:, :1], mid_a], axis=1)  # [N, 31]: the mean left of node k (k = 0: right)
-    after = np.concatenate([mid_a, mid_a[:, -1:]], axis=1)
+    before = np.concatenate([mid_a[:1], mid_a], axis=0)  # [31, N]: the mean left of node k (k = 0: right)
+    after = np.concatenate([mid_a, mid_a[-1:]], axis=0)
     lo = np.maximum(before, after)
     lo -= half
     hi = np.minimum(before, after)
@@ -60,22 +64,27 @@ def violation_terms(
     # (a / a_long_bar)^2 = (a / a_max)^2 * max(1, v / v_s)^2 when accelerating (eq. 3), (a / a_max)^2 braking
     scale = np.maximum(v, f32(veh.v_switch_m_s))
     scale *= f32(1.0 / (veh.v_switch_m_s * veh.a_max_long_m_s2))
-    scale[a <= 0] = f32(1.0 / veh.a_max_long_m_s2)
+    np.copyto(scale, f32(1.0 / veh.a_max_long_m_s2), where=a <= 0)
     a *= scale
     a *= a
-    lat = np.tan(np.clip(delta, -1.5, 1.5))
+    lat = np.clip(delta, -1.5, 1.5)
+    np.tan(lat, out=lat)
     lat *= v
     lat *= v
     lat *= f32(1.0 / (veh.wheelbase_m * veh.a_max_lat_m_s2))
     lat *= lat
     lat += a
-    ellipse = np.sqrt(lat.max(axis=1))
+    ellipse = np.sqrt(lat.max(axis=0))
+    n = t.shape[0]
+    steering = np.maximum(delta.max(axis=0), -delta.min(axis=0))
     terms = {
-        "steering": np.abs(delta).max(axis=1) / veh.delta_max_rad - 1.0,
-        "speed": np.maximum((veh.v_min_m_s - v.min(axis=1)) / veh.v_max_m_s, v.max(axis=1) / veh.v_max_m_s - 1.0),
+        "steering": steering / veh.delta_max_rad - 1.0,
+        "speed": np.maximum((veh.v_min_m_s - v.min(axis=0)) / veh.v_max_m_s, v.max(axis=0) / veh.v_max_m_s - 1.0),
         "steering_rate": rate / veh.v_delta_max_rad_s - 1.0,
-        "jerk": np.abs(jerk).max(axis=1) / (dt * veh.j_long_max_m_s3) - 1.0 if jerk.shape[1] else np.zeros(len(t)),
-        "braking": -mid_a.min(axis=1) / abs(veh.a_min_m_s2) - 1.0,
+        "jerk": np.maximum(jerk.max(axis=0), -jerk.min(axis=0)) / (dt * veh.j_long_max_m_s3) - 1.0
+        if len(jerk)
+        else np.zeros(n),
+        "braking": -mid_a.min(axis=0) / abs(veh.a_min_m_s2) - 1.0,
         "gg_ellipse": ellipse - 1.0,
     }
     return {name: np.maximum(value, 0.0) for name, value in terms.items()}

@@ -98,8 +98,8 @@ def _serialize(message: Message | bytes) -> bytes:
 _SERIALIZE_OFF_LOOP_BYTES = 1 << 20
 
 
-async def _serialized(message: Message) -> Message | bytes:
-    if message.ByteSize() < _SERIALIZE_OFF_LOOP_BYTES:
+async def _serialized(message: Message | bytes) -> Message | bytes:
+    if isinstance(message, bytes) or message.ByteSize() < _SERIALIZE_OFF_LOOP_BYTES:
         return message
     return await asyncio.to_thread(message.SerializeToString)
 
@@ -108,8 +108,8 @@ def _f32(array: np.ndarray) -> bytes:
     return array.astype("<f4", copy=False).tobytes()
 
 
-Unary = Callable[[Any], Awaitable[Message]]
-Answer = Callable[[bytes], Awaitable[Message]]
+Unary = Callable[[Any], Awaitable[Message | bytes]]
+Answer = Callable[[bytes], Awaitable[Message | bytes]]
 
 
 def _unary(message_type: type[Message], behavior: Unary) -> grpc.RpcMethodHandler:
@@ -284,35 +284,46 @@ class MotionPrimitivesServicer:
             "PredictStream": _stream(self.stream_answer, self.core.closing),
         }
 
-    async def predict(self, request: mppb.PredictRequest) -> mppb.PredictResponse:
-        result = await self.core.predict(
+    async def predict(self, request: mppb.PredictRequest) -> bytes:
+        """The serialized ``PredictResponse``."""
+        result = await self._predict(request)
+        return await _encoded(self.core, result, request.request_id, with_queries=False)
+
+    async def predict_grid(self, request: mppb.GridRequest) -> bytes:
+        """The serialized ``PredictResponse``."""
+        result = await self._predict_grid(request)
+        return await _encoded(self.core, result, request.request_id, with_queries=True)
+
+    async def _predict(self, request: mppb.PredictRequest) -> Prediction:
+        return await self.core.predict(
             _queries(request), model=request.model or None, version=_version(request.version),
             origin=_origin(request), strict=request.strict if request.HasField("strict") else None, transport="grpc",
         )  # fmt: skip
-        return await _maybe_off_loop(self.core, result, request.request_id, with_queries=False)
 
-    async def predict_grid(self, request: mppb.GridRequest) -> mppb.PredictResponse:
+    async def _predict_grid(self, request: mppb.GridRequest) -> Prediction:
         spec = GridSpec(
             request.v0, request.delta0, _range(request, "xf"), _range(request, "yf"), _range(request, "thetaf"),
             not request.include_out_of_domain,
         )  # fmt: skip
-        result = await self.core.predict_grid(
+        return await self.core.predict_grid(
             spec, model=request.model or None, version=_version(request.version), origin=_origin(request),
             feasible_only=request.feasible_only, transport="grpc",
         )  # fmt: skip
-        return await _maybe_off_loop(self.core, result, request.request_id, with_queries=True)
 
-    async def stream_answer(self, data: bytes) -> mppb.StreamResponse:
+    async def stream_answer(self, data: bytes) -> mppb.StreamResponse | bytes:
+        """The serialized ``StreamResponse`` of an answer, or one with the error of a failed request."""
         request_id = ""
         try:
             request = parse(mppb.StreamRequest, data)
             kind = request.WhichOneof("kind")
             if kind == "predict":
                 request_id = request.predict.request_id
-                return mppb.StreamResponse(result=await self.predict(request.predict), request_id=request_id)
+                result = await self._predict(request.predict)
+                return await _encoded(self.core, result, request.predict.request_id, False, stream_id=request_id)
             if kind == "grid":
                 request_id = request.grid.request_id
-                return mppb.StreamResponse(result=await self.predict_grid(request.grid), request_id=request_id)
+                result = await self._predict_grid(request.grid)
+                return await _encoded(self.core, result, request.grid.request_id, True, stream_id=request_id)
             raise MalformedRequestError("a StreamRequest must set one of predict or grid")
         except Exception as exc:
             code, message = status_of(exc)
@@ -351,27 +362,73 @@ def _range(request: mppb.GridRequest, field: str) -> Range | None:
     return Range(r.min, r.max, r.step)
 
 
-async def _maybe_off_loop(
-    core: InferenceCore, result: Prediction, request_id: str, with_queries: bool
-) -> mppb.PredictResponse:
-    """``_prediction``, on a codec thread for large answers (its bytes fields are copies of the arrays)."""
+async def _encoded(
+    core: InferenceCore, result: Prediction, request_id: str, with_queries: bool, stream_id: str | None = None
+) -> bytes:
+    """``encode_prediction``, on a codec thread for large answers (the copy of the arrays into the message)."""
     if len(result.trajectories) < OFF_LOOP_ROWS:
-        return _prediction(result, request_id, with_queries)
-    return await core.off_loop(_prediction, result, request_id, with_queries)
+        return encode_prediction(result, request_id, with_queries, stream_id)
+    return await core.off_loop(encode_prediction, result, request_id, with_queries, stream_id)
 
 
-def _prediction(result: Prediction, request_id: str, with_queries: bool) -> mppb.PredictResponse:
+def encode_prediction(result: Prediction, request_id: str, with_queries: bool, stream_id: str | None = None) -> bytes:
+    """The serialized ``PredictResponse`` of ``result`` (with ``stream_id``: the ``StreamResponse`` holding it).
+
+    Written directly in the protobuf wire format: the scalar fields serialized by the message class, each array's
+    little-endian bytes appended as its length-delimited field (fields may come in any order), all joined once,
+    so the arrays are copied once instead of three times (``tobytes``, into the message, ``SerializeToString``).
+    """
     info = result.feasibility
-    return mppb.PredictResponse(
-        model=result.model, version=result.version, n=len(result.trajectories),
-        trajectories=_f32(result.trajectories), in_domain=result.in_domain.astype(np.uint8).tobytes(),
-        request_id=request_id, queries=_f32(result.queries) if with_queries else b"",
-        p_feasible=_f32(result.p_feasible), kinematic_violation=_f32(result.kinematic_violation),
+    head = mppb.PredictResponse(
+        model=result.model, version=result.version, n=len(result.trajectories), request_id=request_id,
         feasibility_model=info.model if info else "", feasibility_version=info.version if info else 0,
         feasibility_threshold=info.threshold if info else 0.0,
         dropped_infeasible=result.dropped.get("p_feasible", 0),
         dropped_kinematic=result.dropped.get("kinematic_violation", 0),
     )  # fmt: skip
+    arrays: list[tuple[int, np.ndarray]] = [
+        (_TRAJECTORIES_FIELD, result.trajectories), (_IN_DOMAIN_FIELD, result.in_domain.astype(np.uint8, copy=False)),
+        (_P_FEASIBLE_FIELD, result.p_feasible), (_VIOLATION_FIELD, result.kinematic_violation),
+    ]  # fmt: skip
+    if with_queries:
+        arrays.append((_QUERIES_FIELD, result.queries))
+    parts: list[bytes | memoryview] = [head.SerializeToString()]
+    for number, array in arrays:
+        data = _le_bytes(array)
+        if data.nbytes:  # proto3 leaves empty bytes fields out
+            parts += [_key(number, data.nbytes), data]
+    if stream_id is None:
+        return b"".join(parts)
+    size = sum(len(p) if isinstance(p, bytes) else p.nbytes for p in parts)
+    tail = mppb.StreamResponse(request_id=stream_id).SerializeToString()
+    return b"".join([_key(_STREAM_RESULT_FIELD, size), *parts, tail])
+
+
+_TRAJECTORIES_FIELD, _IN_DOMAIN_FIELD, _QUERIES_FIELD, _P_FEASIBLE_FIELD, _VIOLATION_FIELD = (
+    mppb.PredictResponse.DESCRIPTOR.fields_by_name[name].number
+    for name in ("trajectories", "in_domain", "queries", "p_feasible", "kinematic_violation")
+)
+_STREAM_RESULT_FIELD: int = mppb.StreamResponse.DESCRIPTOR.fields_by_name["result"].number
+
+
+def _key(number: int, size: int) -> bytes:
+    """The key (field number, wire type 2) and the length of a length-delimited field."""
+    return _varint(number << 3 | 2) + _varint(size)
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+def _le_bytes(array: np.ndarray) -> memoryview:
+    """The array's little-endian bytes, C order, without a copy when it is already so (the served arrays are)."""
+    dtype = array.dtype.newbyteorder("<") if array.dtype.itemsize > 1 else array.dtype
+    return np.ascontiguousarray(array, dtype=dtype).reshape(-1).view(np.uint8).data
 
 
 # ----------------------------------------------------------------------------------------------
