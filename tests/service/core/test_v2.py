@@ -242,3 +242,10 @@ def test_a_header_without_inputs_is_named_exactly() -> None:
     with pytest.raises(MalformedRequestError) as err:
         v2.split_body(b"{}", None)
     assert str(err.value) == 'the inference request needs "inputs": [{name, shape, datatype, data}]'
+
+
+def test_five_problems_are_listed_without_a_remainder() -> None:
+    req = {"inputs": [{"name": 1, "datatype": 2, "shape": "x"}], "id": 3, "outputs": 4}
+    with pytest.raises(MalformedRequestError) as err:
+        v2.decode_request(req, b"")
+    assert str(err.value).count(": Input should be") == 5 and not str(err.value).endswith("more")
