@@ -5,6 +5,7 @@ shutdown, and a missing models directory. Real servers on loopback, RSS read fro
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import socket
 import subprocess
@@ -74,24 +75,47 @@ def test_memory_of_maximum_size_requests_is_bounded_and_released(big_server: Ser
     assert after - idle <= 50, f"{after:.0f} MB after the requests, idle {idle:.0f} MB"
 
 
+PROBE_PERIOD_S = 0.02  # one REST and one gRPC health check started every 20 ms
+
+
 def _probe(url: str, grpc_target: str, stop: object, out: object) -> None:
-    """Health round trips (REST ready, gRPC Check) every 5 ms until ``stop``; in its own process, so that
-    this test's client work (encoding 100 000 queries) shares no GIL with it."""
+    """Health checks (REST ready, gRPC Check) started every PROBE_PERIOD_S whether or not the previous ones were
+    answered (open loop: a 1 s stall delays ~50 checks, not one), until ``stop``; in its own process, so that this
+    test's client work (encoding 100 000 queries) shares no GIL with it."""
+    import asyncio
+
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    rest: list[float] = []
-    grpc_: list[float] = []
-    with grpc.insecure_channel(grpc_target) as channel, httpx.Client(base_url=url, timeout=30) as client:
-        check = health_pb2_grpc.HealthStub(channel).Check
-        while not stop.is_set():  # type: ignore[attr-defined]
-            t = time.perf_counter()
-            client.get("/v2/health/ready").raise_for_status()
-            rest.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            check(health_pb2.HealthCheckRequest(), timeout=30)
-            grpc_.append(time.perf_counter() - t)
-            time.sleep(0.005)
-    out.put((rest, grpc_))  # type: ignore[attr-defined]
+    async def run() -> tuple[list[float], list[float]]:
+        rest: list[float] = []
+        grpc_: list[float] = []
+        limits = httpx.Limits(max_connections=500)
+        async with (
+            grpc.aio.insecure_channel(grpc_target) as channel,
+            httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client,
+        ):
+            check = health_pb2_grpc.HealthStub(channel).Check
+
+            async def one_rest() -> None:
+                t = time.perf_counter()
+                (await client.get("/v2/health/ready")).raise_for_status()
+                rest.append(time.perf_counter() - t)
+
+            async def one_grpc() -> None:
+                t = time.perf_counter()
+                await check(health_pb2.HealthCheckRequest(), timeout=60)
+                grpc_.append(time.perf_counter() - t)
+
+            tasks = []
+            due = time.perf_counter()
+            while not stop.is_set():  # type: ignore[attr-defined]
+                tasks += [asyncio.create_task(one_rest()), asyncio.create_task(one_grpc())]
+                due += PROBE_PERIOD_S
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+            await asyncio.gather(*tasks)
+        return rest, grpc_
+
+    out.put(asyncio.run(run()))  # type: ignore[attr-defined]
 
 
 def _health_p99_ms(server: Server, during: object, seconds: float | None = None) -> tuple[float, float, int]:
@@ -135,20 +159,39 @@ def test_health_answers_while_a_maximum_size_request_is_handled(big_server: Serv
 
 def test_oversize_batches_are_refused_before_parsing(big_server: Server) -> None:
     one = b"[10,0,30,2,0.16]"
-    body = b'{"queries":[' + b",".join([one] * (MAX_QUERIES + 1)) + b"]}"
+
+    def body(n: int) -> bytes:
+        return b'{"queries":[' + b",".join([one] * n) + b"]}"
+
+    json_ = {"content-type": "application/json", "accept": "application/octet-stream"}
     with httpx.Client(base_url=big_server.http_url, timeout=60) as client:
-        r = client.post("/v1/trajectories", content=body, headers={"content-type": "application/json"})
+        r = client.post("/v1/trajectories", content=body(MAX_QUERIES + 10), headers=json_)
         assert r.status_code == 413 and "counted before parsing" in r.json()["error"], r.text
+        r = client.post("/v1/trajectories", content=body(MAX_QUERIES + 1), headers=json_)  # within the estimate's slack
+        assert r.status_code == 413 and "100001 queries in one request" in r.json()["error"], r.text
         raw = np.zeros((MAX_QUERIES + 1, 5), np.float32).tobytes()
         r = client.post("/v1/trajectories", content=raw, headers=RAW)
         assert r.status_code == 413 and "bytes hold 100001 queries" in r.json()["error"], r.text
-        at_limit = b'{"queries":[' + b",".join([one] * MAX_QUERIES) + b"]}"  # the limit itself is served
-        assert (
-            client.post(
-                "/v1/trajectories", content=at_limit, headers=RAW | {"content-type": "application/json"}
-            ).status_code
-            == 200
-        )
+        r = client.post("/v1/trajectories", content=body(MAX_QUERIES), headers=json_)  # the limit itself is served
+        assert r.status_code == 200 and r.headers["x-shape"] == f"{MAX_QUERIES},31,5"
+
+
+def test_large_json_bodies_parse_as_small_ones(server: Server) -> None:
+    """Large JSON bodies are cut into pieces (transports.large): rows and objects, any spacing, give the answer
+    the binary encoding gives, and a bad query is named by its index in the whole batch."""
+    q = sample_queries(6000, seed=5).astype(np.float64).round(4)
+    fields = ("v0", "delta0", "xf", "yf", "thetaf")
+    mixed = [dict(zip(fields, row, strict=True)) if i % 3 == 0 else row for i, row in enumerate(q.tolist())]
+    with httpx.Client(base_url=server.http_url, timeout=60) as client:
+        want = client.post("/v1/trajectories", content=q.astype(np.float32).tobytes(), headers=RAW).content
+        for text in (orjson.dumps({"queries": mixed}), json.dumps({"model": "mp-rbfn", "queries": mixed}, indent=1)):
+            r = client.post("/v1/trajectories", content=text, headers={"content-type": "application/json",
+                                                                       "accept": RAW["accept"]})  # fmt: skip
+            assert r.status_code == 200 and r.content == want
+        mixed[4321] = [1, 2, "x", 4, 5]
+        r = client.post("/v1/trajectories", content=orjson.dumps({"queries": mixed}),
+                        headers={"content-type": "application/json"})  # fmt: skip
+        assert r.status_code == 400 and "queries.4321.2" in r.json()["error"], r.text
 
 
 # ----------------------------------------------------------------------------------------------
@@ -209,7 +252,7 @@ def test_idle_keep_alive_connections_are_closed(limited: Server) -> None:
         sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
         data, waited = _closed_after(sock)
     assert data.startswith(b"HTTP/1.1 200 "), data
-    assert TIMEOUT_S * 0.8 <= waited <= TIMEOUT_S + 5
+    assert TIMEOUT_S * 0.8 <= waited <= TIMEOUT_S + 2.5  # uvicorn's own default would be 5 s
 
 
 def test_concurrency_limit_answers_503_and_spares_health(limited: Server) -> None:

@@ -49,8 +49,105 @@ def parse_queries_json(
     model: type[ModelT], body: bytes, max_queries: int, message: Callable[[Any], str]
 ) -> tuple[ModelT, np.ndarray]:
     """A body of ``model`` (whose ``queries`` field is a list of rows or objects with ``row()``) and its queries as
-    float64 [N, 5]; the envelope is validated by pydantic as usual, the queries in pieces. ``message`` turns
-    pydantic's errors into the error text (locations as if the body had been validated whole). Blocking."""
+    float64 [N, 5]; the envelope is validated by pydantic as usual, the queries piece by piece. ``message`` turns
+    pydantic's errors into the error text (locations as if the body had been validated whole). Blocking.
+
+    The queries array is cut into pieces of ~_JSON_PIECE_BYTES at item ends and each piece parsed, validated and
+    converted alone: one ``orjson.loads`` of a 100 000-query body holds the GIL ~250 ms here, most of it in the
+    garbage collections its 600 000 new objects trigger. A body this cutting does not understand is parsed whole
+    (the same answer, only slower for the other clients)."""
+    cut = _cut_queries(body)
+    if cut is None:
+        return _parse_whole(model, body, max_queries, message)
+    head, pieces = cut
+    try:
+        raw = orjson.loads(head)
+    except orjson.JSONDecodeError:
+        return _parse_whole(model, body, max_queries, message)
+    if not isinstance(raw, dict) or raw.get("queries") != []:
+        return _parse_whole(model, body, max_queries, message)
+    envelope = _validate(model, raw, message)
+    adapter = _queries_adapter(model)
+    parts: list[np.ndarray] = []
+    done = 0
+    for piece in pieces:
+        try:
+            items = orjson.loads(b"[" + piece + b"]")
+        except orjson.JSONDecodeError:
+            return _parse_whole(model, body, max_queries, message)
+        done += len(items)
+        if done > max_queries:  # count the rest (parsed, not validated) to name the batch's size
+            rest = sum(len(orjson.loads(b"[" + p + b"]")) for p in pieces[len(parts) + 1 :])
+            raise BatchTooLargeError(f"{done + rest} queries in one request; the limit is {max_queries}")
+        parts.append(_validated_rows(adapter, items, done - len(items), message))
+    return envelope, np.concatenate(parts) if parts else np.empty((0, 5))
+
+
+_JSON_PIECE_BYTES = 128 * 1024  # ~3 000 queries of JSON: a few ms to parse, validate and convert
+_SPACE = b" \t\r\n"
+
+
+def _cut_queries(body: bytes) -> tuple[bytes, list[bytes]] | None:
+    """(the body with ``"queries": []``, the array's item text in pieces that end at item ends), or None.
+
+    A query is a flat row ``[...]`` or a flat object ``{...}``, so inside the array the first ``]`` or ``}`` after
+    any point ends an item; the array ends at the body's last ``]`` (no other value of a valid body holds one).
+    A body that breaks these assumptions is invalid anyway, and a piece that does not parse sends it whole to
+    orjson, whose error is the answer."""
+    key = body.find(b'"queries"')
+    if key < 0:
+        return None
+    colon = _skip(body, key + len(b'"queries"'))
+    start = _skip(body, colon + 1) if colon < len(body) and body[colon : colon + 1] == b":" else -1
+    end = body.rfind(b"]")
+    if start < 0 or start >= len(body) or body[start : start + 1] != b"[" or end <= start:
+        return None
+    pieces: list[bytes] = []
+    pos = _skip(body, start + 1)
+    while pos < end:
+        target = pos + _JSON_PIECE_BYTES
+        if target >= end:
+            pieces.append(body[pos:end])
+            break
+        ends = [i for i in (body.find(b"]", target, end), body.find(b"}", target, end)) if i >= 0]
+        if not ends:
+            pieces.append(body[pos:end])
+            break
+        stop = min(ends) + 1
+        pieces.append(body[pos:stop])
+        after = _skip(body, stop)
+        if after >= end:
+            break
+        if body[after : after + 1] != b",":
+            return None
+        pos = _skip(body, after + 1)
+    return body[:start] + b"[]" + body[end + 1 :], pieces
+
+
+def _skip(body: bytes, pos: int) -> int:
+    while pos < len(body) and body[pos] in _SPACE:
+        pos += 1
+    return pos
+
+
+def _validated_rows(
+    adapter: TypeAdapter[list[Any]], items: list[Any], offset: int, message: Callable[[Any], str]
+) -> np.ndarray:
+    out = np.empty((len(items), 5), dtype=np.float64)
+    for start in range(0, len(items), PIECE_QUERIES):
+        try:
+            piece = adapter.validate_python(items[start : start + PIECE_QUERIES])
+        except ValidationError as exc:
+            at = offset + start
+            errors = [{**e, "loc": ("queries", at + int(e["loc"][0]), *e["loc"][1:])} for e in exc.errors()]
+            raise MalformedRequestError(message(errors)) from None
+        out[start : start + len(piece)] = [q if isinstance(q, list) else q.row() for q in piece]
+    return out
+
+
+def _parse_whole(
+    model: type[ModelT], body: bytes, max_queries: int, message: Callable[[Any], str]
+) -> tuple[ModelT, np.ndarray]:
     try:
         raw = orjson.loads(body)
     except orjson.JSONDecodeError as exc:
@@ -62,16 +159,7 @@ def parse_queries_json(
     if len(rows) > max_queries:  # exact, before any validation
         raise BatchTooLargeError(f"{len(rows)} queries in one request; the limit is {max_queries}")
     envelope = _validate(model, {**raw, "queries": []}, message)
-    adapter = _queries_adapter(model)
-    out = np.empty((len(rows), 5), dtype=np.float64)
-    for start in range(0, len(rows), PIECE_QUERIES):
-        try:
-            piece = adapter.validate_python(rows[start : start + PIECE_QUERIES])
-        except ValidationError as exc:
-            errors = [{**e, "loc": ("queries", start + int(e["loc"][0]), *e["loc"][1:])} for e in exc.errors()]
-            raise MalformedRequestError(message(errors)) from None
-        out[start : start + len(piece)] = [q if isinstance(q, list) else q.row() for q in piece]
-    return envelope, out
+    return envelope, _validated_rows(_queries_adapter(model), rows, 0, message)
 
 
 @functools.cache
