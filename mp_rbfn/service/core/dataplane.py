@@ -122,13 +122,26 @@ class InferenceCore:
     async def _trim_heap(self) -> None:
         # Large buffers are unmapped when freed (core.memory.bound_heap); the many small ones of a large request
         # (the rows of a JSON body, answer pieces) leave free heap pages, which malloc_trim hands back (a few ms, on
-        # a codec thread); only after large requests, so small ones never pay for it.
+        # a codec thread); only after large requests, so small ones never pay for it. In the last round (~2 s after
+        # the last large request) the sessions' arenas give back their free chunks first.
         trim = heap_trimmer()
-        while trim is not None:
+        loop = asyncio.get_running_loop()
+        while True:
             await asyncio.sleep(1.0)
             if self._trim_rounds > 0:
                 self._trim_rounds -= 1
-                await self.off_loop(trim, 0)
+                if self._trim_rounds == 0:
+                    await loop.run_in_executor(self.executor, self._shrink_arenas)
+                if trim is not None:
+                    await self.off_loop(trim, 0)
+
+    def _shrink_arenas(self) -> None:
+        for versions in list(self.store.snapshot.values()):
+            for loaded in list(versions.values()):
+                try:
+                    loaded.shrink_arena()
+                except Exception:  # a session that cannot run a warm-up query now keeps its arena; never fatal
+                    log.warning("could not shrink the arena of %s/%d", loaded.name, loaded.version, exc_info=True)
 
     @property
     def stopping(self) -> bool:

@@ -41,8 +41,10 @@ def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
     options.intra_op_num_threads = intra_op_threads
     options.inter_op_num_threads = 1
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # Intra-op threads keep onnxruntime's default busy-wait between calls: turning it off saves ~5 ms of CPU per
-    # small request but made 13 000-query calls ~20-60 % slower here (docs/benchmarks.md, "Service").
+    # Intra-op threads keep onnxruntime's default busy-wait inside a call: turning it off made 13 000-query calls
+    # ~20-60 % slower here (docs/benchmarks.md, "Service"). They stop spinning when a call ends: spinning on between
+    # calls burnt ~2.5 ms of CPU per 50-query call (a core taken from the event loop and the other session).
+    options.add_session_config_entry("session.force_spinning_stop", "1")
     return ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
 
 
@@ -99,7 +101,7 @@ class LoadedModel:
         """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.
 
         Batches over ``chunk_queries`` run in chunks written into one output array, so onnxruntime's working memory
-        is that of one chunk; the last chunk shrinks the arena back."""
+        is that of one chunk (``shrink_arena`` hands it back once large requests stop)."""
         output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
         n, step = len(queries), self.chunk_queries
         if n <= step:
@@ -110,11 +112,16 @@ class LoadedModel:
         result[:step] = first
         del first
         for start in range(step, n, step):
-            last = start + step >= n
-            options = _shrink_options() if last else None
-            result[start : start + step] = self.session.run([output], {INPUT_NAME: queries[start : start + step]},
-                                                            options)[0]  # fmt: skip
+            result[start : start + step] = self.session.run([output], {INPUT_NAME: queries[start : start + step]})[0]
         return result
+
+    def shrink_arena(self) -> None:
+        """Hand the free chunks of onnxruntime's CPU arena back (one warm-up query run with arena shrinkage).
+
+        The core calls it a few seconds after the last large request, not at the end of each: shrinking after every
+        large call made the next one grow the arena again, ~15 % of a 13 000-query call (docs/benchmarks.md)."""
+        output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
+        self.session.run([output], {INPUT_NAME: _WARMUP_QUERY}, _shrink_options())
 
 
 class DynamicBatcher:
