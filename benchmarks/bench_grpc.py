@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 import common
 import numpy as np
 
-TARGET_RATIO = 2.0  # gRPC round trip of 13 000 <= 2x bare inference
+TARGET_RATIO = 1.3  # gRPC round trip of 13 000 <= 1.3x bare inference (issue 15; it was 2x before)
 TARGET_STREAM_TPS = 100_000.0  # trajectories/s sustained over one stream
 
 

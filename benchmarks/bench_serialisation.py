@@ -43,6 +43,7 @@ def steps(pred: Any) -> dict[str, Callable[[], object]]:
     from mp_rbfn.service.clients.grpc_client import predict_request, trajectories_of
     from mp_rbfn.service.core.geometry import InputDomain
     from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
+    from mp_rbfn.service.transports import grpc_server
     from mp_rbfn.service.transports.grpc_server import parse
     from mp_rbfn.service.transports.rest import decode_queries, encode_prediction, parse_body
 
@@ -62,6 +63,12 @@ def steps(pred: Any) -> dict[str, Callable[[], object]]:
         in_domain=pred.in_domain.astype(np.uint8).tobytes(),
     ).SerializeToString()  # fmt: skip
 
+    grpc_encode: dict[str, Callable[[], object]] = {}
+    if hasattr(grpc_server, "encode_prediction"):  # the server's answer encoding (public since issue 15)
+        grpc_encode["gRPC: server encode (`grpc_server.encode_prediction`)"] = lambda: grpc_server.encode_prediction(
+            pred, "", False
+        )
+
     def json_client_decode() -> object:
         return np.asarray(orjson.loads(json_answer)["trajectories"], dtype=np.float32)
 
@@ -80,6 +87,7 @@ def steps(pred: Any) -> dict[str, Callable[[], object]]:
         ),
         "gRPC: client encode (request + serialise)": lambda: predict_request(q).SerializeToString(),
         "gRPC: server parse (`grpc_server.parse`)": lambda: parse(mppb.PredictRequest, grpc_request),
+        **grpc_encode,
         "gRPC: client decode (parse + `frombuffer`)": lambda: trajectories_of(
             mppb.PredictResponse.FromString(grpc_answer), with_queries=False
         ),
@@ -109,8 +117,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
         f"At {sizes[big]:,} queries JSON's four steps take {json_ms:.2f} ms, raw float32's three {raw_ms:.2f} ms "
         f"({json_ms / raw_ms:.0f}x).",
-        "The gRPC server's decode after parsing (`frombuffer`) and its answer encoding are private functions of "
-        "`mp_rbfn.service.transports.grpc_server` and are not timed here.",
+        "The gRPC server's decode after parsing (`frombuffer`, no copy) is a private function of "
+        "`mp_rbfn.service.transports.grpc_server` and is not timed here.",
     ]
     return common.finish(args, "bench_serialisation", lines)
 
