@@ -8,8 +8,9 @@ is ``--queries`` in-domain queries (50: one planner's batch). Every cell is boun
 (``--max-requests``); the client shares the 2 cores with the server, so these are the figures of the pair.
 
 Then, on the same server, ``--big`` queries (the default ``--max-queries``, 100 000) twice as raw float32 and twice
-as JSON, while another process polls REST ``/v2/health/ready`` and gRPC ``Health/Check`` every 5 ms: the server's
-RSS (``/proc``: idle, peak ``VmHWM``, 3 s after) and the health round trips, idle and during the requests.
+as JSON, while another process starts a REST ``/v2/health/ready`` and a gRPC ``Health/Check`` every 20 ms (open
+loop: a stall delays every check due meanwhile): the server's RSS (``/proc``: idle, peak ``VmHWM``, 3 s after) and
+the health round trips, idle and during the requests.
 
     .venv/bin/python benchmarks/bench_load.py [--quick] [--write-docs]
 """
@@ -41,25 +42,46 @@ def rss_mb(pid: int, field: str = "VmRSS") -> float:
     return float("nan")
 
 
+PROBE_PERIOD_S = 0.02  # a REST and a gRPC health check started every 20 ms
+
+
 def _probe(url: str, grpc_target: str, stop: Any, out: Any) -> None:
-    """Health round trips every 5 ms until ``stop`` (its own process: no GIL shared with the big requests' client)."""
+    """Health checks started every PROBE_PERIOD_S whether or not earlier ones were answered (open loop: a stall of
+    the server delays every check due meanwhile), until ``stop``; in its own process (no GIL shared with the big
+    requests' client)."""
     import grpc
     import httpx
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    rest: list[float] = []
-    grpc_: list[float] = []
-    with grpc.insecure_channel(grpc_target) as channel, httpx.Client(base_url=url, timeout=60) as client:
-        check = health_pb2_grpc.HealthStub(channel).Check
-        while not stop.is_set():
-            t = time.perf_counter()
-            client.get("/v2/health/ready")
-            rest.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            check(health_pb2.HealthCheckRequest(), timeout=60)
-            grpc_.append(time.perf_counter() - t)
-            time.sleep(0.005)
-    out.put((rest, grpc_))
+    async def run() -> tuple[list[float], list[float]]:
+        rest: list[float] = []
+        grpc_: list[float] = []
+        async with (
+            grpc.aio.insecure_channel(grpc_target) as channel,
+            httpx.AsyncClient(base_url=url, timeout=60, limits=httpx.Limits(max_connections=500)) as client,
+        ):
+            check = health_pb2_grpc.HealthStub(channel).Check
+
+            async def one_rest() -> None:
+                t = time.perf_counter()
+                await client.get("/v2/health/ready")
+                rest.append(time.perf_counter() - t)
+
+            async def one_grpc() -> None:
+                t = time.perf_counter()
+                await check(health_pb2.HealthCheckRequest(), timeout=60)
+                grpc_.append(time.perf_counter() - t)
+
+            tasks = []
+            due = time.perf_counter()
+            while not stop.is_set():
+                tasks += [asyncio.create_task(one_rest()), asyncio.create_task(one_grpc())]
+                due += PROBE_PERIOD_S
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+            await asyncio.gather(*tasks)
+        return rest, grpc_
+
+    out.put(asyncio.run(run()))
 
 
 def _health(server: Any, during: Callable[[], None]) -> tuple[float, float, int]:
@@ -115,7 +137,7 @@ def _memory(server: Any, n: int, seed: int) -> list[str]:
         return "met" if ok else "**not met**"
 
     lines = ["", f"Maximum-size requests: {n:,} queries, twice raw float32 and twice JSON "
-             f"({len(bodies[2][0]) / 1e6:.1f} MB body), back to back; {polls} health polls meanwhile.", ""]  # fmt: skip
+             f"({len(bodies[2][0]) / 1e6:.1f} MB body), back to back; {polls} REST health checks.", ""]  # fmt: skip
     lines += common.table(["figure", "value", "target"], [
         ["server RSS idle", f"{idle:.0f} MB", ""],
         ["peak above idle (VmHWM)", f"{peak - idle:.0f} MB",

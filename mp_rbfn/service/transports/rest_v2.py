@@ -10,9 +10,10 @@ from typing import Any
 
 from fastapi import FastAPI, Request, Response
 
-from mp_rbfn.service.core.dataplane import InferenceCore
+from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore
 from mp_rbfn.service.core.v2 import (
     HEADER_LENGTH,
+    InferRequest,
     decode_request,
     encode_reply,
     model_metadata,
@@ -44,6 +45,13 @@ _V2_BODY: dict[str, Any] = {
 
 # Health and readiness answer with a status and no body (the protocol's HTTP/REST health API).
 _EMPTY_200: dict[int | str, dict[str, Any]] = {200: {"description": "yes (no body)", "content": {}}}
+
+
+_LARGE_BODY_BYTES = 64 * 1024  # from here on (~3 000 binary queries) a body is decoded off the event loop
+
+
+def _decode(body: bytes, header_length: str | None) -> InferRequest:
+    return decode_request(*split_body(body, header_length))
 
 
 def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
@@ -90,12 +98,17 @@ def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
 
     async def infer(request: Request, name: str, version: int | None) -> Response:
         core.resolve(name, version)  # an unknown model is NOT_FOUND whatever the body
-        decoded = decode_request(*split_body(await request.body(), request.headers.get(HEADER_LENGTH)))
+        raw = await request.body()
+        # Large bodies and answers are decoded and encoded on a codec thread, not on the event loop (issue 13).
+        length = request.headers.get(HEADER_LENGTH)
+        decoded = await core.off_loop(_decode, raw, length) if len(raw) >= _LARGE_BODY_BYTES else _decode(raw, length)
         result = await core.predict(
             decoded.queries, model=name, version=version, strict=decoded.strict, transport="rest-v2"
         )
         tensors = output_tensors(decoded.outputs, result)
-        body, head_length = encode_reply(decoded.id, result.model, result.version, tensors, decoded.wants_binary)
+        reply = (decoded.id, result.model, result.version, tensors, decoded.wants_binary)
+        large_answer = len(result.trajectories) >= OFF_LOOP_ROWS
+        body, head_length = await core.off_loop(encode_reply, *reply) if large_answer else encode_reply(*reply)
         if head_length is None:
             return Response(body, media_type="application/json")
         return Response(body, media_type="application/octet-stream", headers={HEADER_LENGTH: str(head_length)})
