@@ -418,10 +418,15 @@ def _rows(queries: Any) -> int:
     return len(queries) if isinstance(queries, np.ndarray | list | tuple) else 0
 
 
+_VIOLATION_ROWS = 2048
+
+
 def _checked_violation(batch: np.ndarray, trajectories: np.ndarray, chunk: int) -> np.ndarray:
-    """kinematic_violation in chunks of ``chunk`` trajectories (its float32 temporaries are ~10x the input: ~1 GB
-    for 100 000 at once), then the finiteness check."""
+    """kinematic_violation in chunks of at most ``chunk`` trajectories (its float32 temporaries are ~10x the input:
+    ~1 GB for 100 000 at once), then the finiteness check. Chunks of ``_VIOLATION_ROWS`` keep the temporaries in
+    the cache: 13 000 trajectories in slabs of 2 048 took ~0.55x the time of one pass."""
     violation = np.empty(len(trajectories), dtype=np.float32)
+    chunk = min(chunk, _VIOLATION_ROWS)
     for start in range(0, len(trajectories), chunk):
         violation[start : start + chunk] = kinematic_violation(trajectories[start : start + chunk])
     _check_finite(batch, trajectories, violation)
