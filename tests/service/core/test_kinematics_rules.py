@@ -153,3 +153,16 @@ def test_terms_are_per_trajectory_and_scaled_by_the_vehicle() -> None:
     assert terms["steering"][0] == pytest.approx(0.2, rel=1e-5)
     v = 15.0 + 0.5 * 30.0 * T**2  # jerk 30 m/s^3 against a bound of 20: 50 % over
     assert violation_terms(trajectory(v), VehicleParams(j_long_max_m_s3=20.0))["jerk"][0] == pytest.approx(0.5, 1e-3)
+
+
+def test_steering_and_its_rate_are_per_trajectory_in_either_direction() -> None:
+    calm = trajectory(np.full(31, 5.0))
+    left, right = trajectory(np.full(31, 5.0)), trajectory(np.full(31, 5.0))
+    left[0, 20:, 3] = 1.1  # steering 10 % over, and a step of 1.1 rad in one sample
+    right[0, 20:, 3] = -1.2
+    terms = violation_terms(np.concatenate([calm, left, calm, right]))
+    assert terms["steering"].tolist() == pytest.approx([0.0, 0.1, 0.0, 0.2], abs=1e-6)
+    assert terms["steering_rate"].tolist() == pytest.approx([0.0, 1.1 / DT_S / 0.4 - 1, 0.0, 1.2 / DT_S / 0.4 - 1],
+                                                            rel=1e-5)  # fmt: skip
+    short = violation_terms(np.zeros((3, 2, 5), np.float32))
+    assert short["jerk"].tolist() == [0.0, 0.0, 0.0]
