@@ -32,6 +32,10 @@ FEASIBILITY_OUTPUT = "p_feasible"
 # one call grew it by ~2 GB and kept it; 8 192 per call peak at ~+200 MB and cost no measurable time
 # (docs/benchmarks.md, "Memory").
 DEFAULT_CHUNK_QUERIES = 8192
+# Rows of one onnxruntime call of a large batch: the [512, K] latent tensor (4 MB at K = 2048) stays in cache
+# between the graph's element-wise passes; 13 000 queries of the folded 2048-unit graph took 159 ms in slices of
+# 512 against 377 ms in one call on 1 thread (128: 171, 1024: 174, 2048: 269; benchmarks/bench_graph.py).
+CACHE_SLICE_ROWS = 512
 
 
 def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
@@ -100,10 +104,11 @@ class LoadedModel:
     def run(self, queries: np.ndarray) -> np.ndarray:
         """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.
 
-        Batches over ``chunk_queries`` run in chunks written into one output array, so onnxruntime's working memory
-        is that of one chunk (``shrink_arena`` hands it back once large requests stop)."""
+        Larger batches run in slices of at most ``chunk_queries`` and ``CACHE_SLICE_ROWS`` rows written into one
+        output array: onnxruntime's working memory is that of one slice (``shrink_arena`` hands it back once large
+        requests stop), and its latent tensor stays in cache."""
         output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
-        n, step = len(queries), self.chunk_queries
+        n, step = len(queries), min(self.chunk_queries, CACHE_SLICE_ROWS)
         if n <= step:
             out: np.ndarray = self.session.run([output], {INPUT_NAME: queries})[0]
             return out
