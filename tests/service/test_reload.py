@@ -159,16 +159,29 @@ def test_sigterm_finishes_in_flight_requests_refuses_new_ones_and_exits_zero(tmp
         assert half_sent.wait(timeout=30)
         server.proc.send_signal(signal.SIGTERM)
         _wait_for(lambda: "shutting down" in server.log_text())
-        # while the request above is still in flight (and the process alive), nothing new is accepted
-        assert server.proc.poll() is None
-        with pytest.raises(httpx.TransportError):
-            httpx.post(f"{server.http_url}/v1/trajectories", json={"queries": [[10, 0, 30, 0, 0]]}, timeout=5)
+        # while the request above is still in flight (and the process alive), nothing new is accepted: the
+        # listeners close within a poll of the server loop after the log line, so retry for up to 5 s
         from mp_rbfn.service.clients.grpc_client import GrpcClient
         from mp_rbfn.service.clients.rest_client import ServiceError
 
-        with GrpcClient(server.grpc_target, timeout_s=5) as client, pytest.raises(ServiceError) as refused:
-            client.predict([[10, 0, 30, 0, 0]])
-        assert refused.value.status in ("UNAVAILABLE", "DEADLINE_EXCEEDED", "CANCELLED"), refused.value
+        def rest_refused() -> bool:
+            try:
+                httpx.post(f"{server.http_url}/v1/trajectories", json={"queries": [[10, 0, 30, 0, 0]]}, timeout=2)
+            except httpx.TransportError:
+                return True
+            return False
+
+        def grpc_refused() -> bool:
+            with GrpcClient(server.grpc_target, timeout_s=2) as client:
+                try:
+                    client.predict([[10, 0, 30, 0, 0]])
+                except ServiceError as exc:
+                    return exc.status in ("UNAVAILABLE", "DEADLINE_EXCEEDED", "CANCELLED")
+            return False
+
+        _wait_for(rest_refused, timeout=5)
+        _wait_for(grpc_refused, timeout=5)
+        assert not outcome and worker.is_alive()  # the first request is still waiting for the rest of its body
         assert server.proc.poll() is None  # still draining the request in flight
     finally:
         release.set()
