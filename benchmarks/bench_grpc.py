@@ -22,11 +22,25 @@ TARGET_RATIO = 1.3  # gRPC round trip of 13 000 <= 1.3x bare inference (issue 15
 TARGET_STREAM_TPS = 100_000.0  # trajectories/s sustained over one stream
 
 
+def alternated(a: Callable[[], object], b: Callable[[], object], rounds: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds of ``a()`` and of ``b()``, called in turn ``rounds`` times: both under the same load."""
+    ta, tb = np.empty(rounds), np.empty(rounds)
+    for i in range(rounds):
+        start = time.perf_counter()
+        a()
+        ta[i] = time.perf_counter() - start
+        start = time.perf_counter()
+        b()
+        tb[i] = time.perf_counter() - start
+    return ta, tb
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = common.parser("bench_grpc.py", (__doc__ or "").split("\n")[0])
     p.add_argument("--budget-s", type=float, default=3.0, help="seconds of requests per call type and size")
     p.add_argument("--stream-s", type=float, default=5.0, help="seconds of the sustained stream")
+    p.add_argument("--rounds", type=int, default=20, help="rounds of the largest request alternated with bare ort")
     args = p.parse_args(argv)
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -55,10 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             bare_s = common.repeat(functools.partial(bare, q), budget / 2, 3, 5000)
             for name, call in calls.items():
                 worst = max(worst, float(np.abs(call(q) - reference).max()))
-                row, p50 = common.e2e_row(server, "grpc", name, functools.partial(call, q), bare_s, budget)
+                row, _ = common.e2e_row(server, "grpc", name, functools.partial(call, q), bare_s, budget)
                 rows.append(row)
-                if n == big:
-                    ratio_big[name] = p50 / common.median_ms(bare_s)
         one = common.queries(1, args.seed)
         with grpc.insecure_channel(server.grpc_target) as channel:
             check = functools.partial(health_pb2_grpc.HealthStub(channel).Check, health_pb2.HealthCheckRequest())
@@ -67,6 +79,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         floors["grpc-stream, 1 query"] = common.floor_ms(functools.partial(stream.predict, one), budget)
 
         q = common.queries(big, args.seed)
+        # The target's ratio with both sides under the same load (the machine's load changes within seconds): each
+        # request of the largest size followed by bare onnxruntime on the same queries.
+        rounds = 3 if args.quick else args.rounds
+        side_by_side = {name: alternated(functools.partial(call, q), functools.partial(bare, q), rounds)
+                        for name, call in calls.items()}  # fmt: skip
         for _ in range(3):
             stream.predict(q)
         with common.ServerWindow(server, "grpc") as w:
@@ -105,9 +122,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             ["stream / bare ort", f"{tps / bare_tps:.2f}x"],
         ],
     )
+    alternated_rows = []
+    for name, (rtt_s, bare_s) in side_by_side.items():
+        ratio = common.median_ms(rtt_s) / common.median_ms(bare_s)
+        ratio_big[name] = ratio
+        alternated_rows.append([
+            name, rounds, common.fmt(common.median_ms(rtt_s)), common.fmt(common.median_ms(bare_s)), f"{ratio:.2f}x",
+            f"{float(np.median(rtt_s / bare_s)):.2f}x",
+        ])  # fmt: skip
     lines += [
         "",
-        f"Target: gRPC round trip of {big:,} <= {TARGET_RATIO:g}x bare inference: "
+        f"Side by side: each {big:,}-query request followed by bare onnxruntime on the same queries in this process "
+        f"({common.SERVER_THREADS} threads), so both see the same load:",
+        "",
+    ]
+    lines += common.table(
+        ["transport", "rounds", "round trip p50 ms", "bare ort p50 ms", "p50 / bare", "median of per-round ratios"],
+        alternated_rows,
+    )
+    lines += [
+        "",
+        f"Target: gRPC round trip of {big:,} <= {TARGET_RATIO:g}x bare inference (side by side): "
         + ", ".join(f"{k} {r:.2f}x ({'met' if r <= TARGET_RATIO else '**not met**'})" for k, r in ratio_big.items())
         + f". Target: >= {TARGET_STREAM_TPS:,.0f} trajectories/s over one stream: {tps:,.0f} /s "
         + ("(met)." if tps >= TARGET_STREAM_TPS else "(**not met**)."),
