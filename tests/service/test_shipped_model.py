@@ -1,11 +1,13 @@
-"""The shipped default model (``models/mp-rbfn/1``, promoted in ``models/mp-rbfn/default.json``) as the server loads
-it: checksum, manifest content (SPEC "Model artifacts"), exact boundary conditions through onnxruntime, accuracy
-against real OCP solutions (``tests/fixtures/offgrid.npz``) and the mirror symmetry y -> -y the OCP has."""
+"""The shipped models as the server loads them: ``models/mp-rbfn/2`` (continuous-domain data, the promoted default in
+``models/mp-rbfn/default.json``) and ``models/mp-rbfn/1`` (paper grid, the previous default, kept for rollback):
+checksum, manifest content (SPEC "Model artifacts"), exact boundary conditions through onnxruntime, accuracy against
+real OCP solutions (``tests/fixtures/offgrid.npz``) and the mirror symmetry y -> -y the OCP has."""
 
 from __future__ import annotations
 
 import functools
 import json
+from dataclasses import dataclass
 
 import numpy as np
 import onnxruntime as ort
@@ -28,16 +30,39 @@ from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from tests.service.test_kinematics import FIXTURE
 
 MIRROR = np.array([1, -1, 1, -1, -1], np.float32)  # queries (v0, delta0, xf, yf, thetaf); trajectories x, y, v, d, th
+DEFAULT = 2
+
+
+@dataclass(frozen=True)
+class Shipped:
+    """What the docs say of a shipped version: held-out test split of its own data (README, docs/training.md),
+    off-grid accuracy (docs/offgrid.md: mean position, mean above 21 m/s) and the graph ``publish`` exported."""
+
+    test_position_m: float
+    test_velocity_m_s: float
+    test_heading_rad: float
+    preset: str
+    offgrid_position_m: float
+    offgrid_above_21_m: float
+    graph: str
+
+
+SHIPPED = {
+    1: Shipped(0.091, 0.110, 0.007, "paper", 0.205, 0.425, "traced"),
+    2: Shipped(0.104, 0.123, 0.006, "continuous", 0.100, 0.126, "folded"),
+}
+VERSIONS = pytest.mark.parametrize("version", sorted(SHIPPED))
 
 
 @functools.cache
-def shipped() -> tuple[dict[str, object], ort.InferenceSession]:
-    version = Registry(REPO_MODELS_DIR).load("mp-rbfn")  # the default, checksum verified
-    return version.manifest, ort.InferenceSession(version.onnx_bytes, providers=["CPUExecutionProvider"])
+def shipped(version: int | None = None) -> tuple[dict[str, object], ort.InferenceSession]:
+    published = Registry(REPO_MODELS_DIR).load("mp-rbfn", version)  # None: the default; checksum verified
+    return published.manifest, ort.InferenceSession(published.onnx_bytes, providers=["CPUExecutionProvider"])
 
 
-def predict(queries: np.ndarray) -> np.ndarray:
-    out: np.ndarray = shipped()[1].run(["trajectories"], {"queries": np.asarray(queries, np.float32)})[0]
+def predict(queries: np.ndarray, version: int | None = None) -> np.ndarray:
+    session = shipped(version)[1]
+    out: np.ndarray = session.run(["trajectories"], {"queries": np.asarray(queries, np.float32)})[0]
     return out
 
 
@@ -47,16 +72,21 @@ def ocp_solutions() -> tuple[np.ndarray, np.ndarray]:
         return data["queries"].astype(np.float32), data["trajectories"]
 
 
-def test_the_default_is_version_1_promoted() -> None:
+def test_the_default_is_version_2_promoted_with_version_1_to_roll_back_to() -> None:
     default = Registry(REPO_MODELS_DIR).default("mp-rbfn")
-    assert (default.version, default.why, default.forced) == (1, "promoted", False)
+    # forced: its own held-out split (every initial steering at every speed) is harder than v1's grid split, so the
+    # metric comparison of `promote` refuses it without --force (docs/training.md)
+    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", True, 1)
+    assert shipped()[0]["version"] == DEFAULT
     assert Registry(REPO_MODELS_DIR).default("mp-rbfn-feasibility").why == "promoted"
 
 
-def test_the_manifest_holds_the_spec_content() -> None:
-    manifest = shipped()[0]
+@VERSIONS
+def test_the_manifest_holds_the_spec_content(version: int) -> None:
+    claims = SHIPPED[version]
+    manifest = shipped(version)[0]
     assert set(REQUIRED_MANIFEST_FIELDS) <= set(manifest)
-    assert manifest["name"] == "mp-rbfn" and manifest["version"] == 1
+    assert manifest["name"] == "mp-rbfn" and manifest["version"] == version
     assert manifest["time_grid_s"] == pytest.approx(TIME_GRID.tolist())
     assert manifest["state_order"] == list(STATE_ORDER) and manifest["query_fields"] == list(QUERY_FIELDS)
     assert manifest["vehicle"] == VEHICLE.as_dict()
@@ -70,29 +100,38 @@ def test_the_manifest_holds_the_spec_content() -> None:
     assert domain["a_max_lat_m_s2"] == VEHICLE.a_max_lat_m_s2
     data = manifest["training_data"]
     assert isinstance(data, dict) and len(str(data["data_hash"])) == 64
-    assert data["size"] == data["train"] + data["validation"] + data["test"]  # type: ignore[operator]
-    assert data["generator"]["settings"]["grid"] == SamplingGrid().as_dict()  # type: ignore[index]
-    assert data["generator"]["settings"]["solver"] == "fatrop"  # type: ignore[index]
+    assert data["size"] == data["train"] + data["validation"] + data["test"]
+    settings_ = data["generator"]["settings"]
+    assert settings_.get("preset", "paper") == claims.preset and settings_["solver"] == "fatrop"
+    if claims.preset == "paper":
+        assert settings_["grid"] == SamplingGrid().as_dict()
+    else:  # the data's extent per dimension is recorded, and in_domain follows the data's support
+        extent = data["extent"]
+        assert extent["v0"][1] > 27.5 and extent["delta0"][1] > 0.99 and domain["rule"].startswith("data-support")
     metrics = manifest["metrics"]
     assert isinstance(metrics, dict)
     test = metrics["test"]
     for key in ("position_m", "velocity_m_s", "heading_rad", "position_m_yaw_0.0", "position_m_yaw_0.8",
                 "position_m_yaw_1.6"):  # fmt: skip
         assert 0 < test[key] < 1, key
-    # the README's headline figures (held-out grid MPs) are the manifest's
-    assert round(test["position_m"], 3) == 0.091 and round(test["velocity_m_s"], 3) == 0.110
-    assert round(test["heading_rad"], 3) == 0.007
+    # the README's headline figures (held-out MPs of its own data) are the manifest's
+    assert round(test["position_m"], 3) == claims.test_position_m
+    assert round(test["velocity_m_s"], 3) == claims.test_velocity_m_s
+    assert round(test["heading_rad"], 3) == claims.test_heading_rad
     # the recorded ONNX/PyTorch parity is inside the export's limit (PARITY_TOLERANCE = 1e-4; the weights are not
     # shipped, so it cannot be re-measured here: tests/training/test_export.py checks the check itself)
     assert 0 < metrics["onnx_parity_max_abs"] <= 1e-4
-    assert set(manifest["library_versions"]) >= {"casadi", "numpy", "onnx", "onnxruntime", "torch"}  # type: ignore[arg-type]
+    libraries = manifest["library_versions"]
+    assert isinstance(libraries, dict) and set(libraries) >= {"casadi", "numpy", "onnx", "onnxruntime", "torch"}
     io = manifest["io"]
     assert io["input"] == {"dtype": "float32", "name": "queries", "shape": ["N", 5]}  # type: ignore[index]
     assert io["output"]["shape"] == ["N", 31, 5]  # type: ignore[index]
+    assert io.get("graph", "traced") == claims.graph  # type: ignore[attr-defined]
 
 
-def test_the_onnx_graph_has_the_spec_io() -> None:
-    session = shipped()[1]
+@VERSIONS
+def test_the_onnx_graph_has_the_spec_io(version: int) -> None:
+    session = shipped(version)[1]
     (inp,), (out,) = session.get_inputs(), session.get_outputs()
     assert (inp.name, inp.type, inp.shape[1]) == ("queries", "tensor(float)", 5)
     assert (out.name, out.type, out.shape[1:]) == ("trajectories", "tensor(float)", [31, 5])
@@ -110,43 +149,50 @@ def in_domain_queries(draw: st.DrawFn) -> np.ndarray:
     return np.asarray(rows, np.float32)
 
 
+@VERSIONS
 @settings(max_examples=40, deadline=None)
 @given(queries=in_domain_queries())
-def test_the_boundary_conditions_hold_exactly_through_onnx(queries: np.ndarray) -> None:
-    out = predict(queries)
+def test_the_boundary_conditions_hold_exactly_through_onnx(version: int, queries: np.ndarray) -> None:
+    out = predict(queries, version)
     v0, delta0, xf, yf, thetaf = queries.T
     zero = np.zeros_like(v0)
     np.testing.assert_array_equal(out[:, 0], np.stack([zero, zero, v0, delta0, zero], axis=1))
     np.testing.assert_array_equal(out[:, -1, [0, 1, 3, 4]], np.stack([xf, yf, zero, thetaf], axis=1))
 
 
-def test_accuracy_against_ocp_solutions_off_the_grid() -> None:
-    """docs/offgrid.md: v1 at 0.205 m mean position error over all 2055 off-grid OCP solutions, 0.43 m above 21 m/s."""
+@VERSIONS
+def test_accuracy_against_ocp_solutions_off_the_grid(version: int) -> None:
+    """docs/offgrid.md over all 2055 off-grid OCP solutions: v1 at 0.205 m mean position error, 0.43 m above 21 m/s;
+    v2 at 0.100 m, 0.13 m above 21 m/s, velocity 0.118 m/s, heading 0.006 rad."""
+    claims = SHIPPED[version]
     queries, truth = ocp_solutions()
     assert len(queries) == 2055
-    got = predict(queries)
+    got = predict(queries, version)
     position = np.hypot(got[..., 0] - truth[..., 0], got[..., 1] - truth[..., 1])
-    assert position.mean() == pytest.approx(0.205, abs=0.005)
-    assert position[queries[:, 0] > 21].mean() == pytest.approx(0.425, abs=0.01)
-    assert np.abs(got[..., 2] - truth[..., 2]).mean() < 0.25
-    assert np.abs(got[..., 4] - truth[..., 4]).mean() < 0.02
+    assert position.mean() == pytest.approx(claims.offgrid_position_m, abs=0.005)
+    assert position[queries[:, 0] > 21].mean() == pytest.approx(claims.offgrid_above_21_m, abs=0.01)
+    assert np.abs(got[..., 2] - truth[..., 2]).mean() < (0.25 if version == 1 else 0.12)
+    assert np.abs(got[..., 4] - truth[..., 4]).mean() < (0.02 if version == 1 else 0.01)
 
 
-def test_the_model_is_nearly_mirror_symmetric_as_the_ocp_is() -> None:
+@VERSIONS
+def test_the_model_is_nearly_mirror_symmetric_as_the_ocp_is(version: int) -> None:
     # The OCP is exactly symmetric under y -> -y (tests/training/test_ocp_rules.py); the model learned it from
     # mirrored training data, so only approximately: the mirrored answer to the mirrored query is as accurate as
     # the direct one, and the two differ by less than the model's own error.
     queries, truth = ocp_solutions()
-    direct = predict(queries)
-    mirrored = predict(queries * MIRROR) * MIRROR
+    direct = predict(queries, version)
+    mirrored = predict(queries * MIRROR, version) * MIRROR
     gap = np.hypot(direct[..., 0] - mirrored[..., 0], direct[..., 1] - mirrored[..., 1]).mean()
     error = np.hypot(mirrored[..., 0] - truth[..., 0], mirrored[..., 1] - truth[..., 1]).mean()
-    assert gap < 0.2 and error == pytest.approx(0.205, abs=0.01)
+    assert gap < 2 * SHIPPED[version].offgrid_position_m  # v1: 0.155 m, v2: 0.037 m
+    assert error == pytest.approx(SHIPPED[version].offgrid_position_m, abs=0.01)
     # a query that is its own mirror image gets a symmetric answer (up to the same asymmetry)
-    straight = predict(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], np.float32))
+    straight = predict(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], np.float32), version)
     assert np.abs(straight[0, :, [1, 3, 4]]).max() < 0.2
 
 
-def test_the_shipped_manifest_is_valid_json_on_disk() -> None:
-    path = REPO_MODELS_DIR / "mp-rbfn" / "1" / "manifest.json"
-    assert json.loads(path.read_text()) == shipped()[0]
+@VERSIONS
+def test_the_shipped_manifest_is_valid_json_on_disk(version: int) -> None:
+    path = REPO_MODELS_DIR / "mp-rbfn" / str(version) / "manifest.json"
+    assert json.loads(path.read_text()) == shipped(version)[0]
