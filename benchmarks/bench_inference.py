@@ -140,8 +140,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     lines = common.header(argv, args.quick, ["onnxruntime", "torch"])
     lines += [
-        f"Model `models/mp-rbfn/1/model.onnx` ({latent} latent units); PyTorch: {weights}. ms per call (median; p90 "
-        "of ort); *gemm*: the output layer alone. Ratios are of medians measured in the same run.",
+        f"Model `{common.model_dir().relative_to(common.REPO)}/model.onnx` ({latent} latent units); "
+        f"PyTorch: {weights}. ms per call (median; p90 of ort); *gemm*: the output layer alone. "
+        "Ratios are of medians measured in the same run.",
         "",
     ]
     head_row = ["trajectories", "threads", "ort median", "ort p90", "torch median", "gemm median", "ort/torch",

@@ -1,8 +1,9 @@
 """Inference latency of published model versions side by side: does a bigger model earn its cost?
 
-Every version runs in this process with the server's own session options (``make_session``), on the same
-seeded queries, in interleaved blocks (v1, v2, v1, v2, ...), at the paper's Table IV sizes 50 / 3 500 /
-13 000 and on 1 and 2 intra-op threads. The ratio column is each version's median over the first one's.
+Every version runs in this process as the server runs it (``LoadedModel.load(...).run``: its session options,
+and large batches in cache-sized slices), on the same seeded queries, in interleaved blocks (v1, v2, v1, v2, ...),
+at the paper's Table IV sizes 50 / 3 500 / 13 000 and on 1 and 2 intra-op threads. The ratio column is each
+version's median over the first one's.
 
     .venv/bin/python benchmarks/bench_versions.py --versions 1 2 [--quick] [--write-docs]
 """
@@ -15,8 +16,7 @@ import sys
 import common
 import numpy as np
 
-from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME
-from mp_rbfn.service.core.sessions import make_session
+from mp_rbfn.service.core.sessions import LoadedModel
 from mp_rbfn.service.registry import Registry
 
 SIZES = (50, 3500, 13000)
@@ -35,13 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     versions = list(dict.fromkeys(args.versions))
     for threads in (1, 2):
-        sessions = {v: make_session(registry.load(args.name, v).onnx_bytes, threads) for v in versions}
+        sessions = {v: LoadedModel.load(registry.load(args.name, v), threads) for v in versions}
         for n in sizes:
             q = common.queries(n, args.seed)
             medians: dict[int, list[float]] = {v: [] for v in args.versions}
             for _ in range(2):  # interleaved blocks: drift in machine load hits every version alike
                 for v, session in sessions.items():
-                    call = functools.partial(session.run, [OUTPUT_NAME], {INPUT_NAME: q})
+                    call = functools.partial(session.run, q)
                     medians[v].append(common.median_ms(common.repeat(call, budget, 5, 2000)))
             base = float(np.median(medians[versions[0]]))
             for v in versions:

@@ -28,7 +28,16 @@ REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs" / "benchmarks.md"
 MODELS_DIR = REPO / "models"  # the registry the servers serve
 MODEL_NAME = "mp-rbfn"
-MODEL_VERSION = 1
+
+
+def _served_version() -> int:
+    """The promoted default of MODEL_NAME (what the servers answer with when a request pins no version)."""
+    from mp_rbfn.service.registry import Registry
+
+    return Registry(MODELS_DIR).default(MODEL_NAME).version
+
+
+MODEL_VERSION = _served_version()
 SERVER_THREADS = 2  # onnxruntime intra-op threads of the servers and of the in-process baselines
 
 
