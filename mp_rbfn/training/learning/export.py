@@ -10,8 +10,8 @@ affine step is folded into the weights in float64 at export, so the graph is fiv
     out  = phi W + g               Gemm   [N, K] x [K, 155]   head, output scale, feature mean, envelope e(t)
     out -> [N, 31, 5]              Reshape
 
-against the traced graph's thirteen (Sub, Div, MatMul, Sub, Mul, Exp, Mul, Neg, Exp, Sub, Gemm, Mul, Add,
-Mul, Concat ...), each a pass over [N, K] or [N, 155] (docs/benchmarks.md, "Bare inference"). Where the
+against the traced graph's 59 nodes (32 of them computing: Mul x9, Sub x3, Exp x2, Add x2, Div, MatMul, Neg, Gemm,
+slices and a Concat), many a pass over [N, K] or [N, 155] (docs/benchmarks.md, "Bare inference"). Where the
 boundary conditions fix a sample (e(t) = 0) the column of W is exactly zero, so that sample is g(q)
 exactly, as in the traced graph. The other architectures (the paper's baselines) are traced.
 """
@@ -55,10 +55,14 @@ class ExportError(MpRbfnError):
 def export_onnx(model: TrajectoryModel) -> bytes:
     """The model as ONNX bytes (opset 17, dynamic batch), checked by ``onnx.checker``: MP-RBFN folded, the
     other architectures traced."""
+    model.eval()
+    return checked_bytes(folded_graph(model) if model.config.architecture == "mp-rbfn" else traced_graph(model))
+
+
+def checked_bytes(proto: Any) -> bytes:
+    """An ``onnx.ModelProto`` as bytes, once ``onnx.checker`` (full check) accepts it."""
     import onnx
 
-    model.eval()
-    proto = folded_graph(model) if model.config.architecture == "mp-rbfn" else traced_graph(model)
     try:
         onnx.checker.check_model(proto, full_check=True)
     except onnx.checker.ValidationError as exc:
@@ -168,7 +172,8 @@ def verified_export(model: TrajectoryModel) -> tuple[bytes, float, str]:
             return folded, check_parity(model, folded), "folded"
         except ExportError as exc:
             log.warning("the folded graph fails parity (%s): exporting the traced graph", exc)
-    traced = traced_graph(model).SerializeToString()
+    model.eval()
+    traced = checked_bytes(traced_graph(model))
     return traced, check_parity(model, traced), "traced"
 
 
