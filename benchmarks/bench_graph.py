@@ -36,28 +36,6 @@ CHUNKS = (256, 1024)
 TARGET_RATIO, TARGET_50_MS = 1.2, 0.10
 
 
-def load_model(weights: Path | None, latent: int | None) -> tuple[Any, str]:
-    """The PyTorch model to export, and a description of where its weights come from."""
-    import torch
-
-    from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
-    from mp_rbfn.training.learning.train import load_model as load_trained
-
-    if weights is not None:
-        path = weights / "model.pt" if weights.is_dir() else weights
-        return load_trained(path), str(path)
-    arch = {k: v for k, v in common.manifest()["architecture"].items() if k in ModelConfig.__dataclass_fields__}
-    if latent is not None:
-        arch["latent"] = latent
-    torch.manual_seed(0)
-    model = TrajectoryModel(ModelConfig(**arch))
-    # Widths and centres from in-domain queries, as training sets them: unfitted unit widths put most of
-    # exp(-r2) in float32's denormal range, whose arithmetic is many times slower than the trained model's.
-    q = torch.from_numpy(common.queries(20_000, 1))
-    model.fit_statistics(q, model.guess(q), seed=0)
-    return model.eval(), f"random head, widths and centres fitted to random queries, {arch['latent']} latent units"
-
-
 def chunked(session: Any, chunk: int, q: np.ndarray) -> np.ndarray:
     """``session`` on slices of ``chunk`` queries, written into one output array (no concatenation)."""
     out = np.empty((len(q), N_NODES, len(STATE_ORDER)), np.float32)
@@ -116,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--latent", type=int, help="latent units of the random-weight model (default: the served one's)")
     p.add_argument("--budget-s", type=float, default=1.5, help="seconds per engine, thread count and size")
     args = p.parse_args(argv)
-    model, source = load_model(args.weights, args.latent)
+    model, source = common.torch_model(args.weights, args.latent)
     sizes = (50, 1000) if args.quick else (50, 3500, 13000)
     budget, min_reps = (0.03, 3) if args.quick else (args.budget_s, 20)
     med: dict[tuple[str, int, int], float] = {}

@@ -34,21 +34,6 @@ TARGET_MS = {50: 0.15, 13000: 30.0}  # ort median on 2 threads
 OUT_FLOATS = N_NODES * len(STATE_ORDER)
 
 
-def torch_model(manifest: dict[str, Any]) -> tuple[Any, str]:
-    """The trained PyTorch weights of the served model, or a same-shape model with random weights."""
-    import torch
-
-    from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
-    from mp_rbfn.training.learning.train import load_model
-
-    if TORCH_WEIGHTS.exists():
-        return load_model(TORCH_WEIGHTS), str(TORCH_WEIGHTS.relative_to(common.REPO))
-    arch = {k: v for k, v in manifest["architecture"].items() if k in ModelConfig.__dataclass_fields__}
-    torch.manual_seed(0)
-    model = TrajectoryModel(ModelConfig(**arch)).eval()
-    return model, "random weights of the manifest's architecture (runs/default/model.pt missing)"
-
-
 def op_profile(onnx: bytes, q: np.ndarray, threads: int, runs: int) -> list[tuple[str, float]]:
     """Mean kernel ms per run by operator type (onnxruntime's profiler), largest first."""
     import onnxruntime as ort
@@ -89,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     budget, min_reps = (0.05, 3) if args.quick else (args.budget_s, 30)
     manifest = common.manifest()
     latent = int(manifest["architecture"]["latent"])
-    model, weights = torch_model(manifest)
+    model, weights = common.torch_model(TORCH_WEIGHTS if TORCH_WEIGHTS.exists() else None)
     head = torch.randn(latent, OUT_FLOATS)  # the output layer's shape; a GEMM's cost does not depend on values
 
     times: dict[tuple[str, int, int], np.ndarray] = {}

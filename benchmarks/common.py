@@ -212,6 +212,29 @@ def queries(n: int, seed: int) -> np.ndarray:
     return random_domain_queries(n, seed)
 
 
+def torch_model(weights: Path | None = None, latent: int | None = None) -> tuple[Any, str]:
+    """A PyTorch model and where its weights come from: the trained ``weights`` (a run directory or model.pt),
+    else random weights of the served model's architecture (``latent`` units if given)."""
+    import torch
+
+    from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
+    from mp_rbfn.training.learning.train import load_model as load_trained
+
+    if weights is not None:
+        path = weights / "model.pt" if weights.is_dir() else weights
+        return load_trained(path), str(path)
+    arch = {k: v for k, v in manifest()["architecture"].items() if k in ModelConfig.__dataclass_fields__}
+    if latent is not None:
+        arch["latent"] = latent
+    torch.manual_seed(0)
+    model = TrajectoryModel(ModelConfig(**arch))
+    # Widths and centres from in-domain queries, as training sets them: unfitted unit widths put most of
+    # exp(-r2) in float32's denormal range, whose arithmetic is many times slower than the trained model's.
+    q = torch.from_numpy(queries(20_000, 1))
+    model.fit_statistics(q, model.guess(q), seed=0)
+    return model.eval(), f"random head, widths and centres fitted to random queries, {arch['latent']} latent units"
+
+
 def bare_session(threads: int = SERVER_THREADS) -> Callable[[np.ndarray], np.ndarray]:
     """The served model in this process, with the server's own session options: queries -> trajectories."""
     from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME
