@@ -61,10 +61,14 @@ class ServeSettings(BaseSettings):
         2, ge=0, description="versions of a model kept loaded besides its default (the most recently used); "
         "others load when pinned, evicting the least recently used; 0: pinning another version is refused",
     )  # fmt: skip
-    max_connections: int = Field(1000, ge=1, description="open REST connections; more are answered 503 and closed")
+    max_connections: int = Field(
+        1000, ge=1, description="open connections, REST and gRPC each; more are closed (REST: after a 503 answer; "
+        "gRPC: at accept, the client sees UNAVAILABLE)",
+    )  # fmt: skip
     max_concurrent_requests: int = Field(
-        256, ge=1, description="REST requests and gRPC calls handled at once; more get 503 / RESOURCE_EXHAUSTED"
-    )
+        256, ge=1, description="REST requests and gRPC calls handled at once (each; an open gRPC stream is a call); "
+        "more get 503 / RESOURCE_EXHAUSTED; health is never counted",
+    )  # fmt: skip
     header_timeout_s: float = Field(10.0, gt=0.0, description="time a REST client has for a request's headers [s]")
     body_timeout_s: float = Field(30.0, gt=0.0, description="time a REST client has for a request's body [s]")
     idle_timeout_s: float = Field(30.0, gt=0.0, description="an idle REST keep-alive connection is closed after [s]")

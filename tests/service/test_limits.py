@@ -1,7 +1,8 @@
 """The server under hostile or heavy load (issue 13): bounded and released memory, an event loop that keeps
 answering health checks while a maximum-size request is handled, oversize batches refused before parsing,
-header / body / idle timeouts, connection and concurrency limits, idle gRPC streams that do not hold the
-shutdown, and a missing models directory. Real servers on loopback, RSS read from /proc."""
+header / body / idle timeouts, connection and concurrency limits (health exempt), gRPC keepalive, idle gRPC
+connections closed, idle gRPC streams that do not hold the shutdown, and a missing models directory. Real servers
+on loopback, RSS read from /proc."""
 
 from __future__ import annotations
 
@@ -20,9 +21,11 @@ import httpx
 import numpy as np
 import orjson
 import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.service.clients.grpc_client import GrpcClient
+from mp_rbfn.service.clients.rest_client import ServiceError
 from mp_rbfn.service.launch import MP_RBFN
 from tests.service.conftest import Server, sample_queries, start_server
 
@@ -294,13 +297,143 @@ def test_concurrency_limit_answers_503_and_spares_health(limited: Server) -> Non
         assert client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]}).status_code == 200
 
 
-def test_grpc_concurrency_limit(limited: Server) -> None:
+def test_grpc_concurrency_limit_spares_health(limited: Server) -> None:
+    """One call in flight (the limit): an open stream holds the slot, the next call gets a clear RESOURCE_EXHAUSTED,
+    and health checks are still answered (grpc's own maximum_concurrent_rpcs refused them too)."""
     with GrpcClient(limited.grpc_target) as client, client.stream() as stream:
         stream.predict([10, 0, 30, 2, 0.16])  # the open stream is the one call in flight
-        with pytest.raises(Exception, match="RESOURCE_EXHAUSTED"):
+        with pytest.raises(ServiceError, match="RESOURCE_EXHAUSTED") as info:
             client.predict([10, 0, 30, 2, 0.16])
-    with GrpcClient(limited.grpc_target) as client:
+        assert "1 calls in flight (the limit, --max-concurrent-requests)" in str(info.value)
+        with grpc.insecure_channel(limited.grpc_target) as channel:
+            answer = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+            assert answer.status == health_pb2.HealthCheckResponse.SERVING
+        assert stream.predict([10, 0, 30, 2, 0.16]).trajectories.shape == (1, 31, 5)  # the stream keeps its slot
+    with GrpcClient(limited.grpc_target) as client:  # the closed stream freed it
         assert client.predict([10, 0, 30, 2, 0.16]).trajectories.shape == (1, 31, 5)
+
+
+# ----------------------------------------------------------------------------------------------
+# gRPC connections: keepalive, idle connections, the connection cap (second-long settings)
+# ----------------------------------------------------------------------------------------------
+H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+H2_SETTINGS, H2_PING, H2_GOAWAY = 0x4, 0x6, 0x7
+
+
+def _h2_frame(kind: int, flags: int = 0, payload: bytes = b"") -> bytes:
+    return len(payload).to_bytes(3, "big") + bytes([kind, flags]) + b"\0\0\0\0" + payload
+
+
+def _h2_frames_until_closed(sock: socket.socket, seconds: float) -> list[tuple[float, int, bytes]]:
+    """The frames the server sends (time since the call, type, payload) until it closes the connection or
+    ``seconds`` pass; acknowledges its SETTINGS (a client that never does is dropped for that) but no PING."""
+    start = time.monotonic()
+    frames: list[tuple[float, int, bytes]] = []
+    buffer = b""
+    sock.settimeout(0.1)
+    while time.monotonic() - start < seconds:
+        try:
+            chunk = sock.recv(65536)
+        except TimeoutError:
+            continue
+        except ConnectionResetError:
+            break
+        if not chunk:
+            break
+        buffer += chunk
+        while len(buffer) >= 9 and len(buffer) >= 9 + (length := int.from_bytes(buffer[:3], "big")):
+            kind, flags, payload = buffer[3], buffer[4], buffer[9 : 9 + length]
+            buffer = buffer[9 + length :]
+            frames.append((time.monotonic() - start, kind, payload))
+            if kind == H2_SETTINGS and not flags & 1:
+                sock.sendall(_h2_frame(H2_SETTINGS, flags=1))
+    frames.append((time.monotonic() - start, -1, b""))  # -1: the connection closed (or the time ran out)
+    return frames
+
+
+KEEPALIVE_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def keepalive_server(models_dir: Path) -> Iterator[Server]:
+    flags = ("--grpc-keepalive-s", str(KEEPALIVE_S), "--grpc-keepalive-timeout-s", str(KEEPALIVE_S))
+    with start_server(models_dir, *flags) as srv:
+        yield srv
+
+
+def test_grpc_keepalive_pings_and_drops_a_peer_that_does_not_answer(keepalive_server: Server) -> None:
+    """A peer gone silent (its network lost) is pinged after --grpc-keepalive-s and dropped when the ping goes
+    unanswered for --grpc-keepalive-timeout-s: here a raw HTTP/2 connection that never acknowledges a PING.
+    grpc's defaults would ping after 2 h, and its ping timeout alone waits 60 s."""
+    host, port = keepalive_server.grpc_target.rsplit(":", 1)
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        sock.sendall(H2_PREFACE + _h2_frame(H2_SETTINGS))
+        frames = _h2_frames_until_closed(sock, seconds=15.0)
+    pings = [t for t, kind, _ in frames if kind == H2_PING]
+    goaway = [(t, payload) for t, kind, payload in frames if kind == H2_GOAWAY]
+    closed = frames[-1][0]
+    assert pings and 0.8 * KEEPALIVE_S <= pings[0] <= KEEPALIVE_S + 2, frames
+    assert goaway and b"ping_timeout" in goaway[0][1][8:], frames  # after the last stream id and the error code
+    assert closed - pings[0] <= KEEPALIVE_S + 3, f"closed {closed - pings[0]:.1f} s after the unanswered ping"
+
+
+def test_grpc_keepalive_keeps_a_live_stream(keepalive_server: Server) -> None:
+    """A client that answers the pings (any grpc client does) keeps its stream over many keepalive periods."""
+    with GrpcClient(keepalive_server.grpc_target) as client, client.stream() as stream:
+        stream.predict([10, 0, 30, 2, 0.16])
+        time.sleep(4 * KEEPALIVE_S)
+        assert stream.predict([10, 0, 30, 2, 0.16]).trajectories.shape == (1, 31, 5)
+
+
+MAX_IDLE_S = 1.0
+
+
+def test_grpc_idle_connections_are_closed_and_streams_are_not(models_dir: Path) -> None:
+    """--grpc-max-idle-s: a connection without a call is closed (GOAWAY; the client's channel goes back to IDLE
+    and reconnects for its next call); one holding an open stream, however quiet, stays."""
+    with start_server(models_dir, "--grpc-max-idle-s", str(MAX_IDLE_S)) as srv:
+        idle = grpc.insecure_channel(srv.grpc_target, options=[("grpc.use_local_subchannel_pool", 1)])
+        states: list[grpc.ChannelConnectivity] = []
+        idle.subscribe(states.append)
+        check = health_pb2_grpc.HealthStub(idle).Check
+        with idle, GrpcClient(srv.grpc_target) as client, client.stream() as stream:
+            check(health_pb2.HealthCheckRequest(), timeout=10)
+            stream.predict([10, 0, 30, 2, 0.16])
+            assert states[-1] == grpc.ChannelConnectivity.READY, states
+            deadline = time.monotonic() + MAX_IDLE_S + 9  # the server adds up to ~30 % jitter
+            while states[-1] != grpc.ChannelConnectivity.IDLE and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert states[-1] == grpc.ChannelConnectivity.IDLE, states  # grpc's client default: after 30 min
+            time.sleep(MAX_IDLE_S)
+            assert stream.predict([10, 0, 30, 2, 0.16]).trajectories.shape == (1, 31, 5)
+            assert check(health_pb2.HealthCheckRequest(), timeout=10).status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_grpc_connection_cap(models_dir: Path) -> None:
+    """Beyond --max-connections open gRPC connections a new one is closed at once: UNAVAILABLE, not a hang."""
+
+    def channel() -> grpc.Channel:  # its own connection: channels in one process share them otherwise
+        return grpc.insecure_channel(srv.grpc_target, options=[("grpc.use_local_subchannel_pool", 1)])
+
+    def check(ch: grpc.Channel) -> int:
+        return int(health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(), timeout=10).status)
+
+    with start_server(models_dir, "--max-connections", "2") as srv:
+        held = [channel(), channel()]
+        try:
+            assert [check(ch) for ch in held] == [health_pb2.HealthCheckResponse.SERVING] * 2
+            with channel() as extra:
+                start = time.monotonic()
+                with pytest.raises(grpc.RpcError) as info:
+                    check(extra)
+                assert info.value.code() == grpc.StatusCode.UNAVAILABLE, info.value
+                assert time.monotonic() - start < 5
+        finally:
+            held.pop().close()
+        time.sleep(0.2)
+        with channel() as again:  # a freed slot is taken again
+            assert check(again) == health_pb2.HealthCheckResponse.SERVING
+        held[0].close()
 
 
 def test_connection_limit(models_dir: Path) -> None:

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import hmac
 from collections.abc import Awaitable, Callable
-from typing import Any
 
 import grpc
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from mp_rbfn.kernel.errors import UnauthenticatedError
+from mp_rbfn.service.transports.grpc_limits import refusal
 
 OPEN_PATHS = frozenset({"/v2/health/live", "/v2/health/ready"})
 OPEN_GRPC_PREFIX = "/grpc.health.v1.Health/"
@@ -75,25 +75,5 @@ class GrpcBearerAuth(grpc.aio.ServerInterceptor):  # type: ignore[misc]
         try:
             check_bearer(value if isinstance(value, str) else None, self.token)
         except UnauthenticatedError as exc:
-            return _refusal(handler, str(exc))
+            return refusal(handler, grpc.StatusCode.UNAUTHENTICATED, str(exc))
         return handler
-
-
-def _refusal(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    """A handler of the same kind as ``handler`` that answers UNAUTHENTICATED without reading a request."""
-
-    async def deny(request: Any, context: grpc.aio.ServicerContext) -> None:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
-
-    kinds = {
-        (False, False): grpc.unary_unary_rpc_method_handler,
-        (False, True): grpc.unary_stream_rpc_method_handler,
-        (True, False): grpc.stream_unary_rpc_method_handler,
-        (True, True): grpc.stream_stream_rpc_method_handler,
-    }
-    make = kinds[(bool(handler.request_streaming), bool(handler.response_streaming))]
-    return make(
-        deny,
-        request_deserializer=handler.request_deserializer,
-        response_serializer=handler.response_serializer,
-    )

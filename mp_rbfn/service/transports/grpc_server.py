@@ -51,6 +51,7 @@ from mp_rbfn.service.grpc_gen.inference import model_config_pb2 as configpb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.settings import ServeSettings
 from mp_rbfn.service.transports.auth import GrpcBearerAuth
+from mp_rbfn.service.transports.grpc_limits import GrpcCallLimit
 
 log = logging.getLogger(__name__)
 
@@ -477,16 +478,25 @@ _HEALTH: weakref.WeakKeyDictionary[Any, HealthReporter] = weakref.WeakKeyDiction
 async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tuple[grpc.aio.Server, int]:
     """Serve all four services on settings.host:settings.grpc_port; returns the server and the bound port."""
     token = settings.token
+    # Calls beyond max_concurrent_requests are answered RESOURCE_EXHAUSTED at once (an open stream counts as one
+    # call), health exempt: not grpc's maximum_concurrent_rpcs, which refused health checks too (grpc_limits.py).
+    # Authentication first: a call without the token is refused without taking a slot. Health stays open.
+    interceptors: list[grpc.aio.ServerInterceptor] = [GrpcCallLimit(settings.max_concurrent_requests)]
+    if token:
+        interceptors.insert(0, GrpcBearerAuth(token))
+    keepalive_timeout_ms = int(settings.grpc_keepalive_timeout_s * 1000)
     server = grpc.aio.server(
-        interceptors=[GrpcBearerAuth(token)] if token else None,  # health stays open (transports/auth.py)
-        # Calls beyond it are answered RESOURCE_EXHAUSTED at once (an open stream counts as one call).
-        maximum_concurrent_rpcs=settings.max_concurrent_requests,
+        interceptors=interceptors,
         options=[
+            # More connections than this are closed at accept (the client sees UNAVAILABLE at once).
             ("grpc.max_allowed_incoming_connections", settings.max_connections),
             # Keepalive pings find dead peers (a planner that lost its network holds a stream otherwise); a
             # connection without any call for grpc_max_idle_s is closed (an idle stream is a call: it stays).
             ("grpc.keepalive_time_ms", int(settings.grpc_keepalive_s * 1000)),
-            ("grpc.keepalive_timeout_ms", int(settings.grpc_keepalive_timeout_s * 1000)),
+            ("grpc.keepalive_timeout_ms", keepalive_timeout_ms),
+            # grpc 1.86 waits for a keepalive ping's ack ping_timeout_ms (default 60 s), not keepalive_timeout_ms:
+            # without it an unanswered ping closed the connection after a minute, whatever the setting (measured).
+            ("grpc.http2.ping_timeout_ms", keepalive_timeout_ms),
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.max_pings_without_data", 0),
             ("grpc.max_connection_idle_ms", int(settings.grpc_max_idle_s * 1000)),
