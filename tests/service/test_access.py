@@ -85,6 +85,31 @@ def test_rest_needs_the_token_except_for_health(guarded: Server) -> None:
     assert big.status_code == 401
 
 
+def test_the_openapi_document_shows_the_bearer_auth(guarded: Server, server: Server) -> None:
+    """With a token: an HTTP bearer scheme, required by every operation but health, each documenting its 401;
+    without one (the shared test server): neither."""
+    doc = httpx.get(guarded.http_url + "/openapi.json", headers={"Authorization": f"Bearer {TOKEN}"}).json()
+    (name, scheme), *others = doc["components"]["securitySchemes"].items()
+    assert (name, scheme["type"], scheme["scheme"], others) == ("bearerAuth", "http", "bearer", [])
+    operations = [(path, method, op) for path, methods in doc["paths"].items() for method, op in methods.items()]
+    open_ = {(path, method) for path, method, _ in operations if path.startswith("/v2/health/")}
+    assert open_ == {("/v2/health/live", "get"), ("/v2/health/ready", "get")}
+    for path, method, op in operations:
+        if (path, method) in open_:
+            assert "security" not in op and "401" not in op["responses"], (path, method)
+        else:
+            assert op["security"] == [{"bearerAuth": []}], (path, method)
+            assert op["responses"]["401"]["content"]["application/json"]["schema"] == {
+                "$ref": "#/components/schemas/ErrorResponse"
+            }, (path, method)
+            assert "WWW-Authenticate" in op["responses"]["401"]["headers"]
+    assert len(operations) - len(open_) >= 10  # the v1 and v2 routes, /metrics
+    plain = httpx.get(server.http_url + "/openapi.json").json()
+    assert "securitySchemes" not in plain["components"]
+    assert not any("security" in op or "401" in op["responses"] for methods in plain["paths"].values()
+                   for op in methods.values())  # fmt: skip
+
+
 def test_the_rest_client_sends_the_token(guarded: Server) -> None:
     with RestClient(guarded.http_url, token=TOKEN) as client:
         assert client.predict(GOOD).trajectories.shape == (1, 31, 5)

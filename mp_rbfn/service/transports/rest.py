@@ -331,7 +331,8 @@ def create_app(core: InferenceCore) -> FastAPI:
         title="mp-rbfn", version=__version__, description=API_DESCRIPTION, docs_url=None, redoc_url=None,
         redirect_slashes=False, openapi_url="/openapi.json" if core.settings.docs else None,
     )  # fmt: skip
-    app.openapi = lambda: app.openapi_schema or _cache_openapi(app)  # type: ignore[method-assign]
+    bearer = core.settings.token is not None
+    app.openapi = lambda: app.openapi_schema or _cache_openapi(app, bearer)  # type: ignore[method-assign]
 
     @app.exception_handler(MpRbfnError)
     async def _domain_error(request: Request, exc: MpRbfnError) -> JSONResponse:
@@ -457,8 +458,8 @@ def _peer(request: Request) -> str:
     return f"{client.host}:{client.port}" if client else "?"
 
 
-def _cache_openapi(app: FastAPI) -> dict[str, Any]:
-    app.openapi_schema = openapi_document(app)
+def _cache_openapi(app: FastAPI, bearer_auth: bool) -> dict[str, Any]:
+    app.openapi_schema = openapi_document(app, bearer_auth)
     return app.openapi_schema
 
 

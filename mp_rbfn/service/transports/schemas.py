@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from mp_rbfn.kernel.contract import QUERY_FIELDS, VEHICLE
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE
+from mp_rbfn.service.transports.auth import OPEN_PATHS
 
 JSON = "application/json"
 RAW = "application/octet-stream"
@@ -280,8 +281,9 @@ def _components() -> dict[str, Any]:
     return out
 
 
-def openapi_document(app: FastAPI) -> dict[str, Any]:
-    """The app's OpenAPI document with every schema in components and the real error statuses per route."""
+def openapi_document(app: FastAPI, bearer_auth: bool = False) -> dict[str, Any]:
+    """The app's OpenAPI document with every schema in components and the real error statuses per route;
+    ``bearer_auth`` (the server has a token): an HTTP bearer scheme on every operation but health, with its 401."""
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
     schemas.update(_components())
@@ -294,4 +296,28 @@ def openapi_document(app: FastAPI) -> dict[str, Any]:
             responses.pop("422", None)
             for status in ROUTE_ERRORS.get(path, ()):
                 responses[str(status)] = {"description": _ERRORS[status], "content": error}
+    if bearer_auth:
+        _document_bearer_auth(doc, error)
     return doc
+
+
+BEARER_SCHEME = "bearerAuth"
+
+
+def _document_bearer_auth(doc: dict[str, Any], error: dict[str, Any]) -> None:
+    """The rule of ``transports.auth`` in the document: the health paths stay open (no ``security``, no 401)."""
+    doc["components"].setdefault("securitySchemes", {})[BEARER_SCHEME] = {
+        "type": "http", "scheme": "bearer",
+        "description": "the server's token (--auth-token, --auth-token-file): 'Authorization: Bearer <token>'",
+    }  # fmt: skip
+    unauthorized = {
+        "description": "no bearer token, or not the server's",
+        "headers": {"WWW-Authenticate": {"description": "Bearer", "schema": {"type": "string"}}},
+        "content": error,
+    }
+    for path, methods in doc.get("paths", {}).items():
+        if path in OPEN_PATHS:
+            continue
+        for operation in methods.values():
+            operation["security"] = [{BEARER_SCHEME: []}]
+            operation.setdefault("responses", {})["401"] = unauthorized
