@@ -124,3 +124,27 @@ def test_in_domain_follows_the_training_data_support(tmp_path: Path) -> None:
         assert got.in_domain.tolist() == [True, True, False, False, False]
 
     run_with_core(tmp_path, body)
+
+
+def test_small_batches_run_on_a_single_threaded_session_with_the_same_answers(registry: Path) -> None:
+    """Up to SINGLE_THREAD_ROWS queries go to a one-thread session (no wait for a second thread to get a core);
+    the answer must not depend on which session gave it."""
+    from unittest import mock
+
+    from mp_rbfn.service.core.sessions import SINGLE_THREAD_ROWS, LoadedModel
+    from mp_rbfn.service.registry import Registry
+
+    published = Registry(registry).load(MODEL, 2)
+    loaded = LoadedModel.load(published, intra_op_threads=2)
+    assert loaded.small_session is not None
+    assert LoadedModel.load(published, intra_op_threads=1).small_session is None  # one thread already
+    bare = ort.InferenceSession(published.onnx_bytes)
+    for n, small in ((1, True), (SINGLE_THREAD_ROWS, True), (SINGLE_THREAD_ROWS + 1, False)):
+        queries = sample_queries(n, seed=n)
+        with (
+            mock.patch.object(loaded.small_session, "run", wraps=loaded.small_session.run) as on_small,
+            mock.patch.object(loaded.session, "run", wraps=loaded.session.run) as on_main,
+        ):
+            got = loaded.run(queries)
+        assert (on_small.called, on_main.called) == (small, not small), n
+        np.testing.assert_array_equal(got, bare.run(None, {"queries": queries})[0])

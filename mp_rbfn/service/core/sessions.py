@@ -36,6 +36,12 @@ DEFAULT_CHUNK_QUERIES = 8192
 # between the graph's element-wise passes; 13 000 queries of the folded 2048-unit graph took 159 ms in slices of
 # 512 against 377 ms in one call on 1 thread (128: 171, 1024: 174, 2048: 269; benchmarks/bench_graph.py).
 CACHE_SLICE_ROWS = 512
+# Batches up to this size run on a second, single-threaded session. A 2-thread call must wait until its second
+# thread gets a core: on these 2 busy cores that made 50-query calls of v2 0.57 ms p50 but 1.6 ms mean (p90 5.7
+# ms), against 0.58 / 0.61 ms (p90 0.72 ms) on one thread, with 0.58 ms of CPU instead of 0.80 (the partner spins
+# while it waits). Quiet, one thread is as fast up to ~50 rows (0.39 against 0.37 ms) and slower beyond (128 rows:
+# 0.96 against 0.78 ms), hence 64.
+SINGLE_THREAD_ROWS = 64
 
 
 def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
@@ -75,6 +81,8 @@ class LoadedModel:
     kind: str = TRAJECTORIES
     threshold: float | None = None  # feasibility classifiers: p_feasible >= threshold is "feasible"
     chunk_queries: int = DEFAULT_CHUNK_QUERIES  # most rows of one onnxruntime call (larger batches are split)
+    # One intra-op thread, for batches of at most SINGLE_THREAD_ROWS; None when ``session`` has one thread itself.
+    small_session: Any = field(default=None, repr=False)
 
     @staticmethod
     def load(published: ModelVersion, intra_op_threads: int, chunk_queries: int = DEFAULT_CHUNK_QUERIES) -> LoadedModel:
@@ -98,17 +106,30 @@ class LoadedModel:
                 raise ValueError(f"a feasibility classifier's manifest needs a threshold in [0, 1], got {threshold!r}")
             threshold = float(threshold)
         domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
+        small = None
+        if intra_op_threads > 1:
+            small = make_session(published.onnx_bytes, 1)
+            if not np.array_equal(small.run([output], {INPUT_NAME: _WARMUP_QUERY})[0], out):
+                # an answer must not depend on the batch size: this graph's kernels split work differently per
+                # thread count, so every batch goes to the multi-threaded session
+                log.warning("%s/%d: one thread answers differently; no single-threaded session",
+                            published.name, published.version)  # fmt: skip
+                small = None
         return LoadedModel(published.name, published.version, published.manifest, session, domain, None, kind,
-                           threshold, chunk_queries)  # fmt: skip
+                           threshold, chunk_queries, small)  # fmt: skip
 
     def run(self, queries: np.ndarray) -> np.ndarray:
         """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.
+        Small batches (``SINGLE_THREAD_ROWS``) go to the single-threaded session.
 
         Larger batches run in slices of at most ``chunk_queries`` and ``CACHE_SLICE_ROWS`` rows written into one
         output array: onnxruntime's working memory is that of one slice (``shrink_arena`` hands it back once large
         requests stop), and its latent tensor stays in cache."""
         output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
         n, step = len(queries), min(self.chunk_queries, CACHE_SLICE_ROWS)
+        if n <= SINGLE_THREAD_ROWS and self.small_session is not None:
+            small: np.ndarray = self.small_session.run([output], {INPUT_NAME: queries})[0]
+            return small
         if n <= step:
             out: np.ndarray = self.session.run([output], {INPUT_NAME: queries})[0]
             return out
