@@ -249,12 +249,41 @@ def bare_session(threads: int = SERVER_THREADS) -> Callable[[np.ndarray], np.nda
     return run
 
 
-def start_server(*flags: str) -> Any:
+def start_server(*flags: str, code: Path | None = None) -> Any:
     """``mp-rbfn serve`` of models/ on free loopback ports with SERVER_THREADS onnxruntime threads and ``flags``
-    (``mp_rbfn.service.launch.start_server``); a ``ServerProcess``, usable as a context manager."""
+    (``mp_rbfn.service.launch.start_server``); a ``ServerProcess``, usable as a context manager. ``code``: a source
+    tree (``checkout``) whose ``mp_rbfn`` the server runs instead of this checkout's (same interpreter)."""
+    from mp_rbfn.service.launch import MP_RBFN
     from mp_rbfn.service.launch import start_server as launch
 
-    return launch(MODELS_DIR, "--threads", str(SERVER_THREADS), "--poll-interval-s", "2.0", *flags)
+    launcher: Sequence[str] = MP_RBFN
+    if code is not None:
+        entry = "import sys; sys.path.insert(0, sys.argv.pop(1)); from mp_rbfn.cli import main; sys.exit(main())"
+        launcher = ("-c", entry, str(code))
+    return launch(MODELS_DIR, "--threads", str(SERVER_THREADS), "--poll-interval-s", "2.0", *flags, launcher=launcher)
+
+
+def checkout(rev: str, into: Path) -> Path:
+    """The package, protos/ and pyproject.toml (its gRPC modules are generated from them) of git revision ``rev``,
+    extracted under ``into`` (``git archive``: the repository, its index and worktrees are not touched); the
+    directory to pass as ``start_server(code=...)``."""
+    import io
+    import subprocess
+    import tarfile
+
+    data = subprocess.run(["git", "-C", str(REPO), "archive", rev, "mp_rbfn", "protos", "pyproject.toml"], check=True,
+                          capture_output=True).stdout  # fmt: skip
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def revision(rev: str) -> str:
+    """The short commit id of ``rev``."""
+    import subprocess
+
+    out = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", rev], check=True, capture_output=True)
+    return out.stdout.decode().strip()
 
 
 # ----------------------------------------------------------------------------------------------
