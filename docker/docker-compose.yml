@@ -33,12 +33,8 @@ x-server: &server
     MPRBFN_THREADS: "2"
   volumes:
     - models:/srv/models:ro
-  healthcheck:  # the image's HEALTHCHECK, restated
-    test:
-      - CMD
-      - python
-      - -c
-      - import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/v2/health/ready' % os.environ.get('MPRBFN_HTTP_PORT', '8000'), timeout=4)
+  healthcheck:  # the image's HEALTHCHECK, restated (it follows the server's port, TLS and token settings)
+    test: ["CMD", "python", "-m", "mp_rbfn.service.healthcheck"]
     interval: 15s
     timeout: 5s
     retries: 3

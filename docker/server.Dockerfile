@@ -66,10 +66,11 @@ WORKDIR /home/mprbfn
 USER 10001:10001
 
 EXPOSE 8000 50051
-# Ready = a model is loaded and the server is not draining. No curl in the slim image: Python's urllib
-# (urlopen raises on a non-2xx answer). The port is MPRBFN_HTTP_PORT's, 8000 by default.
+# Ready = a model is loaded and the server is not draining. No curl in the slim image, and the check must follow
+# the server's settings (the environment and the flags given to `docker run`): its port, https with --tls-cert
+# (verified against that certificate), health open with a token. mp_rbfn/service/healthcheck.py.
 HEALTHCHECK --interval=15s --timeout=5s --start-period=30s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/v2/health/ready' % os.environ.get('MPRBFN_HTTP_PORT', '8000'), timeout=4)"]
+    CMD ["python", "-m", "mp_rbfn.service.healthcheck"]
 # The server stops accepting on SIGTERM, lets in-flight requests finish (MPRBFN_SHUTDOWN_GRACE_S, 30 s) and
 # exits 0; give it longer than that before SIGKILL (docker stop -t 40, compose stop_grace_period).
 STOPSIGNAL SIGTERM

@@ -38,14 +38,12 @@ def test_the_server_entrypoint_is_the_readme_command() -> None:
     assert set(map(int, only(final, "EXPOSE").args.split())) == {HTTP_PORT, GRPC_PORT}
 
 
-def test_the_server_healthcheck_asks_for_readiness_on_the_default_port() -> None:
-    cmd = healthcheck_cmd(SERVER_DOCKERFILE)
-    assert cmd[:2] == ["python", "-c"]  # no curl in the slim image
-    url = re.search(r"'(http://127\.0\.0\.1:[^']+)'", cmd[2]).group(1)  # type: ignore[union-attr]
-    port = re.search(r"environ\.get\('MPRBFN_HTTP_PORT', '(\d+)'\)", cmd[2])
-    assert url == f"http://127.0.0.1:{'%s' if port else HTTP_PORT}/v2/health/ready"
-    assert port is None or int(port.group(1)) == HTTP_PORT
-    assert '"/v2/health/ready"' in (ROOT / "mp_rbfn" / "service" / "transports" / "rest_v2.py").read_text()
+def test_the_server_healthcheck_asks_for_readiness() -> None:
+    """The command the image runs; tests/service/test_healthcheck.py runs it against real servers (TLS, token)."""
+    from mp_rbfn.service.healthcheck import READY_PATH
+
+    assert healthcheck_cmd(SERVER_DOCKERFILE) == ["python", "-m", "mp_rbfn.service.healthcheck"]  # no curl in slim
+    assert f'"{READY_PATH}"' in (ROOT / "mp_rbfn" / "service" / "transports" / "rest_v2.py").read_text()
 
 
 def test_the_trainer_image() -> None:
