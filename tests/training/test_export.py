@@ -162,3 +162,20 @@ def test_the_baselines_are_traced_and_a_fold_that_fails_parity_falls_back(monkey
         "Gemm",
         "Reshape",
     ]
+
+
+def test_parity_is_held_to_the_float32_floor_where_that_is_above_the_tolerance(
+    trained_run: TrainResult, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mp_rbfn.training.learning import export
+
+    onnx_bytes = export_onnx(trained_run.model)
+    diff = check_parity(trained_run.model, onnx_bytes, n=2000)
+    # A tolerance below what float32 can do: PyTorch's own float32 evaluation sets the bar instead ...
+    monkeypatch.setattr(export, "PARITY_TOLERANCE", diff / 100)
+    monkeypatch.setattr(export, "PARITY_FLOAT32_MARGIN", 10.0)
+    assert check_parity(trained_run.model, onnx_bytes, n=2000) == diff
+    # ... and a graph further off than that margin is still refused.
+    monkeypatch.setattr(export, "PARITY_FLOAT32_MARGIN", 1e-3)
+    with pytest.raises(ExportError, match="own float32 difference"):
+        check_parity(trained_run.model, onnx_bytes, n=2000)

@@ -202,3 +202,35 @@ def test_train_cli_device_cuda_without_cuda_exits_2(
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
     assert main([*argv, "--device", "cpu"]) == 0
     assert (tmp_path / "run" / "model.pt").exists()
+
+
+def _features(model: TrajectoryModel) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in model.state_dict().items() if not k.startswith("head.") and k != "phi_mean"}
+
+
+def test_init_from_keeps_the_features_and_solves_the_head_again(
+    trained_run: TrainResult, tiny_dataset: Dataset, tmp_path: Path
+) -> None:
+    source = trained_run.run_dir / "model.pt"
+    again = TrainConfig(model=SMALL_MODEL, epochs=0, batch_size=128, lstsq_rows=0, init_from=str(source))
+    result = Trainer(tiny_dataset, again, tmp_path).run()
+    for key, value in _features(trained_run.model).items():
+        torch.testing.assert_close(result.model.state_dict()[key], value, rtol=0, atol=0)
+    # The same features, data and ridge: the least-squares head is the source's, so is its validation loss.
+    best = min(h["val_loss"] for h in trained_run.history)
+    assert result.history[0]["val_loss"] == pytest.approx(best, rel=1e-3)
+    assert json.loads((tmp_path / "metrics.json").read_text())["data"]["init_from"]["path"] == str(source)
+    other_ridge = dataclasses.replace(again, ridge=1e-1)
+    changed = Trainer(tiny_dataset, other_ridge, tmp_path / "ridge").run().model
+    assert not torch.equal(changed.head.weight, result.model.head.weight)
+
+
+def test_init_from_refuses_another_architecture_and_epochs_0_needs_it(
+    trained_run: TrainResult, tiny_dataset: Dataset, tmp_path: Path
+) -> None:
+    wider = dataclasses.replace(SMALL_MODEL, latent=SMALL_MODEL.latent + 1)
+    source = str(trained_run.run_dir / "model.pt")
+    with pytest.raises(TrainingError, match="keeps the architecture"):
+        Trainer(tiny_dataset, TrainConfig(model=wider, epochs=0, init_from=source), tmp_path)
+    with pytest.raises(TrainingError, match="0 only re-solves the head of --init-from"):
+        Trainer(tiny_dataset, TrainConfig(model=SMALL_MODEL, epochs=0), tmp_path)

@@ -93,8 +93,9 @@ class TrainConfig:
     lr_schedule: Literal["cosine", "constant"] = field(
         default="cosine", metadata=flag("--lr-schedule", "cosine: decay to lr/20 over the run; constant: the paper's")
     )
-    lstsq_rows: int = field(  # training rows used for each least-squares solve of the head
-        default=300_000, metadata=flag("--lstsq-rows", "training rows of each least-squares solve of the head")
+    lstsq_rows: int = field(  # training rows used for each least-squares solve of the head; 0: all of them
+        default=300_000,
+        metadata=flag("--lstsq-rows", "training rows of each least-squares solve of the head (0: all)"),
     )
     ridge: float = field(  # Tikhonov term relative to mean(diag(phi^T phi)); bounds |W| for float32 parity
         default=1e-6, metadata=flag("--ridge", "least-squares ridge, relative")
@@ -105,6 +106,13 @@ class TrainConfig:
     test_fraction: float = field(default=0.3, metadata=flag("--test-fraction", "held-out test share"))
     val_fraction: float = field(default=0.1, metadata=flag("--val-fraction", "validation share of train"))
     seed: int = field(default=0, metadata=flag("--seed", "seed of the split, initialisation and batches"))
+    # A model.pt of an earlier run: its features (centres, widths, statistics) are the start instead of the
+    # k-means initialisation, and the head is solved again on this run's data (--epochs 0: only that).
+    init_from: str = field(
+        default="",
+        metadata=flag("--init-from", "start from this model.pt (same architecture flags): its features are kept "
+                      "and the head is solved again on this data; with --epochs 0 that is all", metavar="MODEL_PT"),
+    )  # fmt: skip
     device: Device = field(  # not part of the run's identity: a run may resume on another device
         default="cpu",
         metadata=flag("--device", "where to train: cpu, cuda (an error without CUDA) or auto (cuda when available); "
@@ -117,9 +125,15 @@ class TrainConfig:
             raise TrainingError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.head not in ("lstsq", "adam"):
             raise TrainingError(f"head must be lstsq or adam, got {self.head!r}")
-        for name in ("epochs", "batch_size", "lstsq_rows"):
+        for name in ("batch_size",):
             if getattr(self, name) < 1:
                 raise TrainingError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lstsq_rows < 0:
+            raise TrainingError(f"lstsq_rows must be >= 0 (0: all rows), got {self.lstsq_rows}")
+        if self.epochs < 0 or (self.epochs == 0 and not (self.init_from and self.head == "lstsq")):
+            raise TrainingError(
+                f"epochs must be >= 1, got {self.epochs} (0 only re-solves the head of --init-from, with --head lstsq)"
+            )
         if not self.lr > 0:
             raise TrainingError(f"lr must be > 0, got {self.lr}")
         if not 0.0 < self.test_fraction < 1.0 or not 0.0 < self.val_fraction < 1.0:

@@ -46,6 +46,9 @@ log = logging.getLogger(__name__)
 OPSET = 17
 PARITY_QUERIES = 10_000
 PARITY_TOLERANCE = 1e-4  # max abs difference in every state, SI units
+# A head with small ridge amplifies float32 rounding: PyTorch's own float32 evaluation then strays past 1e-4 too.
+# The export is held to that float32 floor with this margin rather than refusing a model float32 cannot do better.
+PARITY_FLOAT32_MARGIN = 1.5
 
 
 class ExportError(MpRbfnError):
@@ -197,6 +200,8 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
 
     The reference is the PyTorch model evaluated in float64: the trained function itself, not another
     float32 rounding of it (PyTorch's own float32 evaluation is typically ~5e-5 from it, see the tests).
+    The tolerance is PARITY_TOLERANCE, or PARITY_FLOAT32_MARGIN x PyTorch's own float32 difference where
+    that is larger (float32 cannot do better than its own rounding of the function).
     """
     import onnxruntime as ort
 
@@ -205,10 +210,15 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
     got = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
     with torch.no_grad():
         want = copy.deepcopy(model).double()(torch.from_numpy(queries).double()).numpy()
+        torch_float32 = copy.deepcopy(model).float()(torch.from_numpy(queries)).double().numpy()
     if got.shape != want.shape:
         raise ExportError(f"ONNX output shape {list(got.shape)} differs from PyTorch's {list(want.shape)}")
     diff = float(np.abs(got.astype(np.float64) - want).max())
-    if not diff <= PARITY_TOLERANCE:
-        raise ExportError(f"ONNX and PyTorch differ by {diff:.2e} > {PARITY_TOLERANCE:.0e} on {n} queries")
+    tolerance = max(PARITY_TOLERANCE, PARITY_FLOAT32_MARGIN * float(np.abs(torch_float32 - want).max()))
+    if not diff <= tolerance:
+        raise ExportError(
+            f"ONNX and PyTorch differ by {diff:.2e} > {tolerance:.2e} on {n} queries (tolerance: "
+            f"{PARITY_TOLERANCE:.0e} or {PARITY_FLOAT32_MARGIN}x PyTorch's own float32 difference)"
+        )
     log.info("ONNX parity: max abs difference %.2e on %d queries", diff, n)
     return diff

@@ -131,6 +131,22 @@ def solve_head(model: TrajectoryModel, q: torch.Tensor, y: torch.Tensor, ridge: 
     model.head.bias.copy_(solution[k].float())
 
 
+def initial_model(path: Path, config: ModelConfig) -> TrajectoryModel:
+    """The model of an earlier run to start from; its architecture must be the one asked for."""
+    model = load_model(path)
+    if model.config != config:
+        raise TrainingError(
+            f"{path} is a {model.config.as_dict()} model; the flags ask for {config.as_dict()} (--init-from keeps the "
+            "architecture: give the same --arch, --boundary, --kernel and --latent)"
+        )
+    model.train()
+    return model
+
+
+def file_hash(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def data_hash(data: Dataset) -> str:
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(data.queries, dtype=np.float64).tobytes())
@@ -168,11 +184,15 @@ class Trainer:
         self.device = resolve_device(config.device)
         self.data_summary["device"] = str(self.device)
         torch.manual_seed(config.seed)
-        self.model = TrajectoryModel(config.model)
         q = torch.as_tensor(self.train.queries, dtype=torch.float32)
         y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
-        # Statistics and initialisation on the CPU (its seeded generator): the same start on every device.
-        self.model.fit_statistics(q, y, seed=config.seed)
+        if config.init_from:
+            self.model = initial_model(Path(config.init_from), config.model)
+            self.data_summary["init_from"] = {"path": config.init_from, "sha256": file_hash(Path(config.init_from))}
+        else:
+            self.model = TrajectoryModel(config.model)
+            # Statistics and initialisation on the CPU (its seeded generator): the same start on every device.
+            self.model.fit_statistics(q, y, seed=config.seed)
         self.model.to(self.device)
         self.q, self.y = q.to(self.device), y.to(self.device)
         self.weights = per_state_weights(config.weights).to(self.device)
@@ -184,7 +204,7 @@ class Trainer:
             self.model.features.parameters() if config.head == "lstsq" else self.model.parameters()
         )  # the head's W is solved, not descended, in the hybrid
         self.optimizer = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
-        steps = config.epochs
+        steps = max(config.epochs, 1)  # --epochs 0 (head re-solve only) has no schedule to run
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda e: self._lr_factor(e, steps))
         self.rng = torch.Generator().manual_seed(config.seed + 1)  # on the CPU: the same batches on every device
 
@@ -274,7 +294,7 @@ class Trainer:
         return total / max(count, 1)
 
     def _solve_head(self) -> None:
-        n = min(self.config.lstsq_rows, len(self.q))
+        n = min(self.config.lstsq_rows or len(self.q), len(self.q))
         rows = torch.randperm(len(self.q), generator=self.rng)[:n].to(self.device)
         solve_head(self.model, self.q[rows], self.y[rows], self.config.ridge)
 

@@ -18,6 +18,7 @@ def test_a_model_failing_parity_is_never_published(
     # A zero tolerance: every real export (float32 ONNX against the float64 reference) now fails the check, the
     # folded graph and the traced fallback alike, exactly as a broken exporter would.
     monkeypatch.setattr(export, "PARITY_TOLERANCE", 0.0)
+    monkeypatch.setattr(export, "PARITY_FLOAT32_MARGIN", 0.0)
     with pytest.raises(export.ExportError, match="differ by"):
         publish_run(trained_run.run_dir, tmp_path, "tiny")
     assert Registry(tmp_path).versions("tiny") == []
