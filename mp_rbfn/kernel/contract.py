@@ -153,15 +153,32 @@ def within_steering_support(
     v0: np.ndarray, delta0: np.ndarray, support: dict[str, object], margin_rad: float = STEERING_SUPPORT_MARGIN_RAD
 ) -> np.ndarray:
     """[N] bool: delta0 inside the training data's steering range at (about) this speed, see above."""
+    return within_steering_bounds(v0, delta0, steering_bounds(support, margin_rad))
+
+
+SteeringBounds = tuple[float, np.ndarray, np.ndarray]  # (bin width [m/s], lowest [bins], highest [bins] delta0 [rad])
+
+
+def steering_bounds(support: dict[str, object], margin_rad: float = STEERING_SUPPORT_MARGIN_RAD) -> SteeringBounds:
+    """Per v0 bin of a ``steering_support``, the lowest and highest supported delta0: the union of the bin's and its
+    two neighbours' ranges, widened by the margin (+-inf bounds where no data: nothing is supported). Built once
+    per model version; ``within_steering_bounds`` then looks each query up."""
     width = float(support["v0_bin_m_s"])  # type: ignore[arg-type]
     lo = np.array([np.inf if v is None else v for v in support["delta0_min_rad"]], dtype=np.float64)  # type: ignore[attr-defined]
     hi = np.array([-np.inf if v is None else v for v in support["delta0_max_rad"]], dtype=np.float64)  # type: ignore[attr-defined]
     pad_lo, pad_hi = np.concatenate([[np.inf], lo, [np.inf]]), np.concatenate([[-np.inf], hi, [-np.inf]])
-    index = np.clip((np.asarray(v0, dtype=np.float64) / width).astype(np.int64), 0, lo.size - 1) + 1
+    index = np.arange(lo.size) + 1
     near_lo = np.minimum.reduce([pad_lo[index - 1], pad_lo[index], pad_lo[index + 1]])
     near_hi = np.maximum.reduce([pad_hi[index - 1], pad_hi[index], pad_hi[index + 1]])
+    return width, near_lo - margin_rad, near_hi + margin_rad
+
+
+def within_steering_bounds(v0: np.ndarray, delta0: np.ndarray, bounds: SteeringBounds) -> np.ndarray:
+    """[N] bool: delta0 within the ``steering_bounds`` of its v0 bin (speeds beyond the bins: the end bins)."""
+    width, lo, hi = bounds
+    index = np.clip((np.asarray(v0, dtype=np.float64) / width).astype(np.int64), 0, lo.size - 1)
     d = np.asarray(delta0, dtype=np.float64)
-    return (d >= near_lo - margin_rad) & (d <= near_hi + margin_rad)
+    return (d >= lo[index]) & (d <= hi[index])
 
 
 def r_min(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,10 +12,12 @@ from mp_rbfn.kernel.contract import (
     QUERY_FIELDS,
     VEHICLE,
     SamplingGrid,
+    SteeringBounds,
     lateral_acceleration,
     r_max,
     r_min,
-    within_steering_support,
+    steering_bounds,
+    within_steering_bounds,
 )
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
 
@@ -57,28 +60,45 @@ class InputDomain:
         whose manifest records it and with ``data_support``, the support of the training data (extent of
         every field and the initial-steering range covered at that speed)."""
         q = np.asarray(queries, dtype=np.float64)
-        v0, d0, xf, yf, thf = q.T
+        v0, d0, xf, yf = q.T[:4]
         radius = np.hypot(xf, yf)
         lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5))
+        lo, hi = self._box(data_support)
         inside = (
-            _within(v0, self.v0_m_s)
-            & _within(d0, self.delta0_rad)
-            & _within(thf, self.thetaf_rad)
+            ((q >= lo) & (q <= hi)).all(axis=1)
             & (lateral <= self.a_max_lat_m_s2 * (1 + _EPS))
             & (radius >= r_min(v0) - _EPS)
             & (radius <= r_max(v0) + _EPS)
         )
-        if self.extent is not None and data_support:
-            for column, name in enumerate(QUERY_FIELDS):
-                if name in self.extent:
-                    inside &= _within(q[:, column], self.extent[name])
-        if self.steering is not None and data_support:
-            inside &= within_steering_support(v0, d0, self.steering)
+        if self._steering_bounds is not None and data_support:
+            inside &= within_steering_bounds(v0, d0, self._steering_bounds)
         return inside
 
+    def _box(self, data_support: bool) -> tuple[np.ndarray, np.ndarray]:
+        return self._boxes[data_support]
 
-def _within(x: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
-    return (x >= bounds[0] - _EPS) & (x <= bounds[1] + _EPS)
+    @functools.cached_property
+    def _boxes(self) -> dict[bool, tuple[np.ndarray, np.ndarray]]:
+        """Per query field [5], the lowest and highest value inside the speed, steering and final-yaw ranges and (with
+        data support) the data's extent, each widened by _EPS: one comparison of the [N, 5] batch instead of one
+        pass per range (a query is inside two ranges exactly when it is inside the tighter bound of each side)."""
+        ranges = {"v0": self.v0_m_s, "delta0": self.delta0_rad, "thetaf": self.thetaf_rad}
+        boxes = {}
+        for data_support in (False, True):
+            lo, hi = np.full(len(QUERY_FIELDS), -np.inf), np.full(len(QUERY_FIELDS), np.inf)
+            for column, name in enumerate(QUERY_FIELDS):
+                bounds = [ranges[name]] if name in ranges else []
+                if data_support and self.extent is not None and name in self.extent:
+                    bounds.append(self.extent[name])
+                for low, high in bounds:
+                    lo[column] = max(lo[column], low - _EPS)
+                    hi[column] = min(hi[column], high + _EPS)
+            boxes[data_support] = (lo, hi)
+        return boxes
+
+    @functools.cached_property
+    def _steering_bounds(self) -> SteeringBounds | None:
+        return None if self.steering is None else steering_bounds(self.steering)
 
 
 # Bounds of an origin pose: beyond them float32 trajectories lose all precision or overflow to inf (1e39).
