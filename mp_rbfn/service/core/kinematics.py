@@ -34,7 +34,12 @@ TERMS = ("steering", "speed", "steering_rate", "jerk", "braking", "gg_ellipse")
 def violation_terms(
     trajectories: np.ndarray, vehicle: VehicleParams = VEHICLE, dt: float = DT_S
 ) -> dict[str, np.ndarray]:
-    """Per constraint (``TERMS``), the largest normalised violation of each trajectory: [N] float64, >= 0."""
+    """Per constraint (``TERMS``), the largest normalised violation of each trajectory: [N] float32, >= 0."""
+    return dict(zip(TERMS, _violation_rows(trajectories, vehicle, dt), strict=True))
+
+
+def _violation_rows(trajectories: np.ndarray, vehicle: VehicleParams, dt: float) -> np.ndarray:
+    """``violation_terms`` as the rows of one [len(TERMS), N] float32 array."""
     t = np.asarray(trajectories, dtype=np.float32)
     # Time-major [2, 31, N]: every difference and every reduction over the samples works on contiguous rows of N
     # values (reducing the 31 samples of each trajectory along the last axis was ~3x slower; the same float32
@@ -47,7 +52,7 @@ def violation_terms(
     mid_a *= f32(1.0 / dt)  # [30, N]: (a[k] + a[k+1]) / 2
     jerk = mid_a[1:] - mid_a[:-1]  # [29, N] * dt: (j[k] + j[k-1]) / 2
     step = delta[1:] - delta[:-1]
-    rate = np.maximum(step.max(axis=0), -step.min(axis=0)) / dt  # [N]
+    rate = np.abs(step).max(axis=0) / dt  # [N]; |x| max = max(max x, -min x), exactly, in two passes instead of four
     # a at each node: within half a step's jerk (dt j_max / 2) of both neighbouring means; take the value of
     # that interval closest to 0 (sound: never more than the OCP solution's |a|), the mean where it is empty.
     half = f32(0.5 * dt * veh.j_long_max_m_s3)
@@ -75,19 +80,36 @@ def violation_terms(
     lat *= lat
     lat += a
     ellipse = np.sqrt(lat.max(axis=0))
-    n = t.shape[0]
-    steering = np.maximum(delta.max(axis=0), -delta.min(axis=0))
-    terms = {
-        "steering": steering / veh.delta_max_rad - 1.0,
-        "speed": np.maximum((veh.v_min_m_s - v.min(axis=0)) / veh.v_max_m_s, v.max(axis=0) / veh.v_max_m_s - 1.0),
-        "steering_rate": rate / veh.v_delta_max_rad_s - 1.0,
-        "jerk": np.maximum(jerk.max(axis=0), -jerk.min(axis=0)) / (dt * veh.j_long_max_m_s3) - 1.0
-        if len(jerk)
-        else np.zeros(n),
-        "braking": -mid_a.min(axis=0) / abs(veh.a_min_m_s2) - 1.0,
-        "gg_ellipse": ellipse - 1.0,
-    }
-    return {name: np.maximum(value, 0.0) for name, value in terms.items()}
+    return _terms(v, delta, mid_a, jerk, rate, ellipse, veh, dt)
+
+
+def _terms(
+    v: np.ndarray,
+    delta: np.ndarray,
+    mid_a: np.ndarray,
+    jerk: np.ndarray,
+    rate: np.ndarray,
+    ellipse: np.ndarray,
+    veh: VehicleParams,
+    dt: float,
+) -> np.ndarray:
+    """The TERMS rows of one [6, N] float32 array, each clipped at 0 (one array: a batch of 50 spends its time in
+    the ~3 us each numpy call costs, not in the arithmetic)."""
+    out = np.empty((len(TERMS), v.shape[1]), dtype=np.float32)
+    steering, speed, steering_rate, jerk_term, braking, gg = out
+    np.divide(np.abs(delta).max(axis=0), veh.delta_max_rad, out=steering)
+    np.divide(rate, veh.v_delta_max_rad_s, out=steering_rate)
+    if len(jerk):
+        np.divide(np.abs(jerk).max(axis=0), dt * veh.j_long_max_m_s3, out=jerk_term)
+    else:
+        jerk_term[:] = 1.0
+    np.divide(-mid_a.min(axis=0), abs(veh.a_min_m_s2), out=braking)
+    gg[:] = ellipse
+    out[0] -= 1.0
+    out[2:] -= 1.0
+    np.maximum((veh.v_min_m_s - v.min(axis=0)) / veh.v_max_m_s, v.max(axis=0) / veh.v_max_m_s - 1.0, out=speed)
+    np.maximum(out, 0.0, out=out)
+    return out
 
 
 def kinematic_violation(trajectories: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
@@ -97,7 +119,6 @@ def kinematic_violation(trajectories: np.ndarray, vehicle: VehicleParams = VEHIC
     """
     if len(trajectories) == 0:
         return np.zeros(0, dtype=np.float32)
-    terms = violation_terms(trajectories, vehicle)
-    worst = np.maximum.reduce(list(terms.values()))
+    worst: np.ndarray = _violation_rows(trajectories, vehicle, DT_S).max(axis=0)
     worst[~np.isfinite(worst)] = np.inf
-    return worst.astype(np.float32)
+    return worst
