@@ -148,3 +148,27 @@ def test_small_batches_run_on_a_single_threaded_session_with_the_same_answers(re
             got = loaded.run(queries)
         assert (on_small.called, on_main.called) == (small, not small), n
         np.testing.assert_array_equal(got, bare.run(None, {"queries": queries})[0])
+
+
+@pytest.mark.parametrize("n", [50, 1000])  # each value checked (small batches) and the one-pass sum (large)
+def test_a_non_finite_answer_is_refused_naming_its_query(n: int) -> None:
+    from mp_rbfn.service.core.dataplane import _FINITE_BY_VALUE, _check_finite
+
+    assert (n * 155 <= _FINITE_BY_VALUE) == (n == 50)
+    batch = sample_queries(n, seed=n)
+    trajectories = np.ones((n, 31, 5), dtype=np.float32)
+    violation = np.zeros(n, dtype=np.float32)
+    _check_finite(batch, trajectories, violation)  # finite: no error
+    for bad in (np.inf, np.nan, np.float32(3e38)):  # 3e38 twice: finite values whose sum overflows float32
+        trajectories[:] = 1.0
+        trajectories[n - 7, 12, 3] = bad
+        trajectories[n - 7, 13, 3] = bad
+        if np.isfinite(bad):
+            _check_finite(batch, trajectories, violation)
+            continue
+        with pytest.raises(InvalidQueryError, match=f"query {n - 7} = "):
+            _check_finite(batch, trajectories, violation)
+    trajectories[:] = 1.0
+    violation[3] = np.inf
+    with pytest.raises(InvalidQueryError, match="query 3 = "):
+        _check_finite(batch, trajectories, violation)

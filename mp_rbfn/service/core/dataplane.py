@@ -45,6 +45,7 @@ OFF_LOOP_ROWS = 2048
 # turns for the GIL and the cores); 256 queries are ~1 ms of the loop's time.
 INLINE_ROWS = 256
 _TRIM_ROUNDS = 3  # seconds after a large request in which the heap is trimmed, once a second (encoding ends later)
+_TIME_S = tuple(round(float(t), 6) for t in TIME_GRID)  # the answers' sample times, rounded once (not per answer)
 
 
 @dataclass(frozen=True)
@@ -398,11 +399,7 @@ class InferenceCore:
 
     @staticmethod
     def contract() -> dict[str, Any]:
-        return {
-            "time": [round(float(t), 6) for t in TIME_GRID],
-            "states": list(STATE_ORDER),
-            "query_fields": list(QUERY_FIELDS),
-        }
+        return {"time": list(_TIME_S), "states": list(STATE_ORDER), "query_fields": list(QUERY_FIELDS)}
 
 
 def _pinned_classifier(loaded: LoadedModel) -> tuple[str, int] | None:
@@ -433,12 +430,20 @@ def _checked_violation(batch: np.ndarray, trajectories: np.ndarray, chunk: int) 
     return violation
 
 
+# Up to this many values (~400 trajectories) _check_finite tests each value: cheaper than np.errstate (~10 us a
+# request) around the sum that checks large batches in one pass without a boolean temporary of their size.
+_FINITE_BY_VALUE = 65_536
+
+
 def _check_finite(batch: np.ndarray, trajectories: np.ndarray, violation: np.ndarray) -> None:
     """An answer is finite or not given: a query far outside the domain (xf = 1e30) can overflow the network's
     float32 arithmetic, and NaN would go out as JSON null."""
-    with np.errstate(over="ignore", invalid="ignore"):  # a sum that overflows: look at each value below
-        total = trajectories.sum()
-    if np.isfinite(total) and np.isfinite(violation).all():  # one pass: a finite sum has only finite terms
+    if trajectories.size <= _FINITE_BY_VALUE:  # small: look at every value (no overflow to silence)
+        finite = bool(np.isfinite(trajectories).all())
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):  # a sum that overflows: look at each value below
+            finite = bool(np.isfinite(trajectories.sum()))  # one pass: a finite sum has only finite terms
+    if finite and np.isfinite(violation).all():
         return
     bad = ~(np.isfinite(trajectories).all(axis=(1, 2)) & np.isfinite(violation))
     if bad.any():

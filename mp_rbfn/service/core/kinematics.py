@@ -64,8 +64,8 @@ def _violation_rows(trajectories: np.ndarray, vehicle: VehicleParams, dt: float)
     hi += half
     a = np.minimum(np.maximum(lo, f32(0.0)), hi)
     empty = lo > hi
-    if empty.any():
-        a[empty] = f32(0.5) * (before[empty] + after[empty])
+    if empty.any():  # masked copy, not boolean indexing of three arrays (the same values where empty)
+        np.copyto(a, f32(0.5) * (before + after), where=empty)
     # (a / a_long_bar)^2 = (a / a_max)^2 * max(1, v / v_s)^2 when accelerating (eq. 3), (a / a_max)^2 braking
     scale = np.maximum(v, f32(veh.v_switch_m_s))
     scale *= f32(1.0 / (veh.v_switch_m_s * veh.a_max_long_m_s2))
