@@ -12,7 +12,10 @@ as JSON, while another process starts a REST ``/v2/health/ready`` and a gRPC ``H
 loop: a stall delays every check due meanwhile): the server's RSS (``/proc``: idle, peak ``VmHWM``, 3 s after) and
 the health round trips, idle and during the requests.
 
-    .venv/bin/python benchmarks/bench_load.py [--quick] [--write-docs]
+``--parts grpc-big`` (not run by default): ``--big-calls`` unary ``Predict`` calls of ``--big`` queries over gRPC
+(a 68 MB answer each at 100 000), health probed the same way.
+
+    .venv/bin/python benchmarks/bench_load.py [--quick] [--write-docs] [--parts load,memory,grpc-big]
 """
 
 from __future__ import annotations
@@ -154,6 +157,48 @@ def _memory(server: Any, n: int, seed: int) -> list[str]:
     return lines
 
 
+def _big_grpc(server: Any, n: int, seed: int, calls: int) -> list[str]:
+    """Health idle and during ``calls`` gRPC ``Predict`` calls of ``n`` queries, back to back (one channel)."""
+    import grpc
+
+    from mp_rbfn.service.clients.grpc_client import channel_options, predict_request
+    from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
+
+    request = predict_request(common.queries(n, seed))
+    times: list[float] = []
+    sizes: list[int] = []
+    with grpc.insecure_channel(server.grpc_target, options=channel_options()) as channel:
+        stub = mpgrpc.MotionPrimitivesStub(channel)
+        stub.Predict(predict_request(common.queries(10, seed)), timeout=60)  # connected, sessions loaded
+
+        def big() -> None:
+            for _ in range(calls):
+                t = time.perf_counter()
+                answer = stub.Predict(request, timeout=600)
+                times.append(time.perf_counter() - t)
+                if answer.n != n:
+                    raise RuntimeError(f"{answer.n} trajectories for {n} queries")
+                sizes.append(answer.ByteSize())
+
+        idle_rest, idle_grpc, _ = _health(server, lambda: time.sleep(2.0))
+        rest, grpc_, polls = _health(server, big)
+    common.log(f"  gRPC maximum-size answers: health p99 REST {rest:.1f} ms, gRPC {grpc_:.1f} ms")
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    lines = ["", f"Maximum-size gRPC answers: {calls} unary `Predict` calls of {n:,} queries "
+             f"({max(sizes) / 1e6:.1f} MB answer), back to back; {polls} checks of each kind.", ""]  # fmt: skip
+    lines += common.table(["figure", "value", "target"], [
+        ["call time (s, each)", " / ".join(f"{t:.2f}" for t in times), ""],
+        ["REST health p99, idle / during", f"{common.fmt(idle_rest)} / {common.fmt(rest)} ms",
+         f"<= {TARGET_HEALTH_MS:.0f} ms: {verdict(rest <= TARGET_HEALTH_MS)}"],
+        ["gRPC health p99, idle / during", f"{common.fmt(idle_grpc)} / {common.fmt(grpc_)} ms",
+         f"<= {TARGET_HEALTH_MS:.0f} ms: {verdict(grpc_ <= TARGET_HEALTH_MS)}"],
+    ])  # fmt: skip
+    return lines
+
+
 async def _load(
     call: Callable[[], Awaitable[bool]], concurrency: int, seconds: float, max_requests: int
 ) -> dict[str, Any]:
@@ -227,13 +272,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-requests", type=int, default=20_000, help="most requests per transport and concurrency")
     p.add_argument("--queries", type=int, default=50, help="queries per request")
     p.add_argument("--big", type=int, default=100_000, help="queries of the maximum-size requests (memory, health)")
+    p.add_argument("--parts", default="load,memory", help="what to run, of load, memory and grpc-big (comma-separated)")
+    p.add_argument("--big-calls", type=int, default=3, help="gRPC maximum-size calls of --parts grpc-big")
     args = p.parse_args(argv)
+    parts = set(args.parts.split(","))
+    if not parts or parts - {"load", "memory", "grpc-big"}:
+        p.error(f"--parts: unknown {sorted(parts - {'load', 'memory', 'grpc-big'})}")
     seconds, max_requests = (0.3, 200) if args.quick else (args.cell_s, args.max_requests)
     q = common.queries(args.queries, args.seed)
+    big = 10_000 if args.quick else args.big
     with common.start_server() as server:
-        rows = asyncio.run(_measure(server, q, seconds, max_requests))
-        memory = _memory(server, 10_000 if args.quick else args.big, args.seed)
+        rows = asyncio.run(_measure(server, q, seconds, max_requests)) if "load" in parts else []
+        memory = _memory(server, big, args.seed) if "memory" in parts else []
+        memory += _big_grpc(server, big, args.seed, args.big_calls) if "grpc-big" in parts else []
     lines = common.header(argv, args.quick, ["httpx", "grpc", "onnxruntime", "uvicorn"])
+    if "load" not in parts:
+        return common.finish(args, "bench_load", [*lines, *memory])
     lines += [
         f"Server: `mp-rbfn serve --threads {common.SERVER_THREADS}` (defaults). {args.queries}-query requests, "
         f"C always outstanding, each cell up to {seconds:g} s or {max_requests:,} requests; the client runs on the "
