@@ -42,7 +42,10 @@ class ServeSettings(BaseSettings):
     tls_key: Path | None = Field(None, description="PEM private key of --tls-cert")
     grpc_reflection: bool = Field(True, description="serve gRPC server reflection")
     docs: bool = Field(True, description="serve /docs, /redoc and /openapi.json")
-    threads: int = Field(max(1, os.cpu_count() or 1), ge=1, le=256, description="onnxruntime intra-op threads")
+    threads: int = Field(
+        max(1, os.cpu_count() or 1), ge=1, le=256,
+        description="onnxruntime intra-op threads (batches of up to 64 queries run on one, a second session)",
+    )  # fmt: skip
     runners: int = Field(1, ge=1, le=64, description="concurrent onnxruntime calls per model version")
     # Off by default: on 2 cores it gave no consistent gain for 50-query requests (docs/benchmarks.md, "Service").
     batching: bool = Field(False, description="coalesce concurrent small requests into one onnxruntime call")
