@@ -15,6 +15,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.kernel.errors import SettingsError
 
+GRPC_MAX_ANSWER_QUERIES = 16_384  # the default of --grpc-max-answer-queries (why: see the field)
+
 
 class ServeSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MPRBFN_", extra="forbid")
@@ -52,6 +54,16 @@ class ServeSettings(BaseSettings):
     max_batch_queries: int = Field(4096, ge=1, description="most queries per coalesced call")
     max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="hold an idle runner this long for more")
     max_queries: int = Field(100_000, ge=1, description="most queries in one request")
+    # grpcio 1.86 copies each answer whole into its C core on the event-loop thread with the GIL held (~1.35 ms
+    # per MB here, ~85 ms for the 62.9 MB answer of 100 000 queries): health waits meanwhile. 16 384 queries are
+    # ~10.6 MB, a ~14 ms copy, within the 50 ms health p99 target (docs/benchmarks.md, "Load and memory").
+    grpc_max_answer_queries: int = Field(
+        GRPC_MAX_ANSWER_QUERIES, ge=1,
+        description="most queries (trajectories) one gRPC answer message carries: Predict, PredictGrid (the grid's "
+        "points), ModelInfer and each stream answer (~650 bytes a query: 16 384 ~ 10.6 MB); at most --max-queries "
+        "(the default is lowered to it). Larger batches: several calls or PredictStream messages, or REST (its "
+        "answers are streamed)",
+    )  # fmt: skip
     max_body_mb: float = Field(64.0, gt=0.0, description="largest request body [MiB] (REST and gRPC)")
     strict: bool = Field(False, description="reject queries outside the model's input domain by default")
     poll_interval_s: float = Field(2.0, gt=0.0, le=3600.0, description="registry scan period for new versions")
@@ -87,6 +99,18 @@ class ServeSettings(BaseSettings):
     def _distinct_ports(self) -> ServeSettings:
         if self.http_port and self.http_port == self.grpc_port:
             raise ValueError(f"http_port and grpc_port are both {self.http_port}")
+        return self
+
+    @model_validator(mode="after")
+    def _grpc_answer_cap(self) -> ServeSettings:
+        if self.grpc_max_answer_queries > self.max_queries:
+            if "grpc_max_answer_queries" in self.model_fields_set:
+                raise ValueError(
+                    f"grpc_max_answer_queries (--grpc-max-answer-queries) {self.grpc_max_answer_queries} exceeds "
+                    f"max_queries (--max-queries) {self.max_queries}: no request may hold that many queries; lower "
+                    "it or raise max_queries"
+                )
+            self.grpc_max_answer_queries = self.max_queries  # the default, under a lowered --max-queries
         return self
 
     @model_validator(mode="after")

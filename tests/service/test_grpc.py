@@ -20,7 +20,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
 from mp_rbfn.service.clients.grpc_client import GrpcClient, channel_options, predict_request
-from mp_rbfn.service.clients.rest_client import ServiceError
+from mp_rbfn.service.clients.rest_client import RestClient, ServiceError
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
@@ -72,8 +72,15 @@ def test_a_13000_query_batch_in_one_unary_call(client: GrpcClient, reference: Re
     assert len(result.in_domain) == 13_000
 
 
-def test_the_grid_request_builds_the_papers_grid(client: GrpcClient, reference: Reference) -> None:
+def test_the_grid_request_builds_the_papers_grid(server: Server, client: GrpcClient, reference: Reference) -> None:
+    """The paper's grid at 5 m/s (~40 000 points) is over the gRPC answer cap (16 384): the client sends it as one
+    request per xf value and joins the answers, which hold REST's answer of the whole grid, point for point."""
     grid = client.grid(v0=5.0, delta0=0.1)
+    with RestClient(server.http_url) as rest:
+        whole = rest.grid(v0=5.0, delta0=0.1)
+    assert whole.queries is not None and grid.queries is not None and len(grid.queries) > 16_384
+    assert grid.queries.tobytes() == whole.queries.tobytes()
+    assert grid.trajectories.tobytes() == whole.trajectories.tobytes()
     narrow = client.grid(v0=5.0, delta0=0.1, xf=(0, 90, 3), yf=(-5, 5, 1), thetaf=(0, 0, 1), in_domain_only=False)
     assert grid.queries is not None and narrow.queries is not None
     q = grid.queries
@@ -377,7 +384,7 @@ INVALID, NOT_FOUND, EXHAUSTED = (
         (PREDICT, _predict(model="nope"), NOT_FOUND, "unknown model 'nope' (models: mp-rbfn)"),
         (PREDICT, _predict(version=9), NOT_FOUND, "has no version 9"),
         (PREDICT, _predict(version=-1), INVALID, "version must be a positive integer or 0"),
-        (PREDICT, _predict([GOOD] * 50_001), EXHAUSTED, "50001 queries in one request; the limit is 50000"),
+        (PREDICT, _predict([GOOD] * 50_001), EXHAUSTED, "50001 queries in one gRPC answer; the limit is 16384 (--grpc-max-answer-queries"),
         (PREDICT, _predict(np.zeros((4 * 1024 * 1024 // 20 + 1, 5))), EXHAUSTED, "larger than max"),
         (PREDICT, b"\xff\xff\xff", INVALID, "the request (3 bytes) is not a valid mprbfn.v1.PredictRequest message"),
         (GRID, _grid(xf=(0, 10, 0)), INVALID, "xf: need step > 0"),
@@ -410,12 +417,15 @@ def test_bad_input_gets_the_right_status_and_a_clear_message(
     assert message in (info.value.details() or ""), info.value.details()
 
 
-def test_the_client_raises_service_errors(client: GrpcClient) -> None:
+def test_the_client_raises_service_errors(server: Server, client: GrpcClient) -> None:
     with pytest.raises(ServiceError, match="NOT_FOUND: unknown model") as info:
         client.predict(np.array([GOOD]), model="nope")
     assert info.value.status == "NOT_FOUND"
-    with pytest.raises(ServiceError, match="RESOURCE_EXHAUSTED"):
-        client.predict(np.zeros((300_000, 5)))  # 6 MB: over this server's 4 MiB receive limit
+    # One request (a client told the cap is higher: the default one splits the batch): 6 MB, over this server's
+    # 4 MiB receive limit.
+    with GrpcClient(server.grpc_target, max_answer_queries=1_000_000) as whole, pytest.raises(ServiceError) as info:
+        whole.predict(np.zeros((300_000, 5)))
+    assert info.value.status == "RESOURCE_EXHAUSTED" and "larger than max" in info.value.message, info.value.message
     assert client.predict(np.array(GOOD)).trajectories.shape == (1, 31, 5)  # one query of shape [5]
 
 

@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import grpc
 import httpx
@@ -24,8 +25,17 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
-from mp_rbfn.service.clients.grpc_client import GrpcClient
-from mp_rbfn.service.clients.rest_client import ServiceError
+from mp_rbfn.service.clients.grpc_client import (
+    DEFAULT_MAX_ANSWER_QUERIES,
+    GrpcClient,
+    channel_options,
+    grid_request,
+    in_pieces,
+    predict_request,
+)
+from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories
+from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
+from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.launch import MP_RBFN
 from tests.service.conftest import Server, sample_queries, start_server
 
@@ -519,3 +529,171 @@ def test_loaded_versions_are_bounded(tmp_path: Path) -> None:
         r = client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]], "version": 2})
         assert r.status_code == 404 and "--max-loaded-versions 0" in r.json()["error"], r.text
         assert client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]}).json()["version"] == 4
+
+
+# ----------------------------------------------------------------------------------------------
+# The gRPC answer cap (--grpc-max-answer-queries): grpc copies each answer whole on the event loop
+# ----------------------------------------------------------------------------------------------
+CAP = 100  # this fixture's --grpc-max-answer-queries
+
+
+@pytest.fixture(scope="module")
+def capped(models_dir: Path) -> Iterator[Server]:
+    with start_server(models_dir, "--grpc-max-answer-queries", str(CAP), "--max-queries", "1000") as srv:
+        yield srv
+
+
+def _inference_calls(server: Server) -> float:
+    """onnxruntime calls so far (every model), from /metrics."""
+    text = httpx.get(server.http_url + "/metrics", timeout=10).text
+    return sum(
+        float(line.split()[-1]) for line in text.splitlines() if line.startswith("mprbfn_inference_seconds_count")
+    )
+
+
+def _predict_bytes(n: int, request_id: str = "") -> bytes:
+    return predict_request(sample_queries(n, seed=n), request_id=request_id).SerializeToString()
+
+
+def _grid_bytes(points: int, request_id: str = "") -> bytes:
+    """A grid of exactly ``points`` points, every one answered (in_domain_only false)."""
+    return grid_request(5.0, xf=(0.0, points - 1.0, 1.0), yf=(0.0, 0.0, 1.0), thetaf=(0.0, 0.0, 1.0),
+                        in_domain_only=False, request_id=request_id).SerializeToString()  # fmt: skip
+
+
+def _infer_bytes(n: int) -> bytes:
+    tensor = v2pb.ModelInferRequest.InferInputTensor(name="queries", datatype="FP32", shape=[n, 5])
+    raw = sample_queries(n, seed=n).astype("<f4").tobytes()
+    return v2pb.ModelInferRequest(model_name="mp-rbfn", inputs=[tensor], raw_input_contents=[raw]).SerializeToString()
+
+
+def _assert_cap_message(message: str, n: int, grid: bool = False) -> None:
+    lead = f"the grid has {n} points" if grid else f"{n} queries in one gRPC answer"
+    for part in (lead, f"the limit is {CAP}", "--grpc-max-answer-queries", "PredictStream", "REST"):
+        assert part in message, message
+
+
+PREDICT = "/mprbfn.v1.MotionPrimitives/Predict"
+GRID = "/mprbfn.v1.MotionPrimitives/PredictGrid"
+STREAM = "/mprbfn.v1.MotionPrimitives/PredictStream"
+INFER = "/inference.GRPCInferenceService/ModelInfer"
+
+
+def test_grpc_answers_at_the_cap_are_served_and_larger_ones_refused_before_inference(capped: Server) -> None:
+    """Predict, PredictGrid (its point count) and ModelInfer: CAP queries answered, CAP + 1 refused with
+    RESOURCE_EXHAUSTED naming the limit, the flag and the alternatives, without an onnxruntime call."""
+    with grpc.insecure_channel(capped.grpc_target, options=channel_options()) as channel:
+        assert mppb.PredictResponse.FromString(channel.unary_unary(PREDICT)(_predict_bytes(CAP), timeout=30)).n == CAP
+        grid = mppb.PredictResponse.FromString(channel.unary_unary(GRID)(_grid_bytes(CAP), timeout=30))
+        assert grid.n == CAP and len(grid.queries) == CAP * 20
+        infer = v2pb.ModelInferResponse.FromString(channel.unary_unary(INFER)(_infer_bytes(CAP), timeout=30))
+        assert list(infer.outputs[0].shape) == [CAP, 31, 5]
+        before = _inference_calls(capped)
+        for method, body, grid_ in ((PREDICT, _predict_bytes(CAP + 1), False), (GRID, _grid_bytes(CAP + 1), True),
+                                    (INFER, _infer_bytes(CAP + 1), False)):  # fmt: skip
+            with pytest.raises(grpc.RpcError) as info:
+                channel.unary_unary(method)(body, timeout=30)
+            assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, (method, info.value.details())
+            _assert_cap_message(info.value.details() or "", CAP + 1, grid=grid_)
+        assert _inference_calls(capped) == before  # refused before inference
+    with httpx.Client(base_url=capped.http_url, timeout=30) as client:  # REST keeps --max-queries (1 000)
+        r = client.post("/v1/trajectories", content=sample_queries(CAP + 1).astype("<f4").tobytes(), headers=RAW)
+        assert r.status_code == 200 and r.headers["x-shape"] == f"{CAP + 1},31,5"
+
+
+def test_a_stream_message_over_the_cap_is_an_error_answer_and_the_stream_goes_on(capped: Server) -> None:
+    messages = [
+        mppb.StreamRequest(predict=predict_request(sample_queries(CAP + 1), request_id="a")),
+        mppb.StreamRequest(grid=mppb.GridRequest.FromString(_grid_bytes(CAP + 1, request_id="b"))),
+        mppb.StreamRequest(predict=predict_request(sample_queries(CAP), request_id="c")),
+        mppb.StreamRequest(grid=mppb.GridRequest.FromString(_grid_bytes(CAP, request_id="d"))),
+    ]
+    with grpc.insecure_channel(capped.grpc_target, options=channel_options()) as channel:
+        call = channel.stream_stream(STREAM)
+        responses = [mppb.StreamResponse.FromString(r)
+                     for r in call(iter([m.SerializeToString() for m in messages]), timeout=30)]  # fmt: skip
+    assert [r.WhichOneof("kind") for r in responses] == ["error", "error", "result", "result"]
+    assert [r.request_id for r in responses] == ["a", "b", "c", "d"]
+    for response, grid_ in zip(responses[:2], (False, True), strict=True):
+        assert response.error.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
+        _assert_cap_message(response.error.message, CAP + 1, grid=grid_)
+    assert responses[2].result.n == CAP and responses[3].result.n == CAP
+
+
+def test_nothing_larger_than_the_cap_allows_is_sent(capped: Server) -> None:
+    """grpc.max_send_message_length follows the cap (CAP queries x 649 bytes + 1 MiB): a 2 MB request_id, echoed
+    in the answer of one query, makes the answer too large to send, and grpc refuses it."""
+    with grpc.insecure_channel(capped.grpc_target, options=channel_options()) as channel:
+        with pytest.raises(grpc.RpcError) as info:
+            channel.unary_unary(PREDICT)(_predict_bytes(1, request_id="x" * 2_000_000), timeout=30)
+        assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, info.value.details()
+        assert mppb.PredictResponse.FromString(channel.unary_unary(PREDICT)(_predict_bytes(1), timeout=30)).n == 1
+
+
+def test_the_client_splits_batches_over_the_cap(capped: Server, reference: Any) -> None:
+    """GrpcClient.predict and PredictStream.predict send a batch of 2.5 caps as three requests; the joined answer
+    equals bare onnxruntime's for the whole batch, and an error names the query in the whole batch's terms."""
+    q = sample_queries(2 * CAP + CAP // 2, seed=11)
+    want = reference(q)
+    with GrpcClient(capped.grpc_target, max_answer_queries=CAP) as client, client.stream() as stream:
+        for answer in (client.predict(q), stream.predict(q)):
+            assert answer.trajectories.tobytes() == want.tobytes()
+            assert len(answer.in_domain) == len(q)
+            assert answer.p_feasible is not None and len(answer.p_feasible) == len(q)
+            assert answer.kinematic_violation is not None and len(answer.kinematic_violation) == len(q)
+        bad = q.copy()
+        bad[CAP + 70, 2] = np.nan
+        with pytest.raises(ServiceError, match=r"query 70: xf is nan.*in the request of queries 100\.\.199"):
+            client.predict(bad)
+        assert stream.predict(q[:1]).trajectories.shape == (1, 31, 5)  # the stream goes on
+    with GrpcClient(capped.grpc_target) as client, pytest.raises(ServiceError, match="RESOURCE_EXHAUSTED"):
+        client.predict(q)  # the client's default (16 384) is not this server's cap: the batch goes whole
+
+
+def test_the_client_sends_a_grid_over_the_cap_per_xf_value(capped: Server, reference: Any) -> None:
+    """A grid of 25 x 10 points (every one answered) over a cap of 100: refused whole, the client sends it again as
+    25 requests of one xf value and joins them; the same points in the server's order, bare onnxruntime's values."""
+    ranges = {"xf": (0.0, 24.0, 1.0), "yf": (0.0, 9.0, 1.0), "thetaf": (0.0, 0.0, 1.0), "in_domain_only": False}
+    want = np.array([[5.0, 0.0, x, y, 0.0] for x in range(25) for y in range(10)], "<f4")
+    with grpc.insecure_channel(capped.grpc_target, options=channel_options()) as channel:
+        with pytest.raises(grpc.RpcError) as info:  # what a plain call gets
+            channel.unary_unary(GRID)(grid_request(5.0, **ranges).SerializeToString(), timeout=30)  # type: ignore[arg-type]
+        _assert_cap_message(info.value.details() or "", len(want), grid=True)
+    with GrpcClient(capped.grpc_target, max_answer_queries=CAP) as client, client.stream() as stream:
+        for grid in (client.grid(5.0, **ranges), stream.grid(5.0, **ranges)):  # type: ignore[arg-type]
+            assert grid.queries is not None and grid.queries.tobytes() == want.tobytes()
+            assert grid.trajectories.tobytes() == reference(want).tobytes()
+            assert grid.dropped == {"p_feasible": 0, "kinematic_violation": 0} and len(grid.in_domain) == len(want)
+        assert stream.predict(want[:1]).trajectories.shape == (1, 31, 5)  # the stream goes on
+
+
+def test_in_pieces_pins_every_piece_to_the_first_answers_version() -> None:
+    calls: list[tuple[int, int | None]] = []
+
+    def send(q: np.ndarray, version: int | None) -> Trajectories:
+        calls.append((len(q), version))
+        n = len(q)
+        return Trajectories("m", 7 if version is None else version, np.zeros((n, 31, 5), "<f4"), np.ones(n, bool),
+                            p_feasible=np.full(n, 0.5, "<f4"), kinematic_violation=None)  # fmt: skip
+
+    joined = in_pieces(np.zeros((250, 5)), 100, None, send)
+    assert calls == [(100, None), (100, 7), (50, 7)]
+    assert joined.version == 7 and joined.trajectories.shape == (250, 31, 5) and joined.kinematic_violation is None
+    calls.clear()
+    assert len(in_pieces(np.zeros((100, 5)), 100, 3, send).trajectories) == 100 and calls == [(100, 3)]
+
+
+def test_the_answer_cap_setting_is_validated_at_start(tmp_path: Path) -> None:
+    from mp_rbfn.service.settings import ServeSettings
+
+    for flags, message in (
+        (["--grpc-max-answer-queries", "0"], "grpc_max_answer_queries: Input should be greater than or equal to 1"),
+        (["--max-queries", "1000", "--grpc-max-answer-queries", "1001"],
+         "grpc_max_answer_queries (--grpc-max-answer-queries) 1001 exceeds max_queries (--max-queries) 1000"),
+    ):  # fmt: skip
+        cmd = [sys.executable, *MP_RBFN, "serve", "--models-dir", str(tmp_path), "--http-port", "0", "--grpc-port",
+               "0", *flags]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
+    assert ServeSettings.load().grpc_max_answer_queries == DEFAULT_MAX_ANSWER_QUERIES  # the client's default
+    assert ServeSettings.load(max_queries=2000).grpc_max_answer_queries == 2000  # the default follows a lower limit

@@ -11,27 +11,37 @@ An error answer raises ``ServiceError(code_name, message)`` (e.g. ``"INVALID_ARG
 leaves the stream usable for the next request. Queries take every form ``RestClient`` takes (``[N, 5]``, one
 flat query ``[5]``, mappings with named fields); answers are the same ``Trajectories``, with ``p_feasible``,
 ``kinematic_violation`` and, for grids, ``dropped``.
+
+``predict`` sends a batch of more than ``max_answer_queries`` (the server's ``--grpc-max-answer-queries``, default
+16 384) as several requests of at most that many queries, each pinned to the version that answered the first, and
+joins the answers: the caller sees one answer. A grid's size is known only to the server, so a grid is sent whole;
+refused for the cap, it is sent again as one request per ``xf`` value (xf is the grid's slowest axis, so the joined
+answer holds the same points in the same order) and joined the same way.
 """
 
 from __future__ import annotations
 
 import itertools
 import queue
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import grpc
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid, r_max
 from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
 Triple = tuple[float, float, float]
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # the server's default receive limit (max_body_mb)
+# The server's default --grpc-max-answer-queries (ServeSettings; a test holds them equal): the most queries one
+# answer carries. Not imported from the settings, which would pull pydantic-settings into every client.
+DEFAULT_MAX_ANSWER_QUERIES = 16_384
 _CODE_NAMES = {code.value[0]: code.name for code in grpc.StatusCode}
+_MAX_GRID_PIECES = 1024  # a grid refused for the answer cap is split per xf value only up to this many values
 
 
 def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, int]]:
@@ -131,6 +141,103 @@ def _error(exc: grpc.RpcError) -> ServiceError:
     return ServiceError(exc.code().name, exc.details() or "")
 
 
+def in_pieces(
+    queries: Any, limit: int, version: int | None, send: Callable[[np.ndarray, int | None], Trajectories]
+) -> Trajectories:
+    """``send(queries, version)`` of at most ``limit`` queries at a time, answers joined in order. Every piece
+    after the first is pinned to the version that answered the first (a promotion meanwhile must not mix
+    versions in one answer). An error names the piece, since the server counts queries within it."""
+    q = as_queries(queries)
+    if q.ndim != 2 or len(q) <= limit:
+        return send(q, version)  # one request; other shapes go to the server, which names the problem
+    answers: list[Trajectories] = []
+    for start in range(0, len(q), limit):
+        try:
+            answer = send(q[start : start + limit], version)
+        except ServiceError as exc:
+            raise ServiceError(
+                exc.status, f"{exc.message} (in the request of queries {start}..{min(start + limit, len(q)) - 1}: "
+                f"the batch of {len(q)} went as requests of at most {limit}, the server's gRPC answer cap)",
+            ) from None  # fmt: skip
+        version = answer.version
+        answers.append(answer)
+    return _joined(answers)
+
+
+def grid_in_pieces(request: mppb.GridRequest, send: Callable[[mppb.GridRequest], Trajectories]) -> Trajectories:
+    """``send(request)``; refused for the server's answer cap, the same grid as one request per xf value (each
+    pinned to the version that answered the first), answers joined in order. Pieces whose points all lie outside
+    the domain are skipped (the server refuses an empty grid); the whole grid had points, or it was not refused."""
+    try:
+        return send(request)
+    except ServiceError as exc:
+        pieces = _grid_pieces(request) if _over_answer_cap(exc) else []
+        if not 2 <= len(pieces) <= _MAX_GRID_PIECES:
+            raise
+        refusal = exc
+    answers: list[Trajectories] = []
+    version = request.version
+    for piece in pieces:
+        piece.version = version
+        try:
+            answers.append(send(piece))
+        except ServiceError as exc:
+            if exc.status == "INVALID_ARGUMENT" and "has no point in the model's domain" in exc.message:
+                continue
+            raise ServiceError(
+                exc.status, f"{exc.message} (in the request of xf = {piece.xf.min}: over the server's gRPC answer cap, "
+                f"the grid went as one request per xf value)",
+            ) from None  # fmt: skip
+        version = answers[-1].version
+    if not answers:
+        raise refusal
+    return _joined(answers, grid=True)
+
+
+def _over_answer_cap(exc: ServiceError) -> bool:
+    """The server's refusal of a grid for --grpc-max-answer-queries (transports/grpc_server.py, AnswerLimit)."""
+    return exc.status == "RESOURCE_EXHAUSTED" and "--grpc-max-answer-queries" in exc.message
+
+
+def _grid_pieces(request: mppb.GridRequest) -> list[mppb.GridRequest]:
+    """``request`` once per xf value. Each value is computed as the server computes the whole range's
+    (``min + step * i`` in float64, geometry.Range.values), so every piece holds exactly its points."""
+    if request.HasField("xf"):
+        lo, hi, step = request.xf.min, request.xf.max, request.xf.step
+    else:  # the server's default: 0 .. r_max(v0) in the sampling grid's xf step (geometry.GridSpec.queries)
+        lo, step = 0.0, SamplingGrid().xf_step
+        hi = float(r_max(request.v0)) if np.isfinite(request.v0) else 0.0
+    steps = (hi - lo) / step if step > 0 else float("nan")
+    if not np.isfinite(steps) or not 0 <= steps < _MAX_GRID_PIECES:
+        return []
+    pieces = []
+    for i in range(int(np.floor(steps + 1e-9)) + 1):  # geometry.Range.count
+        piece = mppb.GridRequest()
+        piece.CopyFrom(request)
+        x = lo + step * i
+        piece.xf.CopyFrom(mppb.Range(min=x, max=x, step=step))
+        pieces.append(piece)
+    return pieces
+
+
+def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
+    first = answers[0]
+
+    def cat(arrays: list[np.ndarray | None]) -> np.ndarray | None:
+        return None if any(a is None for a in arrays) else np.concatenate([a for a in arrays if a is not None])
+
+    trajectories = np.concatenate([a.trajectories for a in answers])
+    in_domain = np.concatenate([a.in_domain for a in answers])
+    dropped = None
+    if grid:
+        dropped = {reason: sum((a.dropped or {}).get(reason, 0) for a in answers)
+                   for reason in ("p_feasible", "kinematic_violation")}  # fmt: skip
+    return Trajectories(first.model, first.version, trajectories, in_domain,
+                        cat([a.queries for a in answers]) if grid else None,
+                        cat([a.p_feasible for a in answers]), cat([a.kinematic_violation for a in answers]),
+                        first.feasibility, dropped)  # fmt: skip
+
+
 # ----------------------------------------------------------------------------------------------
 # The client
 # ----------------------------------------------------------------------------------------------
@@ -140,7 +247,8 @@ class GrpcClient:
     ``target``: HOST:PORT; ``timeout_s``: the deadline of each unary call; ``max_message_bytes``: the largest
     request sent (the server's --max-body-mb); ``token``: the bearer token of a server started with one (sent
     as ``authorization`` metadata on every call); ``root_cert``: a PEM file of the CA (or the self-signed
-    certificate) to trust: the channel uses TLS; ``tls``: TLS with the system's CAs. For a planner that replans in
+    certificate) to trust: the channel uses TLS; ``tls``: TLS with the system's CAs; ``max_answer_queries``: the
+    server's ``--grpc-max-answer-queries`` (``predict`` splits larger batches). For a planner that replans in
     a loop, ``stream()`` opens one long-lived bidirectional stream (the lowest latency per step; see
     ``docs/planner-guide.md``).
 
@@ -158,10 +266,14 @@ class GrpcClient:
         token: str | None = None,
         root_cert: str | Path | None = None,
         tls: bool = False,
+        max_answer_queries: int = DEFAULT_MAX_ANSWER_QUERIES,
     ) -> None:
+        if max_answer_queries < 1:
+            raise ValueError(f"max_answer_queries must be >= 1, got {max_answer_queries}")
         self._channel = open_channel(target, channel_options(max_message_bytes), root_cert, tls)
         self._stub = mpgrpc.MotionPrimitivesStub(self._channel)
         self.timeout_s = timeout_s
+        self.max_answer_queries = max_answer_queries
         self._metadata = auth_metadata(token)
 
     def __enter__(self) -> GrpcClient:
@@ -181,13 +293,18 @@ class GrpcClient:
         origin: Triple | None = None,
         strict: bool | None = None,
     ) -> Trajectories:
-        """Trajectories for ``queries``; the arguments are ``RestClient.predict``'s."""
-        request = predict_request(queries, model, version, origin, strict)
-        try:
-            answer = self._stub.Predict(request, timeout=self.timeout_s, metadata=self._metadata)
+        """Trajectories for ``queries``; the arguments are ``RestClient.predict``'s. A batch of more than
+        ``max_answer_queries`` goes as several calls (``in_pieces``), each within ``timeout_s``."""
+
+        def send(q: np.ndarray, pinned: int | None) -> Trajectories:
+            request = predict_request(q, model, pinned, origin, strict)
+            try:
+                answer = self._stub.Predict(request, timeout=self.timeout_s, metadata=self._metadata)
+            except grpc.RpcError as exc:
+                raise _error(exc) from None
             return trajectories_of(answer, with_queries=False)
-        except grpc.RpcError as exc:
-            raise _error(exc) from None
+
+        return in_pieces(queries, self.max_answer_queries, version, send)
 
     def grid(
         self,
@@ -202,24 +319,30 @@ class GrpcClient:
         origin: Triple | None = None,
         feasible_only: bool = False,
     ) -> Trajectories:
-        """The candidate grid at (v0, delta0); the arguments are ``RestClient.grid``'s."""
-        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
-        try:
-            answer = self._stub.PredictGrid(request, timeout=self.timeout_s, metadata=self._metadata)
+        """The candidate grid at (v0, delta0); the arguments are ``RestClient.grid``'s. Over the server's answer cap
+        it goes as one call per xf value (``grid_in_pieces``), each within ``timeout_s``."""
+
+        def send(request: mppb.GridRequest) -> Trajectories:
+            try:
+                answer = self._stub.PredictGrid(request, timeout=self.timeout_s, metadata=self._metadata)
+            except grpc.RpcError as exc:
+                raise _error(exc) from None
             return trajectories_of(answer, with_queries=True)
-        except grpc.RpcError as exc:
-            raise _error(exc) from None
+
+        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
+        return grid_in_pieces(request, send)
 
     def stream(self, timeout_s: float | None = None) -> PredictStream:
         """A streaming session (a context manager); ``timeout_s`` bounds the whole stream (default: none)."""
-        return PredictStream(self._stub, timeout_s, self._metadata)
+        return PredictStream(self._stub, timeout_s, self._metadata, self.max_answer_queries)
 
 
 class PredictStream:
     """One open ``PredictStream`` call: each ``predict`` / ``grid`` sends one request and waits for its answer.
 
     One request is outstanding at a time (the methods block), so answers arrive in request order; the
-    request_id of each answer is still checked. Not thread-safe: one session per thread.
+    request_id of each answer is still checked. ``predict`` of more than ``max_answer_queries`` queries sends them
+    as several messages and joins the answers (``in_pieces``). Not thread-safe: one session per thread.
     """
 
     def __init__(
@@ -227,7 +350,9 @@ class PredictStream:
         stub: mpgrpc.MotionPrimitivesStub,
         timeout_s: float | None = None,
         metadata: tuple[tuple[str, str], ...] | None = None,
+        max_answer_queries: int = DEFAULT_MAX_ANSWER_QUERIES,
     ) -> None:
+        self.max_answer_queries = max_answer_queries
         # grpc reads the request iterator on its own thread; a queue hands it one request at a time and
         # None ends the request stream (the client's half-close).
         self._requests: queue.Queue[mppb.StreamRequest | None] = queue.Queue()
@@ -251,10 +376,15 @@ class PredictStream:
         origin: Triple | None = None,
         strict: bool | None = None,
     ) -> Trajectories:
-        """One predict request on the stream; the arguments are ``RestClient.predict``'s."""
-        request_id = str(next(self._ids))
-        message = predict_request(queries, model, version, origin, strict, request_id)
-        return self._send(mppb.StreamRequest(predict=message), request_id, with_queries=False)
+        """One predict request on the stream (several for more than ``max_answer_queries`` queries); the arguments
+        are ``RestClient.predict``'s."""
+
+        def send(q: np.ndarray, pinned: int | None) -> Trajectories:
+            request_id = str(next(self._ids))
+            message = predict_request(q, model, pinned, origin, strict, request_id)
+            return self._send(mppb.StreamRequest(predict=message), request_id, with_queries=False)
+
+        return in_pieces(queries, self.max_answer_queries, version, send)
 
     def grid(
         self,
@@ -269,12 +399,15 @@ class PredictStream:
         origin: Triple | None = None,
         feasible_only: bool = False,
     ) -> Trajectories:
-        """One grid request on the stream; the arguments are ``RestClient.grid``'s."""
-        request_id = str(next(self._ids))
-        message = grid_request(
-            v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, request_id, feasible_only
-        )
-        return self._send(mppb.StreamRequest(grid=message), request_id, with_queries=True)
+        """One grid request on the stream (over the server's answer cap, one per xf value: ``grid_in_pieces``); the
+        arguments are ``RestClient.grid``'s."""
+
+        def send(message: mppb.GridRequest) -> Trajectories:
+            message.request_id = str(next(self._ids))
+            return self._send(mppb.StreamRequest(grid=message), message.request_id, with_queries=True)
+
+        message = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
+        return grid_in_pieces(message, send)
 
     def _send(self, request: mppb.StreamRequest, request_id: str, with_queries: bool) -> Trajectories:
         if self._closed:

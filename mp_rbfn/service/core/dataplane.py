@@ -200,10 +200,12 @@ class InferenceCore:
         origin: Pose | None = None,
         feasible_only: bool = False,
         transport: str = "core",
+        check_size: Callable[[int], None] | None = None,
     ) -> Prediction:
         """The candidate grid of ``spec`` and its trajectories. ``feasible_only``: only the queries whose
         p_feasible reaches the threshold and whose trajectory's kinematic_violation is within
-        KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others)."""
+        KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others). ``check_size``: a transport's own limit,
+        called with the grid's query count before inference (it raises to refuse the request)."""
         with self._request(transport) as scope:
             loaded = await self._get(model or self.settings.default_model, version)
             validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
@@ -213,6 +215,8 @@ class InferenceCore:
                     f"the grid for v0={spec.v0}, delta0={spec.delta0} has no point in the model's domain"
                 )
             self._check_size(len(batch))
+            if check_size is not None:
+                check_size(len(batch))
             return scope.answered(await self._run(loaded, batch, origin, strict=False, feasible_only=feasible_only))
 
     def _check(self, queries: Any) -> np.ndarray:

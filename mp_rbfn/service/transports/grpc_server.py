@@ -9,6 +9,11 @@ The handlers take the request as raw bytes and parse it themselves: grpc's own d
 a body that is not a valid message with UNKNOWN, and in a stream would end the stream. Parsed here, it is
 INVALID_ARGUMENT naming the message type, and inside a stream one error response.
 
+One answer message carries at most ``--grpc-max-answer-queries`` queries (``AnswerLimit``): grpcio copies each
+answer whole into its C core on the event-loop thread, holding the GIL, and every other call (health included)
+waits for that copy; a larger batch is refused RESOURCE_EXHAUSTED before inference, naming the limit and the ways
+around it (several messages, REST).
+
 Streams answer their requests one at a time, in order: a planner sends one request per replanning step
 and waits for it, so nothing is gained by running them concurrently, and the order is the simplest
 contract for the client.
@@ -28,8 +33,9 @@ from google.protobuf.message import DecodeError, Message
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection, reflection_pb2
 
-from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS
+from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, QUERY_FIELDS, STATE_ORDER
 from mp_rbfn.kernel.errors import (
+    BatchTooLargeError,
     MalformedRequestError,
     ModelNotFoundError,
     ModelNotReadyError,
@@ -65,6 +71,46 @@ _HEALTH_POLL_S = 0.5  # readiness changes when a model loads or the server drain
 _QUERY_BYTES = len(QUERY_FIELDS) * 4
 
 M = TypeVar("M", bound=Message)
+
+# The largest answer per query [bytes], a grid's: trajectory float32 [31, 5], in_domain uint8, p_feasible and
+# kinematic_violation float32, the query float32 [5] (649; Predict 629, ModelInfer of every output 628).
+ANSWER_BYTES_PER_QUERY = N_NODES * len(STATE_ORDER) * 4 + 1 + 4 + 4 + _QUERY_BYTES
+# Beyond the arrays: names, ids, field keys; a request_id is echoed, so a client's huge one is bounded by this.
+_ANSWER_SLACK_BYTES = 1 << 20
+
+
+def max_answer_bytes(settings: ServeSettings) -> int:
+    """grpc's ``max_send_message_length``: the largest allowed answer and a little more, nothing larger is sent."""
+    return settings.grpc_max_answer_queries * ANSWER_BYTES_PER_QUERY + _ANSWER_SLACK_BYTES
+
+
+class AnswerLimit:
+    """``--grpc-max-answer-queries``: the most queries one answer message carries, checked before inference."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+
+    def _why(self) -> str:
+        return (
+            f"the limit is {self.limit} (--grpc-max-answer-queries, MPRBFN_GRPC_MAX_ANSWER_QUERIES: the server "
+            "copies each answer whole on its event loop, and every other call waits meanwhile)"
+        )
+
+    def check(self, n: int) -> None:
+        if n > self.limit:
+            raise BatchTooLargeError(
+                f"{n} queries in one gRPC answer; {self._why()}. Send at most {self.limit} queries a message "
+                "(several Predict calls or PredictStream messages), or use REST (POST /v1/trajectories streams "
+                "large answers)"
+            )
+
+    def check_grid(self, n: int) -> None:
+        if n > self.limit:
+            raise BatchTooLargeError(
+                f"the grid has {n} points, more than one gRPC answer carries; {self._why()}. Narrow its ranges or "
+                "split them over several PredictGrid calls or PredictStream messages, or use REST (POST "
+                "/v1/trajectories/grid streams large answers)"
+            )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -160,8 +206,9 @@ def _stream(answer: Answer, closing: asyncio.Event) -> grpc.RpcMethodHandler:
 # inference.GRPCInferenceService (KServe v2 / Triton)
 # ----------------------------------------------------------------------------------------------
 class InferenceServicer:
-    def __init__(self, core: InferenceCore) -> None:
+    def __init__(self, core: InferenceCore, limit: AnswerLimit) -> None:
         self.core = core
+        self.limit = limit
 
     def handlers(self) -> dict[str, grpc.RpcMethodHandler]:
         return {
@@ -215,6 +262,7 @@ class InferenceServicer:
         version = parse_version(request.model_version)
         self.core.resolve(request.model_name, version)  # an unknown model is NOT_FOUND whatever the body
         queries = _infer_queries(request)
+        self.limit.check(len(queries))
         names = [check_output_name(output.name) for output in request.outputs]
         result = await self.core.predict(
             queries, model=request.model_name, version=version, strict=_strict(request), transport="grpc-v2"
@@ -275,8 +323,9 @@ def _strict(request: v2pb.ModelInferRequest) -> bool | None:
 # mprbfn.v1.MotionPrimitives (the domain API)
 # ----------------------------------------------------------------------------------------------
 class MotionPrimitivesServicer:
-    def __init__(self, core: InferenceCore) -> None:
+    def __init__(self, core: InferenceCore, limit: AnswerLimit) -> None:
         self.core = core
+        self.limit = limit
 
     def handlers(self) -> dict[str, grpc.RpcMethodHandler]:
         return {
@@ -296,8 +345,10 @@ class MotionPrimitivesServicer:
         return await _encoded(self.core, result, request.request_id, with_queries=True)
 
     async def _predict(self, request: mppb.PredictRequest) -> Prediction:
+        queries = _queries(request)
+        self.limit.check(len(queries))
         return await self.core.predict(
-            _queries(request), model=request.model or None, version=_version(request.version),
+            queries, model=request.model or None, version=_version(request.version),
             origin=_origin(request), strict=request.strict if request.HasField("strict") else None, transport="grpc",
         )  # fmt: skip
 
@@ -308,7 +359,7 @@ class MotionPrimitivesServicer:
         )  # fmt: skip
         return await self.core.predict_grid(
             spec, model=request.model or None, version=_version(request.version), origin=_origin(request),
-            feasible_only=request.feasible_only, transport="grpc",
+            feasible_only=request.feasible_only, transport="grpc", check_size=self.limit.check_grid,
         )  # fmt: skip
 
     async def stream_answer(self, data: bytes) -> mppb.StreamResponse | bytes:
@@ -485,6 +536,7 @@ async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tup
     if token:
         interceptors.insert(0, GrpcBearerAuth(token))
     keepalive_timeout_ms = int(settings.grpc_keepalive_timeout_s * 1000)
+    limit = AnswerLimit(settings.grpc_max_answer_queries)
     server = grpc.aio.server(
         interceptors=interceptors,
         options=[
@@ -501,14 +553,16 @@ async def start_grpc_server(core: InferenceCore, settings: ServeSettings) -> tup
             ("grpc.http2.max_pings_without_data", 0),
             ("grpc.max_connection_idle_ms", int(settings.grpc_max_idle_s * 1000)),
             ("grpc.max_receive_message_length", settings.max_body_bytes),
-            ("grpc.max_send_message_length", -1),  # a 100 000-query answer is 62 MB: never refuse our own reply
+            # The largest allowed answer (--grpc-max-answer-queries) and 1 MiB: larger ones are refused before
+            # inference; this stops anything else (a huge echoed request_id, duplicated outputs) being sent whole.
+            ("grpc.max_send_message_length", max_answer_bytes(settings)),
             ("grpc.so_reuseport", 0),  # a port already in use is an error, not a second server sharing it
         ],
     )
     server.add_generic_rpc_handlers(
         (
-            grpc.method_handlers_generic_handler(INFERENCE_SERVICE, InferenceServicer(core).handlers()),
-            grpc.method_handlers_generic_handler(MOTION_SERVICE, MotionPrimitivesServicer(core).handlers()),
+            grpc.method_handlers_generic_handler(INFERENCE_SERVICE, InferenceServicer(core, limit).handlers()),
+            grpc.method_handlers_generic_handler(MOTION_SERVICE, MotionPrimitivesServicer(core, limit).handlers()),
         )
     )
     reporter = HealthReporter(core, (INFERENCE_SERVICE, MOTION_SERVICE))
