@@ -12,8 +12,10 @@ as JSON, while another process starts a REST ``/v2/health/ready`` and a gRPC ``H
 loop: a stall delays every check due meanwhile): the server's RSS (``/proc``: idle, peak ``VmHWM``, 3 s after) and
 the health round trips, idle and during the requests.
 
-``--parts grpc-big`` (not run by default): ``--big-calls`` unary ``Predict`` calls of ``--big`` queries over gRPC
-(a 68 MB answer each at 100 000), health probed the same way.
+``--parts grpc-big`` (not run by default): health probed the same way during maximum-size gRPC answers, before
+and after the answer cap: ``--big-calls`` unary ``Predict`` calls of ``--big`` queries (62.9 MB answers at 100 000)
+to a server started with ``--grpc-max-answer-queries`` ``--big``, and the same trajectories in calls of the cap
+(``--grpc-max-answer-queries``, read from ``ServeSettings`` as the server reads it) to a server with the defaults.
 
     .venv/bin/python benchmarks/bench_load.py [--quick] [--write-docs] [--parts load,memory,grpc-big]
 """
@@ -157,7 +159,7 @@ def _memory(server: Any, n: int, seed: int) -> list[str]:
     return lines
 
 
-def _big_grpc(server: Any, n: int, seed: int, calls: int) -> list[str]:
+def _big_grpc_calls(server: Any, n: int, seed: int, calls: int) -> dict[str, Any]:
     """Health idle and during ``calls`` gRPC ``Predict`` calls of ``n`` queries, back to back (one channel)."""
     import grpc
 
@@ -182,20 +184,73 @@ def _big_grpc(server: Any, n: int, seed: int, calls: int) -> list[str]:
 
         idle_rest, idle_grpc, _ = _health(server, lambda: time.sleep(2.0))
         rest, grpc_, polls = _health(server, big)
-    common.log(f"  gRPC maximum-size answers: health p99 REST {rest:.1f} ms, gRPC {grpc_:.1f} ms")
+    common.log(f"  gRPC answers of {n:,} queries: health p99 idle / during REST {idle_rest:.1f} / {rest:.1f} ms, "
+               f"gRPC {idle_grpc:.1f} / {grpc_:.1f} ms")  # fmt: skip
+    return {"n": n, "calls": calls, "mb": max(sizes) / 1e6, "times": times, "polls": polls,
+            "idle_rest": idle_rest, "rest": rest, "idle_grpc": idle_grpc, "grpc": grpc_}  # fmt: skip
+
+
+def _refused_above(server: Any, cap: int, seed: int) -> str:
+    """The status and message of one ``Predict`` of ``cap + 1`` queries (the server must refuse it)."""
+    import grpc
+
+    from mp_rbfn.service.clients.grpc_client import channel_options, predict_request
+    from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
+
+    with grpc.insecure_channel(server.grpc_target, options=channel_options()) as channel:
+        try:
+            mpgrpc.MotionPrimitivesStub(channel).Predict(predict_request(common.queries(cap + 1, seed)), timeout=60)
+        except grpc.RpcError as exc:
+            return f"{exc.code().name}: {exc.details()}"
+    raise RuntimeError(f"a Predict of {cap + 1} queries was answered; the cap is {cap}")
+
+
+def _big_grpc(n: int, seed: int, calls: int, rounds: int) -> list[str]:
+    """Maximum-size gRPC answers before and after ``--grpc-max-answer-queries``: a server answering ``n`` queries
+    a message (``--grpc-max-answer-queries n``, as every server did before the cap) and one with the shipped cap
+    (``ServeSettings``' default, the environment's ``MPRBFN_GRPC_MAX_ANSWER_QUERIES`` if set: what the server
+    reads), answering the same ``calls * n`` trajectories in answers of the cap. Both servers run for the whole
+    measurement, measured in turn (the other idle), ``rounds`` times, order flipped every round."""
+    from mp_rbfn.service.settings import ServeSettings
+
+    cap = ServeSettings.load().grpc_max_answer_queries
+    cap_calls = max(1, round(calls * n / cap))
+    runs: dict[str, list[dict[str, Any]]] = {"before": [], "after": []}
+    with (
+        common.start_server("--grpc-max-answer-queries", str(n)) as before,
+        common.start_server() as after,
+    ):
+        refusal = _refused_above(after, cap, seed)
+        common.log(f"  a Predict of {cap + 1:,} queries: {refusal[:120]}")
+        for r in range(rounds):
+            order = [("before", before, n, calls), ("after", after, cap, cap_calls)]
+            for label, server, size, count in order if r % 2 == 0 else order[::-1]:
+                runs[label].append(_big_grpc_calls(server, size, seed, count))
 
     def verdict(ok: bool) -> str:
         return "met" if ok else "**not met**"
 
-    lines = ["", f"Maximum-size gRPC answers: {calls} unary `Predict` calls of {n:,} queries "
-             f"({max(sizes) / 1e6:.1f} MB answer), back to back; {polls} checks of each kind.", ""]  # fmt: skip
-    lines += common.table(["figure", "value", "target"], [
-        ["call time (s, each)", " / ".join(f"{t:.2f}" for t in times), ""],
-        ["REST health p99, idle / during", f"{common.fmt(idle_rest)} / {common.fmt(rest)} ms",
-         f"<= {TARGET_HEALTH_MS:.0f} ms: {verdict(rest <= TARGET_HEALTH_MS)}"],
-        ["gRPC health p99, idle / during", f"{common.fmt(idle_grpc)} / {common.fmt(grpc_)} ms",
-         f"<= {TARGET_HEALTH_MS:.0f} ms: {verdict(grpc_ <= TARGET_HEALTH_MS)}"],
-    ])  # fmt: skip
+    rows = []
+    for label, server_flags in (("before", f"--grpc-max-answer-queries {n}"), ("after", "shipped defaults")):
+        for i, m in enumerate(runs[label]):
+            rows.append([label, server_flags, i + 1, f"{m['calls']} x {m['n']:,} ({m['mb']:.1f} MB)",
+                         common.fmt(float(np.median(m["times"]))),
+                         f"{common.fmt(m['idle_rest'])} / {common.fmt(m['rest'])}",
+                         f"{common.fmt(m['idle_grpc'])} / {common.fmt(m['grpc'])}",
+                         verdict(max(m["rest"], m["grpc"]) <= TARGET_HEALTH_MS)])  # fmt: skip
+    lines = ["", f"Maximum-size gRPC answers, before and after the answer cap (`--grpc-max-answer-queries`, "
+             f"{cap:,} queries here): {calls * n:,} trajectories per measurement as unary `Predict` calls back to "
+             f"back, {calls} answers of {n:,} queries from a server allowing them, {cap_calls} of {cap:,} from one "
+             f"with the cap; both servers up throughout, measured in turn, order flipped every round; health probed "
+             f"every {PROBE_PERIOD_S * 1e3:.0f} ms (REST and gRPC, open loop) from another process. A Predict of "
+             f"{cap + 1:,} queries to the capped server: `{refusal.split('. ')[0]}`.", ""]  # fmt: skip
+    head = ["server", "flags", "round", "answers", "call p50 s", "REST health p99 idle / during ms",
+            "gRPC health p99 idle / during ms", f"<= {TARGET_HEALTH_MS:.0f} ms during"]  # fmt: skip
+    lines += common.table(head, rows)
+    for label in ("before", "after"):
+        worst = max(max(m["rest"], m["grpc"]) for m in runs[label])
+        lines.append(f"- {label}: worst health p99 during {common.fmt(worst)} ms "
+                     f"(gRPC p99s {', '.join(common.fmt(m['grpc']) for m in runs[label])} ms)")  # fmt: skip
     return lines
 
 
@@ -273,7 +328,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--queries", type=int, default=50, help="queries per request")
     p.add_argument("--big", type=int, default=100_000, help="queries of the maximum-size requests (memory, health)")
     p.add_argument("--parts", default="load,memory", help="what to run, of load, memory and grpc-big (comma-separated)")
-    p.add_argument("--big-calls", type=int, default=3, help="gRPC maximum-size calls of --parts grpc-big")
+    p.add_argument("--big-calls", type=int, default=3, help="gRPC calls of --big queries of --parts grpc-big")
+    p.add_argument("--big-rounds", type=int, default=2, help="before / after rounds of --parts grpc-big")
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
     if not parts or parts - {"load", "memory", "grpc-big"}:
@@ -281,10 +337,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     seconds, max_requests = (0.3, 200) if args.quick else (args.cell_s, args.max_requests)
     q = common.queries(args.queries, args.seed)
     big = 10_000 if args.quick else args.big
-    with common.start_server() as server:
-        rows = asyncio.run(_measure(server, q, seconds, max_requests)) if "load" in parts else []
-        memory = _memory(server, big, args.seed) if "memory" in parts else []
-        memory += _big_grpc(server, big, args.seed, args.big_calls) if "grpc-big" in parts else []
+    rows: list[list[object]] = []
+    memory: list[str] = []
+    if parts & {"load", "memory"}:
+        with common.start_server() as server:
+            rows = asyncio.run(_measure(server, q, seconds, max_requests)) if "load" in parts else []
+            memory = _memory(server, big, args.seed) if "memory" in parts else []
+    if "grpc-big" in parts:  # its own two servers (before / after the answer cap)
+        memory += _big_grpc(big, args.seed, args.big_calls, 1 if args.quick else args.big_rounds)
     lines = common.header(argv, args.quick, ["httpx", "grpc", "onnxruntime", "uvicorn"])
     if "load" not in parts:
         return common.finish(args, "bench_load", [*lines, *memory])
