@@ -79,6 +79,11 @@ def register(sub: Any) -> None:
         help="pin the classifier serving this version's p_feasible (default: none pinned, the server's "
         "--feasibility-model default serves, mp-rbfn-feasibility)",
     )  # fmt: skip
+    pub.add_argument(
+        "--head-rank", type=int, default=None, metavar="R",
+        help="publish the fast variant: the head as a rank-R factorisation (48: ~0.5x the time at 13 000 "
+        "queries, +0.001 m; docs/benchmarks.md, 'A fast variant'); refused above 0.01 m added position error",
+    )  # fmt: skip
     pub.set_defaults(handler=run_publish)
 
     ev = sub.add_parser(
@@ -245,7 +250,11 @@ def run_publish(args: argparse.Namespace) -> int:
 
             raise TrainingError(f"--feasibility NAME[:VERSION], got {args.feasibility!r}")
         pin = (name, int(version) if version else None)
-    published = publish_run(args.run, args.models_dir, args.name, feasibility=pin)
+    if args.head_rank is not None and args.head_rank < 1:
+        from mp_rbfn.training.learning.train import TrainingError
+
+        raise TrainingError(f"--head-rank must be >= 1, got {args.head_rank}")
+    published = publish_run(args.run, args.models_dir, args.name, feasibility=pin, head_rank=args.head_rank)
     parity = published.manifest["metrics"]["onnx_parity_max_abs"]
     print(f"published {published.name} version {published.version} at {published.path} (ONNX parity {parity:.1e}); "
           f"not the default until: mp-rbfn promote {published.name} {published.version}")  # fmt: skip

@@ -83,7 +83,9 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
             "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(QUERY_FIELDS)]},
             "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": ["N", len(TIME_GRID), len(STATE_ORDER)]},
             "opset": OPSET,
-            "graph": graph,  # "folded" (mp_rbfn.training.learning.export's five kernels) or "traced"
+            # "folded" (mp_rbfn.training.learning.export's five kernels), "traced", or "folded-lowrank" (the fast
+            # variant of mp_rbfn.training.learning.fast_export, manifest "variant")
+            "graph": graph,
         },
         "query_fields": list(QUERY_FIELDS),
         "time_grid_s": [round(float(t), 6) for t in TIME_GRID],
@@ -108,12 +110,19 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
 
 
 def publish_run(
-    run_dir: Path, models_dir: Path, name: str, feasibility: tuple[str, int | None] | None = None
+    run_dir: Path,
+    models_dir: Path,
+    name: str,
+    feasibility: tuple[str, int | None] | None = None,
+    head_rank: int | None = None,
 ) -> ModelVersion:
     """Export the run's best model, check parity with PyTorch, publish as the next version of ``name``.
 
     ``feasibility`` (classifier name, version or None for its default) pins the classifier that serves this
     version's p_feasible (manifest ``feasibility``); without it the server's --feasibility-model serves.
+    ``head_rank`` exports the fast variant instead (``mp_rbfn.training.learning.fast_export``: the head as a
+    rank-``head_rank`` factorisation, held to 0.01 m added mean position error; manifest ``variant`` holds how
+    far it is from the model, and ``onnx_parity_max_abs`` its max abs difference).
     Publishing never changes the model's default: ``mp-rbfn promote`` does.
     """
     run_dir = Path(run_dir)
@@ -122,8 +131,17 @@ def publish_run(
     except FileNotFoundError:
         raise TrainingError(f"{run_dir}: no {METRICS_FILE}; train to the end first (mp-rbfn train)") from None
     model = load_model(run_dir / MODEL_FILE)
-    onnx_bytes, parity, graph = verified_export(model)
+    variant = None
+    if head_rank is None:
+        onnx_bytes, parity, graph = verified_export(model)
+    else:
+        from mp_rbfn.training.learning.fast_export import verified_fast_export
+
+        onnx_bytes, variant = verified_fast_export(model, head_rank)
+        parity, graph = variant["added_vs_float64_model"]["max_abs"], "folded-lowrank"
     manifest = build_manifest(run, parity, model.n_parameters(), graph)
+    if variant is not None:
+        manifest["variant"] = variant
     if feasibility is not None:
         manifest["feasibility"] = {"model": feasibility[0], "version": feasibility[1]}
     published = publish(models_dir, name, onnx_bytes, manifest)
