@@ -15,7 +15,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.kernel.errors import SettingsError
 
-GRPC_MAX_ANSWER_QUERIES = 16_384  # the default of --grpc-max-answer-queries (why: see the field)
+GRPC_MAX_ANSWER_QUERIES = 8192  # the default of --grpc-max-answer-queries (why: see the field)
 
 
 class ServeSettings(BaseSettings):
@@ -55,12 +55,14 @@ class ServeSettings(BaseSettings):
     max_queue_delay_ms: float = Field(0.0, ge=0.0, le=1000.0, description="hold an idle runner this long for more")
     max_queries: int = Field(100_000, ge=1, description="most queries in one request")
     # grpcio 1.86 copies each answer whole into its C core on the event-loop thread with the GIL held (~1.35 ms
-    # per MB here, ~85 ms for the 62.9 MB answer of 100 000 queries): health waits meanwhile. 16 384 queries are
-    # ~10.6 MB, a ~14 ms copy, within the 50 ms health p99 target (docs/benchmarks.md, "Load and memory").
+    # per MB here, ~85 ms for the 62.9 MB answer of 100 000 queries): health waits meanwhile. 8 192 queries are
+    # ~5.2 MB, a ~7 ms copy; with 16 384 (~14 ms) gRPC health p99 during such answers was at or above the 50 ms
+    # target in about half the rounds on the shared 2 cores, with 8 192 below it (docs/benchmarks.md, "Load and
+    # memory"). The same as --chunk-queries' default: one answer is one onnxruntime chunk.
     grpc_max_answer_queries: int = Field(
         GRPC_MAX_ANSWER_QUERIES, ge=1,
         description="most queries (trajectories) one gRPC answer message carries: Predict, PredictGrid (the grid's "
-        "points), ModelInfer and each stream answer (~650 bytes a query: 16 384 ~ 10.6 MB); at most --max-queries "
+        "points), ModelInfer and each stream answer (~650 bytes a query: 8 192 ~ 5.3 MB); at most --max-queries "
         "(the default is lowered to it). Larger batches: several calls or PredictStream messages, or REST (its "
         "answers are streamed)",
     )  # fmt: skip

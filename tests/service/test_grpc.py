@@ -65,20 +65,22 @@ def test_predict_matches_bare_onnxruntime_exactly(
     assert raw.request_id == "step-7" and raw.n == 50 and set(raw.in_domain) <= {0, 1}
 
 
-def test_a_13000_query_batch_in_one_unary_call(client: GrpcClient, reference: Reference) -> None:
+def test_a_batch_at_the_answer_cap_in_one_unary_call(client: GrpcClient, reference: Reference) -> None:
     q = sample_queries(13_000, seed=5)
-    result = client.predict(q)  # 260 kB up, 8 MB down (above grpc's default 4 MiB receive limit)
+    result = client.predict(q[:8192])  # one call: 164 kB up, 5.2 MB down (above grpc's default 4 MiB receive limit)
+    _same_bytes(result.trajectories, reference(q[:8192]))
+    result = client.predict(q)  # over the cap (8 192): two calls, one answer
     _same_bytes(result.trajectories, reference(q))
     assert len(result.in_domain) == 13_000
 
 
 def test_the_grid_request_builds_the_papers_grid(server: Server, client: GrpcClient, reference: Reference) -> None:
-    """The paper's grid at 5 m/s (~40 000 points) is over the gRPC answer cap (16 384): the client sends it as one
+    """The paper's grid at 5 m/s (~40 000 points) is over the gRPC answer cap (8 192): the client sends it as one
     request per xf value and joins the answers, which hold REST's answer of the whole grid, point for point."""
     grid = client.grid(v0=5.0, delta0=0.1)
     with RestClient(server.http_url) as rest:
         whole = rest.grid(v0=5.0, delta0=0.1)
-    assert whole.queries is not None and grid.queries is not None and len(grid.queries) > 16_384
+    assert whole.queries is not None and grid.queries is not None and len(grid.queries) > 8192
     assert grid.queries.tobytes() == whole.queries.tobytes()
     assert grid.trajectories.tobytes() == whole.trajectories.tobytes()
     narrow = client.grid(v0=5.0, delta0=0.1, xf=(0, 90, 3), yf=(-5, 5, 1), thetaf=(0, 0, 1), in_domain_only=False)
@@ -384,7 +386,7 @@ INVALID, NOT_FOUND, EXHAUSTED = (
         (PREDICT, _predict(model="nope"), NOT_FOUND, "unknown model 'nope' (models: mp-rbfn)"),
         (PREDICT, _predict(version=9), NOT_FOUND, "has no version 9"),
         (PREDICT, _predict(version=-1), INVALID, "version must be a positive integer or 0"),
-        (PREDICT, _predict([GOOD] * 50_001), EXHAUSTED, "50001 queries in one gRPC answer; the limit is 16384 (--grpc-max-answer-queries"),
+        (PREDICT, _predict([GOOD] * 50_001), EXHAUSTED, "50001 queries in one gRPC answer; the limit is 8192 (--grpc-max-answer-queries"),
         (PREDICT, _predict(np.zeros((4 * 1024 * 1024 // 20 + 1, 5))), EXHAUSTED, "larger than max"),
         (PREDICT, b"\xff\xff\xff", INVALID, "the request (3 bytes) is not a valid mprbfn.v1.PredictRequest message"),
         (GRID, _grid(xf=(0, 10, 0)), INVALID, "xf: need step > 0"),

@@ -647,7 +647,7 @@ def test_the_client_splits_batches_over_the_cap(capped: Server, reference: Any) 
             client.predict(bad)
         assert stream.predict(q[:1]).trajectories.shape == (1, 31, 5)  # the stream goes on
     with GrpcClient(capped.grpc_target) as client, pytest.raises(ServiceError, match="RESOURCE_EXHAUSTED"):
-        client.predict(q)  # the client's default (16 384) is not this server's cap: the batch goes whole
+        client.predict(q)  # the client's default (8 192) is not this server's cap: the batch goes whole
 
 
 def test_the_client_sends_a_grid_over_the_cap_per_xf_value(capped: Server, reference: Any) -> None:

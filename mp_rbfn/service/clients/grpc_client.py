@@ -13,7 +13,7 @@ flat query ``[5]``, mappings with named fields); answers are the same ``Trajecto
 ``kinematic_violation`` and, for grids, ``dropped``.
 
 ``predict`` sends a batch of more than ``max_answer_queries`` (the server's ``--grpc-max-answer-queries``, default
-16 384) as several requests of at most that many queries, each pinned to the version that answered the first, and
+8 192) as several requests of at most that many queries, each pinned to the version that answered the first, and
 joins the answers: the caller sees one answer. A grid's size is known only to the server, so a grid is sent whole;
 refused for the cap, it is sent again as one request per ``xf`` value (xf is the grid's slowest axis, so the joined
 answer holds the same points in the same order) and joined the same way.
@@ -39,7 +39,7 @@ Triple = tuple[float, float, float]
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # the server's default receive limit (max_body_mb)
 # The server's default --grpc-max-answer-queries (ServeSettings; a test holds them equal): the most queries one
 # answer carries. Not imported from the settings, which would pull pydantic-settings into every client.
-DEFAULT_MAX_ANSWER_QUERIES = 16_384
+DEFAULT_MAX_ANSWER_QUERIES = 8192
 _CODE_NAMES = {code.value[0]: code.name for code in grpc.StatusCode}
 _MAX_GRID_PIECES = 1024  # a grid refused for the answer cap is split per xf value only up to this many values
 
