@@ -261,9 +261,11 @@ class Trainer:
     def run(self, progress: ProgressFn | None = None) -> TrainResult:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if not self.try_resume():
+            t0 = time.perf_counter()
             if self.config.head == "lstsq":
-                self._solve_head()
-            self._record(train_loss=float("nan"), seconds=0.0)
+                self._solve_head()  # minutes on a large dataset: it counts as training time
+            self.elapsed_s += time.perf_counter() - t0
+            self._record(train_loss=float("nan"), seconds=self.elapsed_s)
             self.save_checkpoint()
         while self.epoch < self.config.epochs:
             t0 = time.perf_counter()
