@@ -205,20 +205,23 @@ def _refused_above(server: Any, cap: int, seed: int) -> str:
     raise RuntimeError(f"a Predict of {cap + 1} queries was answered; the cap is {cap}")
 
 
-def _big_grpc(n: int, seed: int, calls: int, rounds: int) -> list[str]:
+def _big_grpc(n: int, seed: int, calls: int, rounds: int, threads: int) -> list[str]:
     """Maximum-size gRPC answers before and after ``--grpc-max-answer-queries``: a server answering ``n`` queries
     a message (``--grpc-max-answer-queries n``, as every server did before the cap) and one with the shipped cap
     (``ServeSettings``' default, the environment's ``MPRBFN_GRPC_MAX_ANSWER_QUERIES`` if set: what the server
     reads), answering the same ``calls * n`` trajectories in answers of the cap. Both servers run for the whole
-    measurement, measured in turn (the other idle), ``rounds`` times, order flipped every round."""
+    measurement, measured in turn (the other idle), ``rounds`` times, order flipped every round; ``threads``
+    onnxruntime threads each (1: the event loop keeps a core of the 2 while onnxruntime runs, as in
+    tests/service/test_limits.py, so health measures the loop's own stalls more than the CPU's)."""
     from mp_rbfn.service.settings import ServeSettings
 
     cap = ServeSettings.load().grpc_max_answer_queries
     cap_calls = max(1, round(calls * n / cap))
     runs: dict[str, list[dict[str, Any]]] = {"before": [], "after": []}
+    threads_flag = ("--threads", str(threads))  # the last --threads wins over start_server's
     with (
-        common.start_server("--grpc-max-answer-queries", str(n)) as before,
-        common.start_server() as after,
+        common.start_server("--grpc-max-answer-queries", str(n), *threads_flag) as before,
+        common.start_server(*threads_flag) as after,
     ):
         refusal = _refused_above(after, cap, seed)
         common.log(f"  a Predict of {cap + 1:,} queries: {refusal[:120]}")
@@ -231,7 +234,7 @@ def _big_grpc(n: int, seed: int, calls: int, rounds: int) -> list[str]:
         return "met" if ok else "**not met**"
 
     rows = []
-    for label, server_flags in (("before", f"--grpc-max-answer-queries {n}"), ("after", "shipped defaults")):
+    for label, server_flags in (("before", f"--grpc-max-answer-queries {n}"), ("after", "the default cap")):
         for i, m in enumerate(runs[label]):
             rows.append([label, server_flags, i + 1, f"{m['calls']} x {m['n']:,} ({m['mb']:.1f} MB)",
                          common.fmt(float(np.median(m["times"]))),
@@ -241,16 +244,19 @@ def _big_grpc(n: int, seed: int, calls: int, rounds: int) -> list[str]:
     lines = ["", f"Maximum-size gRPC answers, before and after the answer cap (`--grpc-max-answer-queries`, "
              f"{cap:,} queries here): {calls * n:,} trajectories per measurement as unary `Predict` calls back to "
              f"back, {calls} answers of {n:,} queries from a server allowing them, {cap_calls} of {cap:,} from one "
-             f"with the cap; both servers up throughout, measured in turn, order flipped every round; health probed "
-             f"every {PROBE_PERIOD_S * 1e3:.0f} ms (REST and gRPC, open loop) from another process. A Predict of "
+             f"with the cap; `--threads {threads}`; both servers up throughout, measured in turn, order flipped "
+             f"every round; health probed every {PROBE_PERIOD_S * 1e3:.0f} ms (REST and gRPC, open loop) from another "
+             "process. A Predict of "
              f"{cap + 1:,} queries to the capped server: `{refusal.split('. ')[0]}`.", ""]  # fmt: skip
     head = ["server", "flags", "round", "answers", "call p50 s", "REST health p99 idle / during ms",
             "gRPC health p99 idle / during ms", f"<= {TARGET_HEALTH_MS:.0f} ms during"]  # fmt: skip
     lines += common.table(head, rows)
     for label in ("before", "after"):
         worst = max(max(m["rest"], m["grpc"]) for m in runs[label])
-        lines.append(f"- {label}: worst health p99 during {common.fmt(worst)} ms "
-                     f"(gRPC p99s {', '.join(common.fmt(m['grpc']) for m in runs[label])} ms)")  # fmt: skip
+        median = float(np.median([max(m["rest"], m["grpc"]) for m in runs[label]]))
+        lines.append(f"- {label}: health p99 during (the worse of REST and gRPC) median over rounds "
+                     f"{common.fmt(median)} ms, worst {common.fmt(worst)} ms; gRPC p99s "
+                     f"{', '.join(common.fmt(m['grpc']) for m in runs[label])} ms")  # fmt: skip
     return lines
 
 
@@ -330,6 +336,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--parts", default="load,memory", help="what to run, of load, memory and grpc-big (comma-separated)")
     p.add_argument("--big-calls", type=int, default=3, help="gRPC calls of --big queries of --parts grpc-big")
     p.add_argument("--big-rounds", type=int, default=2, help="before / after rounds of --parts grpc-big")
+    p.add_argument("--big-threads", type=int, default=common.SERVER_THREADS,
+                   help="onnxruntime threads of the --parts grpc-big servers")  # fmt: skip
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
     if not parts or parts - {"load", "memory", "grpc-big"}:
@@ -344,7 +352,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows = asyncio.run(_measure(server, q, seconds, max_requests)) if "load" in parts else []
             memory = _memory(server, big, args.seed) if "memory" in parts else []
     if "grpc-big" in parts:  # its own two servers (before / after the answer cap)
-        memory += _big_grpc(big, args.seed, args.big_calls, 1 if args.quick else args.big_rounds)
+        memory += _big_grpc(big, args.seed, args.big_calls, 1 if args.quick else args.big_rounds, args.big_threads)
     lines = common.header(argv, args.quick, ["httpx", "grpc", "onnxruntime", "uvicorn"])
     if "load" not in parts:
         return common.finish(args, "bench_load", [*lines, *memory])

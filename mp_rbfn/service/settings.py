@@ -56,9 +56,9 @@ class ServeSettings(BaseSettings):
     max_queries: int = Field(100_000, ge=1, description="most queries in one request")
     # grpcio 1.86 copies each answer whole into its C core on the event-loop thread with the GIL held (~1.35 ms
     # per MB here, ~85 ms for the 62.9 MB answer of 100 000 queries): health waits meanwhile. 8 192 queries are
-    # ~5.2 MB, a ~7 ms copy; with 16 384 (~14 ms) gRPC health p99 during such answers was at or above the 50 ms
-    # target in about half the rounds on the shared 2 cores, with 8 192 below it (docs/benchmarks.md, "Load and
-    # memory"). The same as --chunk-queries' default: one answer is one onnxruntime chunk.
+    # ~5.2 MB, a ~7 ms copy; gRPC health p99 during answers of the cap was >= the 50 ms target in 8 of 18 rounds
+    # with 16 384 (~14 ms), in 2 of 17 with 8 192, on the shared 2 cores (docs/benchmarks.md, "Load and memory").
+    # The same as --chunk-queries' default: one answer is one onnxruntime chunk.
     grpc_max_answer_queries: int = Field(
         GRPC_MAX_ANSWER_QUERIES, ge=1,
         description="most queries (trajectories) one gRPC answer message carries: Predict, PredictGrid (the grid's "
