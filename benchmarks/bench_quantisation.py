@@ -1,12 +1,16 @@
-"""A fast variant by int8 quantisation: time and added error against the fp32 model, side by side.
+"""A fast variant (low-rank head, int8 quantisation): time and added error against the fp32 model, side by side.
 
 Variants of the served (folded) graph, all run by onnxruntime with the server's session options:
 
 - ``quantize_dynamic``: onnxruntime's dynamic quantisation of the whole graph (int8 weights per channel,
   activations uint8 per call; it also quantises the latent Gemm of the raw queries);
+- the fast variants of ``mp_rbfn.training.learning.fast_export``: fp32, the head W replaced by its best rank-r
+  approximation in the outputs' norm, (W V) V^T (two GEMMs, ~r/155 of the head's multiply-adds), with the served
+  front or the quadratic front below;
 - hand-built graphs from the folded weights (A, a, W, G, c; ``mp_rbfn.training.learning.export``):
-  * *quadratic front* (fp32): -r2 = -(q A + a)^2 as one MatMul of the features [q'_i q'_j, q'_i, 1] of the centred
-    query q' (31 features) and Exp: two passes over [N, K] instead of the served Gemm (+ its bias pass), Mul, Neg, Exp;
+  * *quadratic front* (fp32): -r2 = -(q A + a)^2 as one MatMul of the features [q'_i q'_j (i <= j), q'_i, 1] of
+    the centred query q' (21 features) and Exp: two passes over [N, K] instead of the served Gemm (+ its bias
+    pass), Mul, Neg, Exp;
   * *int8 head*: phi quantised to uint8 with the static scale 1/255 (phi = exp(-r2) is in [0, 1]) and W int8 per
     output column (symmetric), ``MatMulIntegerToFloat`` (MLAS U8S8: AVX-512 VNNI / AMX); W in one level or two
     (W = s_hi W_hi + s_lo W_lo, two GEMMs accumulated in fp32);
@@ -113,21 +117,26 @@ def served_front(b: GraphBuilder, f: dict[str, np.ndarray]) -> str:
 
 
 def quadratic_front(b: GraphBuilder, f: dict[str, np.ndarray], scale: float = 1.0) -> str:
-    """scale * phi = exp(F B) with F = [q'_i q'_j (25, row-major), q'_i (5), 1] [N, 31], q' = q - m:
+    """scale * phi = exp(F B) with F = [q'_i q'_j (i <= j: 15), q'_i (5), 1] [N, 21], q' = q - m:
     (q' A + b)_k^2 = sum_ij q'_i q'_j A_ik A_jk + 2 b_k sum_i q'_i A_ik + b_k^2 with b = a + m A, so B's rows are
-    -A_ik A_jk, -2 A_ik b_k and ln(scale) - b_k^2 (folded in float64). The constant row takes a ones column
-    rather than Gemm's bias, which onnxruntime broadcasts into the output in a pass of its own. m, the centre of
-    the query domain, keeps the products small: float32 parity with the float64 model stays ~8e-5, as served."""
+    -A_ik A_jk (twice off the diagonal), -2 A_ik b_k and ln(scale) - b_k^2 (folded in float64), as
+    ``mp_rbfn.training.learning.fast_export``'s front. The constant row takes a ones column rather than Gemm's
+    bias, which onnxruntime broadcasts into the output in a pass of its own. m, the centre of the query domain,
+    keeps the products small: float32 parity with the float64 model stays ~8e-5, as served."""
     a_mat, a_vec = f["A"], f["a"]
     mid = common.queries(4096, 0).astype(np.float64).mean(axis=0)
     bias = a_vec + mid @ a_mat
-    rows = [-(a_mat[:, None, :] * a_mat[None, :, :]).reshape(25, -1), -2.0 * a_mat * bias, np.log(scale) - bias**2]
+    upper_i, upper_j = np.triu_indices(len(QUERY_FIELDS))
+    pair = -a_mat[upper_i] * a_mat[upper_j] * np.where(upper_i == upper_j, 1.0, 2.0)[:, None]
+    rows = [pair, -2.0 * a_mat * bias, np.log(scale) - bias**2]
     qc = b.op("Sub", [INPUT_NAME, b.const("m", mid)], "qc")
     outer = b.op("Mul", [b.op("Unsqueeze", [qc, b.const("ax2", [2], np.int64)], "qc_i"),
                          b.op("Unsqueeze", [qc, b.const("ax1", [1], np.int64)], "qc_j")], "qq")  # fmt: skip
+    flat = b.op("Reshape", [outer, b.const("s25", [-1, 25], np.int64)], "qqf")
+    upper = b.op("Gather", [flat, b.const("upper", upper_i * len(QUERY_FIELDS) + upper_j, np.int64)], "qqu", axis=1)
     rows_n = b.op("Slice", [b.op("Shape", [INPUT_NAME], "qshape"), b.const("i0", [0], np.int64), "ax1"], "n")
     ones = b.op("Expand", [b.const("one", [1.0]), b.op("Concat", [rows_n, "ax1"], "n1", axis=0)], "ones")
-    feats = b.op("Concat", [b.op("Reshape", [outer, b.const("s25", [-1, 25], np.int64)], "qqf"), qc, ones], "F", axis=1)
+    feats = b.op("Concat", [upper, qc, ones], "F", axis=1)
     return b.op("Exp", [b.op("MatMul", [feats, b.const("B", np.concatenate([rows[0], rows[1], rows[2][None]]))], "t")],
                 "phi")  # fmt: skip
 
@@ -196,6 +205,18 @@ def hand_built(f: dict[str, np.ndarray]) -> dict[str, bytes]:
     return graphs
 
 
+def fast_variants(f: dict[str, np.ndarray], kernel: str) -> dict[str, bytes]:
+    """The low-rank heads of ``mp_rbfn.training.learning.fast_export`` (``mp-rbfn publish --head-rank R``)."""
+    from mp_rbfn.training.learning.export import checked_bytes
+    from mp_rbfn.training.learning.fast_export import Front, fast_graph_of
+
+    settings: tuple[tuple[int, Front], ...] = ((48, "quadratic"), (48, "served"), (64, "quadratic"), (32, "quadratic"))
+    return {
+        f"fp32, rank-{rank} head, {front} front": checked_bytes(fast_graph_of(f, kernel, rank, front))
+        for rank, front in settings
+    }
+
+
 def interleaved_ms(calls: dict[str, Callable[[], object]], rounds: int) -> dict[str, float]:
     """Median ms per call of each of ``calls``, timed round-robin (one call of each variant per round), so that
     a change of the background load hits every variant alike."""
@@ -228,6 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     folded = folded_arrays(served)
     if folded is not None:
         graphs |= hand_built(folded)
+        graphs |= fast_variants(folded, str(common.manifest()["architecture"].get("kernel", "gaussian")))
     sessions = {name: make_session(g, common.SERVER_THREADS) for name, g in graphs.items()}
 
     def run(name: str, slice_rows: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
@@ -264,7 +286,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         times = [common.fmt(best[name, n, rows], 3) for n, rows in modes]
         errors = [f"{dpos.mean():.4f}", f"{dpos.max():.3f}", f"{dvel:.4f}"]
         table_rows.append([name, *times, *(f"{r:.2f}x" for r in ratios), *errors])
-        if name != FP32 and min(ratios) <= TARGET_RATIO and dpos.mean() <= TARGET_ADDED_M:
+        if name != FP32 and max(ratios) <= TARGET_RATIO and dpos.mean() <= TARGET_ADDED_M:
             verdicts.append(name)
     lines = common.header(argv, args.quick, ["onnxruntime"])
     lines += [
@@ -280,9 +302,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     lines += common.table(head, table_rows)
     lines += [
         "",
-        f"Target: a variant at <= {TARGET_RATIO}x fp32's time ({n_big} queries, in one call or in slices) and <= "
+        f"Target: a variant at <= {TARGET_RATIO}x fp32's time ({n_big} queries, in one call and in slices) and <= "
         f"{TARGET_ADDED_M} m added mean position error: "
-        + (f"met by {', '.join(verdicts)}." if verdicts else "**not met** by any variant."),
+        + (f"met by {'; '.join(verdicts)}." if verdicts else "**not met** by any variant."),
     ]
     return common.finish(args, "bench_quantisation", lines)
 

@@ -16,10 +16,10 @@ g(q) exactly). On v2 (2048 units), against the fp32 graph on the off-grid test s
 position error (0.003 m max), rank 32 0.003 m, rank 64 0.0002 m; against the float64 model on random in-domain
 queries (the check below, harder than the data) 0.0024, 0.012 and 0.0006 m.
 
-The *quadratic front* (``front="quadratic"``) computes r2 = (q A + a)^2 as one MatMul of the centred query's features
-[q'_i q'_j (25), q'_i (5), 1], q' = q - m: two passes over [N, K] (MatMul, Exp) instead of Gemm (which broadcasts its
-bias in a pass of its own), Mul, Neg and Exp. It pays in one large call (DRAM-bound passes); in the server's
-cache-sized slices, its inner dimension of 31 against 5 can cost more than the passes it saves (measure:
+The *quadratic front* (``front="quadratic"``) computes r2 = (q A + a)^2 as one MatMul of the centred query's
+features [q'_i q'_j (i <= j: 15), q'_i (5), 1], q' = q - m: two passes over [N, K] (MatMul, Exp) instead of Gemm
+(which broadcasts its bias in a pass of its own), Mul, Neg and Exp. It pays most in one large call (DRAM-bound
+passes); in the server's cache-sized slices its inner dimension of 21 against 5 costs part of what it saves (measure:
 benchmarks/bench_quantisation.py).
 """
 
@@ -103,24 +103,29 @@ def fast_graph_of(
         a_mat, a_vec = f["A"].astype(np.float64), f["a"].astype(np.float64)
         mid = random_domain_queries(4096, 0).astype(np.float64).mean(axis=0)
         b = a_vec + mid @ a_mat
-        rows = np.concatenate([(a_mat[:, None, :] * a_mat[None, :, :]).reshape(25, -1), 2.0 * a_mat * b, (b * b)[None]])
+        # The 15 products q'_i q'_j, i <= j (the off-diagonal ones twice): 21 features, not 31.
+        upper_i, upper_j = np.triu_indices(len(QUERY_FIELDS))
+        pair = a_mat[upper_i] * a_mat[upper_j] * np.where(upper_i == upper_j, 1.0, 2.0)[:, None]
+        rows = np.concatenate([pair, 2.0 * a_mat * b, (b * b)[None]])
         previous = "r2"
         if tail[0][0] == "Neg":  # gaussian: the MatMul gives -r2 directly, one pass fewer
             rows, tail, previous = -rows, tail[1:], "neg_r2"
         constants |= {"B": rows, "m": mid, "ax1": np.array([1], np.int64), "ax2": np.array([2], np.int64),
-                      "i0": np.array([0], np.int64), "s25": np.array([-1, 25], np.int64)}  # fmt: skip
+                      "i0": np.array([0], np.int64), "s25": np.array([-1, 25], np.int64),
+                      "upper": (upper_i * len(QUERY_FIELDS) + upper_j).astype(np.int64)}  # fmt: skip
         nodes += [
             helper.make_node("Sub", [INPUT_NAME, "m"], ["qc"]),
             helper.make_node("Unsqueeze", ["qc", "ax2"], ["qc_i"]),
             helper.make_node("Unsqueeze", ["qc", "ax1"], ["qc_j"]),
             helper.make_node("Mul", ["qc_i", "qc_j"], ["qq"]),  # [N, 5, 5]
             helper.make_node("Reshape", ["qq", "s25"], ["qq_flat"]),
+            helper.make_node("Gather", ["qq_flat", "upper"], ["qq_upper"], axis=1),  # [N, 15]
             # A ones column [N, 1] for the constant row (not Gemm's bias: see the module docstring).
             helper.make_node("Shape", [INPUT_NAME], ["q_shape"]),
             helper.make_node("Slice", ["q_shape", "i0", "ax1"], ["n_rows"]),
             helper.make_node("Concat", ["n_rows", "ax1"], ["ones_shape"], axis=0),
             helper.make_node("Expand", ["one", "ones_shape"], ["ones"]),
-            helper.make_node("Concat", ["qq_flat", "qc", "ones"], ["features"], axis=1),  # [N, 31]
+            helper.make_node("Concat", ["qq_upper", "qc", "ones"], ["features"], axis=1),  # [N, 21]
             helper.make_node("MatMul", ["features", "B"], [previous]),
         ]
     for i, (op, extra) in enumerate(tail):  # every kernel's tail has at least one op left
