@@ -1,5 +1,6 @@
-"""The shipped models as the server loads them: ``models/mp-rbfn/2`` (continuous-domain data, the promoted default in
-``models/mp-rbfn/default.json``) and ``models/mp-rbfn/1`` (paper grid, the previous default, kept for rollback):
+"""The shipped models as the server loads them: ``models/mp-rbfn/3`` (v2's features, its head solved again on 1 M
+continuous-domain MPs; the promoted default in ``models/mp-rbfn/default.json``), ``models/mp-rbfn/2`` (continuous-domain
+data, the previous default) and ``models/mp-rbfn/1`` (paper grid), both kept for rollback:
 checksum, manifest content (SPEC "Model artifacts"), exact boundary conditions through onnxruntime, accuracy against
 real OCP solutions (``tests/fixtures/offgrid.npz``) and the mirror symmetry y -> -y the OCP has."""
 
@@ -30,7 +31,7 @@ from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from tests.service.test_kinematics import FIXTURE
 
 MIRROR = np.array([1, -1, 1, -1, -1], np.float32)  # queries (v0, delta0, xf, yf, thetaf); trajectories x, y, v, d, th
-DEFAULT = 2
+DEFAULT = 3
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class Shipped:
 SHIPPED = {
     1: Shipped(0.091, 0.110, 0.007, "paper", 0.205, 0.425, "traced"),
     2: Shipped(0.104, 0.123, 0.006, "continuous", 0.100, 0.126, "folded"),
+    3: Shipped(0.096, 0.114, 0.005, "continuous", 0.092, 0.109, "folded"),
 }
 VERSIONS = pytest.mark.parametrize("version", sorted(SHIPPED))
 
@@ -72,11 +74,10 @@ def ocp_solutions() -> tuple[np.ndarray, np.ndarray]:
         return data["queries"].astype(np.float32), data["trajectories"]
 
 
-def test_the_default_is_version_2_promoted_with_version_1_to_roll_back_to() -> None:
+def test_the_default_is_version_3_promoted_with_version_2_to_roll_back_to() -> None:
     default = Registry(REPO_MODELS_DIR).default("mp-rbfn")
-    # forced: its own held-out split (every initial steering at every speed) is harder than v1's grid split, so the
-    # metric comparison of `promote` refuses it without --force (docs/training.md)
-    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", True, 1)
+    # not forced: its held-out split is better than v2's on every metric `promote` compares (docs/training.md)
+    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", False, 2)
     assert shipped()[0]["version"] == DEFAULT
     assert Registry(REPO_MODELS_DIR).default("mp-rbfn-feasibility").why == "promoted"
 
@@ -118,9 +119,10 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     assert round(test["position_m"], 3) == claims.test_position_m
     assert round(test["velocity_m_s"], 3) == claims.test_velocity_m_s
     assert round(test["heading_rad"], 3) == claims.test_heading_rad
-    # the recorded ONNX/PyTorch parity is inside the export's limit (PARITY_TOLERANCE = 1e-4; the weights are not
-    # shipped, so it cannot be re-measured here: tests/training/test_export.py checks the check itself)
-    assert 0 < metrics["onnx_parity_max_abs"] <= 1e-4
+    # the recorded ONNX/PyTorch parity is inside the export's limit (PARITY_TOLERANCE = 1e-4, or 1.5x PyTorch's own
+    # float32 difference where that is larger: v3's ridge 1e-6 head, 1.5e-4; the weights are not shipped, so it
+    # cannot be re-measured here: tests/training/test_export.py checks the check itself)
+    assert 0 < metrics["onnx_parity_max_abs"] <= (1e-4 if version < 3 else 2e-4)
     libraries = manifest["library_versions"]
     assert isinstance(libraries, dict) and set(libraries) >= {"casadi", "numpy", "onnx", "onnxruntime", "torch"}
     io = manifest["io"]
@@ -163,7 +165,8 @@ def test_the_boundary_conditions_hold_exactly_through_onnx(version: int, queries
 @VERSIONS
 def test_accuracy_against_ocp_solutions_off_the_grid(version: int) -> None:
     """docs/offgrid.md over all 2055 off-grid OCP solutions: v1 at 0.205 m mean position error, 0.43 m above 21 m/s;
-    v2 at 0.100 m, 0.13 m above 21 m/s, velocity 0.118 m/s, heading 0.006 rad."""
+    v2 at 0.100 m, 0.13 m above 21 m/s, velocity 0.118 m/s, heading 0.006 rad; v3 at 0.092 m, 0.11 m, 0.109 m/s,
+    0.005 rad."""
     claims = SHIPPED[version]
     queries, truth = ocp_solutions()
     assert len(queries) == 2055
