@@ -199,3 +199,29 @@ def test_the_model_is_nearly_mirror_symmetric_as_the_ocp_is(version: int) -> Non
 def test_the_shipped_manifest_is_valid_json_on_disk(version: int) -> None:
     path = REPO_MODELS_DIR / "mp-rbfn" / str(version) / "manifest.json"
     assert json.loads(path.read_text()) == shipped(version)[0]
+
+
+def test_the_fast_variant_is_the_default_within_a_centimetre_and_keeps_the_boundary_conditions() -> None:
+    """``models/mp-rbfn-fast/1``: model v3 with its head as a rank-48 factorisation and the quadratic front (issue 15,
+    item 2; ``mp-rbfn publish runs/v3 --head-rank 48 --name mp-rbfn-fast``). Its manifest records what it adds;
+    here it is measured again on the off-grid OCP solutions, against v3 and against the OCP."""
+    published = Registry(REPO_MODELS_DIR).load("mp-rbfn-fast")  # checksum verified
+    manifest = published.manifest
+    assert manifest["io"]["graph"] == "folded-lowrank"  # type: ignore[index]
+    variant = manifest["variant"]
+    assert isinstance(variant, dict) and variant["head_rank"] == 48 and variant["front"] == "quadratic"
+    assert variant["added_vs_float64_model"]["position_mean_m"] <= 0.01
+    assert manifest["training_data"] == shipped(3)[0]["training_data"]  # the same data as the model it speeds up
+    fast = ort.InferenceSession(published.onnx_bytes, providers=["CPUExecutionProvider"])
+    queries, truth = ocp_solutions()
+    got = fast.run(["trajectories"], {"queries": queries})[0]
+    full = predict(queries, 3)
+    added = np.hypot(got[..., 0] - full[..., 0], got[..., 1] - full[..., 1]).mean(axis=1)
+    assert added.mean() <= 0.01 and added.max() < 0.05  # measured 0.0014 / 0.0047 m
+    error = np.hypot(got[..., 0] - truth[..., 0], got[..., 1] - truth[..., 1]).mean()
+    assert error == pytest.approx(SHIPPED[3].offgrid_position_m, abs=0.005)
+    # the columns the boundary conditions fix stay zero in the factorised head: both ends are exact
+    v0, delta0, xf, yf, thetaf = queries.T
+    zero = np.zeros_like(v0)
+    np.testing.assert_array_equal(got[:, 0], np.stack([zero, zero, v0, delta0, zero], axis=1))
+    np.testing.assert_array_equal(got[:, -1, [0, 1, 3, 4]], np.stack([xf, yf, zero, thetaf], axis=1))
