@@ -1,11 +1,17 @@
-"""Dataset generation throughput on a fixed slice of the grid, and the projected time for the whole grid.
+"""Dataset generation throughput on a fixed slice of a preset, and the projected time for the whole target.
 
-``mp_rbfn.training.dataset.generate.generate`` on the slice v0 10..12 m/s, delta0 -0.1..0.1 rad (``--quick``: one
-task at v0 4 m/s) into a temporary directory with N worker processes: feasible MPs per second, infeasible solves per
-feasible MP, the workers' CPU time, and the whole grid's time at this rate (measured) and at full occupancy (the
-CPU-time rate times the workers, i.e. no waiting for a busy core).
+``mp_rbfn.training.dataset.generate.generate`` into a temporary directory with N worker processes: feasible MPs per
+second, infeasible solves per feasible MP, the workers' CPU time, and the target's time at this rate (measured) and
+at full occupancy (the CPU-time rate times the workers, i.e. no waiting for a busy core).
 
-    .venv/bin/python benchmarks/bench_generate.py [--quick] [--workers 2] [--write-docs]
+- ``--preset paper`` (the default): the slice v0 10..12 m/s, delta0 -0.1..0.1 rad; the target is the whole grid
+  (2.6 M feasible MPs in < 3 h);
+- ``--preset continuous``: 2 % of the continuous preset's tasks from 6 to 28 m/s (a seeded even sample: the
+  preset's task order is shuffled), the speeds that hold most of its MPs; the target is issue 11's 1 M feasible
+  MPs in <= 3 h;
+- ``--quick``: one task at v0 4 m/s.
+
+    .venv/bin/python benchmarks/bench_generate.py [--quick] [--preset continuous] [--workers 2] [--write-docs]
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ GRID_FEASIBLE_MPS = 2.6e6  # SPEC "The sampling domain": about 2.6 million feasi
 TARGET_MPS_PER_S = 250.0
 TARGET_GRID_HOURS = 3.0
 FULL_SLICE = GeneratorSettings(v0_range=(10.0, 12.0), delta0_range=(-0.1, 0.1))  # 1-3 min on 2 workers
+CONTINUOUS_SLICE = GeneratorSettings.for_preset("continuous", v0_range=(6.0, 28.0), fraction=0.02)
+CONTINUOUS_TARGET_MPS = 1e6  # issue 11: at least 1 M feasible MPs of the continuous preset in <= 3 h on 2 cores
 QUICK_SLICE = GeneratorSettings(v0_range=(4.0, 4.0), delta0_range=(0.0, 0.0), thetaf_range=(-0.16, 0.16))
 
 
@@ -62,9 +70,11 @@ class Throughput:
         core all the time (no waiting for a core, no idle tail once fewer tasks than workers remain)."""
         return self.feasible_per_cpu_s * self.workers
 
+    target_mps: float = GRID_FEASIBLE_MPS  # the MPs whose generation time is projected
+
     @property
     def dedicated_grid_hours(self) -> float:
-        return GRID_FEASIBLE_MPS / self.dedicated_feasible_per_s / 3600.0
+        return self.target_mps / self.dedicated_feasible_per_s / 3600.0
 
     @property
     def infeasible_per_feasible(self) -> float:
@@ -72,7 +82,7 @@ class Throughput:
 
     @property
     def grid_hours(self) -> float:
-        return GRID_FEASIBLE_MPS / self.feasible_per_s / 3600.0
+        return self.target_mps / self.feasible_per_s / 3600.0
 
 
 def _children_cpu_s() -> float:
@@ -80,7 +90,7 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def measure_throughput(settings: GeneratorSettings, workers: int) -> Throughput:
+def measure_throughput(settings: GeneratorSettings, workers: int, target_mps: float = GRID_FEASIBLE_MPS) -> Throughput:
     """One generation run; the worker processes' CPU time is read from RUSAGE_CHILDREN after the pool exits."""
     load_before = os.getloadavg()
     cpu0 = _children_cpu_s()
@@ -100,6 +110,7 @@ def measure_throughput(settings: GeneratorSettings, workers: int) -> Throughput:
         worker_cpu_s=worker_cpu,
         load_before=load_before,
         load_after=os.getloadavg(),
+        target_mps=target_mps,
     )
 
 
@@ -112,15 +123,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = common.parser("bench_generate.py", (__doc__ or "").split("\n")[0])
     p.add_argument("--workers", type=int, default=2, help="worker processes")
+    p.add_argument("--preset", choices=("paper", "continuous"), default="paper",
+                   help="paper: a grid slice, projected to the whole grid; continuous: 2 %% of the continuous "
+                   "preset's tasks at 6-28 m/s, projected to 1 M MPs")  # fmt: skip
     args = p.parse_args(argv)
-    settings = QUICK_SLICE if args.quick else FULL_SLICE
+    continuous = args.preset == "continuous" and not args.quick
+    settings = QUICK_SLICE if args.quick else CONTINUOUS_SLICE if continuous else FULL_SLICE
+    target = CONTINUOUS_TARGET_MPS if continuous else GRID_FEASIBLE_MPS
+    what = "1 M continuous MPs" if continuous else f"whole grid ({GRID_FEASIBLE_MPS / 1e6:.1f} M feasible MPs)"
     common.log(f"generating {len(settings.tasks())} tasks with {args.workers} workers ...")
-    tp = measure_throughput(settings, args.workers)
+    tp = measure_throughput(settings, args.workers, target)
     s = settings
     lines = common.header(argv, args.quick, ["casadi"])
     lines += [
-        f"Slice v0 {span(s.v0_range)} m/s, delta0 {span(s.delta0_range)} rad, thetaf {span(s.thetaf_range)} rad "
-        f"({tp.tasks} tasks, solver {s.solver}, max_iter {s.max_iter}), {tp.workers} worker processes.",
+        f"Preset {s.preset}, slice v0 {span(s.v0_range)} m/s, delta0 {span(s.delta0_range)} rad, thetaf "
+        f"{span(s.thetaf_range)} rad, fraction {s.fraction:g} ({tp.tasks} tasks, solver {s.solver}, max_iter "
+        f"{s.max_iter}), {tp.workers} worker processes.",
         "",
     ]
     lines += common.table(
@@ -137,10 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "mean solver time per attempted solve (warm-started)",
                 f"{common.fmt(1e3 * tp.solve_s / max(tp.attempted, 1))} ms",
             ],
-            [
-                f"projected whole grid ({GRID_FEASIBLE_MPS / 1e6:.1f} M feasible MPs)",
-                f"{common.fmt(tp.grid_hours, 1)} h",
-            ],
+            [f"projected {what}", f"{common.fmt(tp.grid_hours, 1)} h"],
             [
                 "worker CPU time (user + sys)",
                 f"{tp.worker_cpu_s:.1f} s ({tp.cpu_utilisation:.0%} of {tp.workers} x wall)",
@@ -149,11 +164,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             ["feasible MPs per worker CPU second", common.fmt(tp.feasible_per_cpu_s, 1)],
             [
                 f"full-occupancy estimate on {tp.workers} cores (CPU-time rate x {tp.workers})",
-                f"{common.fmt(tp.dedicated_feasible_per_s, 1)} /s, "
-                f"whole grid {common.fmt(tp.dedicated_grid_hours, 1)} h",
+                f"{common.fmt(tp.dedicated_feasible_per_s, 1)} /s, {what} {common.fmt(tp.dedicated_grid_hours, 1)} h",
             ],
         ],
     )
+    if continuous:
+        lines += ["", f"Target: 1 M continuous MPs in <= {TARGET_GRID_HOURS:g} h on 2 cores: {tp.grid_hours:.1f} h "
+                  f"(estimate {tp.dedicated_grid_hours:.1f} h)."]  # fmt: skip
+        return common.finish(args, "bench_generate_continuous", lines)
     lines += [
         "",
         f"Target: >= {TARGET_MPS_PER_S:g} feasible MPs/s on 2 cores: {tp.feasible_per_s:.1f} /s (full-occupancy "

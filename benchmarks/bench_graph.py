@@ -10,9 +10,11 @@ options (``make_session``):
 - *folded, chunks of C*: the same graph run on C-query slices of the batch into one preallocated output, so
   that the [C, K] latent tensor stays in the L2 cache between its element-wise passes;
 - *gemm*: the floor, the output layer alone, [N, K] x [K, 155] float32: one ``Gemm`` node in onnxruntime
-  (same library, same threads) and ``torch.mm``.
+  (same library, same threads), ``torch.mm`` and numpy's ``matmul`` (the issue's baseline; OpenBLAS with its own
+  threads, one per core, so only in the 2-thread rows).
 
-Issue 15's target: folded <= 1.2x the bare GEMM at 13 000 queries, and 50 queries <= 0.10 ms.
+Issue 15's target: folded <= 1.2x the bare GEMM at 13 000 queries, and 50 queries <= 0.10 ms. The verdict takes
+the fastest of the GEMMs as the floor; the ratio to numpy's is printed beside it.
 
     .venv/bin/python benchmarks/bench_graph.py [--weights RUN] [--latent K] [--quick] [--write-docs]
 """
@@ -84,6 +86,8 @@ def engines(model: Any, n: int, threads: int, seed: int) -> dict[str, Callable[[
             calls[f"folded, chunks of {c}"] = functools.partial(chunked, folded, c, q)
     calls["gemm (ort)"] = functools.partial(gemm.run, ["out"], {"phi": phi})
     calls["gemm (torch.mm)"] = functools.partial(torch.mm, tphi, thead)
+    if threads == common.SERVER_THREADS:  # numpy's OpenBLAS runs one thread per core whatever is asked here
+        calls["gemm (numpy)"] = functools.partial(np.matmul, phi, thead.numpy())
     return calls
 
 
@@ -110,7 +114,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 med[name, t, n] = common.median_ms(np.concatenate(x))
             common.log(f"  n={n} threads={t}: " + ", ".join(f"{k} {med[k, t, n]:.3f}" for k in calls))
 
-    names = ["traced", "folded", *[f"folded, chunks of {c}" for c in CHUNKS], "gemm (ort)", "gemm (torch.mm)"]
+    names = ["traced", "folded", *[f"folded, chunks of {c}" for c in CHUNKS], "gemm (ort)", "gemm (torch.mm)",
+             "gemm (numpy)"]  # fmt: skip
     lines = common.header(argv, args.quick, ["onnxruntime", "torch"])
     lines += [
         f"Model: {model.config.architecture}, {model.config.latent} latent units ({source}). ms per call (medians; "
@@ -136,12 +141,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     lines += common.table(head, rows)
     big, small, t = max(sizes), min(sizes), common.SERVER_THREADS
     best_big = min(med[k, t, big] for k in names if k.startswith("folded") and (k, t, big) in med)
-    floor = min(med["gemm (ort)", t, big], med["gemm (torch.mm)", t, big])
+    floor = min(med[k, t, big] for k in ("gemm (ort)", "gemm (torch.mm)", "gemm (numpy)"))
+    numpy_floor = med["gemm (numpy)", t, big]
     best_small = min(med[k, t, small] for k in names if k.startswith("folded") and (k, t, small) in med)
     lines += [
         "",
-        f"Target: folded {big:,} queries <= {TARGET_RATIO}x the bare GEMM ({t} threads): {best_big / floor:.2f}x, "
-        + ("met." if best_big / floor <= TARGET_RATIO else "**not met**."),
+        f"Target: folded {big:,} queries <= {TARGET_RATIO}x the bare GEMM ({t} threads, the fastest of the three): "
+        f"{best_big / floor:.2f}x, "
+        + ("met" if best_big / floor <= TARGET_RATIO else "**not met**")
+        + f" (against numpy's: {best_big / numpy_floor:.2f}x).",
         f"Target: {small} queries <= {TARGET_50_MS} ms: {best_small:.3f} ms, "
         + ("met." if best_small <= TARGET_50_MS else "**not met**."),
     ]
