@@ -190,7 +190,7 @@ base_size=$(podman image inspect --format '{{.Size}}' "$PY_BASE")
 ok "server image built in $SERVER_BUILD_S s: $((size / 1000000)) MB ($(((size - base_size) / 1000000)) MB over the $((base_size / 1000000)) MB base)"
 [ "$(podman image inspect --format '{{.Config.User}}' "$SERVER_IMAGE")" = "10001:10001" ] || fail "the image's USER is not 10001:10001"
 health=$(podman image inspect --format '{{json .Config.Healthcheck}}' "$SERVER_IMAGE")
-case $health in *v2/health/ready*) ok "image: USER 10001:10001, HEALTHCHECK on /v2/health/ready" ;; *) fail "no HEALTHCHECK in the image: $health" ;; esac
+case $health in *mp_rbfn.service.healthcheck*) ok "image: USER 10001:10001, HEALTHCHECK python -m mp_rbfn.service.healthcheck (/v2/health/ready, TLS-aware)" ;; *) fail "no HEALTHCHECK (python -m mp_rbfn.service.healthcheck) in the image: $health" ;; esac
 got=$(podman run --rm --network none --no-healthcheck --entrypoint sh "$SERVER_IMAGE" -c 'cd /srv/models && find . -mindepth 2 -maxdepth 2 -type d | sort -V')
 want=$(for v in "${SHIPPED[@]}"; do echo "./$v"; done)
 [ "$got" = "$want" ] || fail "the image's /srv/models holds [$got], the allow-list says [$want]"
