@@ -116,6 +116,12 @@ def _add_solver_args(parser: argparse.ArgumentParser, default_max_iter: int) -> 
         default=default_max_iter,
         help=f"solver iteration cap; hitting it counts as infeasible (default: {default_max_iter})",
     )
+    parser.add_argument(
+        "--jit",
+        action="store_true",
+        help="compile the OCP with the system C compiler (gcc) before solving: ~0.75x the time per solve for "
+        "~10-20 s of compilation per worker, so for files of thousands of queries, not for one",
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -140,7 +146,7 @@ def _solve_one(args: argparse.Namespace) -> int:
     from mp_rbfn.training.ocp import solve_cold
 
     query = validate_queries(args.query)[0]
-    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback)
+    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback, jit=args.jit)
     report: dict[str, Any] = {
         "query": dict(zip(QUERY_FIELDS, query.tolist(), strict=True)),
         "feasible": sol.feasible, "status": sol.status, "iterations": sol.iterations,
@@ -181,7 +187,7 @@ def _solve_file(args: argparse.Namespace) -> int:
     with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
         result = solve_batch(
             queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update,
-            fallback=not args.no_fallback,
+            fallback=not args.no_fallback, jit=args.jit,
         )  # fmt: skip
     import io
 

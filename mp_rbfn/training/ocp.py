@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import shutil
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -30,6 +31,7 @@ from mp_rbfn.kernel.contract import (
     VEHICLE,
     VehicleParams,
 )
+from mp_rbfn.kernel.errors import MpRbfnError
 
 NX, NU = 6, 2
 N_INTERVALS = N_NODES - 1
@@ -49,6 +51,14 @@ FALLBACK_MAX_VIOLATION = 1e-4
 FALLBACK_MIN_ITER = 100  # the fallback attempts' iteration cap is at least this
 # IPOPT's "acceptable" stop (tol 1e-6 over 15 iterations) is not convergence to our tol: the chain does not count it.
 NOT_CONVERGED_STATUSES = frozenset({"Solved_To_Acceptable_Level"})
+# --jit: CasADi's "shell" compiler runs the system C compiler (gcc) on the generated code at -O2 (measured: median
+# cold solve 2.78 -> 2.08 ms for ~18 s of compilation of both solvers; higher levels not measured).
+JIT_COMPILER = "gcc"  # CasADi's ShellCompiler default, passed explicitly
+JIT_FLAGS = ["-O2"]
+
+
+class OcpBuildError(MpRbfnError):
+    """The OCP cannot be built as asked (e.g. --jit without a C compiler)."""
 
 
 @dataclass(frozen=True)
@@ -152,7 +162,10 @@ class JerkOptimalOcp:
     """The parametric OCP: build once, then ``solve(query)`` many times.
 
     ``solver`` is "ipopt" or "fatrop" (both ship with CasADi). ``max_iter`` bounds the cost of an
-    infeasible query: feasible ones converge in a few dozen iterations.
+    infeasible query: feasible ones converge in a few dozen iterations. ``jit``: compile the NLP's
+    functions (cost, constraints, their derivatives) with the system C compiler instead of CasADi's
+    virtual machine: ~0.75x the time per solve (docs/benchmarks.md) for ~10-20 s of compilation when the
+    OCP is built, so it pays for batches, not for one query.
     """
 
     def __init__(
@@ -161,10 +174,15 @@ class JerkOptimalOcp:
         vehicle: VehicleParams = VEHICLE,
         max_iter: int = DEFAULT_MAX_ITER,
         tol: float = 1e-8,
+        jit: bool = False,
     ) -> None:
         self.solver_name: SolverName = solver
         self.vehicle = vehicle
         self.max_iter = max_iter
+        self.jit = jit
+        if jit and shutil.which(JIT_COMPILER) is None:
+            raise OcpBuildError(f"--jit compiles the OCP with the system C compiler, but there is no {JIT_COMPILER!r} "
+                                "on PATH: install one (e.g. gcc) or leave --jit out")  # fmt: skip
         self._build(tol)
         self._lbx_template, self._ubx_template = self._path_bounds()
         first, last = self.state_index[0], self.state_index[-1]
@@ -205,6 +223,9 @@ class JerkOptimalOcp:
 
     def _solver_options(self, tol: float, warm: bool = False) -> dict[str, Any]:
         common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+        if self.jit:  # CasADi writes, compiles (cc via "shell") and loads the C code, then removes the files
+            options = {"compiler": JIT_COMPILER, "flags": JIT_FLAGS, "verbose": False}
+            common |= {"jit": True, "compiler": "shell", "jit_options": options}
         if self.solver_name == "ipopt":
             return common | {
                 "ipopt": {
@@ -325,14 +346,15 @@ class JerkOptimalOcp:
 
 
 @functools.cache
-def cached_ocp(solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER) -> JerkOptimalOcp:
-    """The process's one OCP per solver configuration: built on first use (~0.3 s), reused by every solve.
+def cached_ocp(solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, jit: bool = False) -> JerkOptimalOcp:
+    """The process's one OCP per solver configuration: built on first use (~0.3 s; with ``jit`` 10-20 s of
+    compilation), reused by every solve.
 
     Worker processes of dataset generation and batch solves share this cache instead of keeping their own.
     """
     if solver not in ("fatrop", "ipopt"):
         raise ValueError(f"solver must be fatrop or ipopt, got {solver!r}")
-    return JerkOptimalOcp(solver, max_iter=max_iter)  # type: ignore[arg-type]
+    return JerkOptimalOcp(solver, max_iter=max_iter, jit=jit)  # type: ignore[arg-type]
 
 
 OTHER_SOLVER: dict[str, SolverName] = {"fatrop": "ipopt", "ipopt": "fatrop"}
@@ -345,7 +367,11 @@ def converged(sol: Solution) -> bool:
 
 
 def solve_cold(
-    query: np.ndarray, solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, fallback: bool = True
+    query: np.ndarray,
+    solver: str = "fatrop",
+    max_iter: int = DEFAULT_MAX_ITER,
+    fallback: bool = True,
+    jit: bool = False,
 ) -> Solution:
     """A cold solve with a fallback chain (``mp-rbfn solve``, batch solves; not the warm-started flood fill).
 
@@ -359,10 +385,10 @@ def solve_cold(
     ``attempts`` listing every run and ``solve_time_s`` / ``iterations`` summed over them.
     """
     query = np.asarray(query, dtype=np.float64).reshape(5)
-    first = cached_ocp(solver, max_iter).solve(query)
+    first = cached_ocp(solver, max_iter, jit).solve(query)
     runs = [first]
     if fallback and not converged(first) and first.constraint_violation < FALLBACK_MAX_VIOLATION:
-        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER))
+        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER), jit)
         runs.append(other.solve(query, warm_start=first))
         if not converged(runs[-1]):
             runs.append(other.solve(query))

@@ -36,6 +36,8 @@ EXPECTED: dict[str, list[str]] = {
     "bench_batching": ["| rest-binary | 1 | on |", "| rest-binary | 4 | off |", "| grpc-unary | 4 | on |",
                        "with/without batching"],
     "bench_ocp": ["| naive Opti + IPOPT |", "| ours fatrop |", "| ours ipopt |", "speed ratio naive/ours"],
+    "bench_ocp_jit": ["| plain (CasADi's virtual machine) |", "| jit (compiled) |", "Largest state difference",
+                      "Target: median per feasible solve"],
     "bench_ocp_fallback": ["| fixture feasible |", "| fixture 'infeasible' |", "| the issue's 4 grid queries |",
                            "| chain |", "Median per feasible solve, chain / baseline", "extra cost of the chain"],
     "bench_versions": ["| version | threads | queries | median [ms] | ratio to first |", "| mp-rbfn/1 | 2 | 500 |"],
@@ -63,6 +65,8 @@ def test_every_script_is_covered() -> None:
 @pytest.mark.timeout(200)
 @pytest.mark.parametrize("script", sorted(EXPECTED))
 def test_quick(script: str) -> None:
+    if script == "bench_ocp_jit" and shutil.which("gcc") is None:
+        pytest.skip("no gcc: the OCP's JIT needs a C compiler")
     out = run(script)
     missing = [s for s in EXPECTED[script] if s not in out]
     assert not missing, f"{script} --quick printed no {missing}:\n{out}"

@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import DT_S, VEHICLE
-from mp_rbfn.training.ocp import FALLBACK_MAX_VIOLATION, JerkOptimalOcp, Solution, converged, solve_cold
+from mp_rbfn.training.ocp import (
+    FALLBACK_MAX_VIOLATION,
+    JIT_COMPILER,
+    JerkOptimalOcp,
+    OcpBuildError,
+    Solution,
+    converged,
+    solve_cold,
+)
 
 TOL = 1e-6
 QUERIES = [
@@ -184,3 +193,22 @@ def test_batch_records_the_attempt() -> None:
     assert {"attempt", "attempts"} <= set(res.as_npz_dict())
     plain = solve_batch(queries, workers=1, max_iter=100, fallback=False)
     assert plain.feasible.tolist() == [False, True, False]
+
+
+@pytest.mark.skipif(shutil.which(JIT_COMPILER) is None, reason=f"no {JIT_COMPILER}: --jit needs a C compiler")
+def test_the_jit_compiled_ocp_finds_the_same_solutions(fatrop: JerkOptimalOcp) -> None:
+    compiled = JerkOptimalOcp("fatrop", max_iter=100, jit=True)  # ~10-20 s: gcc on both solvers' functions
+    for query in QUERIES[:4]:
+        got, want = compiled.solve(np.array(query)), fatrop.solve(np.array(query))
+        assert converged(got) and converged(want)
+        assert_valid(got)
+        np.testing.assert_allclose(got.states, want.states, atol=1e-6)
+        np.testing.assert_allclose(got.controls, want.controls, atol=1e-6)
+    warm = compiled.solve(np.array(QUERIES[1]), warm_start=fatrop.solve(np.array(QUERIES[1])))
+    assert converged(warm)  # the warm-start solver is compiled too
+
+
+def test_jit_without_a_c_compiler_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(OcpBuildError, match=r"system C compiler.*leave --jit out"):
+        JerkOptimalOcp("fatrop", jit=True)

@@ -51,12 +51,12 @@ class BatchResult:
 Row = tuple[bool, np.ndarray, str, int, float, float, str, int]
 
 
-def _solve_chunk(chunk: np.ndarray, solver: str, max_iter: int, fallback: bool) -> list[Row]:
+def _solve_chunk(chunk: np.ndarray, solver: str, max_iter: int, fallback: bool, jit: bool = False) -> list[Row]:
     from mp_rbfn.training.ocp import solve_cold
 
     out: list[Row] = []
     for q in chunk:
-        s = solve_cold(q, solver, max_iter, fallback=fallback)
+        s = solve_cold(q, solver, max_iter, fallback=fallback, jit=jit)
         attempt = s.attempt if s.feasible else ""
         out.append((s.feasible, s.trajectory(), s.status, s.iterations, s.solve_time_s, s.constraint_violation,
                     attempt, len(s.attempts)))  # fmt: skip
@@ -70,18 +70,20 @@ def solve_batch(
     max_iter: int = 100,
     progress: Callable[[int], None] | None = None,
     fallback: bool = True,
+    jit: bool = False,
 ) -> BatchResult:
-    """Cold-start solve of every query (independent of order and of the number of workers)."""
+    """Cold-start solve of every query (independent of order and of the number of workers); ``jit``: each worker
+    compiles its OCP first (``JerkOptimalOcp``)."""
     n = len(queries)
     chunks = np.array_split(queries, max(1, min(n, workers * 8)))
     rows: list[Row] = []
     if workers == 1:
         for chunk in chunks:
-            rows += _solve_chunk(chunk, solver, max_iter, fallback)
+            rows += _solve_chunk(chunk, solver, max_iter, fallback, jit)
             if progress:
                 progress(len(chunk))
     else:
-        solve = functools.partial(_solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback)
+        solve = functools.partial(_solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback, jit=jit)
         with cf.ProcessPoolExecutor(workers) as pool:
             for chunk, part in zip(chunks, pool.map(solve, chunks), strict=True):
                 rows += part
