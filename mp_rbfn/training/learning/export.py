@@ -22,6 +22,7 @@ import copy
 import io
 import logging
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -135,29 +136,46 @@ def folded_weights(model: TrajectoryModel) -> dict[str, np.ndarray]:
 
 def folded_graph(model: TrajectoryModel) -> Any:
     """MP-RBFN as the five-kernel graph of the module docstring (an ``onnx.ModelProto``)."""
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper
 
-    tail = _KERNEL_TAIL[model.config.kernel]
-    constants = folded_weights(model) | {
-        "one": np.ones(1, np.float32),
-        "shape": np.array([-1, N_NODES, len(STATE_ORDER)], np.int64),
-    }
     nodes = [helper.make_node("Gemm", [INPUT_NAME, "A", "a"], ["d"]), helper.make_node("Mul", ["d", "d"], ["r2"])]
-    previous = "r2"
-    for i, (op, extra) in enumerate(tail):
-        name = "phi" if i == len(tail) - 1 else f"rho{i}"
-        nodes.append(helper.make_node(op, [previous, *extra], [name]))
-        previous = name
+    nodes += kernel_tail_nodes(_KERNEL_TAIL[model.config.kernel], "r2")
     nodes += [
         helper.make_node("Gemm", [INPUT_NAME, "G", "c"], ["g"]),
         helper.make_node("Gemm", ["phi", "W", "g"], ["flat"]),
         helper.make_node("Reshape", ["flat", "shape"], [OUTPUT_NAME]),
     ]
+    return graph_model(nodes, folded_weights(model), "mp-rbfn-folded")
+
+
+def kernel_tail_nodes(tail: Sequence[tuple[str, list[str]]], previous: str) -> list[Any]:
+    """The nodes of a kernel's tail (``_KERNEL_TAIL``) applied to the tensor ``previous``; the last one writes
+    ``phi`` [N, K]. The tail has at least one op."""
+    from onnx import helper
+
+    nodes = []
+    for i, (op, extra) in enumerate(tail):
+        name = "phi" if i == len(tail) - 1 else f"rho{i}"
+        nodes.append(helper.make_node(op, [previous, *extra], [name]))
+        previous = name
+    return nodes
+
+
+def graph_model(nodes: list[Any], constants: dict[str, np.ndarray], name: str) -> Any:
+    """An ``onnx.ModelProto`` of ``nodes`` from ``queries`` [N, 5] to ``trajectories`` [N, 31, 5], with the
+    ``constants`` the nodes use as initialisers (float32, int64 kept), plus ``one`` [1] and the output ``shape``."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    constants = constants | {"one": np.ones(1), "shape": np.array([-1, N_NODES, len(STATE_ORDER)], np.int64)}
     used = {name for node in nodes for name in node.input}
-    initializers = [numpy_helper.from_array(v, k) for k, v in constants.items() if k in used]
+    initializers = [
+        numpy_helper.from_array(v if v.dtype == np.int64 else np.ascontiguousarray(v, np.float32), k)
+        for k, v in constants.items()
+        if k in used
+    ]
     graph = helper.make_graph(
         nodes,
-        "mp-rbfn-folded",
+        name,
         [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", len(QUERY_FIELDS)])],
         [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", N_NODES, len(STATE_ORDER)])],
         initializers,
@@ -203,17 +221,13 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
     The tolerance is PARITY_TOLERANCE, or PARITY_FLOAT32_MARGIN x PyTorch's own float32 difference where
     that is larger (float32 cannot do better than its own rounding of the function).
     """
-    import onnxruntime as ort
-
     queries = random_domain_queries(n, seed)
-    session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
-    got = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
+    got, want = onnx_answers(onnx_bytes, queries), float64_answers(model, queries)
     with torch.no_grad():
-        want = copy.deepcopy(model).double()(torch.from_numpy(queries).double()).numpy()
-        torch_float32 = copy.deepcopy(model).float()(torch.from_numpy(queries)).double().numpy()
+        torch_float32 = model.eval()(torch.from_numpy(queries)).double().numpy()
     if got.shape != want.shape:
         raise ExportError(f"ONNX output shape {list(got.shape)} differs from PyTorch's {list(want.shape)}")
-    diff = float(np.abs(got.astype(np.float64) - want).max())
+    diff = float(np.abs(got - want).max())
     tolerance = max(PARITY_TOLERANCE, PARITY_FLOAT32_MARGIN * float(np.abs(torch_float32 - want).max()))
     if not diff <= tolerance:
         raise ExportError(
@@ -222,3 +236,19 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
         )
     log.info("ONNX parity: max abs difference %.2e on %d queries", diff, n)
     return diff
+
+
+def onnx_answers(onnx_bytes: bytes, queries: np.ndarray) -> np.ndarray:
+    """The graph's trajectories of float32 ``queries`` [N, 5] through onnxruntime, as float64 [N, 31, 5]."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    out: np.ndarray = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
+    return out.astype(np.float64)
+
+
+def float64_answers(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
+    """The reference of every export check: the PyTorch model evaluated in float64 (a copy; ``model`` stays
+    float32), [N, 31, 5]."""
+    with torch.no_grad():
+        return copy.deepcopy(model).eval().double()(torch.from_numpy(queries).double()).numpy()

@@ -29,13 +29,16 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME, QUERY_FIELDS
 from mp_rbfn.training.learning.export import (
     _KERNEL_TAIL,
-    OPSET,
     ExportError,
     checked_bytes,
+    float64_answers,
     folded_weights,
+    graph_model,
+    kernel_tail_nodes,
+    onnx_answers,
     random_domain_queries,
 )
 from mp_rbfn.training.learning.models import TrajectoryModel
@@ -87,7 +90,7 @@ def fast_graph_of(
 ) -> Any:
     """``fast_graph`` of the folded graph's constants ``f`` (A, a, W, G, c: ``folded_weights``, or the
     initialisers of a folded ONNX graph) and the model's kernel."""
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper
 
     p_mat, q_mat = lowrank_head(f, kernel, rank)
     constants: dict[str, np.ndarray] = {"G": f["G"], "c": f["c"], "P": p_mat, "Q": q_mat}
@@ -128,46 +131,21 @@ def fast_graph_of(
             helper.make_node("Concat", ["qq_upper", "qc", "ones"], ["features"], axis=1),  # [N, 21]
             helper.make_node("MatMul", ["features", "B"], [previous]),
         ]
-    for i, (op, extra) in enumerate(tail):  # every kernel's tail has at least one op left
-        name = "phi" if i == len(tail) - 1 else f"rho{i}"
-        nodes.append(helper.make_node(op, [previous, *extra], [name]))
-        previous = name
+    nodes += kernel_tail_nodes(tail, previous)  # every kernel's tail has at least one op left
     nodes += [
         helper.make_node("Gemm", [INPUT_NAME, "G", "c"], ["g"]),
         helper.make_node("MatMul", ["phi", "P"], ["h"]),  # [N, r]
         helper.make_node("Gemm", ["h", "Q", "g"], ["flat"]),  # [N, 155]
         helper.make_node("Reshape", ["flat", "shape"], [OUTPUT_NAME]),
     ]
-    constants |= {"one": np.ones(1), "shape": np.array([-1, N_NODES, len(STATE_ORDER)], np.int64)}
-    used = {name for node in nodes for name in node.input}
-    initializers = [
-        numpy_helper.from_array(v if v.dtype == np.int64 else np.ascontiguousarray(v, np.float32), k)
-        for k, v in constants.items()
-        if k in used
-    ]
-    graph = helper.make_graph(
-        nodes,
-        f"mp-rbfn-folded-rank{p_mat.shape[1]}",
-        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", len(QUERY_FIELDS)])],
-        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", N_NODES, len(STATE_ORDER)])],
-        initializers,
-    )
-    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="mp-rbfn")
+    return graph_model(nodes, constants, f"mp-rbfn-folded-rank{p_mat.shape[1]}")
 
 
 def added_error(model: TrajectoryModel, onnx_bytes: bytes, n: int = CHECK_QUERIES, seed: int = 0) -> dict[str, float]:
     """The graph against the float64 PyTorch model on n random in-domain queries: mean and max over queries of the
     mean position difference [m], and the max abs difference of any state."""
-    import copy
-
-    import onnxruntime as ort
-    import torch
-
     queries = random_domain_queries(n, seed)
-    got = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: queries})
-    with torch.no_grad():
-        want = copy.deepcopy(model).double()(torch.from_numpy(queries).double()).numpy()
-    diff = got[0].astype(np.float64) - want
+    diff = onnx_answers(onnx_bytes, queries) - float64_answers(model, queries)
     position = np.hypot(diff[..., 0], diff[..., 1]).mean(axis=1)
     return {
         "position_mean_m": float(position.mean()),
