@@ -17,10 +17,10 @@ from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from mp_rbfn.kernel.errors import UnauthenticatedError
-from mp_rbfn.service.transports.grpc_limits import refusal
+from mp_rbfn.service.transports.grpc_limits import HEALTH_GRPC_PREFIX, refusal
 
 OPEN_PATHS = frozenset({"/v2/health/live", "/v2/health/ready"})
-OPEN_GRPC_PREFIX = "/grpc.health.v1.Health/"
+OPEN_GRPC_PREFIX = HEALTH_GRPC_PREFIX  # health stays open, as for the call limit
 
 
 def check_bearer(authorization: str | None, token: str) -> None:

@@ -16,7 +16,7 @@ import grpc
 
 from mp_rbfn.kernel.errors import ServerBusyError
 
-EXEMPT_GRPC_PREFIX = "/grpc.health.v1.Health/"
+HEALTH_GRPC_PREFIX = "/grpc.health.v1.Health/"  # exempt from the limit (and from auth: transports/auth.py)
 
 Continuation = Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler | None]]
 
@@ -59,7 +59,7 @@ class GrpcCallLimit(grpc.aio.ServerInterceptor):  # type: ignore[misc]
         self, continuation: Continuation, handler_call_details: grpc.HandlerCallDetails
     ) -> grpc.RpcMethodHandler | None:
         handler = await continuation(handler_call_details)
-        if handler is None or (handler_call_details.method or "").startswith(EXEMPT_GRPC_PREFIX):
+        if handler is None or (handler_call_details.method or "").startswith(HEALTH_GRPC_PREFIX):
             return handler
         make, attr = _kind(handler)
         behavior = getattr(handler, attr)
