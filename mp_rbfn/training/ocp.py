@@ -51,8 +51,9 @@ FALLBACK_MAX_VIOLATION = 1e-4
 FALLBACK_MIN_ITER = 100  # the fallback attempts' iteration cap is at least this
 # IPOPT's "acceptable" stop (tol 1e-6 over 15 iterations) is not convergence to our tol: the chain does not count it.
 NOT_CONVERGED_STATUSES = frozenset({"Solved_To_Acceptable_Level"})
-# --jit: CasADi's "shell" compiler runs the system C compiler (gcc) on the generated code at -O2 (measured: median
-# cold solve 2.78 -> 2.08 ms for ~18 s of compilation of both solvers; higher levels not measured).
+# --jit: CasADi's "shell" compiler runs the system C compiler (gcc) on the generated code at -O2 (measured by
+# benchmarks/bench_ocp_jit.py: median cold solve 2.79 -> 2.00 ms for 16.8 s of compilation of both solvers; higher
+# levels not measured).
 JIT_COMPILER = "gcc"  # CasADi's ShellCompiler default, passed explicitly
 JIT_FLAGS = ["-O2"]
 
@@ -223,7 +224,7 @@ class JerkOptimalOcp:
 
     def _solver_options(self, tol: float, warm: bool = False) -> dict[str, Any]:
         common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
-        if self.jit:  # CasADi writes, compiles (cc via "shell") and loads the C code, then removes the files
+        if self.jit:  # CasADi writes, compiles (JIT_COMPILER via "shell") and loads the C code, then removes the files
             options = {"compiler": JIT_COMPILER, "flags": JIT_FLAGS, "verbose": False}
             common |= {"jit": True, "compiler": "shell", "jit_options": options}
         if self.solver_name == "ipopt":

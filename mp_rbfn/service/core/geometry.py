@@ -63,7 +63,7 @@ class InputDomain:
         v0, d0, xf, yf = q.T[:4]
         radius = np.hypot(xf, yf)
         lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5))
-        lo, hi = self._box(data_support)
+        lo, hi = self._boxes[data_support]
         inside = (
             ((q >= lo) & (q <= hi)).all(axis=1)
             & (lateral <= self.a_max_lat_m_s2 * (1 + _EPS))
@@ -73,9 +73,6 @@ class InputDomain:
         if self._steering_bounds is not None and data_support:
             inside &= within_steering_bounds(v0, d0, self._steering_bounds)
         return inside
-
-    def _box(self, data_support: bool) -> tuple[np.ndarray, np.ndarray]:
-        return self._boxes[data_support]
 
     @functools.cached_property
     def _boxes(self) -> dict[bool, tuple[np.ndarray, np.ndarray]]:

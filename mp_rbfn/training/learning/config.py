@@ -125,9 +125,8 @@ class TrainConfig:
             raise TrainingError(f"device must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.head not in ("lstsq", "adam"):
             raise TrainingError(f"head must be lstsq or adam, got {self.head!r}")
-        for name in ("batch_size",):
-            if getattr(self, name) < 1:
-                raise TrainingError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_size < 1:
+            raise TrainingError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.lstsq_rows < 0:
             raise TrainingError(f"lstsq_rows must be >= 0 (0: all rows), got {self.lstsq_rows}")
         if self.epochs < 0 or (self.epochs == 0 and not (self.init_from and self.head == "lstsq")):
