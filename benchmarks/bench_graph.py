@@ -9,6 +9,8 @@ options (``make_session``):
 - *folded*: the five-kernel graph that ``mp-rbfn publish`` now exports (``export.folded_graph``);
 - *folded, chunks of C*: the same graph run on C-query slices of the batch into one preallocated output, so
   that the [C, K] latent tensor stays in the L2 cache between its element-wise passes;
+- *folded, as served*: the server's ``run_in_slices``: a one-thread session of the folded graph, its slices of at
+  most ``CACHE_SLICE_ROWS`` queries shared by as many threads as the row's thread count (above ``SPLIT_ROWS``);
 - *gemm*: the floor, the output layer alone, [N, K] x [K, 155] float32: one ``Gemm`` node in onnxruntime
   (same library, same threads), ``torch.mm`` and numpy's ``matmul`` (the issue's baseline; OpenBLAS with its own
   threads, one per core, so only in the 2-thread rows).
@@ -66,14 +68,16 @@ def gemm_graph(latent: int) -> bytes:
 def engines(model: Any, n: int, threads: int, seed: int) -> dict[str, Callable[[], object]]:
     import torch
 
-    from mp_rbfn.service.core.sessions import make_session
+    from mp_rbfn.service.core.sessions import make_session, run_in_slices
     from mp_rbfn.training.learning.export import folded_graph, traced_graph
 
     latent = model.config.latent
     q = common.queries(n, seed)
     phi = np.random.default_rng(seed).random((n, latent), dtype=np.float32)
     traced = make_session(traced_graph(model).SerializeToString(), threads)
-    folded = make_session(folded_graph(model).SerializeToString(), threads)
+    folded_bytes = folded_graph(model).SerializeToString()
+    folded = make_session(folded_bytes, threads)
+    served = make_session(folded_bytes, 1)
     gemm = make_session(gemm_graph(latent), threads)
     tphi, thead = torch.from_numpy(phi), torch.randn(latent, OUT_FLOATS)
     torch.set_num_threads(threads)
@@ -84,6 +88,9 @@ def engines(model: Any, n: int, threads: int, seed: int) -> dict[str, Callable[[
     for c in CHUNKS:
         if c < n:
             calls[f"folded, chunks of {c}"] = functools.partial(chunked, folded, c, q)
+    calls["folded, as served"] = functools.partial(
+        run_in_slices, served, OUTPUT_NAME, q, (N_NODES, len(STATE_ORDER)), threads
+    )
     calls["gemm (ort)"] = functools.partial(gemm.run, ["out"], {"phi": phi})
     calls["gemm (torch.mm)"] = functools.partial(torch.mm, tphi, thead)
     if threads == common.SERVER_THREADS:  # numpy's OpenBLAS runs one thread per core whatever is asked here
@@ -114,8 +121,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 med[name, t, n] = common.median_ms(np.concatenate(x))
             common.log(f"  n={n} threads={t}: " + ", ".join(f"{k} {med[k, t, n]:.3f}" for k in calls))
 
-    names = ["traced", "folded", *[f"folded, chunks of {c}" for c in CHUNKS], "gemm (ort)", "gemm (torch.mm)",
-             "gemm (numpy)"]  # fmt: skip
+    names = ["traced", "folded", *[f"folded, chunks of {c}" for c in CHUNKS], "folded, as served", "gemm (ort)",
+             "gemm (torch.mm)", "gemm (numpy)"]  # fmt: skip
     lines = common.header(argv, args.quick, ["onnxruntime", "torch"])
     lines += [
         f"Model: {model.config.architecture}, {model.config.latent} latent units ({source}). ms per call (medians; "
@@ -140,17 +147,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{best / cell['traced']:.2f}x"])  # fmt: skip
     lines += common.table(head, rows)
     big, small, t = max(sizes), min(sizes), common.SERVER_THREADS
-    best_big = min(med[k, t, big] for k in names if k.startswith("folded") and (k, t, big) in med)
+    best_big = med["folded, as served", t, big]
     floor = min(med[k, t, big] for k in ("gemm (ort)", "gemm (torch.mm)", "gemm (numpy)"))
     numpy_floor = med["gemm (numpy)", t, big]
-    best_small = min(med[k, t, small] for k in names if k.startswith("folded") and (k, t, small) in med)
+    best_small = med["folded, as served", t, small]
     lines += [
         "",
-        f"Target: folded {big:,} queries <= {TARGET_RATIO}x the bare GEMM ({t} threads, the fastest of the three): "
+        f"Target: folded, as served, {big:,} queries <= {TARGET_RATIO}x the bare GEMM ({t} threads, the fastest "
+        "of the three): "
         f"{best_big / floor:.2f}x, "
         + ("met" if best_big / floor <= TARGET_RATIO else "**not met**")
         + f" (against numpy's: {best_big / numpy_floor:.2f}x).",
-        f"Target: {small} queries <= {TARGET_50_MS} ms: {best_small:.3f} ms, "
+        f"Target: {small} queries (as served) <= {TARGET_50_MS} ms: {best_small:.3f} ms, "
         + ("met." if best_small <= TARGET_50_MS else "**not met**."),
     ]
     return common.finish(args, "bench_graph", lines)

@@ -22,7 +22,7 @@ EXPECTED: dict[str, list[str]] = {
     "bench_inference": ["| trajectories | threads | ort median", "| 50 | 1 |", "| 1,000 | 2 |", "ort/torch", "ort/gemm",
                         "Fixed cost of a call", "onnxruntime's profile"],
     "bench_graph": ["| trajectories | threads | traced | folded |", "| 50 | 1 |", "| 1,000 | 2 |",
-                    "best folded / gemm (ort)", "Target: folded 1,000 queries"],
+                    "best folded / gemm (ort)", "folded, as served", "Target: folded, as served, 1,000 queries"],
     "bench_quantisation": ["| fp32 (served) |", "| fp32, rank-48 head, quadratic front |", "added position, mean [m]",
                            "Target: a variant at"],
     "bench_spinning": ["`session.intra_op.allow_spinning`", "| 1 (default, the server's) |", "| 0 |",

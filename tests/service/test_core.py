@@ -7,7 +7,9 @@ core's own contract and let a failure point at the core rather than at a transpo
 from __future__ import annotations
 
 import asyncio
+import itertools
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -126,28 +128,57 @@ def test_in_domain_follows_the_training_data_support(tmp_path: Path) -> None:
     run_with_core(tmp_path, body)
 
 
-def test_small_batches_run_on_a_single_threaded_session_with_the_same_answers(registry: Path) -> None:
-    """Up to SINGLE_THREAD_ROWS queries go to a one-thread session (no wait for a second thread to get a core);
-    the answer must not depend on which session gave it."""
+def test_large_batches_are_split_across_threads_with_the_same_answers(registry: Path) -> None:
+    """Batches of more than SPLIT_ROWS queries run their cache-sized slices on several threads of one one-thread
+    session; the answer must not depend on the batch size, the slicing or the thread count."""
+    import threading
     from unittest import mock
 
-    from mp_rbfn.service.core.sessions import SINGLE_THREAD_ROWS, LoadedModel
+    from mp_rbfn.service.core.sessions import CACHE_SLICE_ROWS, SPLIT_ROWS, LoadedModel
     from mp_rbfn.service.registry import Registry
 
     published = Registry(registry).load(MODEL, 2)
-    loaded = LoadedModel.load(published, intra_op_threads=2)
-    assert loaded.small_session is not None
-    assert LoadedModel.load(published, intra_op_threads=1).small_session is None  # one thread already
+    two, one = LoadedModel.load(published, threads=2), LoadedModel.load(published, threads=1)
     bare = ort.InferenceSession(published.onnx_bytes)
-    for n, small in ((1, True), (SINGLE_THREAD_ROWS, True), (SINGLE_THREAD_ROWS + 1, False)):
+    for n in (1, SPLIT_ROWS, SPLIT_ROWS + 1, CACHE_SLICE_ROWS + 1, 3 * CACHE_SLICE_ROWS + 17):
         queries = sample_queries(n, seed=n)
-        with (
-            mock.patch.object(loaded.small_session, "run", wraps=loaded.small_session.run) as on_small,
-            mock.patch.object(loaded.session, "run", wraps=loaded.session.run) as on_main,
-        ):
-            got = loaded.run(queries)
-        assert (on_small.called, on_main.called) == (small, not small), n
-        np.testing.assert_array_equal(got, bare.run(None, {"queries": queries})[0])
+        threads: list[tuple[str, int]] = []
+        real = two.session.run
+        # Above SPLIT_ROWS each thread's first slice waits for the other thread's first: two threads ran at once.
+        both = threading.Barrier(2, timeout=30) if n > SPLIT_ROWS else None
+
+        def spy(names: list[str], feeds: dict[str, np.ndarray], real: Any = real, seen: list[Any] = threads,
+                both: threading.Barrier | None = both) -> Any:  # fmt: skip
+            me = threading.current_thread().name
+            first = all(name != me for name, _ in seen)
+            seen.append((me, len(feeds["queries"])))
+            if both is not None and first:
+                both.wait()
+            return real(names, feeds)
+
+        with mock.patch.object(two.session, "run", side_effect=spy):
+            got = two.run(queries)
+        names = {name for name, _ in threads}
+        assert sum(rows for _, rows in threads) == n and max(rows for _, rows in threads) <= CACHE_SLICE_ROWS
+        assert len(names) == (2 if n > SPLIT_ROWS else 1), (n, threads)
+        expected = bare.run(None, {"queries": queries})[0]
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(one.run(queries), expected)
+
+
+def test_slices_are_even_and_a_multiple_of_the_workers() -> None:
+    from mp_rbfn.service.core.sessions import slice_bounds
+
+    assert slice_bounds(600, 2, 256) == [(0, 150), (150, 300), (300, 450), (450, 600)]
+    assert slice_bounds(100, 2, 256) == [(0, 50), (50, 100)]
+    assert slice_bounds(100, 1, 256) == [(0, 100)]
+    assert slice_bounds(0, 2, 256) == []
+    for n, workers, most in ((13_000, 2, 256), (7, 3, 2), (513, 4, 128)):
+        bounds = slice_bounds(n, workers, most)
+        assert bounds[0][0] == 0 and bounds[-1][1] == n and len(bounds) % workers == 0
+        assert all(b == c for (_, b), (c, _) in itertools.pairwise(bounds))
+        sizes = [b - a for a, b in bounds]
+        assert max(sizes) <= most and max(sizes) - min(sizes) <= 1
 
 
 @pytest.mark.parametrize("n", [50, 1000])  # each value checked (small batches) and the one-pass sum (large)

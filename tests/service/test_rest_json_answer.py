@@ -1,5 +1,5 @@
-"""The JSON answer of POST /v1/trajectories on every path a batch can take through a real server: single-threaded
-session (<= SINGLE_THREAD_ROWS), the multi-threaded session on the event loop (<= INLINE_ROWS), on the onnxruntime
+"""The JSON answer of POST /v1/trajectories on every path a batch can take through a real server: one call on the
+event loop (<= SPLIT_ROWS), slices split across threads from the event loop (<= INLINE_ROWS), from the onnxruntime
 thread beside the classifier (larger). Whatever the path, the answer is what the OpenAPI document promises
 (TrajectoriesResponse: its fields, no others), with the shapes of the contract and the numbers of bare
 onnxruntime, the served domain, the classifier and the kinematic check."""
@@ -19,13 +19,13 @@ from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
 from mp_rbfn.service.core.dataplane import INLINE_ROWS
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.kinematics import kinematic_violation
-from mp_rbfn.service.core.sessions import SINGLE_THREAD_ROWS
+from mp_rbfn.service.core.sessions import SPLIT_ROWS
 from mp_rbfn.service.registry import Registry
 from mp_rbfn.service.transports.schemas import TrajectoriesResponse
 
 from .conftest import CLASSIFIER, MODEL, Server, publish_classifier_small, publish_small, sample_queries, start_server
 
-SIZES = (1, 50, SINGLE_THREAD_ROWS, SINGLE_THREAD_ROWS + 1, INLINE_ROWS, INLINE_ROWS + 1)
+SIZES = (1, 50, SPLIT_ROWS, SPLIT_ROWS + 1, INLINE_ROWS, INLINE_ROWS + 1)
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def registry(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def srv(registry: Path) -> Iterator[Server]:
-    server = start_server(registry, "--threads", "2")  # two threads: small batches get the single-threaded session
+    server = start_server(registry, "--threads", "2")  # two threads: batches above SPLIT_ROWS are split
     yield server
     assert server.stop() == 0
 

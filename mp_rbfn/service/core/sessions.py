@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
+import functools
+import itertools
 import logging
 import time
 from collections.abc import Callable
@@ -32,16 +34,16 @@ FEASIBILITY_OUTPUT = "p_feasible"
 # one call grew it by ~2 GB and kept it; 8 192 per call peak at ~+200 MB and cost no measurable time
 # (docs/benchmarks.md, "Memory").
 DEFAULT_CHUNK_QUERIES = 8192
-# Rows of one onnxruntime call of a large batch: the [512, K] latent tensor (4 MB at K = 2048) stays in cache
-# between the graph's element-wise passes; 13 000 queries of the folded 2048-unit graph took 159 ms in slices of
-# 512 against 377 ms in one call on 1 thread (128: 171, 1024: 174, 2048: 269; benchmarks/bench_graph.py).
-CACHE_SLICE_ROWS = 512
-# Batches up to this size run on a second, single-threaded session. A 2-thread call must wait until its second
-# thread gets a core: on these 2 busy cores that made 50-query calls of v2 0.57 ms p50 but 1.6 ms mean (p90 5.7
-# ms), against 0.58 / 0.61 ms (p90 0.72 ms) on one thread, with 0.58 ms of CPU instead of 0.80 (the partner spins
-# while it waits). Quiet, one thread is as fast up to ~50 rows (0.39 against 0.37 ms) and slower beyond (128 rows:
-# 0.96 against 0.78 ms), hence 64.
-SINGLE_THREAD_ROWS = 64
+# Most rows of one onnxruntime call of a large batch: the [256, K] latent tensor (2 MB at K = 2048) stays in the
+# core's cache between the graph's element-wise passes (v3, 13 000 queries on one thread: slices of 256 took
+# 104 ms against 183 ms in one call; benchmarks/bench_graph.py).
+CACHE_SLICE_ROWS = 256
+# Batches of more rows are split across ``workers`` threads, each running its slices on the same one-thread session.
+# One call with two intra-op threads scales ~1.5x from the second thread (its element-wise passes synchronise the
+# threads after every kernel, and the partner spins while it waits for a core); two one-thread calls side by side
+# scale ~2x: v3 on 2 cores, 13 000 queries 46-51 ms against 66 ms, 1 000 queries 4.6-4.9 against 6.5 ms. Below
+# ~100 rows the hand-over to the second thread (~0.15 ms) costs more than it saves (64 rows: 0.43 against 0.41 ms).
+SPLIT_ROWS = 64
 
 
 def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
@@ -56,6 +58,49 @@ def make_session(onnx_bytes: bytes, intra_op_threads: int) -> Any:
     # calls burnt ~2.5 ms of CPU per 50-query call (a core taken from the event loop and the other session).
     options.add_session_config_entry("session.force_spinning_stop", "1")
     return ort.InferenceSession(onnx_bytes, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def slice_bounds(n: int, workers: int, most_rows: int) -> list[tuple[int, int]]:
+    """[start, stop) of equal slices of n rows, at most ``most_rows`` each, their count a multiple of ``workers``
+    (so that each worker gets the same rows: 600 rows on 2 workers in slices of at most 256 are 4 x 150, not
+    256, 256 and 88)."""
+    count = max(1, workers * -(-n // (workers * most_rows)))
+    edges = [round(n * i / count) for i in range(count + 1)]
+    return [(a, b) for a, b in itertools.pairwise(edges) if b > a]
+
+
+@functools.cache
+def _helper_threads(count: int) -> cf.ThreadPoolExecutor:
+    """The process's threads that run other threads' slices (one pool per worker count)."""
+    return cf.ThreadPoolExecutor(max_workers=count, thread_name_prefix="ort-slice")
+
+
+def run_in_slices(session: Any, output: str, queries: np.ndarray, answer_shape: tuple[int, ...], workers: int = 1,
+                  most_rows: int = CACHE_SLICE_ROWS) -> np.ndarray:  # fmt: skip
+    """``session`` (one intra-op thread) over ``queries`` [N, 5] -> float32 [N, *answer_shape], in slices of at most
+    ``most_rows`` and ``CACHE_SLICE_ROWS`` rows written into one output array; above ``SPLIT_ROWS`` rows by
+    ``workers`` threads, each taking the next slice when it is free (the calling thread is one of them)."""
+    n = len(queries)
+    bounds = slice_bounds(n, workers if n > SPLIT_ROWS else 1, min(most_rows, CACHE_SLICE_ROWS))
+    if len(bounds) <= 1:
+        whole: np.ndarray = session.run([output], {INPUT_NAME: queries})[0]
+        return whole
+    result = np.empty((n, *answer_shape), dtype=np.float32)
+    todo = iter(bounds)  # shared by the workers; next() on it holds the GIL
+
+    def work() -> None:
+        for start, stop in todo:
+            result[start:stop] = session.run([output], {INPUT_NAME: queries[start:stop]})[0]
+
+    pool = _helper_threads(workers - 1) if workers > 1 else None
+    helpers = [pool.submit(work) for _ in range(min(workers, len(bounds)) - 1)] if pool is not None else []
+    try:
+        work()
+    finally:
+        for helper in helpers:  # one still queued behind another request's slices has nothing left to do
+            if not helper.cancel():
+                helper.result()
+    return result
 
 
 def _shrink_options() -> Any:
@@ -75,23 +120,22 @@ class LoadedModel:
     name: str
     version: int
     manifest: dict[str, Any]
-    session: Any
+    session: Any  # one intra-op thread: every batch runs on it, large ones from several threads at once
     domain: InputDomain
     batcher: DynamicBatcher | None = field(default=None, repr=False)
     kind: str = TRAJECTORIES
     threshold: float | None = None  # feasibility classifiers: p_feasible >= threshold is "feasible"
     chunk_queries: int = DEFAULT_CHUNK_QUERIES  # most rows of one onnxruntime call (larger batches are split)
-    # One intra-op thread, for batches of at most SINGLE_THREAD_ROWS; None when ``session`` has one thread itself.
-    small_session: Any = field(default=None, repr=False)
+    workers: int = 1  # threads a batch of more than SPLIT_ROWS queries is split across
 
     @staticmethod
-    def load(published: ModelVersion, intra_op_threads: int, chunk_queries: int = DEFAULT_CHUNK_QUERIES) -> LoadedModel:
+    def load(published: ModelVersion, threads: int, chunk_queries: int = DEFAULT_CHUNK_QUERIES) -> LoadedModel:
         """Build the session and run one query through it: a graph that cannot answer is not served."""
         kind = str(published.manifest.get("kind", TRAJECTORIES))
         if kind not in (TRAJECTORIES, FEASIBILITY):
             raise ValueError(f"manifest kind {kind!r} is neither {TRAJECTORIES!r} nor {FEASIBILITY!r}")
         output = OUTPUT_NAME if kind == TRAJECTORIES else FEASIBILITY_OUTPUT
-        session = make_session(published.onnx_bytes, intra_op_threads)
+        session = make_session(published.onnx_bytes, 1)
         names = ([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()])
         if names != ([INPUT_NAME], [output]):
             raise ValueError(f"graph I/O is {names}, expected ([{INPUT_NAME!r}], [{output!r}])")
@@ -106,40 +150,20 @@ class LoadedModel:
                 raise ValueError(f"a feasibility classifier's manifest needs a threshold in [0, 1], got {threshold!r}")
             threshold = float(threshold)
         domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
-        small = None
-        if intra_op_threads > 1:
-            small = make_session(published.onnx_bytes, 1)
-            if not np.array_equal(small.run([output], {INPUT_NAME: _WARMUP_QUERY})[0], out):
-                # an answer must not depend on the batch size: this graph's kernels split work differently per
-                # thread count, so every batch goes to the multi-threaded session
-                log.warning("%s/%d: one thread answers differently; no single-threaded session",
-                            published.name, published.version)  # fmt: skip
-                small = None
         return LoadedModel(published.name, published.version, published.manifest, session, domain, None, kind,
-                           threshold, chunk_queries, small)  # fmt: skip
+                           threshold, chunk_queries, threads)  # fmt: skip
 
     def run(self, queries: np.ndarray) -> np.ndarray:
         """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.
-        Small batches (``SINGLE_THREAD_ROWS``) go to the single-threaded session.
 
-        Larger batches run in slices of at most ``chunk_queries`` and ``CACHE_SLICE_ROWS`` rows written into one
-        output array: onnxruntime's working memory is that of one slice (``shrink_arena`` hands it back once large
-        requests stop), and its latent tensor stays in cache."""
+        Batches of more than ``CACHE_SLICE_ROWS`` (or ``chunk_queries``) rows run in slices written into one output
+        array: onnxruntime's working memory is that of one slice (``shrink_arena`` hands it back once large requests
+        stop) and its latent tensor stays in cache. Batches of more than ``SPLIT_ROWS`` rows have their slices shared
+        by ``workers`` threads (this one and helpers). Every row's answer is the same whichever slice and thread it
+        ran in: one session, one intra-op thread."""
         output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
-        n, step = len(queries), min(self.chunk_queries, CACHE_SLICE_ROWS)
-        if n <= SINGLE_THREAD_ROWS and self.small_session is not None:
-            small: np.ndarray = self.small_session.run([output], {INPUT_NAME: queries})[0]
-            return small
-        if n <= step:
-            out: np.ndarray = self.session.run([output], {INPUT_NAME: queries})[0]
-            return out
-        first = self.session.run([output], {INPUT_NAME: queries[:step]})[0]
-        result = np.empty((n, *first.shape[1:]), dtype=first.dtype)
-        result[:step] = first
-        del first
-        for start in range(step, n, step):
-            result[start : start + step] = self.session.run([output], {INPUT_NAME: queries[start : start + step]})[0]
-        return result
+        answer_shape = (N_NODES, len(STATE_ORDER)) if self.kind == TRAJECTORIES else ()
+        return run_in_slices(self.session, output, queries, answer_shape, self.workers, self.chunk_queries)
 
     def shrink_arena(self) -> None:
         """Hand the free chunks of onnxruntime's CPU arena back (one warm-up query run with arena shrinkage).

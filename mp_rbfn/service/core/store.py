@@ -51,13 +51,13 @@ class ModelStore:
     def __init__(
         self,
         models_dir: Path,
-        intra_op_threads: int,
+        threads: int,
         metrics: Metrics,
         chunk_queries: int = DEFAULT_CHUNK_QUERIES,
         max_loaded: int = 2,
     ) -> None:
         self.registry = Registry(models_dir)
-        self.intra_op_threads = intra_op_threads
+        self.threads = threads  # a batch's workers (LoadedModel.workers)
         self.chunk_queries = chunk_queries
         self.max_loaded = max_loaded  # loaded versions per model besides its default
         self._available: dict[str, list[int]] = {}  # published versions that load (or were not tried), ascending
@@ -252,7 +252,7 @@ class ModelStore:
             return False  # failed before and unchanged since: don't retry every poll
         try:
             published = self.registry.load(name, version)
-            model = LoadedModel.load(published, self.intra_op_threads, self.chunk_queries)
+            model = LoadedModel.load(published, self.threads, self.chunk_queries)
         except CorruptModelError as exc:
             return self._load_failed(name, version, stamps, str(exc))
         except Exception as exc:  # onnxruntime rejects the graph, warm-up fails, ...: never take the server down
