@@ -22,7 +22,7 @@ from mp_rbfn.service.core.dataplane import InferenceCore
 from mp_rbfn.service.core.memory import bound_heap
 from mp_rbfn.service.settings import ServeSettings
 from mp_rbfn.service.transports.auth import BearerAuth
-from mp_rbfn.service.transports.http_limits import RequestLimits, limited_h11
+from mp_rbfn.service.transports.http_limits import RequestLimits, limited_http
 from mp_rbfn.service.transports.rest import BodyLimit, create_app
 
 log = logging.getLogger(__name__)
@@ -73,7 +73,8 @@ async def run(settings: ServeSettings) -> int:
     config = uvicorn.Config(
         app, lifespan="off", access_log=False, log_config=None,
         timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None,
-        http=limited_h11(settings.max_connections, settings.header_timeout_s, settings.idle_timeout_s),
+        http=limited_http(settings.http_parser, settings.max_connections, settings.header_timeout_s,
+                          settings.idle_timeout_s),
         ssl_certfile=settings.tls_cert, ssl_keyfile=settings.tls_key,
     )  # fmt: skip
     http = _Uvicorn(config)
@@ -88,6 +89,8 @@ async def run(settings: ServeSettings) -> int:
     http_port = sock.getsockname()[1]
     scheme = "https" if settings.tls else "http"
     log.info("serving REST on %s://%s:%d and gRPC on %s:%d", scheme, settings.host, http_port, settings.host, grpc_port)
+    log.info("event loop %s, HTTP parser %s, %d threads a batch", type(loop).__module__.split(".")[0],
+             settings.http_parser, settings.threads)  # fmt: skip
     _log_access(settings)
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait({http_task, stopper}, return_when=asyncio.FIRST_COMPLETED)
@@ -115,4 +118,8 @@ def _log_access(settings: ServeSettings) -> None:
 def main(settings: ServeSettings) -> int:
     logging.getLogger().setLevel(settings.log_level.upper())
     bound_heap()  # large request buffers go back to the system when freed (core/memory.py)
+    if settings.event_loop == "uvloop":
+        import uvloop
+
+        return uvloop.run(run(settings))
     return asyncio.run(run(settings))

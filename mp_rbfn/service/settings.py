@@ -97,6 +97,11 @@ class ServeSettings(BaseSettings):
         False, description="start even if the models directory is missing (not ready until a model appears)"
     )
     log_level: str = Field("info", pattern="^(debug|info|warning|error)$", description="log level")
+    # uvloop and httptools (both C) against asyncio and h11, side by side: 50-trajectory JSON requests 0.91-0.95x
+    # the p50, 0.89x the server's CPU (docs/benchmarks.md, "REST JSON, 50 trajectories: third pass"); the
+    # pure-Python pair stays selectable (the connection limits work with both).
+    event_loop: str = Field("uvloop", pattern="^(uvloop|asyncio)$", description="the event loop: uvloop or asyncio")
+    http_parser: str = Field("httptools", pattern="^(httptools|h11)$", description="REST's HTTP/1.1 parser")
 
     @model_validator(mode="after")
     def _distinct_ports(self) -> ServeSettings:

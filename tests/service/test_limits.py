@@ -236,10 +236,15 @@ def test_large_json_bodies_parse_as_small_ones(server: Server) -> None:
 TIMEOUT_S = 1.0
 
 
-@pytest.fixture(scope="module")
-def limited(models_dir: Path) -> Iterator[Server]:
+# The C pair (the default) and the pure-Python pair: the limits are the same whichever parser reads the requests.
+STACKS = {"httptools": ("--http-parser", "httptools", "--event-loop", "uvloop"),
+          "h11": ("--http-parser", "h11", "--event-loop", "asyncio")}  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=sorted(STACKS))
+def limited(models_dir: Path, request: pytest.FixtureRequest) -> Iterator[Server]:
     flags = ("--header-timeout-s", str(TIMEOUT_S), "--body-timeout-s", str(TIMEOUT_S),
-             "--idle-timeout-s", str(TIMEOUT_S), "--max-concurrent-requests", "1")  # fmt: skip
+             "--idle-timeout-s", str(TIMEOUT_S), "--max-concurrent-requests", "1", *STACKS[request.param])  # fmt: skip
     with start_server(models_dir, *flags) as srv:
         yield srv
 
@@ -446,8 +451,9 @@ def test_grpc_connection_cap(models_dir: Path) -> None:
         held[0].close()
 
 
-def test_connection_limit(models_dir: Path) -> None:
-    with start_server(models_dir, "--max-connections", "4") as srv:
+@pytest.mark.parametrize("stack", sorted(STACKS))
+def test_connection_limit(models_dir: Path, stack: str) -> None:
+    with start_server(models_dir, "--max-connections", "4", *STACKS[stack]) as srv:
         held = [_connect(srv) for _ in range(4)]
         try:
             time.sleep(0.2)

@@ -2,10 +2,10 @@
 server's sockets, file descriptors or workers by being slow, idle or many (issue 13: 3 000 idle sockets stayed
 open for good, slow headers and bodies were held ~50 s, the process reached 19 992 of 20 000 descriptors).
 
-- ``limited_h11``: uvicorn's h11 protocol with a cap on open connections (one more is answered 503 and closed)
-  and a header timeout (a connection that opens, or starts a request, and does not complete its headers
-  within ``header_timeout_s`` gets 408 and is closed); idle keep-alive connections close after
-  ``idle_timeout_s`` (uvicorn's keep-alive timer);
+- ``limited_http``: uvicorn's HTTP protocol (httptools' C parser, or the pure-Python h11) with a cap on open
+  connections (one more is answered 503 and closed) and a header timeout (a connection that opens, or starts a
+  request, and does not complete its headers within ``header_timeout_s`` gets 408 and is closed); idle keep-alive
+  connections close after ``idle_timeout_s`` (uvicorn's keep-alive timer);
 - ``RequestLimits``: an ASGI wrapper that answers 503 beyond ``max_concurrent`` requests in flight (health
   probes exempt: an orchestrator must see a busy server as alive) and 408 when a body does not arrive
   within ``body_timeout_s`` of its first read.
@@ -39,23 +39,38 @@ def _raw_response(status: int, reason: str, error: str, extra: bytes = b"") -> b
     )
 
 
-def limited_h11(max_connections: int, header_timeout_s: float, idle_timeout_s: float) -> type[H11Protocol]:
-    """An ``H11Protocol`` class with these limits, for ``uvicorn.Config(http=...)``."""
+def http_protocol(parser: str) -> type[Any]:
+    """uvicorn's protocol class of ``parser``: "httptools" (C; ~0.2 ms less server CPU per small request here,
+    docs/benchmarks.md) or "h11" (pure Python)."""
+    if parser == "h11":
+        return H11Protocol
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    return HttpToolsProtocol
+
+
+def limited_http(
+    parser: str, max_connections: int, header_timeout_s: float, idle_timeout_s: float
+) -> type[asyncio.Protocol]:
+    """uvicorn's protocol class of ``parser`` with these limits, for ``uvicorn.Config(http=...)``. Both protocols
+    keep their connections in ``self.connections``, the request in flight in ``self.cycle`` (a new cycle once a
+    request's headers are parsed) and the keep-alive timeout in ``self.timeout_keep_alive``."""
+    base = http_protocol(parser)
     busy = _raw_response(
         503, "Service Unavailable", f"too many open connections (limit {max_connections}); retry shortly",
         b"retry-after: 1\r\n",
     )  # fmt: skip
     late = _raw_response(408, "Request Timeout", f"the request headers did not arrive within {header_timeout_s:g} s")
 
-    class LimitedH11Protocol(H11Protocol):
+    class LimitedProtocol(base):  # type: ignore[valid-type, misc]
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
-            self.timeout_keep_alive = idle_timeout_s  # type: ignore[assignment]  # uvicorn's is whole seconds
+            self.timeout_keep_alive = idle_timeout_s  # uvicorn's is whole seconds
             self._header_timer: asyncio.TimerHandle | None = None
             self._armed_cycle: object = None
             self._refused = False
 
-        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        def connection_made(self, transport: asyncio.Transport) -> None:
             if len(self.connections) >= max_connections:
                 log.warning("refused a REST connection: %d open (limit %d)", len(self.connections), max_connections)
                 # Answer, half-close and read what the client sends until it closes (at most a second): closing with
@@ -99,7 +114,8 @@ def limited_h11(max_connections: int, header_timeout_s: float, idle_timeout_s: f
                 self.transport.write(late)
                 self.transport.close()
 
-    return LimitedH11Protocol
+    LimitedProtocol.__name__ = LimitedProtocol.__qualname__ = f"Limited{base.__name__}"
+    return LimitedProtocol
 
 
 class RequestLimits:
