@@ -9,9 +9,11 @@ at full occupancy (the CPU-time rate times the workers, i.e. no waiting for a bu
 - ``--preset continuous``: 2 % of the continuous preset's tasks from 6 to 28 m/s (a seeded even sample: the
   preset's task order is shuffled), the speeds that hold most of its MPs; the target is issue 11's 1 M feasible
   MPs in <= 3 h;
-- ``--quick``: one task at v0 4 m/s.
+- ``--quick``: one task at v0 4 m/s;
+- ``--jit``: the slice twice, plain and with ``generate(jit=True)`` (each worker compiles its OCP with gcc first),
+  one after the other: both rates, the ratio, and whether the two datasets are the same (content hash).
 
-    .venv/bin/python benchmarks/bench_generate.py [--quick] [--preset continuous] [--workers 2] [--write-docs]
+    .venv/bin/python benchmarks/bench_generate.py [--quick] [--preset continuous] [--workers 2] [--jit] [--write-docs]
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import common
 
@@ -71,6 +74,7 @@ class Throughput:
         return self.feasible_per_cpu_s * self.workers
 
     target_mps: float = GRID_FEASIBLE_MPS  # the MPs whose generation time is projected
+    content_hash: str = ""  # the dataset's (equal for equal datasets)
 
     @property
     def dedicated_grid_hours(self) -> float:
@@ -90,12 +94,14 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def measure_throughput(settings: GeneratorSettings, workers: int, target_mps: float = GRID_FEASIBLE_MPS) -> Throughput:
+def measure_throughput(
+    settings: GeneratorSettings, workers: int, target_mps: float = GRID_FEASIBLE_MPS, jit: bool = False
+) -> Throughput:
     """One generation run; the worker processes' CPU time is read from RUSAGE_CHILDREN after the pool exits."""
     load_before = os.getloadavg()
     cpu0 = _children_cpu_s()
     with tempfile.TemporaryDirectory(prefix="bench-ocp-") as tmp:
-        summary: RunSummary = generate(Path(tmp) / "dataset", settings, workers=workers)
+        summary: RunSummary = generate(Path(tmp) / "dataset", settings, workers=workers, jit=jit)
     worker_cpu = _children_cpu_s() - cpu0
     c = summary.counts
     return Throughput(
@@ -111,6 +117,7 @@ def measure_throughput(settings: GeneratorSettings, workers: int, target_mps: fl
         load_before=load_before,
         load_after=os.getloadavg(),
         target_mps=target_mps,
+        content_hash=summary.content_hash,
     )
 
 
@@ -126,6 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--preset", choices=("paper", "continuous"), default="paper",
                    help="paper: a grid slice, projected to the whole grid; continuous: 2 %% of the continuous "
                    "preset's tasks at 6-28 m/s, projected to 1 M MPs")  # fmt: skip
+    p.add_argument("--jit", action="store_true", help="also run the slice with jit=True and compare (side by side)")
     args = p.parse_args(argv)
     continuous = args.preset == "continuous" and not args.quick
     settings = QUICK_SLICE if args.quick else CONTINUOUS_SLICE if continuous else FULL_SLICE
@@ -133,6 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     what = "1 M continuous MPs" if continuous else f"whole grid ({GRID_FEASIBLE_MPS / 1e6:.1f} M feasible MPs)"
     common.log(f"generating {len(settings.tasks())} tasks with {args.workers} workers ...")
     tp = measure_throughput(settings, args.workers, target)
+    if args.jit:
+        return jit_report(args, argv, settings, tp, target, what)
     s = settings
     lines = common.header(argv, args.quick, ["casadi"])
     lines += [
@@ -179,6 +189,51 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"(estimate {tp.dedicated_grid_hours:.1f} h).",
     ]
     return common.finish(args, "bench_generate", lines)
+
+
+def jit_report(args: Any, argv: list[str], settings: GeneratorSettings, plain: Throughput, target: float,
+               what: str) -> int:  # fmt: skip
+    """The slice again with jit=True, after a timed build of one compiled OCP here (each worker pays as much once,
+    in parallel, inside the jit run's wall time)."""
+    import time
+
+    from mp_rbfn.training.ocp import JerkOptimalOcp
+
+    common.log("compiling one OCP here (its build time) ...")
+    start = time.perf_counter()
+    JerkOptimalOcp(settings.solver, max_iter=settings.max_iter, jit=True)
+    compile_s = time.perf_counter() - start
+    common.log(f"generating {len(settings.tasks())} tasks with {args.workers} compiled workers ...")
+    jit = measure_throughput(settings, args.workers, target, jit=True)
+    steady = jit.feasible / max(jit.wall_s - compile_s, 1e-9)  # the rate once the workers have compiled
+    lines = common.header(argv, args.quick, ["casadi"])
+    lines += [
+        f"Preset {settings.preset}, slice v0 {span(settings.v0_range)} m/s, delta0 {span(settings.delta0_range)} rad, "
+        f"fraction {settings.fraction:g} ({plain.tasks} tasks, solver {settings.solver}, max_iter "
+        f"{settings.max_iter}), {args.workers} worker processes; plain first, then jit (gcc -O2; one compilation "
+        f"timed here: {compile_s:.1f} s).",
+        "",
+    ]
+    rows: list[list[object]] = [
+        ["feasible MPs", plain.feasible, jit.feasible, ""],
+        ["wall time [s]", f"{plain.wall_s:.1f}", f"{jit.wall_s:.1f} (compilation included)",
+         f"{jit.wall_s / plain.wall_s:.2f}x"],
+        ["mean solver time per attempted solve [ms]", common.fmt(1e3 * plain.solve_s / max(plain.attempted, 1)),
+         common.fmt(1e3 * jit.solve_s / max(jit.attempted, 1)),
+         f"{(jit.solve_s / max(jit.attempted, 1)) / (plain.solve_s / max(plain.attempted, 1)):.2f}x"],
+        ["feasible MPs per second", common.fmt(plain.feasible_per_s, 1),
+         f"{common.fmt(jit.feasible_per_s, 1)} ({common.fmt(steady, 1)} once compiled)",
+         f"{jit.feasible_per_s / plain.feasible_per_s:.2f}x ({steady / plain.feasible_per_s:.2f}x)"],
+        [f"projected {what} [h]", common.fmt(plain.grid_hours, 2), common.fmt(target / steady / 3600.0, 2), ""],
+        ["worker CPU time [s]", f"{plain.worker_cpu_s:.1f}", f"{jit.worker_cpu_s:.1f}", ""],
+        ["load average (1 min) before / after", f"{plain.load_before[0]:.2f} / {plain.load_after[0]:.2f}",
+         f"{jit.load_before[0]:.2f} / {jit.load_after[0]:.2f}", ""],
+    ]  # fmt: skip
+    lines += common.table(["figure", "plain", "jit", "jit / plain"], rows)
+    same = plain.content_hash == jit.content_hash
+    lines += ["", f"The same dataset (content hash): {'yes' if same else '**no**'} ({plain.content_hash[:16]})."]
+    common.finish(args, "bench_generate_jit", lines)
+    return 0 if same else 1
 
 
 if __name__ == "__main__":

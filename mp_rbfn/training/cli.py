@@ -96,6 +96,12 @@ def _register_data_commands(sub: Any) -> None:
         metavar="ADDRESS",
         help="a Dask scheduler (tcp://host:8786) to run the tasks on instead of local workers",
     )
+    run.add_argument(
+        "--jit",
+        action="store_true",
+        help="each worker compiles the OCP with the system C compiler (gcc) before its first task: the same "
+        "dataset (same content hash) at ~0.7x the time per solve, for ~17 s of compilation per worker",
+    )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(handler=run_generate)
 
@@ -235,9 +241,8 @@ def run_generate(args: argparse.Namespace) -> int:
             print(f"generate: {finished}/{n_tasks} tasks, {counts.feasible} feasible, {counts.infeasible} "
                   f"infeasible, {rate:.0f} MP/s", flush=True)  # fmt: skip
 
-    summary = generate(
-        args.out, settings, workers=args.workers, scheduler=args.scheduler, max_count=args.max_count, progress=progress
-    )
+    summary = generate(args.out, settings, workers=args.workers, scheduler=args.scheduler, max_count=args.max_count,
+                       progress=progress, jit=args.jit)  # fmt: skip
     bar.close()
     c = summary.counts
     print(f"tasks: {summary.tasks_total} ({summary.tasks_done_before} already done, {summary.tasks_run} run now)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import pytest
 from mp_rbfn.kernel.contract import initial_state_admissible
 from mp_rbfn.training.dataset.format import GenerationError, dataset_hash, load_dataset
 from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+from mp_rbfn.training.ocp import JIT_COMPILER
 
 TINY = GeneratorSettings(v0_range=(4.0, 5.0), delta0_range=(0.0, 0.1), thetaf_range=(0.0, 0.16))
 
@@ -71,6 +73,20 @@ def test_interrupted_run_resumes_to_the_same_dataset(tmp_path: Path, reference: 
 def test_two_local_workers_give_the_same_dataset(tmp_path: Path, reference: Path) -> None:
     summary = generate(tmp_path, TINY, workers=2)
     assert summary.content_hash == dataset_hash(reference)
+
+
+@pytest.mark.skipif(shutil.which(JIT_COMPILER) is None, reason=f"no {JIT_COMPILER}: --jit needs a C compiler")
+def test_a_jit_compiled_worker_gives_the_same_dataset(tmp_path: Path, reference: Path) -> None:
+    """``mp-rbfn generate --jit``: the worker compiles its OCP (~17 s) and writes the very same dataset, so the
+    content hash (the dataset's identity) does not depend on it."""
+    cmd = [sys.executable, "-m", "mp_rbfn.cli", "generate", "--out", str(tmp_path), "--workers", "1", "--no-progress",
+           "--jit", "--v0", "4", "5", "--delta0", "0", "0.1", "--thetaf", "0", "0.16"]  # fmt: skip
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=600)
+    assert dataset_hash(tmp_path) == dataset_hash(reference)
+    assert (
+        json.loads((tmp_path / "manifest.json").read_text())["settings"]
+        == json.loads((reference / "manifest.json").read_text())["settings"]
+    )
 
 
 def test_dask_local_cluster_gives_the_same_dataset(tmp_path: Path, reference: Path) -> None:

@@ -231,8 +231,9 @@ class Task:
 # ----------------------------------------------------------------------------------------------
 # Worker side
 # ----------------------------------------------------------------------------------------------
-def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
-    """Solve one task; returns (shard name, .npz bytes, counts). Runs in a worker."""
+def run_task(task: Task, jit: bool = False) -> tuple[str, bytes, dict[str, float]]:
+    """Solve one task; returns (shard name, .npz bytes, counts). Runs in a worker. ``jit``: the worker's OCP is
+    compiled with the system C compiler first (the same solutions, faster; not part of the dataset's identity)."""
     from mp_rbfn.training.dataset.floodfill import flood_fill
     from mp_rbfn.training.ocp import cached_ocp
 
@@ -242,7 +243,7 @@ def run_task(task: Task) -> tuple[str, bytes, dict[str, float]]:
     in_theta = (grid.thetaf >= settings.thetaf_range[0] - 1e-9) & (grid.thetaf <= settings.thetaf_range[1] + 1e-9)
     grid.candidate[:, :, ~in_theta] = False
     grid.admissible[:, :, ~in_theta] = False
-    result, attempted = flood_fill(cached_ocp(settings.solver, settings.max_iter), grid)
+    result, attempted = flood_fill(cached_ocp(settings.solver, settings.max_iter, jit), grid)
     n_feas = len(result.feasible_queries)
     arrays: dict[str, np.ndarray] = {
         "queries": _stack(result.feasible_queries, (5,)).astype(np.float32),
@@ -391,8 +392,10 @@ def generate(
     scheduler: str | None = None,
     max_count: int | None = None,
     progress: Callable[[int, TaskCounts], None] | None = None,
+    jit: bool = False,
 ) -> RunSummary:
-    """Run (or resume) a generation; ``progress(tasks_finished, counts)`` is called after each task."""
+    """Run (or resume) a generation; ``progress(tasks_finished, counts)`` is called after each task. ``jit``: each
+    worker compiles its OCP with the system C compiler before its first task (``JerkOptimalOcp(jit=True)``)."""
     settings.validate()
     if workers < 1:
         raise GenerationError(f"workers must be >= 1, got {workers}")
@@ -400,7 +403,7 @@ def generate(
     tasks = settings.tasks()
     out_dir.mkdir(parents=True, exist_ok=True)
     with _exclusive(out_dir):
-        return _generate_locked(out_dir, settings, tasks, workers, scheduler, max_count, progress)
+        return _generate_locked(out_dir, settings, tasks, workers, scheduler, max_count, progress, jit)
 
 
 def _generate_locked(
@@ -411,6 +414,7 @@ def _generate_locked(
     scheduler: str | None,
     max_count: int | None,
     progress: Callable[[int, TaskCounts], None] | None,
+    jit: bool = False,
 ) -> RunSummary:
     done = prepare_out_dir(out_dir, settings)
     pending = [t for t in tasks if t.name not in done]
@@ -425,7 +429,7 @@ def _generate_locked(
     if pending and (max_count is None or counts.feasible < max_count):
         with make_executor(workers, scheduler) as (executor, slots):
             for name, payload, task_counts in _run_bounded(
-                executor, pending, 2 * slots, lambda: max_count is not None and counts.feasible >= max_count
+                executor, pending, 2 * slots, lambda: max_count is not None and counts.feasible >= max_count, jit
             ):
                 tc = TaskCounts(**task_counts)  # type: ignore[arg-type]
                 write_shard(out_dir, name, payload, tc)
@@ -444,14 +448,14 @@ def _generate_locked(
 
 
 def _run_bounded(
-    executor: cf.Executor, tasks: list[Task], in_flight: int, stop: Callable[[], bool]
+    executor: cf.Executor, tasks: list[Task], in_flight: int, stop: Callable[[], bool], jit: bool = False
 ) -> Iterator[tuple[str, bytes, dict[str, float]]]:
     """Submit tasks keeping at most ``in_flight`` outstanding; stop submitting once ``stop()``."""
     queue = list(reversed(tasks))
     running: set[cf.Future[tuple[str, bytes, dict[str, float]]]] = set()
     while queue or running:
         while queue and len(running) < in_flight and not stop():
-            running.add(executor.submit(run_task, queue.pop()))
+            running.add(executor.submit(run_task, queue.pop(), jit))
         if not running:
             break
         done, running = cf.wait(running, return_when=cf.FIRST_COMPLETED)
