@@ -133,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--preset", choices=("paper", "continuous"), default="paper",
                    help="paper: a grid slice, projected to the whole grid; continuous: 2 %% of the continuous "
                    "preset's tasks at 6-28 m/s, projected to 1 M MPs")  # fmt: skip
-    p.add_argument("--jit", action="store_true", help="also run the slice with jit=True and compare (side by side)")
+    p.add_argument("--jit", action="store_true", help="also run the slice with jit=True (one run after the other)")
     args = p.parse_args(argv)
     continuous = args.preset == "continuous" and not args.quick
     settings = QUICK_SLICE if args.quick else CONTINUOUS_SLICE if continuous else FULL_SLICE

@@ -38,7 +38,7 @@ def _served_version() -> int:
 
 
 MODEL_VERSION = _served_version()
-SERVER_THREADS = 2  # onnxruntime intra-op threads of the servers and of the in-process baselines
+SERVER_THREADS = 2  # --threads of the servers, and the threads of the in-process baselines
 
 
 def log(msg: str) -> None:
@@ -236,15 +236,15 @@ def torch_model(weights: Path | None = None, latent: int | None = None) -> tuple
 
 
 def bare_session(threads: int = SERVER_THREADS) -> Callable[[np.ndarray], np.ndarray]:
-    """The served model in this process, with the server's own session options: queries -> trajectories."""
-    from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME
-    from mp_rbfn.service.core.sessions import make_session
+    """The served model in this process, run as the server runs it (a one-thread session, its slices shared by
+    ``threads`` threads: ``run_in_slices``): queries -> trajectories."""
+    from mp_rbfn.kernel.contract import N_NODES, OUTPUT_NAME, STATE_ORDER
+    from mp_rbfn.service.core.sessions import make_session, run_in_slices
 
-    session = make_session(onnx_bytes(), threads)
+    session = make_session(onnx_bytes(), 1)
 
     def run(q: np.ndarray) -> np.ndarray:
-        out: np.ndarray = session.run([OUTPUT_NAME], {INPUT_NAME: q})[0]
-        return out
+        return run_in_slices(session, OUTPUT_NAME, q, (N_NODES, len(STATE_ORDER)), threads)
 
     return run
 

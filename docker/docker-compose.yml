@@ -29,7 +29,7 @@ x-server: &server
     # All of the container's interfaces (the server's own default is loopback); the ports below publish on the
     # host's loopback only. To publish wider, set a bearer token (MPRBFN_AUTH_TOKEN) and, ideally, TLS.
     MPRBFN_HOST: 0.0.0.0
-    # onnxruntime threads: the CPU limit below (the default, os.cpu_count(), sees the host's cores).
+    # threads a large batch is split across: the CPU limit below (the default, os.cpu_count(), sees the host's cores).
     MPRBFN_THREADS: "2"
   volumes:
     - models:/srv/models:ro

@@ -71,7 +71,7 @@ async def run(settings: ServeSettings) -> int:
     app = RequestLimits(app, settings.max_concurrent_requests, settings.body_timeout_s)
     sock = _listen(settings.host, settings.http_port)
     config = uvicorn.Config(
-        app, lifespan="off", access_log=False, log_config=None,
+        app, lifespan="off", access_log=False, log_config=None, ws="none",  # no WebSocket upgrade past the limits
         timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None,
         http=limited_http(settings.http_parser, settings.max_connections, settings.header_timeout_s,
                           settings.idle_timeout_s),

@@ -59,7 +59,7 @@ class ServeSettings(BaseSettings):
     # per MB here, ~85 ms for the 62.9 MB answer of 100 000 queries): health waits meanwhile. 8 192 queries are
     # ~5.2 MB, a ~7 ms copy; gRPC health p99 during answers of the cap was >= the 50 ms target in 8 of 18 rounds
     # with 16 384 (~14 ms), in 2 of 17 with 8 192, on the shared 2 cores (docs/benchmarks.md, "Load and memory").
-    # The same as --chunk-queries' default: one answer is one onnxruntime chunk.
+    # The same as --chunk-queries' default.
     grpc_max_answer_queries: int = Field(
         GRPC_MAX_ANSWER_QUERIES, ge=1,
         description="most queries (trajectories) one gRPC answer message carries: Predict, PredictGrid (the grid's "
@@ -73,8 +73,9 @@ class ServeSettings(BaseSettings):
     shutdown_grace_s: float = Field(30.0, ge=0.0, description="time in-flight requests get after SIGTERM")
     # Memory and load: the limits a hostile or unlucky client would otherwise exhaust (docs/benchmarks.md, "Memory").
     chunk_queries: int = Field(
-        8192, ge=1, description="most queries per onnxruntime call: larger batches run in chunks (bounds memory)"
-    )
+        8192, ge=1, description="most queries per onnxruntime call (at most 256 in any case: batches run in "
+        "cache-sized slices, which bounds memory)",
+    )  # fmt: skip
     max_loaded_versions: int = Field(
         2, ge=0, description="versions of a model kept loaded besides its default (the most recently used); "
         "others load when pinned, evicting the least recently used; 0: pinning another version is refused",

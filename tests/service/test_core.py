@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import time
 from pathlib import Path
 from typing import Any
 
@@ -134,18 +135,20 @@ def test_large_batches_are_split_across_threads_with_the_same_answers(registry: 
     import threading
     from unittest import mock
 
-    from mp_rbfn.service.core.sessions import CACHE_SLICE_ROWS, SPLIT_ROWS, LoadedModel
+    from mp_rbfn.service.core.sessions import CACHE_SLICE_ROWS, SPLIT_ROWS, LoadedModel, split_threads
     from mp_rbfn.service.registry import Registry
 
     published = Registry(registry).load(MODEL, 2)
     two, one = LoadedModel.load(published, threads=2), LoadedModel.load(published, threads=1)
     bare = ort.InferenceSession(published.onnx_bytes)
-    for n in (1, SPLIT_ROWS, SPLIT_ROWS + 1, CACHE_SLICE_ROWS + 1, 3 * CACHE_SLICE_ROWS + 17):
+    for n in (1, SPLIT_ROWS, 2 * SPLIT_ROWS - 1, 2 * SPLIT_ROWS, CACHE_SLICE_ROWS + 1, 3 * CACHE_SLICE_ROWS + 17):
+        split = split_threads(n, 2) == 2
+        assert split == (n >= 2 * SPLIT_ROWS)
         queries = sample_queries(n, seed=n)
         threads: list[tuple[str, int]] = []
         real = two.session.run
-        # Above SPLIT_ROWS each thread's first slice waits for the other thread's first: two threads ran at once.
-        both = threading.Barrier(2, timeout=30) if n > SPLIT_ROWS else None
+        # Split, each thread's first slice waits for the other thread's first: two threads ran at once.
+        both = threading.Barrier(2, timeout=30) if split else None
 
         def spy(names: list[str], feeds: dict[str, np.ndarray], real: Any = real, seen: list[Any] = threads,
                 both: threading.Barrier | None = both) -> Any:  # fmt: skip
@@ -160,10 +163,47 @@ def test_large_batches_are_split_across_threads_with_the_same_answers(registry: 
             got = two.run(queries)
         names = {name for name, _ in threads}
         assert sum(rows for _, rows in threads) == n and max(rows for _, rows in threads) <= CACHE_SLICE_ROWS
-        assert len(names) == (2 if n > SPLIT_ROWS else 1), (n, threads)
+        assert len(names) == (2 if split else 1), (n, threads)
         expected = bare.run(None, {"queries": queries})[0]
         np.testing.assert_array_equal(got, expected)
         np.testing.assert_array_equal(one.run(queries), expected)
+
+
+def test_a_failing_slice_stops_every_thread_and_is_raised(registry: Path) -> None:
+    """One slice's onnxruntime error: the other threads take no new slice, the error reaches the caller, and no
+    thread writes after the call returned."""
+    import threading
+    from unittest import mock
+
+    from mp_rbfn.service.core.sessions import CACHE_SLICE_ROWS, LoadedModel
+    from mp_rbfn.service.registry import Registry
+
+    loaded = LoadedModel.load(Registry(registry).load(MODEL, 2), threads=2)
+    real, calls, lock = loaded.session.run, [], threading.Lock()
+
+    def flaky(names: list[str], feeds: dict[str, np.ndarray]) -> Any:
+        with lock:
+            calls.append(len(feeds["queries"]))
+            if len(calls) == 3:
+                raise RuntimeError("onnxruntime failed on this slice")
+        return real(names, feeds)
+
+    queries = sample_queries(40 * CACHE_SLICE_ROWS, seed=3)  # 40 slices
+    with mock.patch.object(loaded.session, "run", side_effect=flaky), pytest.raises(RuntimeError, match="this slice"):
+        loaded.run(queries)
+    done = len(calls)
+    assert done < 10, calls  # the others stopped at their next slice, not after all 40
+    time.sleep(0.2)
+    assert len(calls) == done  # nothing runs once the call has returned
+
+
+def test_the_split_leaves_each_thread_enough_rows() -> None:
+    from mp_rbfn.service.core.sessions import SPLIT_ROWS, split_threads
+
+    assert split_threads(0, 2) == split_threads(2 * SPLIT_ROWS - 1, 2) == 1
+    assert split_threads(2 * SPLIT_ROWS, 2) == 2
+    assert split_threads(SPLIT_ROWS + 1, 64) == 1  # not 64 slices of one row on a many-core host
+    assert split_threads(10 * SPLIT_ROWS, 64) == 10 and split_threads(10**6, 64) == 64
 
 
 def test_slices_are_even_and_a_multiple_of_the_workers() -> None:

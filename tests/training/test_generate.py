@@ -89,6 +89,15 @@ def test_a_jit_compiled_worker_gives_the_same_dataset(tmp_path: Path, reference:
     )
 
 
+def test_jit_without_a_c_compiler_is_refused_before_any_worker_starts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.raises(GenerationError, match=r"system C compiler.*leave --jit out"):
+        generate(tmp_path / "out", TINY, workers=1, jit=True)
+    assert not (tmp_path / "out").exists()
+
+
 def test_dask_local_cluster_gives_the_same_dataset(tmp_path: Path, reference: Path) -> None:
     from distributed import LocalCluster
 

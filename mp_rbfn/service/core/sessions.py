@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures as cf
-import functools
 import itertools
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,20 +29,21 @@ _WARMUP_QUERY = np.array([[10.0, 0.0, 30.0, 0.0, 0.0]], dtype=np.float32)
 TRAJECTORIES = "trajectories"
 FEASIBILITY = "feasibility"
 FEASIBILITY_OUTPUT = "p_feasible"
-# Queries per onnxruntime call of a large request. onnxruntime's memory scales with the rows of one call (the
-# hidden layer of a 1024-unit model is 4 kB a query, and the arena keeps its high-water mark): 100 000 queries in
-# one call grew it by ~2 GB and kept it; 8 192 per call peak at ~+200 MB and cost no measurable time
-# (docs/benchmarks.md, "Memory").
+# Most queries per onnxruntime call (--chunk-queries; CACHE_SLICE_ROWS caps it further). onnxruntime's memory scales
+# with the rows of one call (the hidden layer of a 2048-unit model is 8 kB a query, and the arena keeps its
+# high-water mark): 100 000 queries in one call grew it by ~2 GB and kept it (docs/benchmarks.md, "Memory").
 DEFAULT_CHUNK_QUERIES = 8192
 # Most rows of one onnxruntime call of a large batch: the [256, K] latent tensor (2 MB at K = 2048) stays in the
 # core's cache between the graph's element-wise passes (v3, 13 000 queries on one thread: slices of 256 took
 # 104 ms against 183 ms in one call; benchmarks/bench_graph.py).
 CACHE_SLICE_ROWS = 256
-# Batches of more rows are split across ``workers`` threads, each running its slices on the same one-thread session.
+# Batches are split across up to ``workers`` threads, each running its slices on the same one-thread session, with at
+# least this many rows a thread (``split_threads``).
 # One call with two intra-op threads scales ~1.5x from the second thread (its element-wise passes synchronise the
 # threads after every kernel, and the partner spins while it waits for a core); two one-thread calls side by side
-# scale ~2x: v3 on 2 cores, 13 000 queries 46-51 ms against 66 ms, 1 000 queries 4.6-4.9 against 6.5 ms. Below
-# ~100 rows the hand-over to the second thread (~0.15 ms) costs more than it saves (64 rows: 0.43 against 0.41 ms).
+# scale ~2x: v3 on 2 cores, 13 000 queries 46-51 ms against 66 ms, 1 000 queries 4.6-4.9 against 6.5 ms. The
+# hand-over to a second thread costs ~0.15 ms: 64 rows split took 0.43 ms against 0.41 on one thread, 128 rows
+# split 0.61-0.63 against 0.88 (docs/benchmarks.md, "Served in parallel slices").
 SPLIT_ROWS = 64
 
 
@@ -69,37 +70,60 @@ def slice_bounds(n: int, workers: int, most_rows: int) -> list[tuple[int, int]]:
     return [(a, b) for a, b in itertools.pairwise(edges) if b > a]
 
 
-@functools.cache
+_HELPERS: dict[int, cf.ThreadPoolExecutor] = {}
+_HELPERS_LOCK = threading.Lock()
+
+
 def _helper_threads(count: int) -> cf.ThreadPoolExecutor:
-    """The process's threads that run other threads' slices (one pool per worker count)."""
-    return cf.ThreadPoolExecutor(max_workers=count, thread_name_prefix="ort-slice")
+    """The process's threads that run other threads' slices (one pool per helper count, made once)."""
+    with _HELPERS_LOCK:
+        if count not in _HELPERS:
+            _HELPERS[count] = cf.ThreadPoolExecutor(max_workers=count, thread_name_prefix="ort-slice")
+        return _HELPERS[count]
+
+
+def split_threads(n: int, workers: int) -> int:
+    """How many threads share a batch of n rows: each gets at least ``SPLIT_ROWS`` rows, so that a hand-over costs
+    less than it saves (65 rows on 64 cores are one thread's work, not 64 slices of one row)."""
+    return max(1, min(workers, n // SPLIT_ROWS))
 
 
 def run_in_slices(session: Any, output: str, queries: np.ndarray, answer_shape: tuple[int, ...], workers: int = 1,
                   most_rows: int = CACHE_SLICE_ROWS) -> np.ndarray:  # fmt: skip
     """``session`` (one intra-op thread) over ``queries`` [N, 5] -> float32 [N, *answer_shape], in slices of at most
-    ``most_rows`` and ``CACHE_SLICE_ROWS`` rows written into one output array; above ``SPLIT_ROWS`` rows by
-    ``workers`` threads, each taking the next slice when it is free (the calling thread is one of them)."""
+    ``most_rows`` and ``CACHE_SLICE_ROWS`` rows written into one output array, by ``split_threads(N, workers)``
+    threads (the calling thread and helpers), each taking the next slice when it is free. A failing slice stops
+    every thread's work and its error is raised once the helpers are done (none writes into the answer after)."""
     n = len(queries)
-    bounds = slice_bounds(n, workers if n > SPLIT_ROWS else 1, min(most_rows, CACHE_SLICE_ROWS))
+    threads = split_threads(n, workers)
+    bounds = slice_bounds(n, threads, min(most_rows, CACHE_SLICE_ROWS))
     if len(bounds) <= 1:
         whole: np.ndarray = session.run([output], {INPUT_NAME: queries})[0]
         return whole
     result = np.empty((n, *answer_shape), dtype=np.float32)
-    todo = iter(bounds)  # shared by the workers; next() on it holds the GIL
+    todo = iter(bounds)  # shared by the threads; next() on a list iterator holds the GIL
+    failed: list[BaseException] = []
 
     def work() -> None:
         for start, stop in todo:
-            result[start:stop] = session.run([output], {INPUT_NAME: queries[start:stop]})[0]
+            if failed:
+                return
+            try:
+                result[start:stop] = session.run([output], {INPUT_NAME: queries[start:stop]})[0]
+            except BaseException as exc:  # the others stop at their next slice
+                failed.append(exc)
+                return
 
-    pool = _helper_threads(workers - 1) if workers > 1 else None
-    helpers = [pool.submit(work) for _ in range(min(workers, len(bounds)) - 1)] if pool is not None else []
-    try:
-        work()
-    finally:
-        for helper in helpers:  # one still queued behind another request's slices has nothing left to do
-            if not helper.cancel():
-                helper.result()
+    helpers = []
+    if threads > 1:
+        pool = _helper_threads(workers - 1)
+        helpers = [pool.submit(work) for _ in range(min(threads, len(bounds)) - 1)]
+    work()
+    for helper in helpers:  # one still queued behind another request's slices is cancelled: nothing left for it
+        helper.cancel()
+    cf.wait(helpers)
+    if failed:
+        raise failed[0]
     return result
 
 
@@ -141,8 +165,9 @@ class LoadedModel:
             raise ValueError(f"graph I/O is {names}, expected ([{INPUT_NAME!r}], [{output!r}])")
         out = session.run([output], {INPUT_NAME: _WARMUP_QUERY})[0]
         shape = (1, N_NODES, len(STATE_ORDER)) if kind == TRAJECTORIES else (1,)
-        if out.shape != shape or not np.isfinite(out).all():
-            raise ValueError(f"warm-up query gave shape {list(out.shape)} / non-finite values")
+        if out.shape != shape or out.dtype != np.float32 or not np.isfinite(out).all():
+            raise ValueError(f"warm-up query gave shape {list(out.shape)}, {out.dtype} / non-finite values "
+                             "(expected float32)")  # fmt: skip
         threshold = None
         if kind == FEASIBILITY:
             threshold = published.manifest.get("threshold")
@@ -157,10 +182,10 @@ class LoadedModel:
         """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.
 
         Batches of more than ``CACHE_SLICE_ROWS`` (or ``chunk_queries``) rows run in slices written into one output
-        array: onnxruntime's working memory is that of one slice (``shrink_arena`` hands it back once large requests
-        stop) and its latent tensor stays in cache. Batches of more than ``SPLIT_ROWS`` rows have their slices shared
-        by ``workers`` threads (this one and helpers). Every row's answer is the same whichever slice and thread it
-        ran in: one session, one intra-op thread."""
+        array: onnxruntime's working memory is that of the slices in flight (``shrink_arena`` hands it back once
+        large requests stop) and each latent tensor stays in cache. Batches of at least 2 x ``SPLIT_ROWS`` rows have
+        their slices shared by up to ``workers`` threads (this one and helpers; ``split_threads``). Every row's
+        answer is the same whichever slice and thread it ran in: one session, one intra-op thread."""
         output = OUTPUT_NAME if self.kind == TRAJECTORIES else FEASIBILITY_OUTPUT
         answer_shape = (N_NODES, len(STATE_ORDER)) if self.kind == TRAJECTORIES else ()
         return run_in_slices(self.session, output, queries, answer_shape, self.workers, self.chunk_queries)

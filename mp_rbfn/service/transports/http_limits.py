@@ -77,7 +77,8 @@ def limited_http(
                 # its request unread would reset the connection before the client reads the 503.
                 self._refused = True
                 transport.write(busy)
-                transport.write_eof()
+                if transport.can_write_eof():  # TLS transports cannot half-close: the timed close below ends it
+                    transport.write_eof()
                 self.loop.call_later(1.0, transport.close)
                 return
             super().connection_made(transport)

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import INPUT_NAME
+from mp_rbfn.kernel.contract import N_NODES, OUTPUT_NAME, STATE_ORDER
 from mp_rbfn.service.core.geometry import InputDomain
-from mp_rbfn.service.core.sessions import make_session
+from mp_rbfn.service.core.sessions import make_session, run_in_slices
 from mp_rbfn.service.registry import Registry
 
 V0_BANDS_M_S: tuple[tuple[float, float], ...] = ((0, 5), (5, 11), (11, 16), (16, 21), (21, 28.0001))
@@ -92,9 +92,9 @@ def goals_met(report: dict[str, Any]) -> dict[str, bool]:
 def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[str, np.ndarray]) -> dict[str, Any]:
     """Run one published version on the test set's feasible queries and score it."""
     published = Registry(models_dir).load(name, version)
-    session = make_session(published.onnx_bytes, os.cpu_count() or 1)  # the server's session options
+    session = make_session(published.onnx_bytes, 1)  # as the server runs it: one intra-op thread, parallel slices
     queries = np.ascontiguousarray(testset["queries"], dtype=np.float32)
-    pred = session.run(None, {INPUT_NAME: queries})[0]
+    pred = run_in_slices(session, OUTPUT_NAME, queries, (N_NODES, len(STATE_ORDER)), os.cpu_count() or 1)
     domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
     report = score(queries, testset["trajectories"], pred, domain.contains(queries))
     report["model"] = f"{name}/{version}"
