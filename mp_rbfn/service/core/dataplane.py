@@ -29,7 +29,13 @@ from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
 from mp_rbfn.service.core.memory import heap_trimmer
 from mp_rbfn.service.core.metrics import Metrics
-from mp_rbfn.service.core.sessions import FEASIBILITY, TRAJECTORIES, DynamicBatcher, LoadedModel
+from mp_rbfn.service.core.sessions import (
+    FEASIBILITY,
+    TRAJECTORIES,
+    DynamicBatcher,
+    LoadedModel,
+    background_priority,
+)
 from mp_rbfn.service.core.store import ModelStore, VersionNotLoadedError
 from mp_rbfn.service.settings import ServeSettings
 
@@ -74,10 +80,10 @@ class InferenceCore:
     def __init__(self, settings: ServeSettings, metrics: Metrics | None = None) -> None:
         self.settings = settings
         self.metrics = metrics or Metrics()
-        self.executor = cf.ThreadPoolExecutor(max_workers=settings.runners + 1, thread_name_prefix="ort")
+        self.executor = cf.ThreadPoolExecutor(settings.runners + 1, "ort", initializer=background_priority)
         # Decoding, validation, grids and encoding of large requests: their own threads, so they never queue
         # behind onnxruntime calls (nor those behind them).
-        self.codec = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="codec")
+        self.codec = cf.ThreadPoolExecutor(max_workers=2, thread_name_prefix="codec", initializer=background_priority)
         self.store = ModelStore(
             settings.models_dir, settings.threads, self.metrics, settings.chunk_queries, settings.max_loaded_versions
         )

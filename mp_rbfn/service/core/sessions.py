@@ -11,6 +11,7 @@ import asyncio
 import concurrent.futures as cf
 import itertools
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -70,6 +71,21 @@ def slice_bounds(n: int, workers: int, most_rows: int) -> list[tuple[int, int]]:
     return [(a, b) for a, b in itertools.pairwise(edges) if b > a]
 
 
+# Worker threads (onnxruntime calls, slices, codecs) run this much nicer than the event loop, so that a health check
+# or a small request that wakes the loop gets a core at once while large batches keep both cores busy (Linux: a
+# thread's nice value is its own). Idle, the loop needs no CPU and the workers lose nothing.
+BACKGROUND_NICE = 5
+
+
+def background_priority() -> None:
+    """ThreadPoolExecutor initializer: this thread yields the CPU to the event loop (``BACKGROUND_NICE``)."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE))
+    except (AttributeError, OSError):  # not Linux, or not allowed: the thread keeps the process's priority
+        log.debug("worker thread keeps the process's priority", exc_info=True)
+
+
 _HELPERS: dict[int, cf.ThreadPoolExecutor] = {}
 _HELPERS_LOCK = threading.Lock()
 
@@ -78,7 +94,7 @@ def _helper_threads(count: int) -> cf.ThreadPoolExecutor:
     """The process's threads that run other threads' slices (one pool per helper count, made once)."""
     with _HELPERS_LOCK:
         if count not in _HELPERS:
-            _HELPERS[count] = cf.ThreadPoolExecutor(max_workers=count, thread_name_prefix="ort-slice")
+            _HELPERS[count] = cf.ThreadPoolExecutor(count, "ort-slice", initializer=background_priority)
         return _HELPERS[count]
 
 
