@@ -232,7 +232,8 @@ def jit_report(args: Any, argv: list[str], settings: GeneratorSettings, plain: T
     lines += common.table(["figure", "plain", "jit", "jit / plain"], rows)
     same = plain.content_hash == jit.content_hash
     lines += ["", f"The same dataset (content hash): {'yes' if same else '**no**'} ({plain.content_hash[:16]})."]
-    common.finish(args, "bench_generate_jit", lines)
+    block = "bench_generate_continuous_jit" if settings.preset == "continuous" else "bench_generate_jit"
+    common.finish(args, block, lines)
     return 0 if same else 1
 
 
