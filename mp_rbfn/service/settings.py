@@ -46,8 +46,8 @@ class ServeSettings(BaseSettings):
     docs: bool = Field(True, description="serve /docs, /redoc and /openapi.json")
     threads: int = Field(
         max(1, os.cpu_count() or 1), ge=1, le=256,
-        description="threads one batch of more than 64 queries is split across (each runs cache-sized slices on a "
-        "one-thread onnxruntime session)",
+        description="threads one batch is split across, at least 64 queries each (each thread runs cache-sized "
+        "slices on a one-thread onnxruntime session)",
     )  # fmt: skip
     runners: int = Field(1, ge=1, le=64, description="concurrent onnxruntime calls per model version")
     # Off by default: on 2 cores it gave no consistent gain for 50-query requests (docs/benchmarks.md, "Service").

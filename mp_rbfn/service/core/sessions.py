@@ -166,7 +166,7 @@ class LoadedModel:
     kind: str = TRAJECTORIES
     threshold: float | None = None  # feasibility classifiers: p_feasible >= threshold is "feasible"
     chunk_queries: int = DEFAULT_CHUNK_QUERIES  # most rows of one onnxruntime call (larger batches are split)
-    workers: int = 1  # threads a batch of more than SPLIT_ROWS queries is split across
+    workers: int = 1  # most threads one batch is split across (at least SPLIT_ROWS rows each: split_threads)
 
     @staticmethod
     def load(published: ModelVersion, threads: int, chunk_queries: int = DEFAULT_CHUNK_QUERIES) -> LoadedModel:
