@@ -100,7 +100,7 @@ def _register_data_commands(sub: Any) -> None:
         "--jit",
         action="store_true",
         help="each worker compiles the OCP with the system C compiler (gcc) before its first task: the same "
-        "dataset (same content hash) at ~0.7x the time per solve, for ~17 s of compilation per worker",
+        "dataset (same content hash) at ~0.7x the time per solve, for ~15-30 s of compilation per worker",
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(handler=run_generate)

@@ -62,6 +62,13 @@ class OcpBuildError(MpRbfnError):
     """The OCP cannot be built as asked (e.g. --jit without a C compiler)."""
 
 
+def require_jit_compiler() -> None:
+    """Raise OcpBuildError unless the system C compiler that --jit runs is on PATH."""
+    if shutil.which(JIT_COMPILER) is None:
+        raise OcpBuildError(f"--jit compiles the OCP with the system C compiler, but there is no {JIT_COMPILER!r} "
+                            "on PATH: install one (e.g. gcc) or leave --jit out")  # fmt: skip
+
+
 @dataclass(frozen=True)
 class Attempt:
     """One solver run of a cold solve's fallback chain (``solve_cold``)."""
@@ -181,9 +188,8 @@ class JerkOptimalOcp:
         self.vehicle = vehicle
         self.max_iter = max_iter
         self.jit = jit
-        if jit and shutil.which(JIT_COMPILER) is None:
-            raise OcpBuildError(f"--jit compiles the OCP with the system C compiler, but there is no {JIT_COMPILER!r} "
-                                "on PATH: install one (e.g. gcc) or leave --jit out")  # fmt: skip
+        if jit:
+            require_jit_compiler()
         self._build(tol)
         self._lbx_template, self._ubx_template = self._path_bounds()
         first, last = self.state_index[0], self.state_index[-1]

@@ -400,13 +400,12 @@ def generate(
     if workers < 1:
         raise GenerationError(f"workers must be >= 1, got {workers}")
     if jit and scheduler is None:  # local workers: say so before any starts (remote ones say it from their task)
-        import shutil
+        from mp_rbfn.training.ocp import OcpBuildError, require_jit_compiler
 
-        from mp_rbfn.training.ocp import JIT_COMPILER
-
-        if shutil.which(JIT_COMPILER) is None:
-            raise GenerationError(f"--jit compiles the OCP with the system C compiler, but there is no "
-                                  f"{JIT_COMPILER!r} on PATH: install one (e.g. gcc) or leave --jit out")  # fmt: skip
+        try:
+            require_jit_compiler()
+        except OcpBuildError as exc:
+            raise GenerationError(str(exc)) from None
     out_dir = Path(out_dir)
     tasks = settings.tasks()
     out_dir.mkdir(parents=True, exist_ok=True)
