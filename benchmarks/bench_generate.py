@@ -126,6 +126,15 @@ def span(lo_hi: tuple[float, float]) -> str:
     return f"{lo:g}" if lo == hi else f"{lo:g}..{hi:g}"
 
 
+def describe_slice(s: GeneratorSettings, tasks: int, workers: int) -> str:
+    """The report's sentence on what was generated."""
+    return (
+        f"Preset {s.preset}, slice v0 {span(s.v0_range)} m/s, delta0 {span(s.delta0_range)} rad, thetaf "
+        f"{span(s.thetaf_range)} rad, fraction {s.fraction:g} ({tasks} tasks, solver {s.solver}, max_iter "
+        f"{s.max_iter}), {workers} worker processes"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p = common.parser("bench_generate.py", (__doc__ or "").split("\n")[0])
@@ -143,14 +152,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     tp = measure_throughput(settings, args.workers, target)
     if args.jit:
         return jit_report(args, argv, settings, tp, target, what)
-    s = settings
     lines = common.header(argv, args.quick, ["casadi"])
-    lines += [
-        f"Preset {s.preset}, slice v0 {span(s.v0_range)} m/s, delta0 {span(s.delta0_range)} rad, thetaf "
-        f"{span(s.thetaf_range)} rad, fraction {s.fraction:g} ({tp.tasks} tasks, solver {s.solver}, max_iter "
-        f"{s.max_iter}), {tp.workers} worker processes.",
-        "",
-    ]
+    lines += [describe_slice(settings, tp.tasks, tp.workers) + ".", ""]
     lines += common.table(
         ["figure", "value"],
         [
@@ -208,10 +211,8 @@ def jit_report(args: Any, argv: list[str], settings: GeneratorSettings, plain: T
     steady = jit.feasible / max(jit.wall_s - compile_s, 1e-9)  # the rate once the workers have compiled
     lines = common.header(argv, args.quick, ["casadi"])
     lines += [
-        f"Preset {settings.preset}, slice v0 {span(settings.v0_range)} m/s, delta0 {span(settings.delta0_range)} rad, "
-        f"fraction {settings.fraction:g} ({plain.tasks} tasks, solver {settings.solver}, max_iter "
-        f"{settings.max_iter}), {args.workers} worker processes; plain first, then jit (gcc -O2; one compilation "
-        f"timed here: {compile_s:.1f} s).",
+        describe_slice(settings, plain.tasks, args.workers)
+        + f"; plain first, then jit (gcc -O2; one compilation timed here: {compile_s:.1f} s).",
         "",
     ]
     rows: list[list[object]] = [
