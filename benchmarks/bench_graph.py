@@ -10,7 +10,8 @@ options (``make_session``):
 - *folded, chunks of C*: the same graph run on C-query slices of the batch into one preallocated output, so
   that the [C, K] latent tensor stays in the L2 cache between its element-wise passes;
 - *folded, as served*: the server's ``run_in_slices``: a one-thread session of the folded graph, its slices of at
-  most ``CACHE_SLICE_ROWS`` queries shared by as many threads as the row's thread count (above ``SPLIT_ROWS``);
+  most ``CACHE_SLICE_ROWS`` queries shared by as many threads as the row's thread count (at least
+  ``SPLIT_ROWS`` queries each);
 - *gemm*: the floor, the output layer alone, [N, K] x [K, 155] float32: one ``Gemm`` node in onnxruntime
   (same library, same threads), ``torch.mm`` and numpy's ``matmul`` (the issue's baseline; OpenBLAS with its own
   threads, one per core, so only in the 2-thread rows).
@@ -147,19 +148,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                          f"{best / cell['traced']:.2f}x"])  # fmt: skip
     lines += common.table(head, rows)
     big, small, t = max(sizes), min(sizes), common.SERVER_THREADS
-    best_big = med["folded, as served", t, big]
+    served_big = med["folded, as served", t, big]
     floor = min(med[k, t, big] for k in ("gemm (ort)", "gemm (torch.mm)", "gemm (numpy)"))
     numpy_floor = med["gemm (numpy)", t, big]
-    best_small = med["folded, as served", t, small]
+    served_small = med["folded, as served", t, small]
     lines += [
         "",
         f"Target: folded, as served, {big:,} queries <= {TARGET_RATIO}x the bare GEMM ({t} threads, the fastest "
         "of the three): "
-        f"{best_big / floor:.2f}x, "
-        + ("met" if best_big / floor <= TARGET_RATIO else "**not met**")
-        + f" (against numpy's: {best_big / numpy_floor:.2f}x).",
-        f"Target: {small} queries (as served) <= {TARGET_50_MS} ms: {best_small:.3f} ms, "
-        + ("met." if best_small <= TARGET_50_MS else "**not met**."),
+        f"{served_big / floor:.2f}x, "
+        + ("met" if served_big / floor <= TARGET_RATIO else "**not met**")
+        + f" (against numpy's: {served_big / numpy_floor:.2f}x).",
+        f"Target: {small} queries (as served) <= {TARGET_50_MS} ms: {served_small:.3f} ms, "
+        + ("met." if served_small <= TARGET_50_MS else "**not met**."),
     ]
     return common.finish(args, "bench_graph", lines)
 

@@ -2,7 +2,8 @@
 
 Same seeded queries, same thread counts, measured side by side in blocks (ort, torch, gemm, ort, torch, gemm):
 
-- onnxruntime with the server's session options (``make_session``), intra-op threads 1 and 2;
+- onnxruntime as the server runs it (``common.bare_session``: a one-thread session, its slices shared by 1 and 2
+  threads);
 - PyTorch eager (``torch.set_num_threads``, ``torch.inference_mode``, ``from_numpy`` in, ``.numpy()`` out) of
   ``runs/default/model.pt`` when present, else a same-shape model with random weights;
 - the floor: the model's output layer alone, one float32 GEMM [N, K] x [K, 155] in PyTorch (K latent units);
