@@ -25,7 +25,8 @@ import casadi as ca
 import common
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, OCP_TO_SERVED, VEHICLE, SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.contract import N_NODES, OCP_TO_SERVED, SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.vehicle import PAPER as VEHICLE  # the paper's OCP is what these benchmarks time
 from mp_rbfn.training.dataset.domain import heading_bounds
 from mp_rbfn.training.ocp import (
     DEFAULT_MAX_ITER,
@@ -84,13 +85,13 @@ def draw_query(rng: np.random.Generator, grid: SamplingGrid) -> np.ndarray | Non
     d0s = grid.delta0_values()
     lateral = v0**2 * np.tan(np.abs(d0s)) / VEHICLE.wheelbase_m
     delta0 = float(rng.choice(d0s[lateral <= VEHICLE.a_max_lat_m_s2 + 1e-9]))
-    theta_lo, theta_hi = heading_bounds(v0, delta0)
+    theta_lo, theta_hi = heading_bounds(v0, delta0, VEHICLE)
     thetas = grid.thetaf_values()
     reachable = thetas[(thetas >= theta_lo) & (thetas <= theta_hi)]
     if reachable.size == 0:
         return None
     thetaf = float(rng.choice(reachable))
-    r_lo, r_hi = float(r_min(v0)), float(r_max(v0))
+    r_lo, r_hi = float(r_min(v0, VEHICLE)), float(r_max(v0, VEHICLE))
     length = float(rng.uniform(max(r_lo, 1.0), r_hi))
     x_arc, y_arc = _arc_endpoint(length, thetaf)
     x_arc += rng.normal(0.0, 0.05 * length)

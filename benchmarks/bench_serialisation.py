@@ -20,6 +20,7 @@ import common
 import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES, STATE_ORDER, validate_queries
+from mp_rbfn.kernel.vehicle import PAPER
 
 
 async def predictions(batches: list[np.ndarray]) -> list[Any]:
@@ -73,14 +74,16 @@ def steps(pred: Any) -> dict[str, Callable[[], object]]:
         return np.asarray(orjson.loads(json_answer)["trajectories"], dtype=np.float32)
 
     return {
-        "core: validate + float32 + in-domain (server)": lambda: domain.contains(validate_queries(q).astype("<f4")),
+        "core: validate + float32 + in-domain (server)": lambda: domain.contains(
+            validate_queries(q, PAPER).astype("<f4")
+        ),
         "JSON: client encode (`tolist` + orjson)": lambda: orjson.dumps({"queries": q.tolist()}),
         "JSON: server decode (orjson + pydantic + validate)": lambda: validate_queries(
-            parse_body(TrajectoriesBody, json_body).queries
+            parse_body(TrajectoriesBody, json_body).queries, PAPER
         ),
         "JSON: server encode (orjson numpy)": lambda: encode_prediction(pred, JSON, False),
         "JSON: client decode (orjson + `np.asarray`)": json_client_decode,
-        "raw: server decode (`frombuffer` + validate)": lambda: validate_queries(decode_queries(raw_body, RAW)),
+        "raw: server decode (`frombuffer` + validate)": lambda: validate_queries(decode_queries(raw_body, RAW), PAPER),
         "raw: server encode (`tobytes` + join)": lambda: encode_prediction(pred, RAW, False),
         "raw: client decode (`frombuffer`)": lambda: np.frombuffer(
             raw_answer, dtype="<f4", count=n * N_NODES * len(STATE_ORDER)

@@ -1,5 +1,5 @@
 """The contracts every part of mp-rbfn agrees on (``docs/spec.md``): frame, time grid, state orders,
-vehicle parameters, the lateral-acceleration and g-g formulas, and the sampling domain.
+the lateral-acceleration and g-g formulas, and the sampling domain.
 
 The kernel imports nothing else of the project (numpy only), so service, training and planner all
 import it and none of them depends on another for these facts.
@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S, VehicleProfile
 
 # A query q = (v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad]), vehicle frame at t = 0.
 QUERY_FIELDS: tuple[str, ...] = ("v0", "delta0", "xf", "yf", "thetaf")
@@ -38,27 +40,6 @@ THETAF_RANGE_RAD: tuple[float, float] = (-1.6, 1.6)
 # fatrop / IPOPT iteration cap of warm-started dataset solves: feasible grid solves converge in <= 31.
 OCP_MAX_ITER = 35
 
-
-@dataclass(frozen=True)
-class VehicleParams:
-    """Kinematic single-track model of a BMW 320i (paper Table V) and the OCP's bounds."""
-
-    wheelbase_m: float = 2.6
-    delta_max_rad: float = 1.0
-    v_delta_max_rad_s: float = 0.4
-    v_max_m_s: float = 28.0
-    v_min_m_s: float = 0.0
-    a_max_long_m_s2: float = 11.5
-    a_min_m_s2: float = -11.5
-    a_max_lat_m_s2: float = 4.9
-    v_switch_m_s: float = 7.4
-    j_long_max_m_s3: float = 10.0
-
-    def as_dict(self) -> dict[str, float]:
-        return asdict(self)
-
-
-VEHICLE = VehicleParams()
 
 # Cost weights (SPEC): both jerks normalised by the same 10 m/s^3.
 JERK_NORMALISATION_M_S3 = 10.0
@@ -99,14 +80,12 @@ def _inclusive_range(lo: float, hi: float, step: float) -> np.ndarray:
     return np.round(lo + step * np.arange(n), 10)
 
 
-def lateral_acceleration(
-    v: np.ndarray | float, delta: np.ndarray | float, vehicle: VehicleParams = VEHICLE
-) -> np.ndarray:
+def lateral_acceleration(v: np.ndarray | float, delta: np.ndarray | float, vehicle: VehicleProfile) -> np.ndarray:
     """a_lat = v^2 tan(delta) / l_wb [m/s^2] (signed), the kinematic single-track model's (paper eq. 4)."""
     return np.asarray(v, dtype=np.float64) ** 2 * np.tan(delta) / vehicle.wheelbase_m
 
 
-def initial_steering_limit(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+def initial_steering_limit(v0: np.ndarray | float, vehicle: VehicleProfile) -> np.ndarray:
     """The largest |delta0| [rad] the g-g ellipse admits at t = 0 (a(0) = 0 at best) and the steering bound.
 
     v0^2 tan|delta0| / l_wb <= a_max_lat, capped by delta_max; delta_max at v0 = 0.
@@ -115,9 +94,7 @@ def initial_steering_limit(v0: np.ndarray | float, vehicle: VehicleParams = VEHI
     return np.minimum(vehicle.delta_max_rad, np.arctan(vehicle.a_max_lat_m_s2 * vehicle.wheelbase_m / v**2))
 
 
-def initial_state_admissible(
-    v0: np.ndarray | float, delta0: np.ndarray | float, vehicle: VehicleParams = VEHICLE
-) -> np.ndarray:
+def initial_state_admissible(v0: np.ndarray | float, delta0: np.ndarray | float, vehicle: VehicleProfile) -> np.ndarray:
     """The g-g ellipse at node 0 with the best free a(0) = 0: |v0^2 tan(delta0) / l| <= a_max_lat (and |delta0|
     within the steering bound). Exact, not a relaxation: both v0 and delta0 are fixed by the query."""
     d = np.abs(np.asarray(delta0, dtype=np.float64))
@@ -136,7 +113,7 @@ STEERING_SUPPORT_MARGIN_RAD = 0.01
 def steering_support(queries: np.ndarray, bin_m_s: float = STEERING_SUPPORT_BIN_M_S) -> dict[str, object]:
     """Per-speed initial-steering range of training queries [N, 5] (None where a bin holds no data)."""
     q = np.asarray(queries, dtype=np.float64)
-    n_bins = int(np.ceil(VEHICLE.v_max_m_s / bin_m_s))
+    n_bins = int(np.ceil(DOMAIN_V_MAX_M_S / bin_m_s))
     index = np.clip((q[:, 0] / bin_m_s).astype(np.int64), 0, n_bins - 1)
     lo, hi = np.full(n_bins, np.inf), np.full(n_bins, -np.inf)
     np.minimum.at(lo, index, q[:, 1])
@@ -181,13 +158,13 @@ def within_steering_bounds(v0: np.ndarray, delta0: np.ndarray, bounds: SteeringB
     return (d >= lo[index]) & (d <= hi[index])
 
 
-def r_min(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+def r_min(v0: np.ndarray | float, vehicle: VehicleProfile) -> np.ndarray:
     """Paper eq. 16: stopping distance at full braking, v0^2 / (2 |a_min|) [m]."""
     v = np.asarray(v0, dtype=np.float64)
     return v**2 / (2.0 * abs(vehicle.a_min_m_s2))
 
 
-def r_max(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE, horizon_s: float = HORIZON_S) -> np.ndarray:
+def r_max(v0: np.ndarray | float, vehicle: VehicleProfile, horizon_s: float = HORIZON_S) -> np.ndarray:
     """Paper eq. 17, capped by v_max: distance under constant a_long_bar(v0) for T seconds [m].
 
     a_long_bar(v0) = a_max * min(1, v_s / v0) (eq. 3 for a >= 0). Once v reaches v_max the vehicle
@@ -199,10 +176,12 @@ def r_max(v0: np.ndarray | float, vehicle: VehicleParams = VEHICLE, horizon_s: f
     return v * t1 + 0.5 * a_bar * t1**2 + vehicle.v_max_m_s * (horizon_s - t1)
 
 
-def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+def validate_queries(queries: object, vehicle: VehicleProfile | None) -> np.ndarray:
     """Check a batch of queries and return it as float64 [N, 5]; raise InvalidQueryError naming the problem.
 
-    A single query of shape [5] is accepted and returned as [1, 5].
+    A single query of shape [5] is accepted and returned as [1, 5]. ``vehicle``: the profile whose speed and steering
+    limits the queries must respect; None where no vehicle is known yet (a client before it sends): the shape,
+    finiteness and v0 >= 0 only (the server checks the answering model's limits).
     """
     from mp_rbfn.kernel.errors import InvalidQueryError
 
@@ -224,14 +203,25 @@ def validate_queries(queries: object, vehicle: VehicleParams = VEHICLE) -> np.nd
     if negative.size:
         row = int(negative[0])
         raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s is negative (the vehicle drives forward)")
+    if vehicle is not None:
+        _check_vehicle_limits(arr, vehicle)
+    return arr
+
+
+def _check_vehicle_limits(arr: np.ndarray, vehicle: VehicleProfile) -> None:
+    """v0 <= v_max and |delta0| <= delta_max of ``vehicle`` for queries [N, 5], or InvalidQueryError naming both."""
+    from mp_rbfn.kernel.errors import InvalidQueryError
+
     fast = np.nonzero(arr[:, 0] > vehicle.v_max_m_s)[0]
     if fast.size:
         row = int(fast[0])
-        raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s exceeds v_max = {vehicle.v_max_m_s} m/s")
+        raise InvalidQueryError(
+            f"query {row}: v0 = {arr[row, 0]} m/s exceeds v_max = {vehicle.v_max_m_s} m/s of vehicle {vehicle.name!r}"
+        )
     steer = np.nonzero(np.abs(arr[:, 1]) > vehicle.delta_max_rad)[0]
     if steer.size:
         row = int(steer[0])
         raise InvalidQueryError(
-            f"query {row}: |delta0| = {abs(arr[row, 1])} rad exceeds the steering limit {vehicle.delta_max_rad} rad"
+            f"query {row}: |delta0| = {abs(arr[row, 1])} rad exceeds the steering limit {vehicle.delta_max_rad} rad "
+            f"of vehicle {vehicle.name!r}"
         )
-    return arr

@@ -8,10 +8,12 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import validate_queries
 from mp_rbfn.kernel.errors import InvalidQueryError
+from mp_rbfn.kernel.vehicle import VehicleProfile
 
 
-def load_queries(path: Path) -> np.ndarray:
-    """float64 [N, 5]. CSV: comma-separated, an optional header line of field names, '#' comments."""
+def load_queries(path: Path, vehicle: VehicleProfile | None = None) -> np.ndarray:
+    """float64 [N, 5]. CSV: comma-separated, an optional header line of field names, '#' comments. ``vehicle``:
+    its limits are checked too (None: a client's file, whose limits the answering model checks)."""
     path = Path(path)
     if not path.is_file():
         raise InvalidQueryError(f"{path}: no such file")
@@ -26,7 +28,7 @@ def load_queries(path: Path) -> np.ndarray:
     else:
         raise InvalidQueryError(f"{path}: unsupported file type {suffix!r} (use .npy or .csv)")
     try:
-        return validate_queries(raw)
+        return validate_queries(raw, vehicle)
     except InvalidQueryError as exc:
         raise InvalidQueryError(f"{path}: {exc}") from None
 

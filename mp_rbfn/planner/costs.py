@@ -33,7 +33,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, TIME_GRID, VEHICLE, lateral_acceleration
+from mp_rbfn.kernel.contract import DT_S, TIME_GRID, lateral_acceleration
+from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
 from mp_rbfn.planner.geometry import disc_clearance, wrap_angle
 from mp_rbfn.planner.scenarios import A_LAT_LIMIT_M_S2, DELTA_LIMIT_RAD, Scenario
 
@@ -109,7 +110,7 @@ def kinematic_excess(traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMI
     [m/s^2], plus those of |delta| [rad], of -v [m/s] and of the heading residual [rad, x 100]; <= 0 where it
     keeps them all."""
     v, delta = traj[..., V].astype(np.float64), traj[..., DELTA].astype(np.float64)
-    a = np.abs(lateral_acceleration(v, np.clip(delta, -1.5, 1.5))) - A_LAT_LIMIT_M_S2
+    a = np.abs(lateral_acceleration(v, np.clip(delta, -1.5, 1.5), VEHICLE)) - A_LAT_LIMIT_M_S2
     r = np.abs(heading_residual(traj)) - residual_limit_rad
     out: np.ndarray = (
         np.maximum(a, 0.0).max(axis=-1)
@@ -225,7 +226,7 @@ def _check_and_score(
         "heading": w.heading * np.mean(wrap_angle(tr[..., THETA] - axle.heading) ** 2, axis=1),
         "proximity": w.proximity * proximity,
         "lateral_acceleration": w.lateral_acceleration
-        * np.mean(lateral_acceleration(tr[..., V], tr[..., DELTA]) ** 2, axis=1),
+        * np.mean(lateral_acceleration(tr[..., V], tr[..., DELTA], VEHICLE) ** 2, axis=1),
     }
     for name, value in parts.items():
         ev.terms[name][alive] = value

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import lateral_acceleration
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights
 from mp_rbfn.planner.geometry import rectangle_distance
 from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
@@ -191,7 +192,7 @@ def summarise(result: DemoResult) -> dict[str, Any]:
     dist = min_obstacle_distance(result)
     collided = bool(np.any(dist <= 0.0))
     done, reason = result.scenario.completed(result.ego, result.obstacles, collided)
-    a_lat = np.abs(lateral_acceleration(result.ego[:, 2], result.ego[:, 3]))
+    a_lat = np.abs(lateral_acceleration(result.ego[:, 2], result.ego[:, 3], PAPER))
     total = result.service_s + result.scoring_s
 
     def ms(x: np.ndarray, q: float) -> float:

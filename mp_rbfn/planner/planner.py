@@ -20,7 +20,8 @@ from typing import Protocol
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, VEHICLE, initial_steering_limit
+from mp_rbfn.kernel.contract import DT_S, initial_steering_limit
+from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
 from mp_rbfn.planner.costs import RESIDUAL_LIMIT_RAD, CostWeights, Evaluation, evaluate
 from mp_rbfn.planner.geometry import wrap_angle
 from mp_rbfn.planner.scenarios import EgoState, Scenario
@@ -66,7 +67,7 @@ class PlanStep:
 
 def domain_steering_limit(v: float) -> float:
     """The largest |delta0| the model's domain accepts at speed v (the g-g ellipse at t = 0)."""
-    return float(initial_steering_limit(v))
+    return float(initial_steering_limit(v, VEHICLE))
 
 
 def clamp_state(state: EgoState) -> tuple[EgoState, bool]:

@@ -65,6 +65,7 @@ def plot_still(result: DemoResult, path: Path, fan_times_s: tuple[float, ...] = 
     """Road, candidate fans at a few times, the ego's executed path and the obstacles' paths with markers
     every 0.5 s and footprints every second; below, speed and lateral acceleration over time."""
     from mp_rbfn.kernel.contract import lateral_acceleration
+    from mp_rbfn.kernel.vehicle import PAPER
 
     plt = _pyplot()
     sc = result.scenario
@@ -114,7 +115,7 @@ def plot_still(result: DemoResult, path: Path, fan_times_s: tuple[float, ...] = 
     )
     ax.legend(loc="upper left", fontsize=7, ncol=4 if wide else 1, framealpha=0.9)
 
-    a_lat = lateral_acceleration(e[:, 2], e[:, 3])
+    a_lat = lateral_acceleration(e[:, 2], e[:, 3], PAPER)
     ax_v = fig.add_subplot(grid[1, 0] if wide else grid[1, 1])
     ax_v.plot(result.times, e[:, 2], color=EGO_COLOUR, label="ego")
     for ob in sc.obstacles:

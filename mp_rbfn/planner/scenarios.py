@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import VEHICLE, r_max
+from mp_rbfn.kernel.contract import r_max
+from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
 from mp_rbfn.planner.geometry import Footprint, Polyline, left_turn_path, straight_path, wrap_angle
 
 LANE_WIDTH_M = 3.5
@@ -67,7 +68,7 @@ class GridRanges:
     centred: bool = False  # yf / thetaf are offsets from the reference path (Planner.ranges)
 
     def xf(self, v0: float) -> tuple[float, float, float]:
-        hi = min(self.xf_ahead_s * v0 + self.xf_forward_m, float(r_max(v0)))
+        hi = min(self.xf_ahead_s * v0 + self.xf_forward_m, float(r_max(v0, VEHICLE)))
         lo = min(max(0.0, self.xf_ahead_s * v0 - self.xf_back_m), hi)
         return (lo, hi, self.xf_step)
 

@@ -83,8 +83,9 @@ def _register_data_commands(sub: Any) -> None:
     gen.add_argument("--out", type=Path, required=True, help="output directory (created; re-run to resume)")
     from mp_rbfn.training.dataset.generate import GeneratorSettings  # numpy only
 
-    add_flags(gen.add_argument_group("dataset settings (GeneratorSettings: they make the dataset's identity)"),
-              GeneratorSettings)  # fmt: skip
+    settings_group = gen.add_argument_group("dataset settings (GeneratorSettings: they make the dataset's identity)")
+    add_vehicle_arg(settings_group)
+    add_flags(settings_group, GeneratorSettings)
     run = gen.add_argument_group("run")
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
     run.add_argument(
@@ -106,10 +107,29 @@ def _register_data_commands(sub: Any) -> None:
     gen.set_defaults(handler=run_generate)
 
 
+VEHICLE_HELP = (
+    "the vehicle profile: a built-in name (paper, ford-escort, bmw-320i, vw-vanagon; `mp-rbfn vehicles` lists "
+    'their numbers) or a TOML file with base = "<name>" and the fields it overrides (default: paper)'
+)
+
+
+def add_vehicle_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--vehicle NAME|FILE`` (SPEC "Vehicle profiles"), resolved by ``resolve_vehicle``."""
+    parser.add_argument("--vehicle", default="paper", metavar="NAME|FILE", help=VEHICLE_HELP)
+
+
+def resolve_vehicle(spec: str) -> Any:
+    """The VehicleProfile of ``--vehicle`` (a bad one raises VehicleProfileError: exit code 2, the field named)."""
+    from mp_rbfn.kernel.vehicle import resolve
+
+    return resolve(spec)
+
+
 def _add_solver_args(parser: argparse.ArgumentParser, default_max_iter: int) -> None:
     parser.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)"
     )
+    add_vehicle_arg(parser)
     parser.add_argument(
         "--solver",
         choices=("fatrop", "ipopt"),
@@ -151,8 +171,9 @@ def _solve_one(args: argparse.Namespace) -> int:
     from mp_rbfn.kernel.contract import validate_queries
     from mp_rbfn.training.ocp import solve_cold
 
-    query = validate_queries(args.query)[0]
-    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback, jit=args.jit)
+    vehicle = resolve_vehicle(args.vehicle)
+    query = validate_queries(args.query, vehicle)[0]
+    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback, jit=args.jit, vehicle=vehicle)
     report: dict[str, Any] = {
         "query": dict(zip(QUERY_FIELDS, query.tolist(), strict=True)),
         "feasible": sol.feasible, "status": sol.status, "iterations": sol.iterations,
@@ -186,14 +207,15 @@ def _solve_file(args: argparse.Namespace) -> int:
     from mp_rbfn.kernel.queries_io import load_queries
     from mp_rbfn.training.dataset.batch import solve_batch
 
-    queries = load_queries(args.queries)
+    vehicle = resolve_vehicle(args.vehicle)
+    queries = load_queries(args.queries, vehicle)
     if args.out.suffix != ".npz":
         raise InvalidQueryError(f"--out must end in .npz, got {args.out}")
     workers = min(args.workers, len(queries))
     with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
         result = solve_batch(
             queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update,
-            fallback=not args.no_fallback, jit=args.jit,
+            fallback=not args.no_fallback, jit=args.jit, vehicle=vehicle,
         )  # fmt: skip
     import io
 
@@ -218,9 +240,10 @@ def run_generate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from mp_rbfn.training.dataset.format import TaskCounts
-    from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+    from mp_rbfn.training.dataset.generate import GeneratorSettings, generate, preset_grid
 
-    settings = from_args(GeneratorSettings, args, grid=GeneratorSettings.for_preset(args.preset).grid)
+    vehicle = resolve_vehicle(args.vehicle)
+    settings = from_args(GeneratorSettings, args, grid=preset_grid(args.preset, vehicle), vehicle=vehicle)
     settings.validate()
     if args.max_count is not None and args.max_count < 1:
         raise InvalidQueryError(f"--max-count must be >= 1, got {args.max_count}")

@@ -73,7 +73,8 @@ def register(sub: Any) -> None:
     pub.add_argument(
         "--models-dir", type=Path, default=REPO_MODELS_DIR, help=f"the registry (default: {REPO_MODELS_DIR})"
     )
-    pub.add_argument("--name", default=DEFAULT_MODEL_NAME, help=f"model name (default: {DEFAULT_MODEL_NAME})")
+    pub.add_argument("--name", default=None, help=f"model name (default: {DEFAULT_MODEL_NAME} for the paper vehicle, "
+                     f"{DEFAULT_MODEL_NAME}-<profile> for another: the run's data says which)")  # fmt: skip
     pub.add_argument(
         "--feasibility", metavar="NAME[:VERSION]", default=None,
         help="pin the classifier serving this version's p_feasible (default: none pinned, the server's "
@@ -120,7 +121,8 @@ TESTSET_HELP = """\
 Build an off-grid test set: draw --candidates queries over the continuous domain
 (mp_rbfn/training/dataset/offgrid.py says how), skip those that fail a sound necessary condition, solve
 the rest cold with the OCP and write the feasible solutions and the infeasible queries to an .npz.
-The repository's copy is tests/fixtures/offgrid.npz (6 500 candidates, seed 0).
+The repository's copies are tests/fixtures/offgrid.npz (paper, 6 500 candidates, seed 0) and
+tests/fixtures/offgrid-ford-escort.npz (--vehicle ford-escort, 6 500 candidates, seed 1).
 """
 
 
@@ -145,6 +147,9 @@ def _register_offgrid(sub: Any) -> None:
     ts.add_argument("--candidates", type=int, default=6500, help="queries to draw (default: %(default)s)")
     ts.add_argument("--seed", type=int, default=0, help="seed of the draw (default: %(default)s)")
     ts.add_argument("--workers", type=int, default=1, help="solver processes (default: %(default)s)")
+    from mp_rbfn.training.cli import add_vehicle_arg
+
+    add_vehicle_arg(ts)
     ts.set_defaults(handler=run_testset)
 
 
@@ -174,14 +179,18 @@ def run_offgrid(args: argparse.Namespace) -> int:
 def run_testset(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from mp_rbfn.training.cli import resolve_vehicle
     from mp_rbfn.training.dataset.offgrid import build_testset, write_testset
 
     if args.candidates < 1 or args.workers < 1:
         from mp_rbfn.training.learning.config import TrainingError  # no torch for a bad flag
 
         raise TrainingError("--candidates and --workers must be >= 1")
+    vehicle = resolve_vehicle(args.vehicle)
     with tqdm(total=args.candidates, unit="query", desc="testset", mininterval=5) as bar:
-        arrays = build_testset(args.candidates, seed=args.seed, workers=args.workers, progress=bar.update)
+        arrays = build_testset(
+            args.candidates, seed=args.seed, workers=args.workers, progress=bar.update, vehicle=vehicle
+        )
     write_testset(args.out, arrays)
     print(f"{args.out}: {len(arrays['queries'])} feasible, {len(arrays['infeasible_queries'])} infeasible, "
           f"{len(arrays['screened_queries'])} screened out")  # fmt: skip

@@ -28,10 +28,9 @@ from mp_rbfn.kernel.contract import (
     N_NODES,
     OCP_MAX_ITER,
     OCP_TO_SERVED,
-    VEHICLE,
-    VehicleParams,
 )
 from mp_rbfn.kernel.errors import MpRbfnError
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 
 NX, NU = 6, 2
 N_INTERVALS = N_NODES - 1
@@ -114,7 +113,7 @@ class Solution:
 # ----------------------------------------------------------------------------------------------
 # Model (paper eqs. 1, 3, 7)
 # ----------------------------------------------------------------------------------------------
-def dynamics(x: ca.SX, u: ca.SX, veh: VehicleParams) -> ca.SX:
+def dynamics(x: ca.SX, u: ca.SX, veh: VehicleProfile) -> ca.SX:
     """Eq. 1, kinematic single-track model at the rear axle."""
     v, delta, theta = x[IV], x[IDELTA], x[ITHETA]
     return ca.vertcat(
@@ -127,25 +126,25 @@ def dynamics(x: ca.SX, u: ca.SX, veh: VehicleParams) -> ca.SX:
     )
 
 
-def heun_step(x: ca.SX, u: ca.SX, veh: VehicleParams, dt: float = DT_S) -> ca.SX:
+def heun_step(x: ca.SX, u: ca.SX, veh: VehicleProfile, dt: float = DT_S) -> ca.SX:
     """Explicit Heun (RK2) step with the control held constant over the interval."""
     k1 = dynamics(x, u, veh)
     k2 = dynamics(x + dt * k1, u, veh)
     return x + 0.5 * dt * (k1 + k2)
 
 
-def lateral_acceleration(x: ca.SX, veh: VehicleParams) -> ca.SX:
+def lateral_acceleration(x: ca.SX, veh: VehicleProfile) -> ca.SX:
     """v * theta_dot = v^2 tan(delta) / l_wb [m/s^2]."""
     return x[IV] ** 2 * ca.tan(x[IDELTA]) / veh.wheelbase_m
 
 
-def lateral_jerk(x: ca.SX, u: ca.SX, veh: VehicleParams) -> ca.SX:
+def lateral_jerk(x: ca.SX, u: ca.SX, veh: VehicleProfile) -> ca.SX:
     """Eq. 7: d/dt (v theta_dot) = 2 v a tan(delta) / l + v^2 v_delta / (l cos^2 delta) [m/s^3]."""
     v, a, delta = x[IV], x[IA], x[IDELTA]
     return (2 * v * a * ca.tan(delta) + v**2 * u[IVDELTA] / ca.cos(delta) ** 2) / veh.wheelbase_m
 
 
-def gg_ellipse(x: ca.SX, veh: VehicleParams) -> ca.SX:
+def gg_ellipse(x: ca.SX, veh: VehicleProfile) -> ca.SX:
     """Eq. 2 last row + 1: (a / a_long_bar(a, v))^2 + (a_lat / a_max_lat)^2, must be <= 1.
 
     a_long_bar (eq. 3) is a_max * v_s / v when accelerating above v_s and a_max otherwise (braking
@@ -157,7 +156,7 @@ def gg_ellipse(x: ca.SX, veh: VehicleParams) -> ca.SX:
     return long_ratio_sq + (lateral_acceleration(x, veh) / veh.a_max_lat_m_s2) ** 2
 
 
-def stage_cost(x: ca.SX, u: ca.SX, veh: VehicleParams, dt: float = DT_S) -> ca.SX:
+def stage_cost(x: ca.SX, u: ca.SX, veh: VehicleProfile, dt: float = DT_S) -> ca.SX:
     """Eq. 5 integrand with w1 = w2 = 1 / 10^2: both jerks normalised by 10 m/s^3."""
     j_norm = JERK_NORMALISATION_M_S3
     return ((u[IJ] / j_norm) ** 2 + (lateral_jerk(x, u, veh) / j_norm) ** 2) * dt
@@ -179,7 +178,7 @@ class JerkOptimalOcp:
     def __init__(
         self,
         solver: SolverName = "fatrop",
-        vehicle: VehicleParams = VEHICLE,
+        vehicle: VehicleProfile = PAPER,
         max_iter: int = DEFAULT_MAX_ITER,
         tol: float = 1e-8,
         jit: bool = False,
@@ -353,7 +352,9 @@ class JerkOptimalOcp:
 
 
 @functools.cache
-def cached_ocp(solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, jit: bool = False) -> JerkOptimalOcp:
+def cached_ocp(
+    solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, jit: bool = False, vehicle: VehicleProfile = PAPER
+) -> JerkOptimalOcp:
     """The process's one OCP per solver configuration: built on first use (~0.3 s; with ``jit`` 10-20 s of
     compilation), reused by every solve.
 
@@ -361,7 +362,7 @@ def cached_ocp(solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, jit: bo
     """
     if solver not in ("fatrop", "ipopt"):
         raise ValueError(f"solver must be fatrop or ipopt, got {solver!r}")
-    return JerkOptimalOcp(solver, max_iter=max_iter, jit=jit)  # type: ignore[arg-type]
+    return JerkOptimalOcp(solver, vehicle, max_iter=max_iter, jit=jit)  # type: ignore[arg-type]
 
 
 OTHER_SOLVER: dict[str, SolverName] = {"fatrop": "ipopt", "ipopt": "fatrop"}
@@ -379,6 +380,7 @@ def solve_cold(
     max_iter: int = DEFAULT_MAX_ITER,
     fallback: bool = True,
     jit: bool = False,
+    vehicle: VehicleProfile = PAPER,
 ) -> Solution:
     """A cold solve with a fallback chain (``mp-rbfn solve``, batch solves; not the warm-started flood fill).
 
@@ -392,10 +394,10 @@ def solve_cold(
     ``attempts`` listing every run and ``solve_time_s`` / ``iterations`` summed over them.
     """
     query = np.asarray(query, dtype=np.float64).reshape(5)
-    first = cached_ocp(solver, max_iter, jit).solve(query)
+    first = cached_ocp(solver, max_iter, jit, vehicle).solve(query)
     runs = [first]
     if fallback and not converged(first) and first.constraint_violation < FALLBACK_MAX_VIOLATION:
-        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER), jit)
+        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER), jit, vehicle)
         runs.append(other.solve(query, warm_start=first))
         if not converged(runs[-1]):
             runs.append(other.solve(query))

@@ -9,33 +9,33 @@ import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import (
-    VEHICLE,
     initial_state_admissible,
     initial_steering_limit,
     lateral_acceleration,
     steering_support,
     within_steering_support,
 )
+from mp_rbfn.kernel.vehicle import PAPER
 
 
 def test_lateral_acceleration_is_v_squared_tan_delta_over_wheelbase() -> None:
     v, d = np.array([0.0, 10.0, 20.0]), np.array([0.3, -0.05, 0.01])
-    np.testing.assert_allclose(lateral_acceleration(v, d), v**2 * np.tan(d) / 2.6)
+    np.testing.assert_allclose(lateral_acceleration(v, d, vehicle=PAPER), v**2 * np.tan(d) / 2.6)
 
 
 @pytest.mark.parametrize("v0", [0.0, 1.0, 2.9, 5.0, 11.0, 20.0, 28.0])
 def test_the_initial_steering_limit_is_the_edge_of_the_g_g_ellipse(v0: float) -> None:
-    limit = float(initial_steering_limit(v0))
-    assert 0 < limit <= VEHICLE.delta_max_rad
-    assert initial_state_admissible(v0, limit) and initial_state_admissible(v0, -limit)
-    assert not initial_state_admissible(v0, limit * 1.001 + 1e-6)
-    if limit < VEHICLE.delta_max_rad:  # the lateral limit binds: exactly a_max_lat there
-        assert lateral_acceleration(v0, limit) == pytest.approx(VEHICLE.a_max_lat_m_s2)
+    limit = float(initial_steering_limit(v0, vehicle=PAPER))
+    assert 0 < limit <= PAPER.delta_max_rad
+    assert initial_state_admissible(v0, limit, vehicle=PAPER) and initial_state_admissible(v0, -limit, vehicle=PAPER)
+    assert not initial_state_admissible(v0, limit * 1.001 + 1e-6, vehicle=PAPER)
+    if limit < PAPER.delta_max_rad:  # the lateral limit binds: exactly a_max_lat there
+        assert lateral_acceleration(v0, limit, vehicle=PAPER) == pytest.approx(PAPER.a_max_lat_m_s2)
 
 
 def test_steering_beyond_the_mechanical_limit_is_never_admissible() -> None:
-    assert not initial_state_admissible(0.0, 1.05)
-    assert initial_state_admissible(0.0, 1.0)
+    assert not initial_state_admissible(0.0, 1.05, vehicle=PAPER)
+    assert initial_state_admissible(0.0, 1.0, vehicle=PAPER)
 
 
 def test_steering_support_follows_the_data_at_each_speed() -> None:

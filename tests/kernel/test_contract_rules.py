@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import (
-    VEHICLE,
     SamplingGrid,
-    VehicleParams,
     initial_state_admissible,
     initial_steering_limit,
     lateral_acceleration,
@@ -19,6 +19,7 @@ from mp_rbfn.kernel.contract import (
     within_steering_support,
 )
 from mp_rbfn.kernel.errors import InvalidQueryError
+from mp_rbfn.kernel.vehicle import PAPER
 
 
 def test_the_paper_grid_has_the_spec_counts_and_no_drift() -> None:
@@ -32,12 +33,14 @@ def test_the_paper_grid_has_the_spec_counts_and_no_drift() -> None:
     assert SamplingGrid(v0_min=0.0, v0_max=0.3, v0_step=0.1).v0_values().tolist() == [0.0, 0.1, 0.2, 0.3]
     assert SamplingGrid(v0_min=0.0, v0_max=0.29, v0_step=0.1).v0_values().tolist() == [0.0, 0.1, 0.2]
     assert grid.as_dict()["xf_step"] == 3.0 and grid.as_dict()["yf_step"] == 1.0
-    assert VEHICLE.as_dict()["wheelbase_m"] == 2.6 and len(VEHICLE.as_dict()) == 10
+    assert PAPER.as_dict()["wheelbase_m"] == 2.6 and len(PAPER.as_dict()) == 12  # the name and 11 numbers
 
 
 def test_lateral_acceleration_takes_the_vehicle_wheelbase() -> None:
-    assert lateral_acceleration(10.0, 0.1, VehicleParams(wheelbase_m=5.2)) == pytest.approx(100 * np.tan(0.1) / 5.2)
-    assert lateral_acceleration(10.0, -0.1) == pytest.approx(-100 * np.tan(0.1) / 2.6)
+    assert lateral_acceleration(10.0, 0.1, dataclasses.replace(PAPER, wheelbase_m=5.2)) == pytest.approx(
+        100 * np.tan(0.1) / 5.2
+    )
+    assert lateral_acceleration(10.0, -0.1, vehicle=PAPER) == pytest.approx(-100 * np.tan(0.1) / 2.6)
 
 
 LIMITS = [
@@ -51,48 +54,59 @@ LIMITS = [
 
 @pytest.mark.parametrize(("v0", "want"), LIMITS)
 def test_the_initial_steering_limit_values(v0: float, want: float) -> None:
-    assert float(initial_steering_limit(v0)) == pytest.approx(want, rel=1e-12)
+    assert float(initial_steering_limit(v0, vehicle=PAPER)) == pytest.approx(want, rel=1e-12)
 
 
 def test_the_initial_steering_limit_takes_the_vehicle() -> None:
-    slow = VehicleParams(a_max_lat_m_s2=1.0, delta_max_rad=0.5)
+    slow = dataclasses.replace(PAPER, a_max_lat_m_s2=1.0, delta_max_rad=0.5)
     assert float(initial_steering_limit(10.0, slow)) == pytest.approx(np.arctan(2.6 / 100))
     assert float(initial_steering_limit(1.0, slow)) == 0.5
-    assert initial_steering_limit(np.array([0.0, 10.0])).shape == (2,)
+    assert initial_steering_limit(np.array([0.0, 10.0]), vehicle=PAPER).shape == (2,)
 
 
 def test_initial_admissibility_edges_and_vehicle() -> None:
-    assert initial_state_admissible(0.0, 1.0 * (1 + 5e-10)) and not initial_state_admissible(0.0, 1.0 * (1 + 5e-9))
-    assert initial_state_admissible(0.0, -1.0) and not initial_state_admissible(0.0, -1.0001)
+    assert initial_state_admissible(0.0, 1.0 * (1 + 5e-10), vehicle=PAPER) and not initial_state_admissible(
+        0.0, 1.0 * (1 + 5e-9), vehicle=PAPER
+    )
+    assert initial_state_admissible(0.0, -1.0, vehicle=PAPER) and not initial_state_admissible(
+        0.0, -1.0001, vehicle=PAPER
+    )
     v0 = 10.0
     edge = float(np.arctan(4.9 * 2.6 / v0**2))
-    assert initial_state_admissible(v0, -edge) and not initial_state_admissible(v0, -edge * (1 + 1e-6))
-    assert initial_state_admissible(v0, edge * (1 + 1e-10))
-    wide = VehicleParams(delta_max_rad=1.2)
-    assert initial_state_admissible(0.0, 1.1, wide) and not initial_state_admissible(0.0, 1.1)
-    assert not initial_state_admissible(v0, edge, VehicleParams(a_max_lat_m_s2=4.0))
+    assert initial_state_admissible(v0, -edge, vehicle=PAPER) and not initial_state_admissible(
+        v0, -edge * (1 + 1e-6), vehicle=PAPER
+    )
+    assert initial_state_admissible(v0, edge * (1 + 1e-10), vehicle=PAPER)
+    wide = dataclasses.replace(PAPER, delta_max_rad=1.2)
+    assert initial_state_admissible(0.0, 1.1, wide) and not initial_state_admissible(
+        0.0, 1.1, vehicle=PAPER
+    )
+    assert not initial_state_admissible(v0, edge, dataclasses.replace(PAPER, a_max_lat_m_s2=4.0))
     # beyond the steering bound the tangent is taken at the bound: 1.2 rad at 2 m/s is out through the bound alone
-    assert not initial_state_admissible(2.0, 1.2)
-    assert initial_state_admissible(np.array([0.0, 30.0]), np.array([0.5, 0.5])).tolist() == [True, False]
+    assert not initial_state_admissible(2.0, 1.2, vehicle=PAPER)
+    assert initial_state_admissible(np.array([0.0, 30.0]), np.array([0.5, 0.5]), vehicle=PAPER).tolist() == [
+        True,
+        False,
+    ]
 
 
 @pytest.mark.parametrize(("v0", "want"), [(0.0, 0.0), (11.5, 11.5**2 / 23.0), (23.0, 23.0)])
 def test_r_min_is_the_full_braking_distance(v0: float, want: float) -> None:
-    assert float(r_min(v0)) == pytest.approx(want)
-    assert float(r_min(v0, VehicleParams(a_min_m_s2=-5.75))) == pytest.approx(2 * want)
+    assert float(r_min(v0, vehicle=PAPER)) == pytest.approx(want)
+    assert float(r_min(v0, dataclasses.replace(PAPER, a_min_m_s2=-5.75))) == pytest.approx(2 * want)
 
 
 def test_r_max_accelerates_until_v_max_then_cruises() -> None:
     # 0 m/s: a_bar = 11.5 (below v_s = 7.4 the full a_max), v_max reached after 28 / 11.5 s, then cruise
     t1 = 28.0 / 11.5
-    assert float(r_max(0.0)) == pytest.approx(0.5 * 11.5 * t1**2 + 28.0 * (3.0 - t1))
+    assert float(r_max(0.0, vehicle=PAPER)) == pytest.approx(0.5 * 11.5 * t1**2 + 28.0 * (3.0 - t1))
     # 14.8 m/s: a_bar = 11.5 * 7.4 / 14.8 = 5.75, t1 = 13.2 / 5.75 < 3
     t1 = 13.2 / 5.75
-    assert float(r_max(14.8)) == pytest.approx(14.8 * t1 + 0.5 * 5.75 * t1**2 + 28.0 * (3.0 - t1))
-    assert float(r_max(28.0)) == pytest.approx(84.0)
+    assert float(r_max(14.8, vehicle=PAPER)) == pytest.approx(14.8 * t1 + 0.5 * 5.75 * t1**2 + 28.0 * (3.0 - t1))
+    assert float(r_max(28.0, vehicle=PAPER)) == pytest.approx(84.0)
     # never reaching v_max inside the horizon: v0 T + a T^2 / 2
-    assert float(r_max(1.0, horizon_s=1.0)) == pytest.approx(1.0 + 0.5 * 11.5)
-    slow = VehicleParams(v_max_m_s=10.0, a_max_long_m_s2=1.0, v_switch_m_s=20.0)
+    assert float(r_max(1.0, horizon_s=1.0, vehicle=PAPER)) == pytest.approx(1.0 + 0.5 * 11.5)
+    slow = dataclasses.replace(PAPER, v_max_m_s=10.0, a_max_long_m_s2=1.0, v_switch_m_s=20.0)
     assert float(r_max(5.0, slow)) == pytest.approx(5.0 * 3 + 0.5 * 9.0)
     assert float(r_max(9.0, slow)) == pytest.approx(9.0 + 0.5 + 10.0 * 2.0)
 
@@ -131,11 +145,11 @@ def test_within_steering_support_uses_the_neighbouring_bins_and_the_margin() -> 
 
 
 def test_validate_queries_accepts_one_or_many() -> None:
-    one = validate_queries([1, 0, 2, 3, 0])
+    one = validate_queries([1, 0, 2, 3, 0], vehicle=PAPER)
     assert one.shape == (1, 5) and one.dtype == np.float64
-    many = validate_queries(np.zeros((3, 5), dtype=np.float32))
+    many = validate_queries(np.zeros((3, 5), dtype=np.float32), vehicle=PAPER)
     assert many.shape == (3, 5) and many.dtype == np.float64
-    assert validate_queries([[28.0, -1.0, 0, 0, 0], [0.0, 1.0, 0, 0, 0]]).shape == (2, 5)
+    assert validate_queries([[28.0, -1.0, 0, 0, 0], [0.0, 1.0, 0, 0, 0]], vehicle=PAPER).shape == (2, 5)
 
 
 @pytest.mark.parametrize(
@@ -155,11 +169,11 @@ def test_validate_queries_accepts_one_or_many() -> None:
 )
 def test_validate_queries_names_the_problem(queries: object, message: str) -> None:
     with pytest.raises(InvalidQueryError, match=message):
-        validate_queries(queries)
+        validate_queries(queries, vehicle=PAPER)
 
 
 def test_validate_queries_takes_the_vehicle_limits() -> None:
-    slow = VehicleParams(v_max_m_s=10.0, delta_max_rad=0.5)
+    slow = dataclasses.replace(PAPER, v_max_m_s=10.0, delta_max_rad=0.5)
     with pytest.raises(InvalidQueryError, match=r"exceeds v_max = 10\.0"):
         validate_queries([11.0, 0, 0, 0, 0], slow)
     with pytest.raises(InvalidQueryError, match=r"steering limit 0\.5"):
@@ -167,9 +181,11 @@ def test_validate_queries_takes_the_vehicle_limits() -> None:
 
 
 def test_the_slack_edges_are_inside() -> None:
-    assert initial_state_admissible(0.0, 1.0 * (1.0 + 1e-9))
-    assert not initial_state_admissible(10.0, 0.3, VehicleParams(wheelbase_m=1.3))  # the vehicle's wheelbase counts
-    assert initial_state_admissible(10.0, 0.3, VehicleParams(wheelbase_m=10.0))
+    assert initial_state_admissible(0.0, 1.0 * (1.0 + 1e-9), vehicle=PAPER)
+    assert not initial_state_admissible(
+        10.0, 0.3, dataclasses.replace(PAPER, wheelbase_m=1.3)
+    )  # the vehicle's wheelbase counts
+    assert initial_state_admissible(10.0, 0.3, dataclasses.replace(PAPER, wheelbase_m=10.0))
 
 
 def test_steering_support_at_the_ends_of_the_speed_range() -> None:
@@ -187,4 +203,4 @@ def test_steering_support_at_the_ends_of_the_speed_range() -> None:
 
 def test_the_empty_batch_message_is_exact() -> None:
     with pytest.raises(InvalidQueryError, match=r"^no queries: the batch is empty$"):
-        validate_queries(np.zeros((0, 5)))
+        validate_queries(np.zeros((0, 5)), vehicle=PAPER)

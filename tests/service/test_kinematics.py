@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mp_rbfn.kernel.contract import DT_S, VEHICLE
+from mp_rbfn.kernel.contract import DT_S
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.core.kinematics import TERMS, kinematic_violation, violation_terms
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "offgrid.npz"
@@ -21,8 +22,8 @@ def ocp() -> np.ndarray:
 
 
 def test_ocp_solutions_break_nothing(ocp: np.ndarray) -> None:
-    assert kinematic_violation(ocp).max() < 1e-4
-    assert set(violation_terms(ocp)) == set(TERMS)
+    assert kinematic_violation(ocp, vehicle=PAPER).max() < 1e-4
+    assert set(violation_terms(ocp, vehicle=PAPER)) == set(TERMS)
 
 
 def _straight(v: float = 10.0) -> np.ndarray:
@@ -42,24 +43,24 @@ def _straight(v: float = 10.0) -> np.ndarray:
 )
 def test_each_broken_constraint_is_measured_against_its_bound(term: str, edit: object, want: float) -> None:
     t = _straight(10.0 if term != "speed" else 28.0)
-    assert kinematic_violation(t)[0] == 0.0
+    assert kinematic_violation(t, vehicle=PAPER)[0] == 0.0
     edit(t)  # type: ignore[operator]
-    terms = violation_terms(t)
+    terms = violation_terms(t, vehicle=PAPER)
     assert terms[term][0] == pytest.approx(want, rel=1e-4)
-    assert kinematic_violation(t)[0] >= terms[term][0]
+    assert kinematic_violation(t, vehicle=PAPER)[0] >= terms[term][0]
 
 
 def test_lateral_acceleration_beyond_the_ellipse() -> None:
     t = _straight(20.0)
-    t[0, :, 3] = np.arctan(2 * 4.9 * VEHICLE.wheelbase_m / 400)  # twice the lateral limit, at constant speed
+    t[0, :, 3] = np.arctan(2 * 4.9 * PAPER.wheelbase_m / 400)  # twice the lateral limit, at constant speed
     t[0, 0, 3] = t[0, 1, 3]
-    assert violation_terms(t)["gg_ellipse"][0] == pytest.approx(1.0, rel=1e-4)
+    assert violation_terms(t, vehicle=PAPER)["gg_ellipse"][0] == pytest.approx(1.0, rel=1e-4)
 
 
 def test_jerk_and_braking() -> None:
     t = _straight(20.0)
     t[0, 16:, 2] = 20.0 - 2.0 * np.arange(1, 16)  # a(t) jumps from 0 to -20 m/s^2
-    terms = violation_terms(t)
+    terms = violation_terms(t, vehicle=PAPER)
     assert terms["braking"][0] == pytest.approx(20 / 11.5 - 1, rel=1e-3)
     assert terms["jerk"][0] > 10  # a jump of 20 m/s^2 in 0.1 s: 200 m/s^3
-    assert np.isinf(kinematic_violation(np.full((1, 31, 5), np.nan, np.float32))[0])
+    assert np.isinf(kinematic_violation(np.full((1, 31, 5), np.nan, np.float32), vehicle=PAPER)[0])

@@ -12,6 +12,7 @@ import numpy as np
 import orjson
 import pytest
 
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.clients.rest_client import RestClient, ServiceError
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.kinematics import kinematic_violation
@@ -54,7 +55,7 @@ def test_binary_encodings_carry_the_same_numbers(server: Server, reference: Refe
         traj = np.frombuffer(r.content, "<f4", count=300 * 155).reshape(300, 31, 5)
         in_domain = np.frombuffer(r.content, np.uint8, count=300, offset=300 * 155 * 4).astype(bool)
         violation = np.frombuffer(r.content, "<f4", offset=300 * (155 * 4 + 1 + 4))
-        np.testing.assert_array_equal(violation, kinematic_violation(reference(q)))
+        np.testing.assert_array_equal(violation, kinematic_violation(reference(q), vehicle=PAPER))
     elif accept == "application/x-npy":
         traj, in_domain = np.load(io.BytesIO(r.content)), None
     else:

@@ -16,6 +16,7 @@ import onnxruntime as ort
 import pytest
 
 from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.core.dataplane import INLINE_ROWS
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.kinematics import kinematic_violation
@@ -83,5 +84,7 @@ def test_the_json_answer_is_the_documented_one_with_onnxruntimes_numbers(srv: Se
         np.array(body["p_feasible"], dtype=np.float32),
         _bare(registry / CLASSIFIER / "1" / "model.onnx", "p_feasible", q),
     )
-    np.testing.assert_array_equal(np.array(body["kinematic_violation"], dtype=np.float32), kinematic_violation(want))
+    np.testing.assert_array_equal(
+        np.array(body["kinematic_violation"], dtype=np.float32), kinematic_violation(want, vehicle=PAPER)
+    )
     assert body["feasibility"] == {"model": CLASSIFIER, "version": 1, "threshold": threshold}

@@ -21,12 +21,12 @@ from mp_rbfn.kernel.contract import (
     REPO_MODELS_DIR,
     STATE_ORDER,
     TIME_GRID,
-    VEHICLE,
     SamplingGrid,
     initial_steering_limit,
     r_max,
     r_min,
 )
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from tests.service.test_kinematics import FIXTURE
 
@@ -90,7 +90,7 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     assert manifest["name"] == "mp-rbfn" and manifest["version"] == version
     assert manifest["time_grid_s"] == pytest.approx(TIME_GRID.tolist())
     assert manifest["state_order"] == list(STATE_ORDER) and manifest["query_fields"] == list(QUERY_FIELDS)
-    assert manifest["vehicle"] == VEHICLE.as_dict()
+    assert manifest["vehicle"] == PAPER.as_dict()
     weights = manifest["ocp_weights"]
     assert isinstance(weights, dict)
     assert weights["j_long_normalisation_m_s3"] == weights["j_lat_normalisation_m_s3"] == 10.0
@@ -98,7 +98,7 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     assert isinstance(architecture, dict) and architecture["architecture"] == "mp-rbfn"
     domain = manifest["input_domain"]
     assert isinstance(domain, dict) and domain["v0_m_s"] == [0.0, 28.0] and domain["thetaf_rad"] == [-1.6, 1.6]
-    assert domain["a_max_lat_m_s2"] == VEHICLE.a_max_lat_m_s2
+    assert domain["a_max_lat_m_s2"] == PAPER.a_max_lat_m_s2
     data = manifest["training_data"]
     assert isinstance(data, dict) and len(str(data["data_hash"])) == 64
     assert data["size"] == data["train"] + data["validation"] + data["test"]
@@ -144,8 +144,8 @@ def in_domain_queries(draw: st.DrawFn) -> np.ndarray:
     rows = []
     for _ in range(draw(st.integers(1, 32))):
         v0 = draw(st.floats(0.0, 28.0))
-        delta0 = draw(st.floats(-1.0, 1.0)) * float(initial_steering_limit(v0))
-        radius = draw(st.floats(float(r_min(v0)), float(r_max(v0))))
+        delta0 = draw(st.floats(-1.0, 1.0)) * float(initial_steering_limit(v0, vehicle=PAPER))
+        radius = draw(st.floats(float(r_min(v0, vehicle=PAPER)), float(r_max(v0, vehicle=PAPER))))
         bearing = draw(st.floats(-np.pi / 2, np.pi / 2))
         rows.append([v0, delta0, radius * np.cos(bearing), radius * np.sin(bearing), draw(st.floats(-1.6, 1.6))])
     return np.asarray(rows, np.float32)

@@ -16,6 +16,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.clients.grpc_client import GrpcClient
 from mp_rbfn.service.clients.rest_client import RestClient, ServiceError
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
@@ -58,7 +59,7 @@ def test_every_prediction_route_carries_p_feasible_and_kinematic_violation(
 ) -> None:
     q = sample_queries(400, seed=7)
     want_p = _bare(registry / CLASSIFIER / "1" / "model.onnx", "p_feasible", q)
-    want_v = kinematic_violation(_bare(registry / MODEL / "1" / "model.onnx", "trajectories", q))
+    want_v = kinematic_violation(_bare(registry / MODEL / "1" / "model.onnx", "trajectories", q), vehicle=PAPER)
     assert want_v.max() > KINEMATIC_TOLERANCE  # random weights: some trajectories break the constraints
     with RestClient(srv.http_url, binary_threshold=100) as rest:
         for r in (rest.predict(q), rest.predict(q[:50])):  # raw and JSON request bodies

@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from mp_rbfn.kernel.contract import HORIZON_S, TIME_GRID, VEHICLE
+from mp_rbfn.kernel.contract import HORIZON_S, TIME_GRID
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.training.learning.data import Dataset
 from mp_rbfn.training.learning.metrics import trajectory_errors
 from mp_rbfn.training.paper.analytic import (
@@ -22,7 +23,7 @@ from mp_rbfn.training.paper.analytic import (
 )
 
 P = np.polynomial.polynomial
-L = VEHICLE.wheelbase_m
+L = PAPER.wheelbase_m
 T = HORIZON_S
 
 
@@ -49,7 +50,7 @@ def _at(coeffs: np.ndarray, t: float, k: int) -> np.ndarray:
 @pytest.mark.parametrize("match_heading", [False, True])
 def test_boundary_conditions_hold(match_heading: bool) -> None:
     q, vf = _random_queries(200, seed=1)
-    r = analytic_primitives(q, vf, match_heading=match_heading)
+    r = analytic_primitives(q, vf, match_heading=match_heading, vehicle=PAPER)
     v0, delta0, xf, yf, thetaf = q.T
     s_end = vf * np.cos(thetaf) if match_heading else vf
     d_end = vf * np.sin(thetaf) if match_heading else np.zeros_like(vf)
@@ -88,7 +89,7 @@ def test_quintic_coefficients_match_the_linear_system() -> None:
 
 
 def test_straight_query_is_the_constant_speed_line() -> None:
-    r = analytic_primitives(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]]), np.array([10.0]))
+    r = analytic_primitives(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]]), np.array([10.0]), vehicle=PAPER)
     want = np.zeros((31, 5))
     want[:, 0] = 10.0 * TIME_GRID
     want[:, 2] = 10.0
@@ -99,10 +100,11 @@ def test_straight_query_is_the_constant_speed_line() -> None:
     assert set(r.checks) == set(CHECK_NAMES)
     # Both lateral modes coincide for thetaf = 0, and the heuristic end speed is v0 here.
     np.testing.assert_allclose(
-        analytic_primitives(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]])).trajectories, r.trajectories
+        analytic_primitives(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]]), vehicle=PAPER).trajectories, r.trajectories
     )
     np.testing.assert_allclose(
-        analytic_primitives(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]]), match_heading=True).trajectories, r.trajectories
+        analytic_primitives(np.array([[10.0, 0.0, 30.0, 0.0, 0.0]]), match_heading=True, vehicle=PAPER).trajectories,
+        r.trajectories,
     )
 
 
@@ -130,32 +132,32 @@ def test_infeasible_query_is_rejected_by_the_right_check(
     query: tuple[float, ...], v_final: float | None, failing: str
 ) -> None:
     vf = None if v_final is None else np.array([v_final])
-    r = analytic_primitives(np.array([query]), vf, match_heading=query[4] != 0.0)
+    r = analytic_primitives(np.array([query]), vf, match_heading=query[4] != 0.0, vehicle=PAPER)
     assert not r.checks[failing][0], f"{failing} should reject {query}: {rejection_counts(r)}"
     assert not r.valid[0]
 
 
 def test_steering_limit_and_steering_rate_are_checked() -> None:
     # A tight turn at low speed: the curvature needs more than delta_max.
-    r = analytic_primitives(np.array([[3.0, 0.0, 2.0, 6.0, 0.0]]), np.array([3.0]))
+    r = analytic_primitives(np.array([[3.0, 0.0, 2.0, 6.0, 0.0]]), np.array([3.0]), vehicle=PAPER)
     assert not r.checks["steering"][0]
     # Standing start with full initial steering: delta holds delta0 while v = 0 and must return to 0 later.
-    r = analytic_primitives(np.array([[0.0, 1.0, 10.0, 0.0, 0.0]]), np.array([5.0]))
+    r = analytic_primitives(np.array([[0.0, 1.0, 10.0, 0.0, 0.0]]), np.array([5.0]), vehicle=PAPER)
     assert r.trajectories[0, 0, 3] == 1.0 and np.isfinite(r.trajectories).all()
     assert not r.checks["steering_rate"][0]
 
 
 def test_heuristic_final_speed_and_input_checks() -> None:
     q = np.array([[10.0, 0.0, 45.0, 0.0, 0.0], [10.0, 0.0, 3.0, 0.0, 0.0], [20.0, 0.0, 120.0, 0.0, 0.0]])
-    np.testing.assert_allclose(default_final_speed(q), [20.0, 0.0, 28.0])
-    np.testing.assert_allclose(analytic_primitives(q).v_final, [20.0, 0.0, 28.0])
+    np.testing.assert_allclose(default_final_speed(q, vehicle=PAPER), [20.0, 0.0, 28.0])
+    np.testing.assert_allclose(analytic_primitives(q, vehicle=PAPER).v_final, [20.0, 0.0, 28.0])
     with pytest.raises(ValueError, match=r"\[N, 5\]"):
-        analytic_primitives(np.zeros((3, 4)))
+        analytic_primitives(np.zeros((3, 4)), vehicle=PAPER)
     with pytest.raises(ValueError, match="v_final"):
-        analytic_primitives(q, np.zeros(2))
-    empty = analytic_primitives(np.zeros((0, 5)))
+        analytic_primitives(q, np.zeros(2), vehicle=PAPER)
+    empty = analytic_primitives(np.zeros((0, 5)), vehicle=PAPER)
     assert empty.trajectories.shape == (0, 31, 5) and empty.valid.shape == (0,)
-    assert yaw_rate_limit() == pytest.approx(math.sqrt(4.9 * math.tan(1.0) / 2.6))
+    assert yaw_rate_limit(vehicle=PAPER) == pytest.approx(math.sqrt(4.9 * math.tan(1.0) / 2.6))
 
 
 def _reference(query: np.ndarray, v_final: float, match_heading: bool) -> tuple[np.ndarray, dict[str, bool]]:
@@ -198,19 +200,17 @@ def _reference(query: np.ndarray, v_final: float, match_heading: bool) -> tuple[
     traj = np.array(states)
     tol = 1e-6
     checks = {
-        "velocity": all(VEHICLE.v_min_m_s - tol <= row[2] <= VEHICLE.v_max_m_s + tol for row in states),
+        "velocity": all(PAPER.v_min_m_s - tol <= row[2] <= PAPER.v_max_m_s + tol for row in states),
         "forward": min(forward) >= -tol,
         "acceleration": all(
-            VEHICLE.a_min_m_s2 - tol
-            <= a
-            <= VEHICLE.a_max_long_m_s2 * min(1.0, VEHICLE.v_switch_m_s / max(v, 1e-12)) + tol
+            PAPER.a_min_m_s2 - tol <= a <= PAPER.a_max_long_m_s2 * min(1.0, PAPER.v_switch_m_s / max(v, 1e-12)) + tol
             for a, v in a_long
         ),
-        "lateral_acceleration": max(map(abs, a_lat)) <= VEHICLE.a_max_lat_m_s2 + tol,
-        "steering": np.abs(traj[:, 3]).max() <= VEHICLE.delta_max_rad + tol,
-        "steering_rate": (np.abs(np.diff(traj[:, 3])) / np.diff(TIME_GRID)).max() <= VEHICLE.v_delta_max_rad_s + tol,
-        "yaw_rate": max(map(abs, yaw)) <= yaw_rate_limit() + tol,
-        "jerk": max(map(abs, jerk)) <= VEHICLE.j_long_max_m_s3 + tol,
+        "lateral_acceleration": max(map(abs, a_lat)) <= PAPER.a_max_lat_m_s2 + tol,
+        "steering": np.abs(traj[:, 3]).max() <= PAPER.delta_max_rad + tol,
+        "steering_rate": (np.abs(np.diff(traj[:, 3])) / np.diff(TIME_GRID)).max() <= PAPER.v_delta_max_rad_s + tol,
+        "yaw_rate": max(map(abs, yaw)) <= yaw_rate_limit(vehicle=PAPER) + tol,
+        "jerk": max(map(abs, jerk)) <= PAPER.j_long_max_m_s3 + tol,
     }
     return traj, checks
 
@@ -225,7 +225,7 @@ def test_vectorised_equals_per_query_reference(match_heading: bool) -> None:
     vf[2] = 0.0
     q[3] = [8.0, 0.1, 27.0, 1.0, 0.16]  # a gentle, feasible lane change
     vf[3] = 9.0
-    r = analytic_primitives(q, vf, match_heading=match_heading)
+    r = analytic_primitives(q, vf, match_heading=match_heading, vehicle=PAPER)
     n_valid = 0
     for i in range(len(q)):
         traj, checks = _reference(q[i], float(vf[i]), match_heading)
@@ -238,9 +238,9 @@ def test_vectorised_equals_per_query_reference(match_heading: bool) -> None:
 
 def test_blocks_do_not_change_the_result() -> None:
     q, vf = _random_queries(1500, seed=4)  # spans several evaluation blocks
-    whole = analytic_primitives(q, vf)
+    whole = analytic_primitives(q, vf, vehicle=PAPER)
     for lo, hi in ((0, 7), (500, 1100), (1400, 1500)):
-        part = analytic_primitives(q[lo:hi], vf[lo:hi])
+        part = analytic_primitives(q[lo:hi], vf[lo:hi], vehicle=PAPER)
         np.testing.assert_array_equal(part.trajectories, whole.trajectories[lo:hi])
         for name in CHECK_NAMES:
             np.testing.assert_array_equal(part.checks[name], whole.checks[name][lo:hi])
@@ -248,7 +248,7 @@ def test_blocks_do_not_change_the_result() -> None:
 
 def test_yaw_rate_check_is_implied_by_lateral_acceleration_and_steering() -> None:
     q, vf = _random_queries(3000, seed=5)
-    r = analytic_primitives(q, vf)
+    r = analytic_primitives(q, vf, vehicle=PAPER)
     yaw_rejects = ~r.checks["yaw_rate"]
     assert yaw_rejects.any()
     assert not (yaw_rejects & r.checks["lateral_acceleration"] & r.checks["steering"]).any()
@@ -258,7 +258,7 @@ def test_accuracy_against_the_ocp_on_the_tiny_dataset(tiny_dataset: Dataset) -> 
     q, truth = tiny_dataset.queries, tiny_dataset.trajectories
     v_final = truth[:, -1, 2]
     for match_heading in (False, True):
-        r = analytic_primitives(q, v_final, match_heading=match_heading)
+        r = analytic_primitives(q, v_final, match_heading=match_heading, vehicle=PAPER)
         errors = trajectory_errors(r.trajectories, truth, q)
         share = r.valid_share
         valid_only = trajectory_errors(r.trajectories[r.valid], truth[r.valid], q[r.valid]) if r.valid.any() else {}

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.registry import Registry
 from mp_rbfn.training.dataset.domain import end_pose_admissible
 from mp_rbfn.training.learning.feasibility import (
@@ -29,7 +30,9 @@ def test_labels_come_from_the_shards_and_the_screens(tiny_dataset_dir: Path) -> 
     assert counts["feasible"] > 0 and counts["boundary"] > 0 and counts["beyond_boundary"] > 0
     assert counts["screened"] > 0 and counts["tasks"] >= 4
     screened = data.queries[data.source == 3]
-    assert not end_pose_admissible(screened).any()  # certainly infeasible: a sound screen rejects every one
+    assert not end_pose_admissible(
+        screened, vehicle=PAPER
+    ).any()  # certainly infeasible: a sound screen rejects every one
     assert data.feasible[data.source == 0].all() and not data.feasible[data.source > 0].any()
     # Beyond the boundary: no feasible query of the same task within one lattice cell.
     good = data.queries[data.source == 0]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import initial_state_admissible
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.training.dataset.format import GenerationError, dataset_hash, load_dataset
 from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
 from mp_rbfn.training.ocp import JIT_COMPILER
@@ -141,7 +142,7 @@ def test_fraction_keeps_every_speed_and_spreads_delta0() -> None:
     assert len(full) == 29 * 21
     assert {t.name for t in part} <= {t.name for t in full}
     assert {t.v0 for t in part} == {t.v0 for t in full}  # stratified: no speed is lost
-    assert all(initial_state_admissible(t.v0, t.delta0) for t in part)
+    assert all(initial_state_admissible(t.v0, t.delta0, vehicle=PAPER) for t in part)
     low = sorted(t.delta0 for t in part if t.v0 == 0.0)  # 21 admissible values -> 4 evenly spaced picks
     assert len(low) == 4 and low[0] < -0.4 and low[-1] > 0.4 and min(np.diff(low)) >= 0.4
     assert [t.name for t in GeneratorSettings(fraction=0.2, seed=3).tasks()] == [t.name for t in part]

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mp_rbfn.kernel.contract import DT_S, VEHICLE
+from mp_rbfn.kernel.contract import DT_S
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.training.ocp import (
     FALLBACK_MAX_VIOLATION,
     JIT_COMPILER,
@@ -46,7 +47,7 @@ def f_numpy(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Paper eq. 1 in numpy; x [.., 6] = [x, y, delta, v, theta, a], u [.., 2] = [j_long, v_delta]."""
     _, _, delta, v, theta, a = np.moveaxis(x, -1, 0)
     return np.stack(
-        [v * np.cos(theta), v * np.sin(theta), u[..., 1], a, v * np.tan(delta) / VEHICLE.wheelbase_m, u[..., 0]],
+        [v * np.cos(theta), v * np.sin(theta), u[..., 1], a, v * np.tan(delta) / PAPER.wheelbase_m, u[..., 0]],
         axis=-1,
     )
 
@@ -63,17 +64,17 @@ def assert_valid(sol: Solution) -> None:
     np.testing.assert_allclose(x[0, [3, 2]], [v0, delta0], atol=TOL)
     np.testing.assert_allclose(x[-1, [0, 1, 4, 2, 5]], [xf, yf, thetaf, 0.0, 0.0], atol=TOL)
     np.testing.assert_allclose(u[-1], 0.0, atol=TOL)
-    assert np.all(np.abs(x[:, 2]) <= VEHICLE.delta_max_rad + TOL)
-    assert np.all((x[:, 3] >= -TOL) & (x[:, 3] <= VEHICLE.v_max_m_s + TOL))
-    assert np.all(x[:, 5] >= VEHICLE.a_min_m_s2 - TOL)
-    assert np.all(np.abs(u[:, 0]) <= VEHICLE.j_long_max_m_s3 + TOL)
-    assert np.all(np.abs(u[:, 1]) <= VEHICLE.v_delta_max_rad_s + TOL)
+    assert np.all(np.abs(x[:, 2]) <= PAPER.delta_max_rad + TOL)
+    assert np.all((x[:, 3] >= -TOL) & (x[:, 3] <= PAPER.v_max_m_s + TOL))
+    assert np.all(x[:, 5] >= PAPER.a_min_m_s2 - TOL)
+    assert np.all(np.abs(u[:, 0]) <= PAPER.j_long_max_m_s3 + TOL)
+    assert np.all(np.abs(u[:, 1]) <= PAPER.v_delta_max_rad_s + TOL)
     # g-g ellipse (eq. 2) with a_long_bar from eq. 3: power-limited above v_s when accelerating.
     a, v, delta = x[:, 5], x[:, 3], x[:, 2]
-    a_bar = np.where(a > 0, VEHICLE.a_max_long_m_s2 * np.minimum(1.0, VEHICLE.v_switch_m_s / np.maximum(v, 1e-9)),
-                     VEHICLE.a_max_long_m_s2)  # fmt: skip
-    a_lat = v**2 * np.tan(delta) / VEHICLE.wheelbase_m
-    assert np.all((a / a_bar) ** 2 + (a_lat / VEHICLE.a_max_lat_m_s2) ** 2 <= 1.0 + TOL)
+    a_bar = np.where(a > 0, PAPER.a_max_long_m_s2 * np.minimum(1.0, PAPER.v_switch_m_s / np.maximum(v, 1e-9)),
+                     PAPER.a_max_long_m_s2)  # fmt: skip
+    a_lat = v**2 * np.tan(delta) / PAPER.wheelbase_m
+    assert np.all((a / a_bar) ** 2 + (a_lat / PAPER.a_max_lat_m_s2) ** 2 <= 1.0 + TOL)
 
 
 def test_straight_line_at_constant_speed_has_zero_jerk(fatrop: JerkOptimalOcp) -> None:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from mp_rbfn.kernel.contract import VEHICLE
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.training.ocp import (
     FEASIBILITY_TOL,
     IA,
@@ -46,7 +46,7 @@ def test_the_boundary_conditions_are_fixed_bounds(ocp: JerkOptimalOcp) -> None:
     # everything else is free within the path bounds: a(0) and v(T) included
     free = np.setdiff1d(np.arange(ocp.n_w), list(fixed))
     assert (lbx[free] < ubx[free]).all()
-    assert (lbx[first[IA]], ubx[first[IA]]) == (VEHICLE.a_min_m_s2, np.inf)
+    assert (lbx[first[IA]], ubx[first[IA]]) == (PAPER.a_min_m_s2, np.inf)
     assert (lbx[last[IV]], ubx[last[IV]]) == (0.0, 28.0)
     # the template is not changed by a query
     lbx2, ubx2 = ocp.bounds(np.array([1.0, -0.1, 3.0, -1.0, -0.3]))
@@ -66,16 +66,20 @@ def test_the_path_bounds_at_every_node(ocp: JerkOptimalOcp) -> None:
 
 
 def test_the_path_bounds_follow_the_vehicle() -> None:
-    from mp_rbfn.kernel.contract import VehicleParams
 
-    vehicle = VehicleParams(
-        delta_max_rad=0.5, v_max_m_s=20.0, a_min_m_s2=-8.0, j_long_max_m_s3=5.0, v_delta_max_rad_s=0.2, v_min_m_s=1.0
+    vehicle = dataclasses.replace(
+        PAPER,
+        delta_max_rad=0.5,
+        v_max_m_s=20.0,
+        a_min_m_s2=-8.0,
+        j_long_max_m_s3=5.0,
+        v_delta_max_rad_s=0.2,
     )
     other = JerkOptimalOcp("ipopt", vehicle)
     lbx, ubx = other.bounds(QUERY)
     ix, iu = other.state_index[1:-1], other.control_index
     assert (ubx[ix[:, IDELTA]] == 0.5).all() and (lbx[ix[:, IDELTA]] == -0.5).all()
-    assert (ubx[ix[:, IV]] == 20.0).all() and (lbx[ix[:, IV]] == 1.0).all() and (lbx[ix[:, IA]] == -8.0).all()
+    assert (ubx[ix[:, IV]] == 20.0).all() and (lbx[ix[:, IV]] == 0.0).all() and (lbx[ix[:, IA]] == -8.0).all()
     assert (ubx[iu[:, IJ]] == 5.0).all() and (lbx[iu[:, IVDELTA]] == -0.2).all()
 
 

@@ -292,7 +292,7 @@ def braking_plan(x: np.ndarray) -> np.ndarray:
     v = v0 - BRAKE_M_S2 * tc
     s = v0 * tc - 0.5 * BRAKE_M_S2 * tc**2
     # heading along the arc of the held steering angle (curvature tan(delta) / L, L of the model's vehicle)
-    from mp_rbfn.kernel.contract import VEHICLE
+    from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
 
     kappa = np.tan(delta) / VEHICLE.wheelbase_m
     theta = theta0 + kappa * s

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import VEHICLE
+from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
 from mp_rbfn.planner.geometry import Footprint, Polyline, wrap_angle
 from mp_rbfn.planner.scenarios import EgoState, GridRanges, Obstacle, Scenario
 

@@ -30,7 +30,8 @@ from typing import Any
 import grpc
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid, r_max
+from mp_rbfn.kernel.contract import HORIZON_S, N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid
+from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S
 from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
@@ -204,9 +205,11 @@ def _grid_pieces(request: mppb.GridRequest) -> list[mppb.GridRequest]:
     (``min + step * i`` in float64, geometry.Range.values), so every piece holds exactly its points."""
     if request.HasField("xf"):
         lo, hi, step = request.xf.min, request.xf.max, request.xf.step
-    else:  # the server's default: 0 .. r_max(v0) in the sampling grid's xf step (geometry.GridSpec.queries)
+    else:  # the server's default: 0 .. r_max(v0) of the model's vehicle in the sampling grid's xf step
+        # (geometry.GridSpec.queries). The client does not know that vehicle: no vehicle gets farther than v_max T,
+        # so pieces up to there hold every point the server could keep (the ones beyond its r_max are skipped).
         lo, step = 0.0, SamplingGrid().xf_step
-        hi = float(r_max(request.v0)) if np.isfinite(request.v0) else 0.0
+        hi = DOMAIN_V_MAX_M_S * HORIZON_S if np.isfinite(request.v0) else 0.0
     steps = (hi - lo) / step if step > 0 else float("nan")
     if not np.isfinite(steps) or not 0 <= steps < _MAX_GRID_PIECES:
         return []

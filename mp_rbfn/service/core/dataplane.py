@@ -25,6 +25,7 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID, validate_queries
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError, MpRbfnError, ServerShuttingDownError
+from mp_rbfn.kernel.vehicle import VehicleProfile, of_manifest
 from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
 from mp_rbfn.service.core.memory import heap_trimmer
@@ -193,7 +194,7 @@ class InferenceCore:
         """Trajectories for a batch of queries [N, 5]; raises a domain error naming what is wrong."""
         with self._request(transport) as scope:
             loaded = await self._get(model or self.settings.default_model, version)
-            batch = await self._maybe_off_loop(_rows(queries), self._check, queries)
+            batch = await self._maybe_off_loop(_rows(queries), self._check, queries, loaded.vehicle)
             result = await self._run(loaded, batch, origin, self.settings.strict if strict is None else strict)
             return scope.answered(result)
 
@@ -214,7 +215,7 @@ class InferenceCore:
         called with the grid's query count before inference (it raises to refuse the request)."""
         with self._request(transport) as scope:
             loaded = await self._get(model or self.settings.default_model, version)
-            validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
+            validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]], loaded.vehicle)  # the start state must be valid
             batch = await self.off_loop(spec.queries, loaded.domain, self.settings.max_queries)
             if len(batch) == 0:
                 raise InvalidQueryError(
@@ -225,10 +226,10 @@ class InferenceCore:
                 check_size(len(batch))
             return scope.answered(await self._run(loaded, batch, origin, strict=False, feasible_only=feasible_only))
 
-    def _check(self, queries: Any) -> np.ndarray:
+    def _check(self, queries: Any, vehicle: VehicleProfile) -> np.ndarray:
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
             self._check_size(len(queries))  # before any copy of a huge batch
-        checked = validate_queries(queries)
+        checked = validate_queries(queries, vehicle)
         self._check_size(len(checked))
         batch = checked.astype(np.float32)
         overflow = ~np.isfinite(batch)
@@ -271,7 +272,9 @@ class InferenceCore:
             dropped["p_feasible"] = int(len(batch) - keep.sum())
             batch, in_domain, p_feasible = batch[keep], in_domain[keep], p_feasible[keep]
         out = await self._trajectories(loaded, batch) if len(batch) else np.zeros((0, 31, 5), np.float32)
-        checked = self._maybe_off_loop(len(out), _checked_violation, batch, out, self.settings.chunk_queries)
+        checked = self._maybe_off_loop(
+            len(out), _checked_violation, batch, out, self.settings.chunk_queries, loaded.vehicle
+        )
         if p_feasible is None and len(batch) > INLINE_ROWS:
             # the classifier's onnxruntime call and the kinematic check side by side, on their own threads
             classified = loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
@@ -341,8 +344,7 @@ class InferenceCore:
             classifier = self.store.get(str(name), version, kind=FEASIBILITY)
         except MpRbfnError:
             return None
-        mine, theirs = loaded.manifest.get("vehicle") or {}, classifier.manifest.get("vehicle") or {}
-        if mine and theirs and mine != theirs:
+        if not loaded.vehicle.same_vehicle(classifier.vehicle):
             return None  # trained for another vehicle: its probabilities do not apply
         return classifier
 
@@ -362,8 +364,13 @@ class InferenceCore:
             out.append({
                 "name": name, "kind": self.store.kind(name), "versions": sorted(versions), "newest": max(versions),
                 "default": default.version if default else max(versions),
+                "vehicle": self.vehicle_of(name).as_dict(),
             })  # fmt: skip
         return out
+
+    def vehicle_of(self, name: str, version: int | None = None) -> VehicleProfile:
+        """The vehicle profile of a model's version (default: the version an unpinned request gets)."""
+        return of_manifest(self.manifest(name, version))
 
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
         try:
@@ -397,6 +404,7 @@ class InferenceCore:
         out: dict[str, Any] = {
             "name": name, "kind": loaded.kind, "versions": versions, "newest": max(versions),
             "default": default.as_dict() if default else {"version": loaded.version, "why": "newest"},
+            "vehicle": loaded.vehicle.as_dict(),
             "manifest": loaded.manifest,
         }  # fmt: skip
         if loaded.kind != FEASIBILITY:
@@ -428,14 +436,14 @@ def _rows(queries: Any) -> int:
 _VIOLATION_ROWS = 2048
 
 
-def _checked_violation(batch: np.ndarray, trajectories: np.ndarray, chunk: int) -> np.ndarray:
+def _checked_violation(batch: np.ndarray, trajectories: np.ndarray, chunk: int, vehicle: VehicleProfile) -> np.ndarray:
     """kinematic_violation in chunks of at most ``chunk`` trajectories (its float32 temporaries are ~10x the input:
     ~1 GB for 100 000 at once), then the finiteness check. Chunks of ``_VIOLATION_ROWS`` keep the temporaries in
     the cache: 13 000 trajectories in slabs of 2 048 took ~0.55x the time of one pass."""
     violation = np.empty(len(trajectories), dtype=np.float32)
     chunk = min(chunk, _VIOLATION_ROWS)
     for start in range(0, len(trajectories), chunk):
-        violation[start : start + chunk] = kinematic_violation(trajectories[start : start + chunk])
+        violation[start : start + chunk] = kinematic_violation(trajectories[start : start + chunk], vehicle)
     _check_finite(batch, trajectories, violation)
     return violation
 

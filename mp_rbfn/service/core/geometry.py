@@ -10,7 +10,6 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import (
     QUERY_FIELDS,
-    VEHICLE,
     SamplingGrid,
     SteeringBounds,
     lateral_acceleration,
@@ -20,6 +19,7 @@ from mp_rbfn.kernel.contract import (
     within_steering_bounds,
 )
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 
 _GRID = SamplingGrid()
 _EPS = 1e-6
@@ -29,29 +29,43 @@ _MAX_STEPS = 1e15  # per range: far above any limit on queries, far below where 
 
 @dataclass(frozen=True)
 class InputDomain:
-    """The domain a model was trained on (manifest ``input_domain``, rule ``spec-annulus-v1``)."""
+    """The domain a model was trained on (manifest ``input_domain``, rule ``spec-annulus-v1``) for its vehicle
+    profile (manifest ``vehicle``): the g-g ellipse at t = 0 and the annulus use that vehicle's numbers."""
 
-    v0_m_s: tuple[float, float] = (0.0, VEHICLE.v_max_m_s)
-    delta0_rad: tuple[float, float] = (-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad)
+    vehicle: VehicleProfile = PAPER
+    v0_m_s: tuple[float, float] = (0.0, PAPER.v_max_m_s)
+    delta0_rad: tuple[float, float] = (-PAPER.delta_max_rad, PAPER.delta_max_rad)
     thetaf_rad: tuple[float, float] = (_GRID.thetaf_min, _GRID.thetaf_max)
-    a_max_lat_m_s2: float = VEHICLE.a_max_lat_m_s2
+    a_max_lat_m_s2: float = PAPER.a_max_lat_m_s2
     # Rule data-support-v1 (manifests of models trained since): the training data's extent per query field
     # ([min, max], keys of QUERY_FIELDS) and its per-speed initial-steering range (kernel steering_support).
     extent: dict[str, tuple[float, float]] | None = None
     steering: dict[str, Any] | None = None
 
     @staticmethod
-    def from_manifest(domain: dict[str, Any]) -> InputDomain:
-        default = InputDomain()
+    def from_manifest(domain: dict[str, Any], vehicle: VehicleProfile = PAPER) -> InputDomain:
+        """A manifest's ``input_domain``; ranges it does not record are the vehicle's own."""
+        default = InputDomain.of_vehicle(vehicle)
         steering = domain.get("steering_support")
         extent = domain.get("data_extent") if steering is not None else None
         return InputDomain(
+            vehicle=vehicle,
             v0_m_s=tuple(domain.get("v0_m_s", default.v0_m_s)),
             delta0_rad=tuple(domain.get("delta0_rad", default.delta0_rad)),
             thetaf_rad=tuple(domain.get("thetaf_rad", default.thetaf_rad)),
             a_max_lat_m_s2=float(domain.get("a_max_lat_m_s2", default.a_max_lat_m_s2)),
             extent={k: (float(v[0]), float(v[1])) for k, v in extent.items()} if extent else None,
             steering=steering,
+        )
+
+    @staticmethod
+    def of_vehicle(vehicle: VehicleProfile) -> InputDomain:
+        """The SPEC domain of ``vehicle`` (no data support)."""
+        return InputDomain(
+            vehicle=vehicle,
+            v0_m_s=(0.0, vehicle.v_max_m_s),
+            delta0_rad=(-vehicle.delta_max_rad, vehicle.delta_max_rad),
+            a_max_lat_m_s2=vehicle.a_max_lat_m_s2,
         )
 
     def contains(self, queries: np.ndarray, data_support: bool = True) -> np.ndarray:
@@ -62,13 +76,13 @@ class InputDomain:
         q = np.asarray(queries, dtype=np.float64)
         v0, d0, xf, yf = q.T[:4]
         radius = np.hypot(xf, yf)
-        lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5))
+        lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5), self.vehicle)
         lo, hi = self._boxes[data_support]
         inside = (
             ((q >= lo) & (q <= hi)).all(axis=1)
             & (lateral <= self.a_max_lat_m_s2 * (1 + _EPS))
-            & (radius >= r_min(v0) - _EPS)
-            & (radius <= r_max(v0) + _EPS)
+            & (radius >= r_min(v0, self.vehicle) - _EPS)
+            & (radius <= r_max(v0, self.vehicle) + _EPS)
         )
         if self._steering_bounds is not None and data_support:
             inside &= within_steering_bounds(v0, d0, self._steering_bounds)
@@ -183,7 +197,7 @@ class GridSpec:
     in_domain_only: bool = True
 
     def queries(self, domain: InputDomain, max_queries: int) -> np.ndarray:
-        reach = float(r_max(self.v0)) if np.isfinite(self.v0) else 0.0
+        reach = float(r_max(self.v0, domain.vehicle)) if np.isfinite(self.v0) else 0.0
         ranges = {
             "xf": self.xf or Range(0.0, reach, _GRID.xf_step),
             "yf": self.yf or _symmetric(reach, _GRID.yf_step),

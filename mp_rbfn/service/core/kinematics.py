@@ -2,13 +2,14 @@
 can trust"), vectorised numpy over a batch ``[N, 31, 5]`` (STATE_ORDER ``[x, y, v, delta, theta]``).
 
 Each constraint's violation is normalised by its bound, and a trajectory's ``kinematic_violation`` is the largest
-over constraints and samples (0: none; 0.1: some constraint is exceeded by 10 % of its bound):
+over constraints and samples, each bound that of the answering model's vehicle profile (0: none; 0.1: some
+constraint is exceeded by 10 % of its bound):
 
 - steering ``|delta| <= delta_max`` at every sample: ``|delta| / delta_max - 1``;
 - speed ``v_min <= v <= v_max``: ``(v_min - v) / v_max`` and ``v / v_max - 1``;
-- steering rate ``|v_delta| <= 0.4 rad/s``, ``v_delta`` by first differences of delta (exact for the OCP's
+- steering rate ``|v_delta| <= v_delta_max``, ``v_delta`` by first differences of delta (exact for the OCP's
   zero-order-hold steering rate);
-- longitudinal jerk ``|j_long| <= 10 m/s^3`` by second differences of v (the OCP's Heun step makes
+- longitudinal jerk ``|j_long| <= j_long_max`` by second differences of v (the OCP's Heun step makes
   ``v[k+1] - 2 v[k] + v[k-1] = dt^2 (j[k] + j[k-1]) / 2``, so OCP solutions meet it exactly);
 - braking ``a >= a_min``, ``a`` by first differences of v (the mean of two nodes' ``a``);
 - the g-g ellipse ``(a / a_long_bar(a, v))^2 + (v^2 tan(delta) / l / a_lat_max)^2 <= 1`` at every sample:
@@ -24,21 +25,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, VEHICLE, VehicleParams
+from mp_rbfn.kernel.contract import DT_S
+from mp_rbfn.kernel.vehicle import VehicleProfile
 
 # feasible_only drops trajectories whose kinematic_violation exceeds this (5 % of a bound).
 KINEMATIC_TOLERANCE = 0.05
 TERMS = ("steering", "speed", "steering_rate", "jerk", "braking", "gg_ellipse")
 
 
-def violation_terms(
-    trajectories: np.ndarray, vehicle: VehicleParams = VEHICLE, dt: float = DT_S
-) -> dict[str, np.ndarray]:
+def violation_terms(trajectories: np.ndarray, vehicle: VehicleProfile, dt: float = DT_S) -> dict[str, np.ndarray]:
     """Per constraint (``TERMS``), the largest normalised violation of each trajectory: [N] float32, >= 0."""
     return dict(zip(TERMS, _violation_rows(trajectories, vehicle, dt), strict=True))
 
 
-def _violation_rows(trajectories: np.ndarray, vehicle: VehicleParams, dt: float) -> np.ndarray:
+def _violation_rows(trajectories: np.ndarray, vehicle: VehicleProfile, dt: float) -> np.ndarray:
     """``violation_terms`` as the rows of one [len(TERMS), N] float32 array."""
     t = np.asarray(trajectories, dtype=np.float32)
     # Time-major [2, 31, N]: every difference and every reduction over the samples works on contiguous rows of N
@@ -90,7 +90,7 @@ def _terms(
     jerk: np.ndarray,
     rate: np.ndarray,
     ellipse: np.ndarray,
-    veh: VehicleParams,
+    veh: VehicleProfile,
     dt: float,
 ) -> np.ndarray:
     """The TERMS rows of one [6, N] float32 array, each clipped at 0 (one array: a batch of 50 spends its time in
@@ -112,7 +112,7 @@ def _terms(
     return out
 
 
-def kinematic_violation(trajectories: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+def kinematic_violation(trajectories: np.ndarray, vehicle: VehicleProfile) -> np.ndarray:
     """[N] float32 >= 0: the largest normalised violation of any OCP constraint (see the module docstring).
 
     Non-finite trajectories score inf.

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER
+from mp_rbfn.kernel.vehicle import VehicleProfile, of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.registry import ModelVersion
 
@@ -190,9 +191,14 @@ class LoadedModel:
             if not isinstance(threshold, int | float) or not 0.0 <= threshold <= 1.0:
                 raise ValueError(f"a feasibility classifier's manifest needs a threshold in [0, 1], got {threshold!r}")
             threshold = float(threshold)
-        domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
+        domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), of_manifest(published.manifest))
         return LoadedModel(published.name, published.version, published.manifest, session, domain, None, kind,
                            threshold, chunk_queries, threads)  # fmt: skip
+
+    @property
+    def vehicle(self) -> VehicleProfile:
+        """The vehicle profile this version was trained for (manifest ``vehicle``; none recorded: ``paper``)."""
+        return self.domain.vehicle
 
     def run(self, queries: np.ndarray) -> np.ndarray:
         """float32 [N, 5] -> float32 [N, 31, 5] (or [N] p_feasible for a classifier); blocking, releases the GIL.

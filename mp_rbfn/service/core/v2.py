@@ -40,6 +40,7 @@ def server_metadata() -> dict[str, Any]:
 def model_metadata(core: InferenceCore, name: str, version: int | None) -> dict[str, Any]:
     _, served = core.resolve(name, version)
     versions = [str(v) for v in core.versions(name)]
+    vehicle = core.vehicle_of(name, version)
     return {
         "name": name,
         "versions": versions if version is None else [str(served)],
@@ -49,6 +50,8 @@ def model_metadata(core: InferenceCore, name: str, version: int | None) -> dict[
             {"name": OUTPUT_NAME, "datatype": "FP32", "shape": [-1, N_NODES, len(STATE_ORDER)]},
             *({"name": name, "datatype": "FP32", "shape": [-1]} for name in EXTRA_OUTPUTS),
         ],
+        # mp-rbfn's own: the vehicle profile the model was trained for (SPEC "Vehicle profiles")
+        "parameters": {"vehicle": vehicle.name, **{f"vehicle.{k}": v for k, v in vehicle.numbers().items()}},
     }
 
 

@@ -245,6 +245,7 @@ class InferenceServicer:
         return v2pb.ModelMetadataResponse(
             name=meta["name"], versions=meta["versions"], platform=meta["platform"],
             inputs=[tensor(**t) for t in meta["inputs"]], outputs=[tensor(**t) for t in meta["outputs"]],
+            parameters={k: _parameter(v) for k, v in meta["parameters"].items()},
         )  # fmt: skip
 
     async def model_config(self, request: v2pb.ModelConfigRequest) -> v2pb.ModelConfigResponse:
@@ -604,3 +605,10 @@ async def stop_grpc_server(server: grpc.aio.Server, grace_s: float) -> None:
     if reporter is not None:
         await reporter.shutdown()
     await server.stop(grace_s)
+
+
+def _parameter(value: str | float) -> v2pb.InferParameter:
+    """A metadata parameter as the OIP's typed value: strings as string_param, numbers as double_param."""
+    return (
+        v2pb.InferParameter(string_param=value) if isinstance(value, str) else v2pb.InferParameter(double_param=value)
+    )

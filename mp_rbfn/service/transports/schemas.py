@@ -14,7 +14,8 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel, ConfigDict, Field
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS, VEHICLE
+from mp_rbfn.kernel.contract import QUERY_FIELDS
+from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE
 from mp_rbfn.service.transports.auth import OPEN_PATHS
@@ -34,10 +35,10 @@ QueryRow = Annotated[
 ]  # fmt: skip
 
 
-# Ranges shown in the schema; the values themselves are checked by the core (kernel validate_queries), whose
-# messages name the query and the field.
-_SPEED: dict[str, Any] = {"minimum": 0.0, "maximum": VEHICLE.v_max_m_s}
-_STEER: dict[str, Any] = {"minimum": -VEHICLE.delta_max_rad, "maximum": VEHICLE.delta_max_rad}
+# Ranges shown in the schema: the widest any vehicle profile allows. The values themselves are checked by the core
+# against the answering model's own profile (kernel validate_queries), whose messages name the query and the field.
+_SPEED: dict[str, Any] = {"minimum": 0.0, "maximum": DOMAIN_V_MAX_M_S}
+_STEER: dict[str, Any] = {"exclusiveMinimum": -1.5707963, "exclusiveMaximum": 1.5707963}
 
 
 class QueryObject(BaseModel):
@@ -45,9 +46,11 @@ class QueryObject(BaseModel):
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0, "thetaf": 0.16}]})  # fmt: skip
-    v0: float = Field(description="initial speed [m/s], 0 .. 28", json_schema_extra=_SPEED)
+    v0: float = Field(description="initial speed [m/s], 0 .. the model's vehicle's v_max (paper: 28)",
+                      json_schema_extra=_SPEED)  # fmt: skip
     delta0: float = Field(
-        description="initial steering angle [rad], |delta0| <= 1; in the domain when v0^2 tan|delta0| / 2.6 <= 4.9",
+        description="initial steering angle [rad], |delta0| <= the model's vehicle's delta_max (paper: 1); in the "
+        "domain when v0^2 tan|delta0| / wheelbase <= a_max_lat (paper: 2.6 m, 4.9 m/s^2; GET /v1/models/{name})",
         json_schema_extra=_STEER,
     )
     xf: float = Field(description="final x [m], forward; in the domain inside the annulus r_min(v0) .. r_max(v0)")
@@ -116,8 +119,10 @@ class GridBody(BaseModel):
          "thetaf": {"min": -0.2, "max": 0.2, "step": 0.05}, "origin": {"x": 0, "y": 0, "theta": 0},
          "feasible_only": True},
     ]})  # fmt: skip
-    v0: float = Field(description="initial speed [m/s], 0 .. 28", json_schema_extra=_SPEED)
-    delta0: float = Field(0.0, description="initial steering angle [rad], |delta0| <= 1", json_schema_extra=_STEER)
+    v0: float = Field(description="initial speed [m/s], 0 .. the model's vehicle's v_max (paper: 28)",
+                      json_schema_extra=_SPEED)  # fmt: skip
+    delta0: float = Field(0.0, description="initial steering angle [rad], |delta0| <= the model's vehicle's "
+                          "delta_max (paper: 1)", json_schema_extra=_STEER)  # fmt: skip
     xf: RangeBody | None = Field(None, description="final x [m] (default: 0 .. r_max(v0), step 3 m)")
     yf: RangeBody | None = Field(None, description="final y [m] (default: -r_max(v0) .. r_max(v0), step 1 m)")
     thetaf: RangeBody | None = Field(None, description="final heading [rad] (default: -1.6 .. 1.6, step 0.16)")

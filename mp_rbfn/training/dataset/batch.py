@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 
 
 @dataclass(frozen=True)
@@ -51,12 +52,14 @@ class BatchResult:
 Row = tuple[bool, np.ndarray, str, int, float, float, str, int]
 
 
-def _solve_chunk(chunk: np.ndarray, solver: str, max_iter: int, fallback: bool, jit: bool = False) -> list[Row]:
+def _solve_chunk(
+    chunk: np.ndarray, solver: str, max_iter: int, fallback: bool, jit: bool = False, vehicle: VehicleProfile = PAPER
+) -> list[Row]:
     from mp_rbfn.training.ocp import solve_cold
 
     out: list[Row] = []
     for q in chunk:
-        s = solve_cold(q, solver, max_iter, fallback=fallback, jit=jit)
+        s = solve_cold(q, solver, max_iter, fallback=fallback, jit=jit, vehicle=vehicle)
         attempt = s.attempt if s.feasible else ""
         out.append((s.feasible, s.trajectory(), s.status, s.iterations, s.solve_time_s, s.constraint_violation,
                     attempt, len(s.attempts)))  # fmt: skip
@@ -71,6 +74,7 @@ def solve_batch(
     progress: Callable[[int], None] | None = None,
     fallback: bool = True,
     jit: bool = False,
+    vehicle: VehicleProfile = PAPER,
 ) -> BatchResult:
     """Cold-start solve of every query (independent of order and of the number of workers); ``jit``: each worker
     compiles its OCP first (``JerkOptimalOcp``)."""
@@ -79,11 +83,13 @@ def solve_batch(
     rows: list[Row] = []
     if workers == 1:
         for chunk in chunks:
-            rows += _solve_chunk(chunk, solver, max_iter, fallback, jit)
+            rows += _solve_chunk(chunk, solver, max_iter, fallback, jit, vehicle)
             if progress:
                 progress(len(chunk))
     else:
-        solve = functools.partial(_solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback, jit=jit)
+        solve = functools.partial(
+            _solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback, jit=jit, vehicle=vehicle
+        )
         with cf.ProcessPoolExecutor(workers) as pool:
             for chunk, part in zip(chunks, pool.map(solve, chunks), strict=True):
                 rows += part

@@ -15,13 +15,12 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import (
     HORIZON_S,
-    VEHICLE,
     SamplingGrid,
-    VehicleParams,
     initial_state_admissible,
     r_max,
     r_min,
 )
+from mp_rbfn.kernel.vehicle import VehicleProfile
 
 HEADING_MARGIN_REL = 0.15  # relative slack on the heading-change bound (node-only constraints)
 HEADING_MARGIN_ABS_RAD = 0.05
@@ -58,7 +57,7 @@ class TaskGrid:
         return q
 
 
-def speed_envelope(v0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
+def speed_envelope(v0: float, t: np.ndarray, vehicle: VehicleProfile) -> tuple[np.ndarray, np.ndarray]:
     """Bounds on v(t) [m/s]: full braking below, full power-limited acceleration above.
 
     Upper: dv/dt <= a_max min(1, v_s / v), capped at v_max (solved in closed form piecewise).
@@ -76,7 +75,7 @@ def speed_envelope(v0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -
     return lo, np.minimum(hi, vehicle.v_max_m_s)
 
 
-def steering_envelope(delta0: float, t: np.ndarray, vehicle: VehicleParams = VEHICLE) -> tuple[np.ndarray, np.ndarray]:
+def steering_envelope(delta0: float, t: np.ndarray, vehicle: VehicleProfile) -> tuple[np.ndarray, np.ndarray]:
     """Bounds on delta(t) [rad]: rate-limited from delta0, and able to return to 0 at T (delta(T) = 0)."""
     rate, d_max = vehicle.v_delta_max_rad_s, vehicle.delta_max_rad
     back = rate * (HORIZON_S - t)
@@ -85,7 +84,7 @@ def steering_envelope(delta0: float, t: np.ndarray, vehicle: VehicleParams = VEH
     return lo, hi
 
 
-def _max_yaw_rate(delta_hi: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
+def _max_yaw_rate(delta_hi: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray, vehicle: VehicleProfile) -> np.ndarray:
     """Upper bound of theta_dot = v tan(delta) / l over delta <= delta_hi, v in [v_lo, v_hi], with the
     lateral limit v^2 tan(delta) / l <= a_max_lat [rad/s]."""
     l_wb, a_lat = vehicle.wheelbase_m, vehicle.a_max_lat_m_s2
@@ -100,7 +99,7 @@ def _max_yaw_rate(delta_hi: np.ndarray, v_lo: np.ndarray, v_hi: np.ndarray, vehi
     return np.where(tan_hi >= 0, positive, negative)
 
 
-def _yaw_rate_bounds(v0: float, delta0: float, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _yaw_rate_bounds(v0: float, delta0: float, vehicle: VehicleProfile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """t [601] s, and the lower and upper bounds of the yaw rate theta_dot(t) [rad/s] on it."""
     t = np.linspace(0.0, HORIZON_S, _FINE_STEPS + 1)
     v_lo, v_hi = speed_envelope(v0, t, vehicle)
@@ -129,12 +128,12 @@ def _running_extremes(t: np.ndarray, rate_lo: np.ndarray, rate_hi: np.ndarray) -
     return float(cum_lo.min()), float(cum_hi.max())
 
 
-def heading_bounds(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
+def heading_bounds(v0: float, delta0: float, vehicle: VehicleProfile) -> tuple[float, float]:
     """Relaxed reachable interval of theta(T) [rad], margins included."""
     return _widened(*_at_horizon(*_yaw_rate_bounds(v0, delta0, vehicle)))
 
 
-def heading_envelope(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE) -> tuple[float, float]:
+def heading_envelope(v0: float, delta0: float, vehicle: VehicleProfile) -> tuple[float, float]:
     """Relaxed interval that holds theta(t) for EVERY t in [0, T] [rad], margins included.
 
     The running extremes of the integrated yaw-rate bounds (``heading_bounds`` gives them at T only).
@@ -142,7 +141,7 @@ def heading_envelope(v0: float, delta0: float, vehicle: VehicleParams = VEHICLE)
     return _widened(*_running_extremes(*_yaw_rate_bounds(v0, delta0, vehicle)))
 
 
-def end_pose_admissible(queries: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+def end_pose_admissible(queries: np.ndarray, vehicle: VehicleProfile) -> np.ndarray:
     """Sound necessary conditions for a batch of queries [N, 5] -> [N] bool.
 
     The g-g ellipse at t = 0, the annulus, thetaf inside the heading bounds at T, and the end point's
@@ -171,7 +170,7 @@ def task_grid(
     v0: float,
     delta0: float,
     grid: SamplingGrid,
-    vehicle: VehicleParams = VEHICLE,
+    vehicle: VehicleProfile,
     jitter_seed: int | None = None,
 ) -> TaskGrid:
     """All grid endpoints of one (v0, delta0) inside the reachable annulus, and the admissible ones.
@@ -208,7 +207,7 @@ def task_grid(
     return TaskGrid(float(v0), float(delta0), ix, iy, thetaf, grid.xf_step, grid.yf_step, candidate, admissible, jitter)
 
 
-def steering_edge(v0: float, vehicle: VehicleParams = VEHICLE, edge: float = 0.995) -> float:
+def steering_edge(v0: float, vehicle: VehicleProfile, edge: float = 0.995) -> float:
     """The largest |delta0| [rad] of the continuous preset at speed ``v0``: ``edge`` of the initial steering
     limit in lateral acceleration, a_lat0 = v0^2 tan(delta0) / l_wb = edge * the limit's (capped by delta_max)."""
     # In tan(delta) space directly (not tan(initial_steering_limit)): the arctan / tan round trip moves some

@@ -30,8 +30,9 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
-from mp_rbfn.kernel.contract import STATE_ORDER, VEHICLE
+from mp_rbfn.kernel.contract import STATE_ORDER
 from mp_rbfn.kernel.errors import MpRbfnError
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +113,7 @@ def write_manifest(
     out_dir: Path,
     settings: dict[str, Any],
     counts: TaskCounts,
+    vehicle: VehicleProfile,
     run_wall_s: float,
     complete: bool = True,
     max_count: int | None = None,
@@ -124,7 +126,7 @@ def write_manifest(
         "format_version": FORMAT_VERSION,
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "settings": settings,
-        "vehicle": VEHICLE.as_dict(),
+        "vehicle": vehicle.as_dict(),
         "state_order": list(STATE_ORDER),
         "counts": asdict(counts),
         # False while tasks are missing (interrupted, or stopped by --max-count): resume to complete.
@@ -142,6 +144,17 @@ def write_manifest(
     }
     atomic_write_json(out_dir / MANIFEST_FILE, manifest)
     return content_hash
+
+
+def dataset_vehicle(out_dir: Path) -> VehicleProfile:
+    """The vehicle profile a dataset was generated for (its settings file; datasets from before profiles, and
+    directories without one, are ``paper``)."""
+    try:
+        settings = json.loads((Path(out_dir) / SETTINGS_FILE).read_text()).get("settings", {})
+    except (OSError, json.JSONDecodeError):
+        return PAPER
+    vehicle = settings.get("vehicle")
+    return PAPER if vehicle is None else from_dict(vehicle, f"{out_dir}/{SETTINGS_FILE}")
 
 
 def read_manifest(out_dir: Path) -> dict[str, Any] | None:

@@ -41,6 +41,7 @@ from mp_rbfn.kernel.contract import (
     SamplingGrid,
     initial_state_admissible,
 )
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict
 from mp_rbfn.training.dataset.domain import steering_edge, task_grid
 from mp_rbfn.training.dataset.format import (
     FORMAT_VERSION,
@@ -97,18 +98,23 @@ class GeneratorSettings:
     steering_count: int = field(
         default=15, metadata=flag("--steering-count", "continuous preset: initial steering values per speed")
     )
+    # The vehicle profile (SPEC "Vehicle profiles"); the CLI's --vehicle NAME|FILE sets it.
+    vehicle: VehicleProfile = PAPER
 
     @staticmethod
-    def for_preset(preset: str, **overrides: object) -> GeneratorSettings:
-        """The settings of a named preset; ``overrides`` replace single fields."""
-        if preset not in PRESETS:
-            raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
-        grid = SamplingGrid(v0_step=CONTINUOUS_V0_STEP_M_S) if preset == "continuous" else SamplingGrid()
-        return GeneratorSettings(grid=grid, preset=preset, **overrides)  # type: ignore[arg-type]
+    def for_preset(preset: str, vehicle: VehicleProfile = PAPER, **overrides: object) -> GeneratorSettings:
+        """The settings of a named preset for ``vehicle``; ``overrides`` replace single fields."""
+        grid = preset_grid(preset, vehicle)
+        return GeneratorSettings(grid=grid, preset=preset, vehicle=vehicle, **overrides)  # type: ignore[arg-type]
 
     def validate(self) -> None:
         if self.preset not in PRESETS:
             raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.preset == "paper" and not self.vehicle.same_vehicle(PAPER):
+            raise GenerationError(
+                f"the paper grid preset belongs to the paper vehicle; for {self.vehicle.name!r} use --preset "
+                "continuous (its initial steering spread over that vehicle's own limit)"
+            )
         if self.steering_count < 2:
             raise GenerationError(f"steering_count must be >= 2, got {self.steering_count}")
         for name in ("v0_range", "delta0_range", "thetaf_range"):
@@ -125,12 +131,16 @@ class GeneratorSettings:
             raise GenerationError(f"max_iter must be >= 1, got {self.max_iter}")
 
     def to_json(self) -> dict[str, object]:
-        return asdict(self)
+        data = asdict(self)
+        if self.vehicle == PAPER:  # paper datasets predate profiles: their identity (and hash) stays what it was
+            del data["vehicle"]
+        return data
 
     @staticmethod
     def from_json(data: dict[str, object]) -> GeneratorSettings:
         raw = dict(data)
         raw["grid"] = SamplingGrid(**raw["grid"])  # type: ignore[arg-type]
+        raw["vehicle"] = from_dict(raw["vehicle"], "dataset settings") if "vehicle" in raw else PAPER  # type: ignore[arg-type]
         for key in ("v0_range", "delta0_range", "thetaf_range"):
             raw[key] = tuple(raw[key])  # type: ignore[arg-type]
         return GeneratorSettings(**raw)  # type: ignore[arg-type]
@@ -168,7 +178,7 @@ class GeneratorSettings:
             if not self.v0_range[0] - 1e-9 <= v0 <= self.v0_range[1] + 1e-9:
                 continue
             unit = np.clip(base + jit_d * (2.0 / (n - 1)), -1.0, 1.0)  # position in the a_lat0 range
-            edge = steering_edge(v0)
+            edge = steering_edge(v0, self.vehicle)
             for j in range(n):
                 d0 = float(np.arctan(unit[j] * np.tan(edge)))
                 if self.delta0_range[0] - 1e-9 <= d0 <= self.delta0_range[1] + 1e-9:
@@ -194,9 +204,8 @@ class GeneratorSettings:
         rng = np.random.default_rng(self.seed)
         kept: list[Task] = []
         for v0 in sorted({t.v0 for t in tasks}):
-            stratum = sorted(
-                (t for t in tasks if t.v0 == v0 and initial_state_admissible(t.v0, t.delta0)), key=lambda t: t.delta0
-            )
+            admissible = (t for t in tasks if t.v0 == v0 and initial_state_admissible(t.v0, t.delta0, self.vehicle))
+            stratum = sorted(admissible, key=lambda t: t.delta0)
             if not stratum:
                 continue
             keep = max(1, round(self.fraction * len(stratum)))
@@ -204,6 +213,16 @@ class GeneratorSettings:
             picks = ((rng.uniform() + np.arange(keep)) * stride).astype(int)
             kept.extend(stratum[i] for i in picks)
         return kept
+
+
+def preset_grid(preset: str, vehicle: VehicleProfile = PAPER) -> SamplingGrid:
+    """The sampling grid of a preset: the paper's, or the continuous one (v0 every 0.5 m/s up to the vehicle's
+    v_max; its delta0 values come from the vehicle's own steering limit, ``steering_edge``)."""
+    if preset not in PRESETS:
+        raise GenerationError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    if preset == "paper":
+        return SamplingGrid()
+    return SamplingGrid(v0_step=CONTINUOUS_V0_STEP_M_S, v0_max=vehicle.v_max_m_s)
 
 
 @dataclass(frozen=True)
@@ -239,11 +258,11 @@ def run_task(task: Task, jit: bool = False) -> tuple[str, bytes, dict[str, float
 
     t0 = time.perf_counter()
     settings = task.settings
-    grid = task_grid(task.v0, task.delta0, settings.grid, jitter_seed=task.jitter_seed)
+    grid = task_grid(task.v0, task.delta0, settings.grid, settings.vehicle, jitter_seed=task.jitter_seed)
     in_theta = (grid.thetaf >= settings.thetaf_range[0] - 1e-9) & (grid.thetaf <= settings.thetaf_range[1] + 1e-9)
     grid.candidate[:, :, ~in_theta] = False
     grid.admissible[:, :, ~in_theta] = False
-    result, attempted = flood_fill(cached_ocp(settings.solver, settings.max_iter, jit), grid)
+    result, attempted = flood_fill(cached_ocp(settings.solver, settings.max_iter, jit, settings.vehicle), grid)
     n_feas = len(result.feasible_queries)
     arrays: dict[str, np.ndarray] = {
         "queries": _stack(result.feasible_queries, (5,)).astype(np.float32),
@@ -448,7 +467,7 @@ def _generate_locked(
     wall = time.perf_counter() - t0
     complete = len(shard_paths(out_dir)) == len(tasks)
     content_hash = write_manifest(
-        out_dir, settings.to_json(), counts, run_wall_s=wall, complete=complete, max_count=max_count
+        out_dir, settings.to_json(), counts, settings.vehicle, run_wall_s=wall, complete=complete, max_count=max_count
     )
     return RunSummary(out_dir, counts, len(tasks), len(tasks) - len(pending), finished - (len(tasks) - len(pending)),
                       wall, content_hash)  # fmt: skip

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, npz_bytes
-from mp_rbfn.kernel.contract import VEHICLE, initial_steering_limit, r_max, r_min
+from mp_rbfn.kernel.contract import initial_steering_limit, r_max, r_min
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.dataset.domain import end_pose_admissible
 
 THETAF_RANGE_RAD = 1.6
@@ -32,14 +33,14 @@ LATERAL_OFFSET_REL = 0.15  # e ~ U[-0.15 s, 0.15 s]
 TESTSET_MAX_ITER = 100  # cold solves: more iterations than generation's warm-started 35
 
 
-def sample_queries(n: int, seed: int) -> np.ndarray:
-    """``n`` queries [n, 5] (float64) from the off-grid distribution of the module docstring."""
+def sample_queries(n: int, seed: int, vehicle: VehicleProfile = PAPER) -> np.ndarray:
+    """``n`` queries [n, 5] (float64) from the off-grid distribution of the module docstring, for ``vehicle``."""
     rng = np.random.default_rng([seed, 2026])
-    v0 = rng.uniform(0.0, VEHICLE.v_max_m_s, n)
+    v0 = rng.uniform(0.0, vehicle.v_max_m_s, n)
     unit = rng.uniform(-1.0, 1.0, n)
-    tan_edge = np.tan(initial_steering_limit(v0))
+    tan_edge = np.tan(initial_steering_limit(v0, vehicle))
     delta0 = np.arctan(unit * tan_edge)
-    s = rng.uniform(r_min(v0), r_max(v0))  # [n] m
+    s = rng.uniform(r_min(v0, vehicle), r_max(v0, vehicle))  # [n] m
     thetaf = rng.uniform(-THETAF_RANGE_RAD, THETAF_RANGE_RAD, n)
     offset = rng.uniform(-LATERAL_OFFSET_REL, LATERAL_OFFSET_REL, n) * s
     th = np.where(np.abs(thetaf) < 1e-9, 1e-9, thetaf)
@@ -54,13 +55,16 @@ def build_testset(
     seed: int = 0,
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
+    vehicle: VehicleProfile = PAPER,
 ) -> dict[str, np.ndarray]:
-    """Draw, screen and solve ``n_candidates`` queries; returns the arrays of the test-set file."""
+    """Draw, screen and solve ``n_candidates`` queries for ``vehicle``; returns the arrays of the test-set file."""
     from mp_rbfn.training.dataset.batch import solve_batch
 
-    queries = sample_queries(n_candidates, seed)
-    admissible = end_pose_admissible(queries)
-    solved = solve_batch(queries[admissible], workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress)
+    queries = sample_queries(n_candidates, seed, vehicle)
+    admissible = end_pose_admissible(queries, vehicle)
+    solved = solve_batch(
+        queries[admissible], workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle
+    )
     feasible = solved.feasible
     return {
         "queries": solved.queries[feasible].astype(np.float32),  # [F, 5]
@@ -69,6 +73,7 @@ def build_testset(
         "screened_queries": queries[~admissible].astype(np.float32),  # fail a necessary condition
         "seed": np.array(seed),
         "n_candidates": np.array(n_candidates),
+        "vehicle": np.array(vehicle.name),  # the profile the queries were drawn and solved for
     }
 
 

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import QUERY_FIELDS
-from mp_rbfn.training.dataset.format import MANIFEST_FILE, SETTINGS_FILE, load_dataset
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
+from mp_rbfn.training.dataset.format import MANIFEST_FILE, SETTINGS_FILE, dataset_vehicle, load_dataset
 
 # Signs of the reflection y -> -y: queries (v0, delta0, xf, yf, thetaf), states (x, y, v, delta, theta).
 _QUERY_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, -1.0])
@@ -37,17 +38,18 @@ class Split:
 class Dataset:
     queries: np.ndarray  # [N, 5] float64
     trajectories: np.ndarray  # [N, 31, 5] float64
+    vehicle: VehicleProfile = PAPER  # the profile the data was generated for
 
     @staticmethod
     def load(path: Path) -> Dataset:
         data = load_dataset(path)
-        return Dataset(queries=data["queries"], trajectories=data["trajectories"])
+        return Dataset(queries=data["queries"], trajectories=data["trajectories"], vehicle=dataset_vehicle(path))
 
     def __len__(self) -> int:
         return len(self.queries)
 
     def subset(self, index: np.ndarray) -> Dataset:
-        return Dataset(self.queries[index], self.trajectories[index])
+        return Dataset(self.queries[index], self.trajectories[index], self.vehicle)
 
 
 def mirror_groups(queries: np.ndarray) -> np.ndarray:
@@ -95,6 +97,7 @@ def mirrored(data: Dataset) -> Dataset:
     return Dataset(
         np.concatenate([q, q[add] * _QUERY_MIRROR]),
         np.concatenate([data.trajectories, data.trajectories[add] * _STATE_MIRROR]),
+        data.vehicle,
     )
 
 
@@ -105,7 +108,7 @@ def extent(queries: np.ndarray) -> dict[str, list[float]]:
 
 def dataset_info(path: Path) -> dict[str, Any]:
     """What the dataset directory says about itself: generator settings and, when written, the counts."""
-    info: dict[str, Any] = {"dataset_dir": str(path)}
+    info: dict[str, Any] = {"dataset_dir": str(path), "vehicle": dataset_vehicle(Path(path)).as_dict()}
     for key, name in (("generator", SETTINGS_FILE), ("generation", MANIFEST_FILE)):
         try:
             raw = json.loads((Path(path) / name).read_text())

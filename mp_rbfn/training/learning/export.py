@@ -40,6 +40,7 @@ from mp_rbfn.kernel.contract import (
     r_min,
 )
 from mp_rbfn.kernel.errors import MpRbfnError
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.learning.models import LatentRbfLayer, TrajectoryModel
 
 log = logging.getLogger(__name__)
@@ -198,15 +199,16 @@ def verified_export(model: TrajectoryModel) -> tuple[bytes, float, str]:
     return traced, check_parity(model, traced), "traced"
 
 
-def random_domain_queries(n: int, seed: int = 0) -> np.ndarray:
-    """n queries drawn uniformly in the SPEC domain: v0, admissible delta0, thetaf, (xf, yf) in the annulus."""
+def random_domain_queries(n: int, seed: int = 0, vehicle: VehicleProfile = PAPER) -> np.ndarray:
+    """n queries drawn uniformly in the SPEC domain of ``vehicle``: v0, admissible delta0, thetaf, (xf, yf) in the
+    annulus. Parity is a property of the graph, not of a vehicle: the export checks it on the paper's domain."""
     grid = SamplingGrid()
     rng = np.random.default_rng(seed)
     v0 = rng.uniform(grid.v0_min, grid.v0_max, n)
     # |delta0| up to the g-g limit at t = 0 (v0^2 tan(delta) / l <= a_lat) and the steering limit.
-    d_max = initial_steering_limit(v0)
+    d_max = initial_steering_limit(v0, vehicle)
     delta0 = rng.uniform(-1.0, 1.0, n) * d_max
-    radius = rng.uniform(r_min(v0), r_max(v0))
+    radius = rng.uniform(r_min(v0, vehicle), r_max(v0, vehicle))
     bearing = rng.uniform(-0.8, 0.8, n)
     thetaf = rng.uniform(grid.thetaf_min, grid.thetaf_max, n)
     q = np.stack([v0, delta0, radius * np.cos(bearing), radius * np.sin(bearing), thetaf], axis=1)

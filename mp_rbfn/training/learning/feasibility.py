@@ -43,9 +43,10 @@ import torch
 from torch import nn
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
-from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS, VEHICLE, SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS, SamplingGrid, r_max, r_min
 from mp_rbfn.kernel.errors import MpRbfnError
-from mp_rbfn.training.dataset.format import shard_paths
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
+from mp_rbfn.training.dataset.format import dataset_vehicle, shard_paths
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +82,7 @@ class ClassifierConfig:
 class FeasibilityNet(nn.Module):
     """queries [N, 5] (raw SI) -> logit [N]; ``forward_probability`` is what the ONNX graph computes."""
 
-    def __init__(self, hidden: int = 64, layers: int = 3) -> None:
+    def __init__(self, hidden: int = 64, layers: int = 3, vehicle: VehicleProfile = PAPER) -> None:
         super().__init__()
         dims = [_N_FEATURES, *([hidden] * layers)]
         blocks: list[nn.Module] = []
@@ -90,12 +91,12 @@ class FeasibilityNet(nn.Module):
         blocks.append(nn.Linear(dims[-1], 1))
         self.mlp = nn.Sequential(*blocks)
         self.hidden, self.layers = hidden, layers
+        self.vehicle = vehicle  # its numbers are constants of the features (and so of the exported graph)
 
-    @staticmethod
-    def features(q: torch.Tensor) -> torch.Tensor:
+    def features(self, q: torch.Tensor) -> torch.Tensor:
         v = q[:, 0].clamp(min=0.0)
         d0, xf, yf, th = q[:, 1], q[:, 2], q[:, 3], q[:, 4]
-        veh = VEHICLE
+        veh = self.vehicle
         a_bar = veh.a_max_long_m_s2 * torch.clamp(veh.v_switch_m_s / v.clamp(min=1e-3), max=1.0)
         t1 = ((veh.v_max_m_s - v) / a_bar).clamp(0.0, 3.0)
         reach = v * t1 + 0.5 * a_bar * t1**2 + veh.v_max_m_s * (3.0 - t1)  # r_max, paper eq. 17 capped
@@ -140,6 +141,7 @@ class LabelledQueries:
     task: np.ndarray  # int [M]: shard index, -1 for the off-grid screened draws
     source: np.ndarray  # int8 [M]: 0 feasible, 1 boundary, 2 beyond the boundary, 3 screened
     counts: dict[str, int] = field(default_factory=dict)
+    vehicle: VehicleProfile = PAPER  # the profile the dataset was generated for
 
 
 def _cells(q: np.ndarray, grid: SamplingGrid) -> np.ndarray:
@@ -155,11 +157,17 @@ def _cells(q: np.ndarray, grid: SamplingGrid) -> np.ndarray:
 
 
 def _beyond_boundary(
-    feasible: np.ndarray, v0: float, delta0: float, n: int, rng: np.random.Generator, grid: SamplingGrid
+    feasible: np.ndarray,
+    v0: float,
+    delta0: float,
+    n: int,
+    rng: np.random.Generator,
+    grid: SamplingGrid,
+    vehicle: VehicleProfile,
 ) -> np.ndarray:
     """Up to ``n`` queries of one task (v0, delta0) in lattice cells without a feasible cell in their 3x3x3
     neighbourhood (see the module docstring), half drawn like the off-grid set, half uniform in the annulus."""
-    lo, hi = float(r_min(v0)), float(r_max(v0))
+    lo, hi = float(r_min(v0, vehicle)), float(r_max(v0, vehicle))
     half = n // 2
     s = rng.uniform(lo, hi, half)
     th = rng.uniform(grid.thetaf_min, grid.thetaf_max, half)
@@ -191,19 +199,20 @@ def _beyond_boundary(
     return q[~near]
 
 
-def screened_queries(n: int, seeds: tuple[int, ...] = (11, 12, 13)) -> np.ndarray:
-    """Off-grid draws (never the test set's seed 0) that a sound necessary condition rejects."""
+def screened_queries(n: int, vehicle: VehicleProfile, seeds: tuple[int, ...] = (11, 12, 13)) -> np.ndarray:
+    """Off-grid draws for ``vehicle`` (never a test set's seeds 0 and 1) that a sound necessary condition rejects."""
     from mp_rbfn.training.dataset.domain import end_pose_admissible
     from mp_rbfn.training.dataset.offgrid import sample_queries
 
     per = max(1, n // len(seeds))
-    q = np.concatenate([sample_queries(per, seed) for seed in seeds])
-    return q[~end_pose_admissible(q)]
+    q = np.concatenate([sample_queries(per, seed, vehicle) for seed in seeds])
+    return q[~end_pose_admissible(q, vehicle)]
 
 
 def labelled_queries(data_dir: Path, config: ClassifierConfig, grid: SamplingGrid | None = None) -> LabelledQueries:
     """All labelled queries of a dataset directory (its shards), see the module docstring."""
     grid = grid or SamplingGrid()
+    vehicle = dataset_vehicle(Path(data_dir))
     rng = np.random.default_rng([config.seed, 7])
     parts: list[tuple[np.ndarray, bool, int, int]] = []
     paths = shard_paths(Path(data_dir))
@@ -217,9 +226,10 @@ def labelled_queries(data_dir: Path, config: ClassifierConfig, grid: SamplingGri
             continue
         v0, delta0 = float(start[0, 0]), float(start[0, 1])
         parts += [(good, True, index, 0), (bad, False, index, 1)]
-        parts.append((_beyond_boundary(good, v0, delta0, config.synthetic_per_task, rng, grid), False, index, 2))
+        beyond = _beyond_boundary(good, v0, delta0, config.synthetic_per_task, rng, grid, vehicle)
+        parts.append((beyond, False, index, 2))
     if config.screened_draws:
-        parts.append((screened_queries(config.screened_draws), False, -1, 3))
+        parts.append((screened_queries(config.screened_draws, vehicle), False, -1, 3))
     queries = np.concatenate([p[0] for p in parts]).astype(np.float32)
     feasible = np.concatenate([np.full(len(p[0]), p[1]) for p in parts])
     task = np.concatenate([np.full(len(p[0]), p[2]) for p in parts])
@@ -229,7 +239,7 @@ def labelled_queries(data_dir: Path, config: ClassifierConfig, grid: SamplingGri
     counts["tasks"] = len(paths)
     if not feasible.any() or feasible.all():
         raise FeasibilityError(f"{data_dir}: need both feasible and infeasible queries, got {counts}")
-    return LabelledQueries(queries, feasible, task, source, counts)
+    return LabelledQueries(queries, feasible, task, source, counts, vehicle)
 
 
 def mirrored(q: np.ndarray) -> np.ndarray:
@@ -286,7 +296,7 @@ def train_classifier(
     val_q, val_y = data.queries[is_val], data.feasible[is_val]
     if not val_y.any() or val_y.all():
         raise FeasibilityError("the validation tasks need feasible and infeasible queries: use more tasks")
-    net = FeasibilityNet(config.hidden, config.layers)
+    net = FeasibilityNet(config.hidden, config.layers, data.vehicle)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = max(1, int(np.ceil(len(train_q) / config.batch_size)))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, config.lr, total_steps=config.epochs * steps_per_epoch)
@@ -412,7 +422,7 @@ def classifier_manifest(trained: TrainedClassifier, data_dir: Path, testset: dic
         "query_fields": list(QUERY_FIELDS),
         "time_grid_s": [],
         "state_order": [],
-        "vehicle": VEHICLE.as_dict(),
+        "vehicle": trained.net.vehicle.as_dict(),
         "ocp_weights": {"note": "feasibility does not depend on the cost; the constraints are SPEC's"},
         "input_domain": {"rule": "any", "description": "any query; p_feasible is 0 where the OCP has no solution"},
         "training_data": {"dataset_dir": str(data_dir), **trained.report["data"]},
@@ -443,9 +453,14 @@ def read_classifier(run_dir: Path) -> tuple[bytes, dict[str, Any]]:
     return onnx_bytes, manifest
 
 
-def load_offgrid(path: Path) -> dict[str, np.ndarray]:
+def load_offgrid(path: Path, vehicle: str | None = None) -> dict[str, np.ndarray]:
+    """An off-grid set (``mp-rbfn testset``); with ``vehicle``, refused unless it was drawn for that profile."""
     with np.load(path) as arrays:
-        return {k: arrays[k] for k in arrays.files}
+        data = {k: arrays[k] for k in arrays.files}
+    drawn_for = str(data.get("vehicle", "paper"))  # sets made before profiles are the paper's
+    if vehicle is not None and drawn_for != vehicle:
+        raise FeasibilityError(f"{path} was drawn for vehicle {drawn_for!r}, the classifier is for {vehicle!r}")
+    return data
 
 
 def recalibrate(
@@ -457,9 +472,10 @@ def recalibrate(
     import onnxruntime as ort
 
     onnx_bytes, manifest = read_classifier(Path(classifier_dir))
-    sets = [load_offgrid(path) for path in calibration_paths]
+    vehicle = str(manifest.get("vehicle", {}).get("name", "paper"))
+    sets = [load_offgrid(path, vehicle) for path in calibration_paths]
     seeds = [int(c.get("seed", -1)) for c in sets]
-    if testset_path is not None and int(load_offgrid(testset_path).get("seed", -2)) in seeds:
+    if testset_path is not None and int(load_offgrid(testset_path, vehicle).get("seed", -2)) in seeds:
         raise FeasibilityError(f"a calibration set was drawn with the test set's seed ({seeds}): use another draw")
     names = ("queries", "infeasible_queries", "screened_queries")
     calibration = {k: np.concatenate([c[k] for c in sets if k in c]) for k in names}
@@ -474,7 +490,7 @@ def recalibrate(
                               "sets": [str(p) for p in calibration_paths], "seeds": seeds}  # fmt: skip
     metrics.pop("validation_at_threshold", None)
     if testset_path is not None:
-        metrics["test"] = {**evaluate_testset(onnx_bytes, threshold, load_offgrid(testset_path)),
+        metrics["test"] = {**evaluate_testset(onnx_bytes, threshold, load_offgrid(testset_path, vehicle)),
                            "testset": str(testset_path)}  # fmt: skip
     manifest.setdefault("training", {})["calibrated_on"] = "off-grid calibration set"
     write_classifier(Path(classifier_dir), onnx_bytes, manifest)
@@ -495,8 +511,8 @@ def train_and_write(
     trained.onnx_bytes = export_classifier(trained.net, data.queries[:: max(1, len(data.queries) // 10_000)])
     test = None
     if testset_path is not None:
-        with np.load(testset_path) as arrays:
-            test = evaluate_testset(trained.onnx_bytes, trained.threshold, {k: arrays[k] for k in arrays.files})
+        arrays = load_offgrid(testset_path, data.vehicle.name)
+        test = evaluate_testset(trained.onnx_bytes, trained.threshold, arrays)
         test["testset"] = str(testset_path)
     manifest = classifier_manifest(trained, data_dir, test)
     write_classifier(Path(out_dir), trained.onnx_bytes, manifest)

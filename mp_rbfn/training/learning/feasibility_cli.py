@@ -78,7 +78,12 @@ def register(sub: Any) -> None:
     )  # fmt: skip
     pub.add_argument("classifier", type=Path, help="a directory of mp-rbfn train-feasibility")
     pub.add_argument("--models-dir", type=Path, default=REPO_MODELS_DIR, help="the registry (default: models/)")
-    pub.add_argument("--name", default=None, help="model name (default: mp-rbfn-feasibility)")
+    pub.add_argument(
+        "--name",
+        default=None,
+        help="model name (default: mp-rbfn-feasibility for the paper vehicle, "
+        "mp-rbfn-<profile>-feasibility for another)",
+    )
     pub.set_defaults(handler=run_publish)
 
 
@@ -130,10 +135,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def run_publish(args: argparse.Namespace) -> int:
-    from mp_rbfn.training.learning.feasibility import DEFAULT_CLASSIFIER_NAME
     from mp_rbfn.training.learning.publish import publish_classifier
 
-    published = publish_classifier(args.classifier, args.models_dir, args.name or DEFAULT_CLASSIFIER_NAME)
+    published = publish_classifier(args.classifier, args.models_dir, args.name)
     print(f"published {published.name} version {published.version} at {published.path} "
           f"(threshold {published.manifest['threshold']:.4f}); make it the default with: "
           f"mp-rbfn promote {published.name} {published.version}")  # fmt: skip

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from mp_rbfn.kernel.contract import SamplingGrid
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.training.dataset.domain import task_grid
 from mp_rbfn.training.dataset.floodfill import flood_fill
 from mp_rbfn.training.ocp import JerkOptimalOcp
@@ -21,7 +22,7 @@ def plot_flood_layer(out_png: Path, v0: float, delta0: float, thetaf: float, max
     import matplotlib.pyplot as plt
 
     grid = SamplingGrid()
-    tg = task_grid(v0, delta0, grid)
+    tg = task_grid(v0, delta0, grid, PAPER)  # the paper's flood fill figure
     k = int(np.argmin(np.abs(tg.thetaf - thetaf)))
     others = np.arange(tg.thetaf.size) != k
     tg.candidate[:, :, others] = False

@@ -18,9 +18,9 @@ from mp_rbfn.kernel.contract import (
     STATE_ORDER,
     THETAF_RANGE_RAD,
     TIME_GRID,
-    VEHICLE,
 )
-from mp_rbfn.service.registry import ModelVersion, publish
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict, of_manifest
+from mp_rbfn.service.registry import DEFAULT_MODEL_NAME, ModelVersion, Registry, publish, read_manifest
 from mp_rbfn.training.learning.export import OPSET, verified_export
 from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
 from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, load_model
@@ -33,8 +33,9 @@ DOMAIN_RULE = "data-support-v1"
 LEGACY_DOMAIN_RULE = "spec-annulus-v1"
 
 
-def input_domain(data: dict[str, Any]) -> dict[str, Any]:
-    """The domain the model was trained on: SPEC ranges and the annulus rule, and the data's extent."""
+def input_domain(data: dict[str, Any], vehicle: VehicleProfile) -> dict[str, Any]:
+    """The domain the model was trained on for ``vehicle``: SPEC ranges and the annulus rule, and the data's
+    extent."""
     ranges = data.get("extent", {})
     support = data.get("steering_support")
     return {
@@ -44,10 +45,10 @@ def input_domain(data: dict[str, Any]) -> dict[str, Any]:
         "thetaf within thetaf_rad; every field within data_extent; delta0 within the steering_support "
         "range of the training data at that speed (+- one v0 bin, + 0.01 rad)",
         "steering_support": support,
-        "v0_m_s": [0.0, VEHICLE.v_max_m_s],
-        "delta0_rad": [-VEHICLE.delta_max_rad, VEHICLE.delta_max_rad],
+        "v0_m_s": [0.0, vehicle.v_max_m_s],
+        "delta0_rad": [-vehicle.delta_max_rad, vehicle.delta_max_rad],
         "thetaf_rad": list(THETAF_RANGE_RAD),
-        "a_max_lat_m_s2": VEHICLE.a_max_lat_m_s2,
+        "a_max_lat_m_s2": vehicle.a_max_lat_m_s2,
         "data_extent": ranges,
     }
 
@@ -73,9 +74,47 @@ def library_versions() -> dict[str, str]:
     return versions
 
 
+def run_vehicle(run: dict[str, Any]) -> VehicleProfile:
+    """The vehicle profile a run was trained for: its data's (runs from before profiles record none: paper)."""
+    vehicle = run.get("data", {}).get("vehicle")
+    return PAPER if vehicle is None else from_dict(vehicle, "the run's metrics.json")
+
+
+def check_vehicle(run: dict[str, Any], models_dir: Path, name: str) -> VehicleProfile:
+    """The run's vehicle profile, refused (TrainingError) where the run and its data, or the run and the versions
+    already published under ``name``, disagree: a model's versions all answer for one vehicle."""
+    from mp_rbfn.training.dataset.format import dataset_vehicle
+
+    vehicle = run_vehicle(run)
+    data_dir = Path(str(run.get("data", {}).get("dataset_dir", "")))
+    if data_dir.is_dir() and not dataset_vehicle(data_dir).same_vehicle(vehicle):
+        raise TrainingError(f"the run records vehicle {vehicle.name!r}, its data {data_dir} was generated for "
+                            f"{dataset_vehicle(data_dir).name!r}: train again on that data")  # fmt: skip
+    check_registry_vehicle(models_dir, name, vehicle, model_name_for(vehicle))
+    return vehicle
+
+
+def check_registry_vehicle(models_dir: Path, name: str, vehicle: VehicleProfile, suggestion: str) -> None:
+    """TrainingError unless every version already published under ``name`` answers for ``vehicle``."""
+    registry = Registry(models_dir)
+    for version in registry.versions(name):
+        theirs = of_manifest(read_manifest(registry.root / name / str(version)))
+        if not theirs.same_vehicle(vehicle):
+            raise TrainingError(
+                f"{name} version {version} answers for vehicle {theirs.name!r}, this one was trained for "
+                f"{vehicle.name!r}: publish it under its own name (--name {suggestion})"
+            )
+
+
+def model_name_for(vehicle: VehicleProfile) -> str:
+    """SPEC: the default model is ``mp-rbfn`` (paper); a model of another profile is ``mp-rbfn-<profile>``."""
+    return DEFAULT_MODEL_NAME if vehicle.same_vehicle(PAPER) else f"{DEFAULT_MODEL_NAME}-{vehicle.name}"
+
+
 def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph: str = "traced") -> dict[str, Any]:
     config = run["config"]
     metrics = run["test"]
+    vehicle = run_vehicle(run)
     return {
         "architecture": {**config["model"], "parameters": n_parameters},
         "training": {k: v for k, v in config.items() if k != "model"},
@@ -90,13 +129,13 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
         "query_fields": list(QUERY_FIELDS),
         "time_grid_s": [round(float(t), 6) for t in TIME_GRID],
         "state_order": list(STATE_ORDER),
-        "vehicle": VEHICLE.as_dict(),
+        "vehicle": vehicle.as_dict(),
         "ocp_weights": {
             "cost": "sum over nodes of ((j_long / n)^2 + (j_lat / n)^2) * dt",
             "j_long_normalisation_m_s3": JERK_NORMALISATION_M_S3,
             "j_lat_normalisation_m_s3": JERK_NORMALISATION_M_S3,
         },
-        "input_domain": input_domain(run["data"]),
+        "input_domain": input_domain(run["data"], vehicle),
         "training_data": run["data"],
         "metrics": {
             "test": metrics,
@@ -112,7 +151,7 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
 def publish_run(
     run_dir: Path,
     models_dir: Path,
-    name: str,
+    name: str | None,
     feasibility: tuple[str, int | None] | None = None,
     head_rank: int | None = None,
 ) -> ModelVersion:
@@ -123,6 +162,8 @@ def publish_run(
     ``head_rank`` exports the fast variant instead (``mp_rbfn.training.learning.fast_export``: the head as a
     rank-``head_rank`` factorisation, held to 0.01 m added mean position error; manifest ``variant`` holds how
     far it is from the model, and ``onnx_parity_max_abs`` its max abs difference).
+    ``name`` None: the SPEC name of the run's vehicle (``model_name_for``). A run whose vehicle differs from its
+    data's or from the versions already under ``name`` is refused (``check_vehicle``).
     Publishing never changes the model's default: ``mp-rbfn promote`` does.
     """
     run_dir = Path(run_dir)
@@ -130,6 +171,8 @@ def publish_run(
         run = json.loads((run_dir / METRICS_FILE).read_text())
     except FileNotFoundError:
         raise TrainingError(f"{run_dir}: no {METRICS_FILE}; train to the end first (mp-rbfn train)") from None
+    name = name or model_name_for(run_vehicle(run))
+    check_vehicle(run, models_dir, name)
     model = load_model(run_dir / MODEL_FILE)
     variant = None
     if head_rank is None:
@@ -149,13 +192,18 @@ def publish_run(
     return published
 
 
-def publish_classifier(classifier_dir: Path, models_dir: Path, name: str) -> ModelVersion:
+def publish_classifier(classifier_dir: Path, models_dir: Path, name: str | None) -> ModelVersion:
     """Publish a trained feasibility classifier (``mp-rbfn train-feasibility --out DIR``) as the next version of
     its own model ``name`` (kind ``feasibility``: model.onnx maps queries to p_feasible; the manifest holds the
-    served threshold and the measured rates). Trajectory versions use the classifier model's default."""
+    served threshold and the measured rates). Trajectory versions use the classifier model's default. ``name``
+    None: ``mp-rbfn-feasibility`` for paper, ``mp-rbfn-<profile>-feasibility`` for another vehicle."""
     from mp_rbfn.training.learning.feasibility import read_classifier
 
     onnx_bytes, manifest = read_classifier(Path(classifier_dir))
+    vehicle = of_manifest(manifest)
+    default_name = "mp-rbfn-feasibility" if vehicle.same_vehicle(PAPER) else f"mp-rbfn-{vehicle.name}-feasibility"
+    name = name or default_name
+    check_registry_vehicle(models_dir, name, vehicle, default_name)
     published = publish(models_dir, name, onnx_bytes, manifest)
     log.info("published feasibility classifier %s version %d at %s", name, published.version, published.path)
     return published

@@ -43,7 +43,7 @@ States on ``TIME_GRID`` in SPEC order ``[x, y, v, delta, theta]``: ``x = s``, ``
 steering angle and the heading hold their last defined values (``delta0`` and 0 at ``t = 0``).
 
 Feasibility checks, as a sampling planner such as Frenetix applies them, each an [N] bool in ``checks``
-(``valid`` is their conjunction); all bounds come from ``mp_rbfn.kernel.contract.VEHICLE``:
+(``valid`` is their conjunction); all bounds come from the vehicle profile passed in (``mp_rbfn.kernel.vehicle``):
 
 * ``velocity``: ``v_min <= v <= v_max`` at every node.
 * ``forward``: ``s' >= 0`` at every node (no driving backwards along the reference).
@@ -73,7 +73,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, HORIZON_S, TIME_GRID, VEHICLE, VehicleParams, lateral_acceleration
+from mp_rbfn.kernel.contract import DT_S, HORIZON_S, TIME_GRID, lateral_acceleration
+from mp_rbfn.kernel.vehicle import VehicleProfile
 
 V_EPS_M_S = 1e-3  # below this speed the vehicle counts as standing (curvature, steering undefined)
 CHECK_TOL = 1e-6  # absolute slack on every bound, in the bound's unit
@@ -171,7 +172,7 @@ def _evaluate_block(
     long_c: np.ndarray,
     lat_c: np.ndarray,
     delta0: np.ndarray,
-    vehicle: VehicleParams,
+    vehicle: VehicleProfile,
     traj: np.ndarray,
     checks: dict[str, np.ndarray],
     rows: slice,
@@ -240,7 +241,7 @@ def _within(x: np.ndarray, bound: float) -> np.ndarray:
     return (x.max(axis=0) <= bound) & (x.min(axis=0) >= -bound)
 
 
-def yaw_rate_limit(vehicle: VehicleParams = VEHICLE) -> float:
+def yaw_rate_limit(vehicle: VehicleProfile) -> float:
     """The yaw-rate bound [rad/s] implied by the lateral-acceleration and steering limits.
 
     At speed v they give ``|v kappa| <= min(a_max_lat / v, v tan(delta_max) / l)``; its largest value over
@@ -249,7 +250,7 @@ def yaw_rate_limit(vehicle: VehicleParams = VEHICLE) -> float:
     return float(np.sqrt(vehicle.a_max_lat_m_s2 * np.tan(vehicle.delta_max_rad) / vehicle.wheelbase_m))
 
 
-def default_final_speed(queries: np.ndarray, vehicle: VehicleParams = VEHICLE) -> np.ndarray:
+def default_final_speed(queries: np.ndarray, vehicle: VehicleProfile) -> np.ndarray:
     """[N] heuristic terminal speed: uniform acceleration over ``xf`` in T, ``2 xf / T - v0``, clipped to
     ``[v_min, v_max]``."""
     q = np.asarray(queries, dtype=np.float64)
@@ -261,7 +262,7 @@ def analytic_primitives(
     v_final: np.ndarray | None = None,
     *,
     match_heading: bool = False,
-    vehicle: VehicleParams = VEHICLE,
+    vehicle: VehicleProfile,
 ) -> AnalyticResult:
     """Quintic longitudinal/lateral primitives of ``queries`` [N, 5] and their feasibility (module doc).
 

@@ -90,7 +90,7 @@ def evaluate(
         results["models"][entry.key] = {"label": config.model.label, "kernel": entry.config.kernel,
                                         "metrics": result.metrics, "train_time_s": result.train_time_s}  # fmt: skip
     v_final = test.trajectories[:, -1, 2]
-    analytic = analytic_primitives(test.queries, v_final)
+    analytic = analytic_primitives(test.queries, v_final, vehicle=data.vehicle)
     valid = analytic.valid
     all_errors = trajectory_errors(analytic.trajectories, test.trajectories, test.queries)
     valid_errors = (
@@ -169,7 +169,8 @@ def time_methods(test: Dataset, models: dict[str, TrajectoryModel], settings: Ev
         ocp_ms.append(1e3 * elapsed * n / m)
     out["ms"]["ocp"] = ocp_ms
     out["ocp_extrapolated"] = sample is not None
-    out["ms"]["analytic"] = _per_size(lambda q: analytic_primitives(q.astype(np.float64), np.full(len(q), 10.0)),
+    out["ms"]["analytic"] = _per_size(lambda q: analytic_primitives(q.astype(np.float64), np.full(len(q), 10.0),
+                                                                   vehicle=test.vehicle),
                                       queries, repeats)  # fmt: skip
     torch.set_num_threads(cores)
     for key, label in (("mlp-tanh", "mlp"), ("mp-rbfn-none", "mp-rbfn-none"), ("mp-rbfn-gaussian", "mp-rbfn")):
@@ -313,7 +314,7 @@ def plot_fan(data: Dataset, model: TrajectoryModel, out_png: Path, v0: float | N
     pick = pick[:: max(1, len(pick) // 120)]
     sub = data.subset(pick)
     pred = predict(model, sub.queries)
-    analytic = analytic_primitives(sub.queries, sub.trajectories[:, -1, 2])
+    analytic = analytic_primitives(sub.queries, sub.trajectories[:, -1, 2], vehicle=data.vehicle)
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
     for ax, title in zip(axes, ("analytic MP (quintic polynomials)", "MP-RBFN"), strict=True):
         for t in sub.trajectories:

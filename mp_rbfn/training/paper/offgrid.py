@@ -16,9 +16,11 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES, OUTPUT_NAME, STATE_ORDER
+from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.sessions import make_session, run_in_slices
 from mp_rbfn.service.registry import Registry
+from mp_rbfn.training.learning.config import TrainingError
 
 V0_BANDS_M_S: tuple[tuple[float, float], ...] = ((0, 5), (5, 11), (11, 16), (16, 21), (21, 28.0001))
 STRAIGHT_START_RAD = 0.01  # |delta0| at most this counts as a straight start
@@ -92,10 +94,18 @@ def goals_met(report: dict[str, Any]) -> dict[str, bool]:
 def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[str, np.ndarray]) -> dict[str, Any]:
     """Run one published version on the test set's feasible queries and score it."""
     published = Registry(models_dir).load(name, version)
-    session = make_session(published.onnx_bytes, 1)  # as the server runs it: one intra-op thread, parallel slices
+    vehicle = of_manifest(published.manifest)
+    drawn_for = str(testset.get("vehicle", "paper"))  # test sets made before profiles are the paper's
+    if drawn_for != vehicle.name:
+        raise TrainingError(
+            f"{name}/{version} was trained for vehicle {vehicle.name!r}, the test set was drawn and solved for "
+            f"{drawn_for!r}: make one with mp-rbfn testset --vehicle {vehicle.name}"
+        )
+    # as the server runs it: one intra-op thread, parallel slices
+    session = make_session(published.onnx_bytes, 1)
     queries = np.ascontiguousarray(testset["queries"], dtype=np.float32)
     pred = run_in_slices(session, OUTPUT_NAME, queries, (N_NODES, len(STATE_ORDER)), os.cpu_count() or 1)
-    domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}))
+    domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), vehicle)
     report = score(queries, testset["trajectories"], pred, domain.contains(queries))
     report["model"] = f"{name}/{version}"
     return report

@@ -11,8 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mp_rbfn.kernel.contract import VEHICLE, initial_steering_limit, r_max, r_min, steering_support
+from mp_rbfn.kernel.contract import initial_steering_limit, r_max, r_min, steering_support
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.core.geometry import GridSpec, InputDomain, Pose, Range, to_global
 
 FAST = settings(max_examples=60, deadline=None)
@@ -39,7 +40,7 @@ def test_the_defaults_are_the_spec_domain() -> None:
 
 @pytest.mark.parametrize("v0", [0.0, 28.0])
 def test_speed_edges(v0: float) -> None:
-    radius = float(r_min(v0) + r_max(v0)) / 2
+    radius = float(r_min(v0, vehicle=PAPER) + r_max(v0, vehicle=PAPER)) / 2
     assert one(DOMAIN, at_radius(v0, 0.0, radius))
     beyond = v0 + 3e-6 if v0 else -3e-6
     assert not one(DOMAIN, at_radius(beyond, 0.0, radius))
@@ -73,8 +74,8 @@ def test_final_yaw_edges(edge: float) -> None:
 @pytest.mark.parametrize("v0", [3.0, 10.0, 25.0])
 @pytest.mark.parametrize("sign", [-1.0, 1.0])
 def test_the_g_g_ellipse_at_t0_bounds_the_steering_of_either_sign(v0: float, sign: float) -> None:
-    limit = float(initial_steering_limit(v0))
-    radius = float(r_min(v0) + r_max(v0)) / 2
+    limit = float(initial_steering_limit(v0, vehicle=PAPER))
+    radius = float(r_min(v0, vehicle=PAPER) + r_max(v0, vehicle=PAPER)) / 2
     assert one(DOMAIN, at_radius(v0, sign * limit, radius))
     assert not one(DOMAIN, at_radius(v0, sign * limit * 1.001, radius))
     # the lateral limit is the domain's own (manifest a_max_lat), not the vehicle's
@@ -87,7 +88,7 @@ def test_the_lateral_acceleration_slack_is_relative() -> None:
     v0, radius = 10.0, 20.0
     # lateral = a_max * (1 + 5e-7): inside; a_max * (1 + 5e-6): outside
     for factor, want in [(1 + 5e-7, True), (1 + 5e-6, False)]:
-        delta = float(np.arctan(VEHICLE.a_max_lat_m_s2 * factor * VEHICLE.wheelbase_m / v0**2))
+        delta = float(np.arctan(PAPER.a_max_lat_m_s2 * factor * PAPER.wheelbase_m / v0**2))
         assert one(InputDomain(), at_radius(v0, delta, radius)) is want
 
 
@@ -102,7 +103,7 @@ def test_steering_past_the_tangent_pole_is_never_admissible() -> None:
 
 @pytest.mark.parametrize("v0", [0.0, 5.0, 12.0, 28.0])
 def test_annulus_edges(v0: float) -> None:
-    lo, hi = float(r_min(v0)), float(r_max(v0))
+    lo, hi = float(r_min(v0, vehicle=PAPER)), float(r_max(v0, vehicle=PAPER))
     for radius, want in [(lo, True), (hi, True), (hi + 2e-6, False), (hi - 1e-3, True)]:
         assert one(DOMAIN, at_radius(v0, 0.0, radius, bearing=0.0)) is want, (v0, radius)
     if lo > 0:
@@ -113,7 +114,7 @@ def test_annulus_edges(v0: float) -> None:
 
 def test_the_annulus_is_a_radius_not_a_forward_distance() -> None:
     v0 = 12.0
-    lo = float(r_min(v0))
+    lo = float(r_min(v0, vehicle=PAPER))
     # inside the annulus only through yf: |(xf, yf)| = hypot, not xf alone
     assert one(DOMAIN, [v0, 0.0, 0.0, lo + 1.0, 0.0])
     assert one(DOMAIN, [v0, 0.0, 0.0, -(lo + 1.0), 0.0])
@@ -199,11 +200,11 @@ def test_an_extent_of_unknown_fields_is_ignored() -> None:
 def test_in_domain_is_the_annulus_interval_in_the_radius(
     v0: float, steer: float, bearing: float, thetaf: float, radii: list[float]
 ) -> None:
-    delta0 = steer * float(initial_steering_limit(v0)) * 0.999
+    delta0 = steer * float(initial_steering_limit(v0, vehicle=PAPER)) * 0.999
     queries = np.array([at_radius(v0, delta0, r, bearing, thetaf) for r in sorted(radii)])
     inside = DOMAIN.contains(queries)
     radius = np.hypot(queries[:, 2], queries[:, 3])
-    want = (radius >= r_min(v0) - 1e-6) & (radius <= r_max(v0) + 1e-6)
+    want = (radius >= r_min(v0, vehicle=PAPER) - 1e-6) & (radius <= r_max(v0, vehicle=PAPER) + 1e-6)
     assert inside.tolist() == want.tolist()
     # monotone: no radius between two in-domain radii is out of the domain
     idx = np.flatnonzero(inside)
@@ -216,7 +217,7 @@ def test_in_domain_is_the_annulus_interval_in_the_radius(
 def test_the_annulus_is_never_empty_and_its_inner_edge_grows_with_speed(v0: float, v1: float) -> None:
     # (its outer edge does not: eq. 17 holds a_long_bar(v0) constant, so r_max dips just above v_s = 7.4 m/s)
     lo, hi = sorted((v0, v1))
-    assert r_min(lo) <= r_min(hi) and r_min(hi) < r_max(hi)
+    assert r_min(lo, vehicle=PAPER) <= r_min(hi, vehicle=PAPER) and r_min(hi, vehicle=PAPER) < r_max(hi, vehicle=PAPER)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -309,7 +310,7 @@ def test_bad_ranges_are_named(bad: Range, message: str) -> None:
 def test_the_default_grid_is_the_paper_grid_inside_the_annulus() -> None:
     v0 = 10.0
     q = GridSpec(v0=v0, delta0=0.1).queries(DOMAIN, 100_000)
-    reach = float(r_max(v0))
+    reach = float(r_max(v0, vehicle=PAPER))
     assert set(np.round(np.unique(q[:, 2]), 4)) <= {round(3.0 * k, 4) for k in range(int(reach // 3) + 1)}
     assert np.unique(q[:, 4]).size == 21 and np.unique(q[:, 3]).min() >= -np.floor(reach)
     assert (q[:, 0] == v0).all() and (q[:, 1] == np.float32(0.1)).all() and q.dtype == np.float32
@@ -354,7 +355,7 @@ RANGES = st.builds(
 def test_grid_building_matches_a_direct_enumeration(
     v0: float, delta0: float, xf: Range | None, yf: Range | None, thetaf: Range | None, in_domain_only: bool
 ) -> None:
-    reach = float(r_max(v0))
+    reach = float(r_max(v0, vehicle=PAPER))
     xs = [0.0 + 3.0 * k for k in range(int(np.floor(reach / 3.0 + 1e-9)) + 1)] if xf is None else _enumerate(xf)
     half = np.floor(reach)
     ys = [-half + k for k in range(int(2 * half) + 1)] if yf is None else _enumerate(yf)
@@ -383,8 +384,8 @@ def test_the_slack_itself_is_inside() -> None:
     domain = InputDomain(v0_m_s=(10.0, 12.0), a_max_lat_m_s2=100.0)
     assert one(domain, at_radius(12.0 + 1e-6, 0.0, 30.0)) and one(domain, at_radius(10.0 - 1e-6, 0.0, 30.0))
     for v0 in (5.0, 20.0):
-        assert one(DOMAIN, [v0, 0.0, float(r_max(v0)) + 1e-6, 0.0, 0.0])
-        assert one(DOMAIN, [v0, 0.0, float(r_min(v0)) - 1e-6, 0.0, 0.0])
+        assert one(DOMAIN, [v0, 0.0, float(r_max(v0, vehicle=PAPER)) + 1e-6, 0.0, 0.0])
+        assert one(DOMAIN, [v0, 0.0, float(r_min(v0, vehicle=PAPER)) - 1e-6, 0.0, 0.0])
 
 
 @pytest.mark.parametrize(
@@ -457,7 +458,7 @@ def test_a_full_rectangle_counts_every_point_against_the_limit() -> None:
 def test_the_kept_points_count_against_the_limit_across_slabs() -> None:
     # 22 x 10 001 = 220 022 points (xf 0..63 m): four slabs of 65 536; the kept count is summed over all of them
     spec = GridSpec(v0=10.0, delta0=0.0, yf=Range(-50.0, 50.0, 0.01), thetaf=Range(0, 0, 1))
-    xs = np.arange(int(r_max(10.0) // 3) + 1) * 3.0
+    xs = np.arange(int(r_max(10.0, vehicle=PAPER) // 3) + 1) * 3.0
     ys = -50.0 + 0.01 * np.arange(10_001)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     full = np.zeros((gx.size, 5), np.float32)

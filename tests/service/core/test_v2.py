@@ -16,6 +16,7 @@ import pytest
 from mp_rbfn import __version__
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.kernel.errors import MalformedRequestError, ModelNotFoundError
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.core import v2
 
 Q = np.array([[10, 0, 30, 2, 0.16], [5, 0.1, 20, -1, 0]], dtype=np.float32)
@@ -54,8 +55,10 @@ def test_model_metadata_from_a_real_core(tmp_path: Path) -> None:
         "outputs": [{"name": "trajectories", "datatype": "FP32", "shape": [-1, 31, 5]},
                     {"name": "p_feasible", "datatype": "FP32", "shape": [-1]},
                     {"name": "kinematic_violation", "datatype": "FP32", "shape": [-1]}],
+        "parameters": {"vehicle": "paper", **{f"vehicle.{k}": v for k, v in PAPER.numbers().items()}},
     }  # fmt: skip
     assert one["versions"] == ["1"] and one["outputs"] == every["outputs"]
+    assert every["parameters"]["vehicle.wheelbase_m"] == 2.6  # a manifest from before profiles is the paper's
 
 
 @pytest.mark.parametrize(("datatype", "dtype"), [("FP32", "<f4"), ("FP64", "<f8"), ("FP16", "<f2")])

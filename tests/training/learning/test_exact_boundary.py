@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mp_rbfn.kernel.contract import initial_steering_limit, r_max, r_min
+from mp_rbfn.kernel.vehicle import PAPER
 
 
 @functools.cache
@@ -38,8 +39,8 @@ def in_domain_queries(draw: st.DrawFn) -> np.ndarray:
     rows = []
     for _ in range(n):
         v0 = draw(st.floats(0.0, 28.0, width=32))
-        delta0 = draw(st.floats(-1.0, 1.0)) * float(initial_steering_limit(v0))
-        radius = draw(st.floats(float(r_min(v0)), float(r_max(v0))))
+        delta0 = draw(st.floats(-1.0, 1.0)) * float(initial_steering_limit(v0, vehicle=PAPER))
+        radius = draw(st.floats(float(r_min(v0, vehicle=PAPER)), float(r_max(v0, vehicle=PAPER))))
         bearing = draw(st.floats(-np.pi, np.pi))
         thetaf = draw(st.floats(-1.6, 1.6))
         rows.append([v0, delta0, radius * np.cos(bearing), radius * np.sin(bearing), thetaf])

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.training.learning.data import Dataset
 from mp_rbfn.training.learning.metrics import trajectory_errors
 from mp_rbfn.training.paper.analytic import analytic_primitives
@@ -14,8 +15,8 @@ from mp_rbfn.training.paper.analytic import analytic_primitives
 def test_the_analytic_baseline_behaves_as_the_results_say(tiny_dataset: Dataset) -> None:
     q, truth = tiny_dataset.queries, tiny_dataset.trajectories
     v_final = truth[:, -1, 2]
-    plain = analytic_primitives(q, v_final, match_heading=False)
-    matched = analytic_primitives(q, v_final, match_heading=True)
+    plain = analytic_primitives(q, v_final, match_heading=False, vehicle=PAPER)
+    matched = analytic_primitives(q, v_final, match_heading=True, vehicle=PAPER)
     # it cannot end at a final yaw other than 0: where it drives forward to a moving end, its final heading error
     # is |thetaf|, exactly (a primitive that reverses ends at yaw pi: the "forward" check rejects it)
     moving = plain.checks["forward"] & (v_final > 0.1)
