@@ -147,6 +147,19 @@ def commonroad_profile(name: str) -> VehicleProfile:
     ).checked()
 
 
+def commonroad_vehicle_type(vehicle: VehicleProfile) -> int:
+    """The CommonRoad vehicle type (1, 2, 3) whose KS model and rectangle stand for ``vehicle`` in a CommonRoad
+    scenario: ``paper`` is type 2 (the BMW 320i's rectangle, SPEC); a profile of another name has none."""
+    if vehicle.name == "paper":
+        return 2
+    if vehicle.name in COMMONROAD_VEHICLES:
+        return COMMONROAD_VEHICLES[vehicle.name]
+    raise VehicleProfileError(
+        f"vehicle profile {vehicle.name!r} has no CommonRoad vehicle type: a CommonRoad solution is written for "
+        f"{', '.join(BUILT_IN)} only"
+    )
+
+
 def built_in(name: str) -> VehicleProfile:
     if name == "paper":
         return PAPER

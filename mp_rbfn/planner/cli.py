@@ -44,6 +44,8 @@ def register(sub: Any) -> None:
     demo.add_argument("--out-dir", type=Path, default=Path("runs/demo"),
                       help="figures go here (default: %(default)s; the shipped figures are docs/img)")  # fmt: skip
     demo.add_argument("--version", type=int, default=None, help="pin a model version (default: the server's default)")
+    demo.add_argument("--model", default=None, help="the model to plan with (default: the server's default, mp-rbfn); "
+                      "the planner's limits and ego rectangle are that model's vehicle profile")  # fmt: skip
     demo.add_argument("--all-candidates", action="store_true",
                       help="ask for the whole grid (no feasible_only filtering on the server)")  # fmt: skip
     demo.add_argument("--no-gif", action="store_true", help="write only the PNG")
@@ -84,7 +86,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
         result = demo.run(
             args.scenario, transport, address, steps, commit_margin=margin, feasible_only=not args.all_candidates,
-            version=args.version, progress=progress,
+            version=args.version, progress=progress, model=args.model,
         )  # fmt: skip
     finally:
         if server is not None:

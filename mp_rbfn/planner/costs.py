@@ -34,9 +34,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from mp_rbfn.kernel.contract import DT_S, TIME_GRID, lateral_acceleration
-from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.planner.geometry import disc_clearance, wrap_angle
-from mp_rbfn.planner.scenarios import A_LAT_LIMIT_M_S2, DELTA_LIMIT_RAD, Scenario
+from mp_rbfn.planner.scenarios import A_LAT_SLACK, Scenario
 
 X, Y, V, DELTA, THETA = range(5)  # STATE_ORDER
 REJECTIONS = ("kinematics", "collision", "road")
@@ -89,32 +89,37 @@ class Evaluation:
         return {name: int(np.sum(self.rejected_by == i)) for i, name in enumerate(REJECTIONS)}
 
 
-def heading_residual(traj: np.ndarray) -> np.ndarray:
+def heading_residual(traj: np.ndarray, vehicle: VehicleProfile = PAPER) -> np.ndarray:
     """[N, 30] how far each 0.1 s heading change departs from the kinematic model the OCP integrates,
     theta' = v tan(delta) / wheelbase (trapezoidal rule) [rad]. OCP solutions give ~1e-5 rad; the default
     model's predictions ~0.005 rad where it was trained and 0.01-0.04 rad where it extrapolates."""
     v, delta, theta = (traj[..., i].astype(np.float64) for i in (V, DELTA, THETA))
-    rate = v * np.tan(np.clip(delta, -1.5, 1.5)) / VEHICLE.wheelbase_m
+    rate = v * np.tan(np.clip(delta, -1.5, 1.5)) / vehicle.wheelbase_m
     out: np.ndarray = np.diff(theta, axis=-1) - 0.5 * DT_S * (rate[..., 1:] + rate[..., :-1])
     return out
 
 
-def kinematics_ok(traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMIT_RAD) -> np.ndarray:
-    """[N] True where |delta| <= 1 rad, |a_lat| <= 4.9 * 1.05 m/s^2, v >= 0 at every sample and the heading
-    follows the steering (``heading_residual`` within ``residual_limit_rad`` per 0.1 s)."""
-    return kinematic_excess(traj, residual_limit_rad) <= 0.0
+def kinematics_ok(
+    traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMIT_RAD, vehicle: VehicleProfile = PAPER
+) -> np.ndarray:
+    """[N] True where |delta| <= delta_max, |a_lat| <= a_max_lat * 1.05 (paper: 1 rad, 4.9 * 1.05 m/s^2), v >= 0
+    at every sample and the heading follows the steering (``heading_residual`` within ``residual_limit_rad`` per
+    0.1 s), with ``vehicle``'s numbers."""
+    return kinematic_excess(traj, residual_limit_rad, vehicle) <= 0.0
 
 
-def kinematic_excess(traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMIT_RAD) -> np.ndarray:
+def kinematic_excess(
+    traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMIT_RAD, vehicle: VehicleProfile = PAPER
+) -> np.ndarray:
     """[N] by how much a candidate breaks the kinematic limits: the largest excess over all samples of |a_lat|
     [m/s^2], plus those of |delta| [rad], of -v [m/s] and of the heading residual [rad, x 100]; <= 0 where it
     keeps them all."""
     v, delta = traj[..., V].astype(np.float64), traj[..., DELTA].astype(np.float64)
-    a = np.abs(lateral_acceleration(v, np.clip(delta, -1.5, 1.5), VEHICLE)) - A_LAT_LIMIT_M_S2
-    r = np.abs(heading_residual(traj)) - residual_limit_rad
+    a = np.abs(lateral_acceleration(v, np.clip(delta, -1.5, 1.5), vehicle)) - vehicle.a_max_lat_m_s2 * A_LAT_SLACK
+    r = np.abs(heading_residual(traj, vehicle)) - residual_limit_rad
     out: np.ndarray = (
         np.maximum(a, 0.0).max(axis=-1)
-        + np.maximum(np.abs(delta) - DELTA_LIMIT_RAD - 1e-6, 0.0).max(axis=-1)
+        + np.maximum(np.abs(delta) - vehicle.delta_max_rad - 1e-6, 0.0).max(axis=-1)
         + np.maximum(-v - 1e-3, 0.0).max(axis=-1)
         + 100.0 * np.maximum(r, 0.0).max(axis=-1)
     )
@@ -143,7 +148,7 @@ def evaluate(
         total=np.full(n, np.inf), terms={name: np.full(n, np.nan) for name in TERMS},
         rejected_by=np.full(n, -1, dtype=np.int8), clearance=np.full(n, np.inf), relaxed=np.full(n, np.inf),
     )  # fmt: skip
-    kinematic = kinematics_ok(traj, residual_limit_rad)
+    kinematic = kinematics_ok(traj, residual_limit_rad, scenario.vehicle)
     ev.rejected_by[~kinematic] = 0
     obstacles = obstacle_discs(scenario, t0)
     alive, cost = _check_and_score(traj, np.nonzero(kinematic)[0], scenario, weights, obstacles, ev)
@@ -153,7 +158,8 @@ def evaluate(
         scratch = Evaluation(ev.total.copy(), {k: v.copy() for k, v in ev.terms.items()},
                              np.full(n, -1, dtype=np.int8), ev.clearance.copy(), ev.relaxed)  # fmt: skip
         alive, cost = _check_and_score(traj, rejected, scenario, weights, obstacles, scratch)
-        ev.relaxed[alive] = cost + FALLBACK_PENALTY * kinematic_excess(traj[alive], residual_limit_rad)
+        excess = kinematic_excess(traj[alive], residual_limit_rad, scenario.vehicle)
+        ev.relaxed[alive] = cost + FALLBACK_PENALTY * excess
         ev.clearance[rejected] = scratch.clearance[rejected]
     return ev
 
@@ -226,7 +232,7 @@ def _check_and_score(
         "heading": w.heading * np.mean(wrap_angle(tr[..., THETA] - axle.heading) ** 2, axis=1),
         "proximity": w.proximity * proximity,
         "lateral_acceleration": w.lateral_acceleration
-        * np.mean(lateral_acceleration(tr[..., V], tr[..., DELTA], VEHICLE) ** 2, axis=1),
+        * np.mean(lateral_acceleration(tr[..., V], tr[..., DELTA], scenario.vehicle) ** 2, axis=1),
     }
     for name, value in parts.items():
         ev.terms[name][alive] = value

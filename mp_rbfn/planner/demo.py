@@ -9,17 +9,18 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from mp_rbfn.kernel.contract import lateral_acceleration
-from mp_rbfn.kernel.vehicle import PAPER
+from mp_rbfn.kernel.vehicle import VehicleProfile
 from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights
-from mp_rbfn.planner.geometry import rectangle_distance
+from mp_rbfn.planner.geometry import Footprint, rectangle_distance
 from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
 from mp_rbfn.planner.scenarios import SCENARIOS, Scenario
+from mp_rbfn.service.registry import DEFAULT_MODEL_NAME
 
 FAN_SAMPLE = 48  # candidates kept per step for the figures
 STEP_BUDGET_MS = 100.0  # the replanning period: a whole planning step (request + scoring) must fit in it
@@ -94,6 +95,28 @@ def open_source(transport: str, address: str) -> Iterator[CandidateSource]:
         raise ValueError(f"unknown transport {transport!r} (grpc or rest)")
 
 
+def model_vehicle(transport: str, address: str, model: str | None) -> VehicleProfile:
+    """The vehicle profile of the model the planner will call (the server's default model when None), from the
+    service's metadata: the planner's limits, costs and ego rectangle follow it."""
+    name = model or DEFAULT_MODEL_NAME
+    if transport == "grpc":
+        from mp_rbfn.service.clients.grpc_client import GrpcClient
+
+        with GrpcClient(address) as client:
+            return client.vehicle(name)
+    from mp_rbfn.service.clients.rest_client import RestClient
+
+    with RestClient(address) as rest:
+        return rest.vehicle(name)
+
+
+def for_vehicle(sc: Scenario, vehicle: VehicleProfile) -> Scenario:
+    """``sc`` planned for ``vehicle``: its limits, and its rectangle as the ego's (rear axle at the wheelbase's
+    middle, equal overhangs)."""
+    ego = Footprint(vehicle.length_m, vehicle.width_m, vehicle.wheelbase_m / 2, sc.ego_footprint.n_discs)
+    return replace(sc, vehicle=vehicle, ego_footprint=ego)
+
+
 def run(
     scenario: str | Scenario,
     client_kind: str,
@@ -107,11 +130,14 @@ def run(
     feasible_only: bool = True,
     version: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    model: str | None = None,
 ) -> DemoResult:
     """Drive ``scenario`` for ``steps`` planning steps of 0.1 s against the server at ``target``
-    (``client_kind`` ``grpc``: HOST:PORT, ``rest``: a URL). ``commit_margin``, ``feasible_only``, ``version``:
-    see ``Planner``; ``progress(step, steps)`` is called after every step."""
+    (``client_kind`` ``grpc``: HOST:PORT, ``rest``: a URL). ``commit_margin``, ``feasible_only``, ``version``,
+    ``model``: see ``Planner`` (the scenario is planned for the model's vehicle profile, ``for_vehicle``);
+    ``progress(step, steps)`` is called after every step."""
     sc = SCENARIOS[scenario]() if isinstance(scenario, str) else scenario
+    sc = for_vehicle(sc, model_vehicle(client_kind, target, model))
     rng = np.random.default_rng(seed)
     state = sc.start
     ego, chosen, fans, fan_ok = [state.as_array()], [], [], []
@@ -122,7 +148,7 @@ def run(
     with open_source(client_kind, target) as source:
         planner = Planner(
             sc, source, weights, commit_margin=commit_margin, commit_steps=commit_steps,
-            residual_limit_rad=residual_limit_rad, feasible_only=feasible_only, version=version,
+            residual_limit_rad=residual_limit_rad, feasible_only=feasible_only, version=version, model=model,
         )  # fmt: skip
         for k in range(steps):
             step, state, was_clamped = planner.step(state, k * STEP_S)
@@ -192,7 +218,7 @@ def summarise(result: DemoResult) -> dict[str, Any]:
     dist = min_obstacle_distance(result)
     collided = bool(np.any(dist <= 0.0))
     done, reason = result.scenario.completed(result.ego, result.obstacles, collided)
-    a_lat = np.abs(lateral_acceleration(result.ego[:, 2], result.ego[:, 3], PAPER))
+    a_lat = np.abs(lateral_acceleration(result.ego[:, 2], result.ego[:, 3], result.scenario.vehicle))
     total = result.service_s + result.scoring_s
 
     def ms(x: np.ndarray, q: float) -> float:

@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from mp_rbfn.kernel.contract import DT_S, initial_steering_limit
-from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.planner.costs import RESIDUAL_LIMIT_RAD, CostWeights, Evaluation, evaluate
 from mp_rbfn.planner.geometry import wrap_angle
 from mp_rbfn.planner.scenarios import EgoState, Scenario
@@ -65,16 +65,17 @@ class PlanStep:
     scoring_s: float  # checks, costs and the choice
 
 
-def domain_steering_limit(v: float) -> float:
+def domain_steering_limit(v: float, vehicle: VehicleProfile = PAPER) -> float:
     """The largest |delta0| the model's domain accepts at speed v (the g-g ellipse at t = 0)."""
-    return float(initial_steering_limit(v, VEHICLE))
+    return float(initial_steering_limit(v, vehicle))
 
 
-def clamp_state(state: EgoState) -> tuple[EgoState, bool]:
+def clamp_state(state: EgoState, vehicle: VehicleProfile = PAPER) -> tuple[EgoState, bool]:
     """Keep the state inside what the model accepts: 0 <= v <= v_max, |delta| within the steering limit and
-    the g-g ellipse at t = 0 (a candidate may end a step up to 5 % over it). Returns (state, clamped?)."""
-    v = float(np.clip(state.v, 0.0, VEHICLE.v_max_m_s))
-    limit = domain_steering_limit(v) * (1 - 1e-4)
+    the g-g ellipse at t = 0 (a candidate may end a step up to 5 % over it), of the model's ``vehicle``.
+    Returns (state, clamped?)."""
+    v = float(np.clip(state.v, 0.0, vehicle.v_max_m_s))
+    limit = domain_steering_limit(v, vehicle) * (1 - 1e-4)
     delta = float(np.clip(state.delta, -limit, limit))
     clamped = v != state.v or delta != state.delta
     return EgoState(state.x, state.y, float(state.theta), v, delta), clamped
@@ -120,10 +121,12 @@ class Planner:
         residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
         feasible_only: bool = True,
         version: int | None = None,
+        model: str | None = None,
     ) -> None:
         self.residual_limit_rad = residual_limit_rad
         self.feasible_only = feasible_only
         self.version = version  # pin a model version (None: the server's default)
+        self.model = model  # the model to ask (None: the server's default); scenario.vehicle must be its profile
         self.scenario = scenario
         self.source = source
         self.weights = weights or CostWeights()
@@ -145,7 +148,7 @@ class Planner:
         with its heading, at the middle of the xf range: the grid is in the vehicle frame, so otherwise no
         candidate need end on the lane centre."""
         r = self.scenario.ranges
-        xf = r.xf(state.v)
+        xf = r.xf(state.v, self.scenario.vehicle)
         if not r.align:
             return xf, r.yf, r.thetaf
         s_now = float(self.scenario.reference.project(np.array([state.x, state.y])).s)
@@ -161,7 +164,7 @@ class Planner:
         xf, yf, thetaf = self.ranges(state)
         return self.source.grid(
             v0=state.v, delta0=state.delta, xf=xf, yf=yf, thetaf=thetaf, in_domain_only=True,
-            origin=(state.x, state.y, state.theta), version=self.version,
+            origin=(state.x, state.y, state.theta), model=self.model, version=self.version,
             feasible_only=self.feasible_only if feasible_only is None else feasible_only,
         )  # fmt: skip
 
@@ -196,7 +199,7 @@ class Planner:
         done = time.perf_counter()
         step = PlanStep(t, state, candidates, evaluation, chosen, fallback, kept, executed, received - started,
                         done - received)  # fmt: skip
-        nxt, clamped = clamp_state(state_after_one_step(executed))
+        nxt, clamped = clamp_state(state_after_one_step(executed), self.scenario.vehicle)
         return step, nxt, clamped
 
 

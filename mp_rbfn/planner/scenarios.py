@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mp_rbfn.kernel.contract import r_max
-from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.planner.geometry import Footprint, Polyline, left_turn_path, straight_path, wrap_angle
 
 LANE_WIDTH_M = 3.5
@@ -67,8 +67,8 @@ class GridRanges:
     align: bool = True  # shift the yf / thetaf lattices onto the reference path (Planner.ranges)
     centred: bool = False  # yf / thetaf are offsets from the reference path (Planner.ranges)
 
-    def xf(self, v0: float) -> tuple[float, float, float]:
-        hi = min(self.xf_ahead_s * v0 + self.xf_forward_m, float(r_max(v0, VEHICLE)))
+    def xf(self, v0: float, vehicle: VehicleProfile = PAPER) -> tuple[float, float, float]:
+        hi = min(self.xf_ahead_s * v0 + self.xf_forward_m, float(r_max(v0, vehicle)))
         lo = min(max(0.0, self.xf_ahead_s * v0 - self.xf_back_m), hi)
         return (lo, hi, self.xf_step)
 
@@ -86,6 +86,9 @@ class Scenario:
     ego_footprint: Footprint = field(default_factory=Footprint)
     lane_centres: tuple[float, ...] = (0.0,)  # lateral offsets of lane centres (drawing)
     view: tuple[float, float, float, float] | None = None  # x_min, x_max, y_min, y_max for figures
+    # The vehicle profile of the model the planner calls (its service metadata): the kinematic safety net, the
+    # grid's reach and the state clamp use it; ``ego_footprint`` is its rectangle where the driver sets it so.
+    vehicle: VehicleProfile = PAPER
 
     def completed(self, ego: np.ndarray, obstacles: np.ndarray, collided: bool) -> tuple[bool, str]:
         """Was the maneuver completed at the final state? ``ego`` [K+1, 5] executed states (STATE_ORDER),
@@ -152,6 +155,5 @@ def junction() -> Scenario:
 
 SCENARIOS = {"overtake": overtake, "junction": junction}
 
-# Kinematic limits of the safety net (SPEC bounds; the lateral one with 5 % slack for model error).
-DELTA_LIMIT_RAD = VEHICLE.delta_max_rad
-A_LAT_LIMIT_M_S2 = VEHICLE.a_max_lat_m_s2 * 1.05
+# The safety net's lateral limit: the vehicle's a_max_lat with this slack for model error (its steering limit as is).
+A_LAT_SLACK = 1.05

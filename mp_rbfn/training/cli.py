@@ -106,6 +106,14 @@ def _register_data_commands(sub: Any) -> None:
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(handler=run_generate)
 
+    veh = sub.add_parser(
+        "vehicles", help="list the built-in vehicle profiles and their numbers", description=VEHICLES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    veh.add_argument("profile", nargs="*", metavar="NAME|FILE", help="show these (built-in names or TOML files) only")
+    veh.add_argument("--json", action="store_true", help="print the profiles as JSON (name and every number)")
+    veh.set_defaults(handler=run_vehicles)
+
 
 VEHICLE_HELP = (
     "the vehicle profile: a built-in name (paper, ford-escort, bmw-320i, vw-vanagon; `mp-rbfn vehicles` lists "
@@ -123,6 +131,35 @@ def resolve_vehicle(spec: str) -> Any:
     from mp_rbfn.kernel.vehicle import resolve
 
     return resolve(spec)
+
+
+VEHICLES_HELP = """\
+The vehicle profiles (docs/spec.md, "Vehicle profiles"): every vehicle number the OCP, the domain, the
+trust fields and the planner use. paper is the paper's BMW 320i (the default everywhere); ford-escort,
+bmw-320i and vw-vanagon are CommonRoad's vehicles 1, 2, 3, read from commonroad-vehicle-models. Your
+own vehicle is a TOML file with a base and the fields it overrides, e.g. my-car.toml:
+
+  base = "ford-escort"      # a built-in profile (default: paper)
+  name = "my-car"           # default: the file's stem
+  wheelbase_m = 2.45
+  delta_max_rad = 0.6
+
+Then: mp-rbfn generate --preset continuous --vehicle my-car.toml --out data/my-car ...
+"""
+
+
+def run_vehicles(args: argparse.Namespace) -> int:
+    from mp_rbfn.kernel.vehicle import BUILT_IN, NUMBER_FIELDS
+
+    profiles = [resolve_vehicle(spec) for spec in (args.profile or BUILT_IN)]
+    if args.json:
+        print(json.dumps([p.as_dict() for p in profiles], indent=2))
+        return 0
+    width = max(len(p.name) for p in profiles) + 2
+    print(f"{'field':<20}" + "".join(f"{p.name:>{width}}" for p in profiles))
+    for key in NUMBER_FIELDS:
+        print(f"{key:<20}" + "".join(f"{getattr(p, key):>{width}.6g}" for p in profiles))
+    return 0
 
 
 def _add_solver_args(parser: argparse.ArgumentParser, default_max_iter: int) -> None:

@@ -78,9 +78,7 @@ def test_initial_admissibility_edges_and_vehicle() -> None:
     )
     assert initial_state_admissible(v0, edge * (1 + 1e-10), vehicle=PAPER)
     wide = dataclasses.replace(PAPER, delta_max_rad=1.2)
-    assert initial_state_admissible(0.0, 1.1, wide) and not initial_state_admissible(
-        0.0, 1.1, vehicle=PAPER
-    )
+    assert initial_state_admissible(0.0, 1.1, wide) and not initial_state_admissible(0.0, 1.1, vehicle=PAPER)
     assert not initial_state_admissible(v0, edge, dataclasses.replace(PAPER, a_max_lat_m_s2=4.0))
     # beyond the steering bound the tangent is taken at the bound: 1.2 rad at 2 m/s is out through the bound alone
     assert not initial_state_admissible(2.0, 1.2, vehicle=PAPER)

@@ -47,7 +47,7 @@ def test_tracker_returns_to_a_plan_it_is_beside() -> None:
 
 
 def test_braking_plan_stops_along_the_path() -> None:
-    plan = braking_plan(np.array([1.0, 2.0, 0.0, 8.0, np.pi / 2]))
+    plan = braking_plan(np.array([1.0, 2.0, 0.0, 8.0, np.pi / 2]), 2.6)
     assert plan.shape == (len(TIME_GRID), 5)
     assert plan[-1, 2] == 0.0 and np.all(np.diff(plan[:, 2]) <= 0)
     np.testing.assert_allclose(plan[-1, 1] - 2.0, 8.0**2 / (2 * BRAKE_M_S2), atol=1e-9)

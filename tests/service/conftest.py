@@ -44,15 +44,17 @@ def publish_small(
     name: str = MODEL,
     test_metrics: dict[str, float] | None = None,
     weight_std: float = 0.5,
+    vehicle: dict[str, object] | None = None,
 ) -> int:
-    """Publish a small random model; ``test_metrics``: its manifest's held-out metrics (what promote compares)."""
+    """Publish a small random model; ``test_metrics``: its manifest's held-out metrics (what promote compares);
+    ``vehicle``: its manifest's vehicle profile (None: none recorded, so ``paper``)."""
     from mp_rbfn.service.registry import publish
 
     metrics = {"test": test_metrics} if test_metrics else {}
     manifest = {
         "architecture": {"architecture": "mp-rbfn", "latent": 16}, "time_grid_s": [], "state_order": [],
-        "vehicle": {}, "ocp_weights": {}, "training_data": {"seed": seed}, "metrics": metrics, "training_time_s": 0.0,
-        "library_versions": {}, "input_domain": {"rule": "spec-annulus-v1"},
+        "vehicle": vehicle or {}, "ocp_weights": {}, "training_data": {"seed": seed}, "metrics": metrics,
+        "training_time_s": 0.0, "library_versions": {}, "input_domain": {"rule": "spec-annulus-v1"},
     }  # fmt: skip
     return publish(models_dir, name, small_model_onnx(seed, weight_std), manifest).version
 

@@ -44,6 +44,9 @@ def register(sub: Any) -> None:
     p.add_argument("--rest", metavar="URL", help="a running server's REST base URL")
     p.add_argument("--models-dir", type=Path, default=REPO_MODELS_DIR,
                    help="registry of the server started when no address is given (default: models/)")  # fmt: skip
+    p.add_argument("--model", default=None,
+                   help="the model to plan with (default: the server's default, mp-rbfn); the ego is the CommonRoad "
+                   "vehicle of its profile (mp-rbfn-ford-escort: a Ford Escort, KS1 solution)")  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None,
                    help="stop after this many steps (default: the goal's time window)")  # fmt: skip
     p.add_argument("--no-figures", action="store_true", help="write no PNG / GIF")
@@ -92,7 +95,9 @@ def run_drive(args: argparse.Namespace) -> int:
             if not args.json:
                 print(f"started a server on {server.http_url} (REST) and {server.grpc_target} (gRPC)")
         try:
-            result = drive.drive(args.scenario, transport, address, out, worker, max_steps=args.max_steps)
+            result = drive.drive(
+                args.scenario, transport, address, out, worker, max_steps=args.max_steps, model=args.model
+            )
         finally:
             if server is not None:
                 server.stop()

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import DT_S, TIME_GRID
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, commonroad_vehicle_type
 from mp_rbfn.planner.commonroad.bridge import CommonRoadWorker
 from mp_rbfn.planner.commonroad.problem import (
     FAR_AWAY_M,
@@ -32,7 +33,7 @@ from mp_rbfn.planner.commonroad.problem import (
 )
 from mp_rbfn.planner.commonroad.vehicle import simulate, track
 from mp_rbfn.planner.costs import CostWeights
-from mp_rbfn.planner.demo import FAN_SAMPLE, _fan_sample, open_source
+from mp_rbfn.planner.demo import FAN_SAMPLE, _fan_sample, model_vehicle, open_source
 from mp_rbfn.planner.geometry import rectangle_distance
 from mp_rbfn.planner.planner import Planner, clamp_state
 from mp_rbfn.planner.scenarios import EgoState
@@ -145,9 +146,11 @@ class DriveResult:
         ]
 
 
-def load(path: str | Path, worker: CommonRoadWorker) -> DriveProblem:
+def load(
+    path: str | Path, worker: CommonRoadWorker, vehicle: VehicleProfile = PAPER, vehicle_type: int = 2
+) -> DriveProblem:
     """Read the scenario and its planning problem (in the worker) into a DriveProblem."""
-    return from_worker(worker.call("load", path=str(Path(path).resolve())))
+    return from_worker(worker.call("load", path=str(Path(path).resolve()), vehicle_type=vehicle_type), vehicle)
 
 
 def min_distance(problem: DriveProblem, ks: np.ndarray, times: np.ndarray) -> float | None:
@@ -178,10 +181,14 @@ def drive(
     commit_margin: float | None = 0.1,
     seed: int = 0,
     residual_limit_rad: float = DRIVE_RESIDUAL_LIMIT_RAD,
+    model: str | None = None,
 ) -> DriveResult:
     """Drive the scenario at ``path`` against the server at ``target`` (``transport`` grpc: HOST:PORT, rest: a
-    URL) and check the result; the solution is written to ``out_dir``."""
-    problem = load(path, worker)
+    URL) with ``model`` (None: the server's default) and check the result; the solution is written to
+    ``out_dir``. The ego is the CommonRoad vehicle of the model's profile (``commonroad_vehicle_type``): its
+    rectangle for the collision checks, its KS model and bounds for the simulation and the solution."""
+    vehicle = model_vehicle(transport, target, model)
+    problem = load(path, worker, vehicle, commonroad_vehicle_type(vehicle))
     dt = problem.dt
     if abs(dt - DT_S) > 1e-9:  # a plan's remainder is kept only when a step is one sample of the model
         commit_margin = None
@@ -200,7 +207,9 @@ def drive(
         stopped = "goal reached"
         limit = 0
     with open_source(transport, target) as source:
-        planner = Planner(base, source, weights, commit_margin=commit_margin, residual_limit_rad=residual_limit_rad)
+        planner = Planner(
+            base, source, weights, commit_margin=commit_margin, residual_limit_rad=residual_limit_rad, model=model
+        )
         for k in range(limit):
             t = k * dt
             state = EgoState(float(x[0]), float(x[1]), float(x[4]), float(x[3]), float(x[2]))
@@ -213,7 +222,7 @@ def drive(
             planner.scenario = replace(
                 local, desired_speed_m_s=approach, ranges=grid_ranges_for(local, state, base.ranges)
             )
-            request, _ = clamp_state(state)
+            request, _ = clamp_state(state, vehicle)
             saved = planner.save()
             step, _, _ = planner.step(request, t)
             retried = False
@@ -239,7 +248,7 @@ def drive(
             plan = step.executed
             if step.fallback and not step.kept and not np.isfinite(step.evaluation.relaxed).any():
                 # every candidate hits someone or leaves the road: brake along the current path instead
-                plan = braking_plan(x)
+                plan = braking_plan(x, problem.vehicle.wheelbase_m)
                 planner.restore((plan, 1))  # the plan being executed now: it may be kept while it stays clear
                 braked += 1
             x = simulate(x, track(x, plan, TIME_GRID, dt, problem.vehicle), dt, problem.vehicle)
@@ -281,8 +290,9 @@ def drive(
 BRAKE_M_S2 = 4.0  # deceleration of braking_plan [m/s^2]
 
 
-def braking_plan(x: np.ndarray) -> np.ndarray:
-    """From KS state ``x`` (rear axle ``[x, y, delta, v, theta]``): brake at BRAKE_M_S2 to a stop, steering held,
+def braking_plan(x: np.ndarray, wheelbase_m: float) -> np.ndarray:
+    """From KS state ``x`` (rear axle ``[x, y, delta, v, theta]``) of a car of ``wheelbase_m``: brake at BRAKE_M_S2
+    to a stop, steering held,
     as a plan [31, 5] in STATE_ORDER on TIME_GRID (the fallback when every candidate is rejected by the
     collision or the road check: standing still beats swerving into the unknown)."""
     t = TIME_GRID
@@ -291,10 +301,8 @@ def braking_plan(x: np.ndarray) -> np.ndarray:
     tc = np.minimum(t, t_stop)
     v = v0 - BRAKE_M_S2 * tc
     s = v0 * tc - 0.5 * BRAKE_M_S2 * tc**2
-    # heading along the arc of the held steering angle (curvature tan(delta) / L, L of the model's vehicle)
-    from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
-
-    kappa = np.tan(delta) / VEHICLE.wheelbase_m
+    # heading along the arc of the held steering angle (curvature tan(delta) / L, L of the driven vehicle)
+    kappa = np.tan(delta) / wheelbase_m
     theta = theta0 + kappa * s
     if abs(kappa) > 1e-9:
         px = x[0] + (np.sin(theta) - np.sin(theta0)) / kappa

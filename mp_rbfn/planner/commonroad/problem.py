@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.vehicle import PAPER as VEHICLE
+from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.planner.geometry import Footprint, Polyline, wrap_angle
 from mp_rbfn.planner.scenarios import EgoState, GridRanges, Obstacle, Scenario
 
@@ -86,7 +86,8 @@ class Goal:
 
 @dataclass(frozen=True)
 class VehicleParameters:
-    """The ego's CommonRoad vehicle (type 2, BMW 320i): rectangle, axle distances from the centre of gravity,
+    """The ego's CommonRoad vehicle (type 2, BMW 320i, unless the model's profile is another): rectangle, axle
+    distances from the centre of gravity,
     and the bounds that CommonRoad's KS model and feasibility checker apply."""
 
     length_m: float
@@ -143,7 +144,7 @@ class DriveProblem:
         if self.goal.velocity is not None:  # below its upper end by a margin (the planner overshoots a little)
             lo, hi = self.goal.velocity
             v = min(v, max(hi - min(GOAL_SPEED_MARGIN_M_S, 0.25 * (hi - lo)), 0.0))
-        return float(np.clip(v, 0.0, VEHICLE.v_max_m_s))
+        return float(np.clip(v, 0.0, self.scenario.vehicle.v_max_m_s))
 
     def desired_speed(self, t: float, s: float) -> float:
         """The planner's speed target at time ``t`` [s] and arc length ``s`` [m]: the cruise speed, or slower so
@@ -158,7 +159,7 @@ class DriveProblem:
 def grid_ranges_for(scenario: Scenario, state: EgoState, base: GridRanges) -> GridRanges:
     """``base`` widened so that the reference path's point at the middle of the xf range (its lateral offset and
     heading relative to the ego) lies well inside the yf and thetaf ranges (a curve, a junction)."""
-    xf = base.xf(state.v)
+    xf = base.xf(state.v, scenario.vehicle)
     s_now = float(scenario.reference.project(np.array([state.x, state.y])).s)
     px, py, heading = scenario.reference.point_at(s_now + 0.5 * (xf[0] + xf[1]))
     c, s = np.cos(state.theta), np.sin(state.theta)
@@ -179,8 +180,9 @@ def local_reference(reference: Polyline, s_now: float, v: float, behind_m: float
     return Polyline(reference.vertices[i:j]) if j - i >= 2 else reference
 
 
-def from_worker(data: dict[str, Any]) -> DriveProblem:
-    """Build the DriveProblem of a worker ``load`` answer."""
+def from_worker(data: dict[str, Any], model_vehicle: VehicleProfile = PAPER) -> DriveProblem:
+    """Build the DriveProblem of a worker ``load`` answer for a model of ``model_vehicle`` (the planner's limits;
+    the ego's rectangle and KS bounds are the worker's CommonRoad vehicle)."""
     dt = float(data["dt"])
     init = data["initial"]
     step0 = int(init["step"])
@@ -217,7 +219,7 @@ def from_worker(data: dict[str, Any]) -> DriveProblem:
     ego_fp = Footprint(vehicle.length_m, vehicle.width_m, rear_axle_to_centre_m=b, n_discs=N_DISCS)
     scenario = Scenario(
         name=str(data["scenario_id"]), reference=reference, road=(lo, hi), desired_speed_m_s=v0, start=start,
-        obstacles=tuple(obstacles), ranges=GridRanges(), ego_footprint=ego_fp,
+        obstacles=tuple(obstacles), ranges=GridRanges(), ego_footprint=ego_fp, vehicle=model_vehicle,
     )  # fmt: skip
     lanelets = tuple((np.asarray(lan["left"]), np.asarray(lan["right"])) for lan in data["lanelets"])
     return DriveProblem(

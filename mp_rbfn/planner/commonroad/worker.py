@@ -31,7 +31,10 @@ from typing import Any
 
 import numpy as np
 
-VEHICLE_TYPE_ID = 2  # CommonRoad vehicle type 2: BMW 320i, the paper's vehicle (kinematic single-track model)
+# CommonRoad vehicle type of the ego by default: 2, BMW 320i, the paper's vehicle (kinematic single-track model);
+# ``load`` takes another (1 Ford Escort, 3 VW Vanagon) for a model of that vehicle profile.
+VEHICLE_TYPE_ID = 2
+VEHICLE_TYPES = (1, 2, 3)
 EXTEND_M = 200.0  # the reference path goes on this far past the route (straight, or along successors)
 BAND_PROBE_M = 12.0  # how far to each side the road band is searched [m]
 LANE_CHANGE_COST_M = 30.0  # route search: a lane change costs as much as this many metres of driving
@@ -274,10 +277,13 @@ def _obstacle(ob: Any, dt: float) -> dict[str, Any]:
             "static": trajectory is None}  # fmt: skip
 
 
-def _vehicle() -> dict[str, float]:
-    from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+def _vehicle(type_id: int = VEHICLE_TYPE_ID) -> dict[str, float]:
+    import importlib
 
-    p = parameters_vehicle2()
+    if type_id not in VEHICLE_TYPES:
+        raise ScenarioError(f"vehicle type {type_id}: CommonRoad's KS vehicles are {VEHICLE_TYPES}")
+    module = importlib.import_module(f"vehiclemodels.parameters_vehicle{type_id}")
+    p = getattr(module, f"parameters_vehicle{type_id}")()
     return {
         "length_m": float(p.l), "width_m": float(p.w), "a_m": float(p.a), "b_m": float(p.b),
         "steering_max_rad": float(p.steering.max), "steering_rate_max_rad_s": float(p.steering.v_max),
@@ -286,7 +292,7 @@ def _vehicle() -> dict[str, float]:
     }  # fmt: skip
 
 
-def load(path: str) -> dict[str, Any]:
+def load(path: str, vehicle_type: int = VEHICLE_TYPE_ID) -> dict[str, Any]:
     scenario, _, problem = _open(path)
     init = problem.initial_state
     position = np.asarray(init.position, dtype=float)
@@ -318,7 +324,8 @@ def load(path: str) -> dict[str, Any]:
             "v": float(init.velocity),
             "yaw_rate": float(getattr(init, "yaw_rate", 0.0) or 0.0),
         },
-        "vehicle": _vehicle(),
+        "vehicle": _vehicle(vehicle_type),
+        "vehicle_type": vehicle_type,
         "route": route,
         "reference": reference.round(4).tolist(),
         "band": list(band),
@@ -340,10 +347,11 @@ class _Session:
         self.scenario: Any = None
         self.problems: Any = None
         self.problem: Any = None
+        self.vehicle_type = VEHICLE_TYPE_ID
 
-    def load(self, path: str) -> dict[str, Any]:
-        out = load(path)
-        self.path = path
+    def load(self, path: str, vehicle_type: int = VEHICLE_TYPE_ID) -> dict[str, Any]:
+        out = load(path, vehicle_type)
+        self.path, self.vehicle_type = path, vehicle_type
         self.scenario, self.problems, self.problem = _open(path)
         return out
 
@@ -389,7 +397,7 @@ class _Session:
             for step, x, y, delta, v, theta in states
         ]  # fmt: skip
         trajectory = Trajectory(initial_time_step=ks[0].time_step, state_list=ks)
-        vehicle = _vehicle()
+        vehicle = _vehicle(self.vehicle_type)
         shape = Rectangle(length=vehicle["length_m"], width=vehicle["width_m"])
         checker = create_collision_checker(self.scenario)
         ego = create_collision_object(TrajectoryPrediction(trajectory=trajectory, shape=shape))
@@ -400,7 +408,7 @@ class _Session:
             scenario_id=self.scenario.scenario_id,
             planning_problem_solutions=[
                 PlanningProblemSolution(
-                    planning_problem_id=self.problem.planning_problem_id, vehicle_type=VehicleType(VEHICLE_TYPE_ID),
+                    planning_problem_id=self.problem.planning_problem_id, vehicle_type=VehicleType(self.vehicle_type),
                     vehicle_model=VehicleModel.KS, cost_function=CostFunction.SM1, trajectory=trajectory,
                 )
             ],
@@ -452,7 +460,7 @@ def serve(inp: Any, out: Any) -> None:
                 _reply(out, {"ok": True, "result": None})
                 return
             if op == "load":
-                result: Any = session.load(str(request["path"]))
+                result: Any = session.load(str(request["path"]), int(request.get("vehicle_type", VEHICLE_TYPE_ID)))
             elif op == "goal":
                 result = session.goal(request["states"])
             elif op == "check":

@@ -31,8 +31,10 @@ import grpc
 import numpy as np
 
 from mp_rbfn.kernel.contract import HORIZON_S, N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid
-from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S
+from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S, VehicleProfile, from_dict
 from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries
+from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
+from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2_grpc as v2grpc
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
@@ -281,6 +283,21 @@ class GrpcClient:
 
     def __enter__(self) -> GrpcClient:
         return self
+
+    def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
+        """The vehicle profile a model answers for, from its Open Inference Protocol metadata (``parameters``:
+        ``vehicle`` and ``vehicle.<field>``)."""
+        stub = v2grpc.GRPCInferenceServiceStub(self._channel)
+        try:
+            meta = stub.ModelMetadata(v2pb.ModelMetadataRequest(name=name), timeout=self.timeout_s,
+                                      metadata=self._metadata)  # fmt: skip
+        except grpc.RpcError as exc:
+            raise _error(exc) from None
+        params = meta.parameters
+        if "vehicle" not in params:
+            raise ServiceError("UNKNOWN", f"the metadata of model {name!r} names no vehicle (a server before profiles)")
+        numbers = {k.removeprefix("vehicle."): v.double_param for k, v in params.items() if k.startswith("vehicle.")}
+        return from_dict({"name": params["vehicle"].string_param, **numbers}, f"ModelMetadata {name}")
 
     def __exit__(self, *exc: object) -> None:
         self.close()

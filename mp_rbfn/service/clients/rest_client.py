@@ -19,6 +19,7 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
 from mp_rbfn.kernel.errors import InvalidQueryError, MpRbfnError
+from mp_rbfn.kernel.vehicle import VehicleProfile, from_dict
 
 
 class ServiceError(MpRbfnError):
@@ -201,6 +202,10 @@ class RestClient:
     def describe(self, name: str = "mp-rbfn") -> dict[str, Any]:
         """One model: versions, ``default`` (version and why: promoted or newest), manifest, feasibility."""
         return _json(self._http.get(f"/v1/models/{name}"))
+
+    def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
+        """The vehicle profile a model answers for (SPEC "Vehicle profiles"): its limits and its rectangle."""
+        return from_dict(self.describe(name)["vehicle"], f"GET /v1/models/{name}")
 
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
         """A version's manifest (the default version's when ``version`` is None)."""

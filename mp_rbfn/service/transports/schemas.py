@@ -202,12 +202,31 @@ class DefaultInfo(BaseModel):
     previous: int | None = Field(None, description="the default before this promotion (roll back to it)")
 
 
+class VehicleInfo(BaseModel):
+    """The vehicle profile a model answers for (SPEC "Vehicle profiles"): its queries are validated, and their
+    trust fields computed, with these numbers (SI units)."""
+
+    name: str = Field(description="paper (the paper's BMW 320i), ford-escort, bmw-320i, vw-vanagon or a user's own")
+    wheelbase_m: float
+    delta_max_rad: float = Field(description="steering bound: |delta0| above it is refused")
+    v_delta_max_rad_s: float
+    v_max_m_s: float = Field(description="speed bound: v0 above it is refused")
+    a_max_long_m_s2: float
+    a_min_m_s2: float
+    v_switch_m_s: float
+    a_max_lat_m_s2: float
+    j_long_max_m_s3: float
+    length_m: float = Field(description="the ego's rectangle, for collision checks")
+    width_m: float
+
+
 class ModelSummary(BaseModel):
     name: str
     kind: str | None = Field(description="trajectories or feasibility")
     versions: list[int]
     newest: int
     default: int
+    vehicle: VehicleInfo = Field(description="the default version's vehicle profile")
 
 
 class ModelsResponse(BaseModel):
@@ -220,6 +239,7 @@ class ModelDescription(BaseModel):
     versions: list[int] = Field(description="the loaded versions")
     newest: int
     default: DefaultInfo
+    vehicle: VehicleInfo = Field(description="the default version's vehicle profile")
     manifest: dict[str, Any] = Field(description="the default version's manifest (SPEC 'Model artifacts')")
     feasibility: dict[str, Any] | None = Field(
         None, description="trajectory models: the classifier serving p_feasible (model, version, threshold, metrics)"
