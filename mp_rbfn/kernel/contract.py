@@ -16,6 +16,19 @@ from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S, VehicleProfile
 
 # A query q = (v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad]), vehicle frame at t = 0.
 QUERY_FIELDS: tuple[str, ...] = ("v0", "delta0", "xf", "yf", "thetaf")
+# The a0 variant (SPEC "Initial acceleration"): a(0) = a0 [m/s^2] fixed, the query (v0, delta0, a0, xf, yf, thetaf).
+QUERY_FIELDS_A0: tuple[str, ...] = ("v0", "delta0", "a0", "xf", "yf", "thetaf")
+# The OCP's variants: "free-a0" (the paper's: a(0) free) and "a0".
+VARIANTS: tuple[str, ...] = ("free-a0", "a0")
+
+
+def query_fields(variant: str) -> tuple[str, ...]:
+    """The query fields of an OCP variant (``VARIANTS``)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    return QUERY_FIELDS_A0 if variant == "a0" else QUERY_FIELDS
+
+
 # Served trajectory sample order (paper eq. 15): [x, y, v, delta, theta].
 STATE_ORDER: tuple[str, ...] = ("x", "y", "v", "delta", "theta")
 # OCP state order (SPEC): [x, y, delta, v, theta, a]; controls [j_long, v_delta].
@@ -158,6 +171,34 @@ def within_steering_bounds(v0: np.ndarray, delta0: np.ndarray, bounds: SteeringB
     return (d >= lo[index]) & (d <= hi[index])
 
 
+def a_long_bar(a: np.ndarray | float, v: np.ndarray | float, vehicle: VehicleProfile) -> np.ndarray:
+    """Paper eq. 3: the longitudinal semi-axis of the g-g ellipse [m/s^2]: a_max * min(1, v_switch / v) when
+    accelerating (a > 0: power-limited above v_switch), a_max when braking."""
+    v = np.maximum(np.asarray(v, dtype=np.float64), 1e-9)
+    powered = vehicle.a_max_long_m_s2 * np.minimum(1.0, vehicle.v_switch_m_s / v)
+    return np.where(np.asarray(a) > 0, powered, vehicle.a_max_long_m_s2)
+
+
+def initial_gg_use(
+    v0: np.ndarray | float, delta0: np.ndarray | float, a0: np.ndarray | float, vehicle: VehicleProfile
+) -> np.ndarray:
+    """The g-g ellipse's value at t = 0 in the a0 variant (SPEC): (a0 / a_long_bar(a0, v0))^2 +
+    (v0^2 tan(delta0) / wheelbase / a_max_lat)^2; the start is admissible where it is <= 1."""
+    lateral = lateral_acceleration(v0, delta0, vehicle) / vehicle.a_max_lat_m_s2
+    return (np.asarray(a0, dtype=np.float64) / a_long_bar(a0, v0, vehicle)) ** 2 + lateral**2
+
+
+def initial_acceleration_range(
+    v0: np.ndarray | float, delta0: np.ndarray | float, vehicle: VehicleProfile
+) -> tuple[np.ndarray, np.ndarray]:
+    """The [lowest, highest] a0 [m/s^2] the g-g ellipse admits at t = 0 for (v0, delta0) (NaN where even a0 = 0
+    breaks it): -a_max sqrt(1 - u^2) .. a_long_bar(+, v0) sqrt(1 - u^2), u the lateral use."""
+    lateral = lateral_acceleration(v0, delta0, vehicle) / vehicle.a_max_lat_m_s2
+    with np.errstate(invalid="ignore"):
+        room = np.sqrt(1.0 - lateral**2)
+    return -vehicle.a_max_long_m_s2 * room, a_long_bar(1.0, v0, vehicle) * room
+
+
 def r_min(v0: np.ndarray | float, vehicle: VehicleProfile) -> np.ndarray:
     """Paper eq. 16: stopping distance at full braking, v0^2 / (2 |a_min|) [m]."""
     v = np.asarray(v0, dtype=np.float64)
@@ -176,36 +217,56 @@ def r_max(v0: np.ndarray | float, vehicle: VehicleProfile, horizon_s: float = HO
     return v * t1 + 0.5 * a_bar * t1**2 + vehicle.v_max_m_s * (horizon_s - t1)
 
 
-def validate_queries(queries: object, vehicle: VehicleProfile | None) -> np.ndarray:
-    """Check a batch of queries and return it as float64 [N, 5]; raise InvalidQueryError naming the problem.
+def validate_queries(
+    queries: object, vehicle: VehicleProfile | None, fields: tuple[str, ...] = QUERY_FIELDS
+) -> np.ndarray:
+    """Check a batch of queries and return it as float64 [N, len(fields)]; raise InvalidQueryError naming the problem.
 
-    A single query of shape [5] is accepted and returned as [1, 5]. ``vehicle``: the profile whose speed and steering
-    limits the queries must respect; None where no vehicle is known yet (a client before it sends): the shape,
-    finiteness and v0 >= 0 only (the server checks the answering model's limits).
+    A single query of shape [len(fields)] is accepted and returned as [1, len(fields)]. ``vehicle``: the profile
+    whose speed, steering (and a0: acceleration) limits the queries must respect; None where no vehicle is known yet
+    (a client before it sends): the shape, finiteness and v0 >= 0 only (the server checks the answering model's
+    limits). ``fields``: the answering model's query fields (``QUERY_FIELDS`` or, a0 variant, ``QUERY_FIELDS_A0``).
     """
     from mp_rbfn.kernel.errors import InvalidQueryError
 
     try:
         arr = np.asarray(queries, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise InvalidQueryError(f"queries must be numbers, shape [N, 5]: {exc}") from None
+        raise InvalidQueryError(f"queries must be numbers, shape [N, {len(fields)}]: {exc}") from None
     if arr.size == 0:
         raise InvalidQueryError("no queries: the batch is empty")
-    if arr.ndim == 1 and arr.shape[0] == len(QUERY_FIELDS):
+    if arr.ndim == 1 and arr.shape[0] == len(fields):
         arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != len(QUERY_FIELDS):
-        raise InvalidQueryError(f"queries must have shape [N, 5] ({', '.join(QUERY_FIELDS)}), got {list(arr.shape)}")
+    if arr.ndim != 2 or arr.shape[1] != len(fields):
+        raise InvalidQueryError(
+            f"queries must have shape [N, {len(fields)}] ({', '.join(fields)}), got {list(arr.shape)}"
+        )
     bad = ~np.isfinite(arr)
     if bad.any():
         row, col = map(int, np.argwhere(bad)[0])
-        raise InvalidQueryError(f"query {row}: {QUERY_FIELDS[col]} is {arr[row, col]} (must be finite)")
+        raise InvalidQueryError(f"query {row}: {fields[col]} is {arr[row, col]} (must be finite)")
     negative = np.nonzero(arr[:, 0] < 0)[0]
     if negative.size:
         row = int(negative[0])
         raise InvalidQueryError(f"query {row}: v0 = {arr[row, 0]} m/s is negative (the vehicle drives forward)")
     if vehicle is not None:
         _check_vehicle_limits(arr, vehicle)
+        if "a0" in fields:
+            _check_acceleration(arr[:, fields.index("a0")], vehicle)
     return arr
+
+
+def _check_acceleration(a0: np.ndarray, vehicle: VehicleProfile) -> None:
+    """a_min <= a0 <= a_max_long of ``vehicle`` [m/s^2], or InvalidQueryError naming the query."""
+    from mp_rbfn.kernel.errors import InvalidQueryError
+
+    bad = np.nonzero((a0 < vehicle.a_min_m_s2) | (a0 > vehicle.a_max_long_m_s2))[0]
+    if bad.size:
+        row = int(bad[0])
+        raise InvalidQueryError(
+            f"query {row}: a0 = {a0[row]} m/s^2 lies outside [{vehicle.a_min_m_s2}, {vehicle.a_max_long_m_s2}] "
+            f"m/s^2 of vehicle {vehicle.name!r}"
+        )
 
 
 def _check_vehicle_limits(arr: np.ndarray, vehicle: VehicleProfile) -> None:

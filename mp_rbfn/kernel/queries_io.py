@@ -6,12 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import validate_queries
+from mp_rbfn.kernel.contract import QUERY_FIELDS, validate_queries
 from mp_rbfn.kernel.errors import InvalidQueryError
 from mp_rbfn.kernel.vehicle import VehicleProfile
 
 
-def load_queries(path: Path, vehicle: VehicleProfile | None = None) -> np.ndarray:
+def load_queries(
+    path: Path, vehicle: VehicleProfile | None = None, fields: tuple[str, ...] = QUERY_FIELDS
+) -> np.ndarray:
     """float64 [N, 5]. CSV: comma-separated, an optional header line of field names, '#' comments. ``vehicle``:
     its limits are checked too (None: a client's file, whose limits the answering model checks)."""
     path = Path(path)
@@ -28,7 +30,7 @@ def load_queries(path: Path, vehicle: VehicleProfile | None = None) -> np.ndarra
     else:
         raise InvalidQueryError(f"{path}: unsupported file type {suffix!r} (use .npy or .csv)")
     try:
-        return validate_queries(raw, vehicle)
+        return validate_queries(raw, vehicle, fields)
     except InvalidQueryError as exc:
         raise InvalidQueryError(f"{path}: {exc}") from None
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.flags import add_flags, from_args
-from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
+from mp_rbfn.kernel.contract import STATE_ORDER, TIME_GRID, VARIANTS, query_fields
 from mp_rbfn.kernel.errors import InvalidQueryError
 
 SOLVE_HELP = """\
@@ -64,10 +64,14 @@ def _register_data_commands(sub: Any) -> None:
         description=SOLVE_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    solve.add_argument("query", nargs="*", type=float, metavar="Q", help="V0 DELTA0 XF YF THETAF (m/s, rad, m, m, rad)")
-    solve.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5]")
+    solve.add_argument("query", nargs="*", type=float, metavar="Q",
+                       help="V0 DELTA0 XF YF THETAF (m/s, rad, m, m, rad); with --variant a0: V0 DELTA0 A0 XF YF "
+                       "THETAF (A0 in m/s^2)")  # fmt: skip
+    solve.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5] (--variant a0: [N, 6])")
     solve.add_argument("--out", type=Path, help="the .npz file to write (with --queries)")
     _add_solver_args(solve, default_max_iter=100)
+    solve.add_argument("--variant", choices=VARIANTS, default="free-a0",
+                       help="the OCP: free-a0 (the paper's, a(0) free; default) or a0 (a(0) = A0 fixed)")  # fmt: skip
     solve.add_argument(
         "--no-fallback", action="store_true", help="one solver run per query: no retry with the other solver"
     )
@@ -197,9 +201,10 @@ def run_solve(args: argparse.Namespace) -> int:
         if args.out is None:
             raise InvalidQueryError("--queries needs --out FILE.npz")
         return _solve_file(args)
-    if len(args.query) != 5:
+    fields = query_fields(args.variant)
+    if len(args.query) != len(fields):
         raise InvalidQueryError(
-            f"a query is 5 numbers ({' '.join(f.upper() for f in QUERY_FIELDS)}), got {len(args.query)}"
+            f"a query is {len(fields)} numbers ({' '.join(f.upper() for f in fields)}), got {len(args.query)}"
         )
     return _solve_one(args)
 
@@ -209,10 +214,12 @@ def _solve_one(args: argparse.Namespace) -> int:
     from mp_rbfn.training.ocp import solve_cold
 
     vehicle = resolve_vehicle(args.vehicle)
-    query = validate_queries(args.query, vehicle)[0]
-    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback, jit=args.jit, vehicle=vehicle)
+    fields = query_fields(args.variant)
+    query = validate_queries(args.query, vehicle, fields)[0]
+    sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback, jit=args.jit, vehicle=vehicle,
+                     variant=args.variant)  # fmt: skip
     report: dict[str, Any] = {
-        "query": dict(zip(QUERY_FIELDS, query.tolist(), strict=True)),
+        "query": dict(zip(fields, query.tolist(), strict=True)),
         "feasible": sol.feasible, "status": sol.status, "iterations": sol.iterations,
         "solve_time_ms": round(sol.solve_time_s * 1e3, 3), "constraint_violation": sol.constraint_violation,
         "cost": sol.cost, "attempt": sol.attempt if sol.feasible else None,
@@ -245,14 +252,14 @@ def _solve_file(args: argparse.Namespace) -> int:
     from mp_rbfn.training.dataset.batch import solve_batch
 
     vehicle = resolve_vehicle(args.vehicle)
-    queries = load_queries(args.queries, vehicle)
+    queries = load_queries(args.queries, vehicle, query_fields(args.variant))
     if args.out.suffix != ".npz":
         raise InvalidQueryError(f"--out must end in .npz, got {args.out}")
     workers = min(args.workers, len(queries))
     with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
         result = solve_batch(
             queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update,
-            fallback=not args.no_fallback, jit=args.jit, vehicle=vehicle,
+            fallback=not args.no_fallback, jit=args.jit, vehicle=vehicle, variant=args.variant,
         )  # fmt: skip
     import io
 

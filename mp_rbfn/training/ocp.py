@@ -28,6 +28,7 @@ from mp_rbfn.kernel.contract import (
     N_NODES,
     OCP_MAX_ITER,
     OCP_TO_SERVED,
+    query_fields,
 )
 from mp_rbfn.kernel.errors import MpRbfnError
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
@@ -168,6 +169,10 @@ def stage_cost(x: ca.SX, u: ca.SX, veh: VehicleProfile, dt: float = DT_S) -> ca.
 class JerkOptimalOcp:
     """The parametric OCP: build once, then ``solve(query)`` many times.
 
+    ``variant`` "free-a0" (the paper's: a(0) free, queries [v0, delta0, xf, yf, thetaf]) or "a0" (SPEC "Initial
+    acceleration": a(0) = a0 fixed too, queries [v0, delta0, a0, xf, yf, thetaf]); the same NLP, one more fixed
+    bound.
+
     ``solver`` is "ipopt" or "fatrop" (both ship with CasADi). ``max_iter`` bounds the cost of an
     infeasible query: feasible ones converge in a few dozen iterations. ``jit``: compile the NLP's
     functions (cost, constraints, their derivatives) with the system C compiler instead of CasADi's
@@ -182,9 +187,12 @@ class JerkOptimalOcp:
         max_iter: int = DEFAULT_MAX_ITER,
         tol: float = 1e-8,
         jit: bool = False,
+        variant: str = "free-a0",
     ) -> None:
         self.solver_name: SolverName = solver
         self.vehicle = vehicle
+        self.variant = variant
+        self.query_fields = query_fields(variant)
         self.max_iter = max_iter
         self.jit = jit
         if jit:
@@ -192,10 +200,10 @@ class JerkOptimalOcp:
         self._build(tol)
         self._lbx_template, self._ubx_template = self._path_bounds()
         first, last = self.state_index[0], self.state_index[-1]
-        self._fixed_index = np.array(
-            [first[IX], first[IY], first[ITHETA], first[IV], first[IDELTA],
-             last[IX], last[IY], last[ITHETA], last[IDELTA], last[IA]]
-        )  # fmt: skip
+        # eqs. 9-10: the start pose and (v0, delta0), the end pose, delta(T) = a(T) = 0; a(0) = a0 in the a0 variant
+        fixed = [first[IX], first[IY], first[ITHETA], first[IV], first[IDELTA],
+                 last[IX], last[IY], last[ITHETA], last[IDELTA], last[IA]]  # fmt: skip
+        self._fixed_index = np.array(fixed + ([first[IA]] if variant == "a0" else []))
 
     # --- variables, dynamics, path constraints, cost -----------------------------------------
     def _build(self, tol: float) -> None:
@@ -267,13 +275,20 @@ class JerkOptimalOcp:
         lbx[iu[:, IVDELTA]], ubx[iu[:, IVDELTA]] = -veh.v_delta_max_rad_s, veh.v_delta_max_rad_s
         return lbx, ubx
 
+    def parse(self, query: np.ndarray) -> tuple[float, float, float | None, float, float, float]:
+        """(v0, delta0, a0 or None, xf, yf, thetaf) of one query of this variant."""
+        q = np.asarray(query, dtype=np.float64).reshape(len(self.query_fields))
+        if self.variant == "a0":
+            return float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(q[4]), float(q[5])
+        return float(q[0]), float(q[1]), None, float(q[2]), float(q[3]), float(q[4])
+
     def bounds(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds for one query: path bounds plus the fixed boundary states (eqs. 9, 10)."""
-        v0, delta0, xf, yf, thetaf = (float(q) for q in query)
+        v0, delta0, a0, xf, yf, thetaf = self.parse(query)
         lbx, ubx = self._lbx_template.copy(), self._ubx_template.copy()
         # x(0) = y(0) = theta(0) = 0, v(0) = v0, delta(0) = delta0; x(T) = xf, y(T) = yf,
-        # theta(T) = thetaf, delta(T) = 0, a(T) = 0.
-        values = np.array([0.0, 0.0, 0.0, v0, delta0, xf, yf, thetaf, 0.0, 0.0])
+        # theta(T) = thetaf, delta(T) = 0, a(T) = 0; a(0) = a0 in the a0 variant.
+        values = np.array([0.0, 0.0, 0.0, v0, delta0, xf, yf, thetaf, 0.0, 0.0] + ([a0] if a0 is not None else []))
         lbx[self._fixed_index] = values
         ubx[self._fixed_index] = values
         return lbx, ubx
@@ -281,8 +296,9 @@ class JerkOptimalOcp:
     # --- initial guess --------------------------------------------------------------------------
     def initial_guess(self, query: np.ndarray) -> np.ndarray:
         """A dynamically plausible guess: a cubic Hermite path from the start pose to the goal pose,
-        travelled with the constant acceleration that covers its length in T."""
-        v0, delta0, xf, yf, thetaf = (float(q) for q in query)
+        travelled with the constant acceleration that covers its length in T (a0 variant: starting at a0 and
+        blending into it over the first second)."""
+        v0, delta0, a0, xf, yf, thetaf = self.parse(query)
         s = np.linspace(0.0, 1.0, N_NODES)
         chord = max(np.hypot(xf, yf), 1e-3)
         h10 = s**3 - 2 * s**2 + s  # Hermite basis; the start point's term vanishes (origin)
@@ -298,6 +314,10 @@ class JerkOptimalOcp:
         states = np.zeros((N_NODES, NX))
         states[:, IX], states[:, IY], states[:, IV], states[:, ITHETA] = px, py, v, theta
         states[:, IDELTA] = delta0 * (1.0 - s)
+        if a0 is not None:
+            fade = np.clip(1.0 - t, 0.0, 1.0)  # a(t) from a0 to the constant accel in 1 s
+            states[:, IA] = fade * a0 + (1.0 - fade) * accel
+            states[-1, IA] = 0.0
         w0 = np.zeros(self.n_w)
         w0[self.state_index] = states
         w0[self.control_index[:, IVDELTA]] = -delta0 / t_end
@@ -305,8 +325,9 @@ class JerkOptimalOcp:
 
     # --- solve ----------------------------------------------------------------------------------
     def solve(self, query: np.ndarray, warm_start: Solution | None = None) -> Solution:
-        """Solve for one query [v0, delta0, xf, yf, thetaf]; warm-start from a neighbouring solution."""
-        query = np.asarray(query, dtype=np.float64).reshape(5)
+        """Solve for one query ([v0, delta0, xf, yf, thetaf], a0 variant [v0, delta0, a0, xf, yf, thetaf]);
+        warm-start from a neighbouring solution."""
+        query = np.asarray(query, dtype=np.float64).reshape(len(self.query_fields))
         lbx, ubx = self.bounds(query)
         args: dict[str, Any] = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg}
         solver = self._solver
@@ -353,7 +374,11 @@ class JerkOptimalOcp:
 
 @functools.cache
 def cached_ocp(
-    solver: str = "fatrop", max_iter: int = DEFAULT_MAX_ITER, jit: bool = False, vehicle: VehicleProfile = PAPER
+    solver: str = "fatrop",
+    max_iter: int = DEFAULT_MAX_ITER,
+    jit: bool = False,
+    vehicle: VehicleProfile = PAPER,
+    variant: str = "free-a0",
 ) -> JerkOptimalOcp:
     """The process's one OCP per solver configuration: built on first use (~0.3 s; with ``jit`` 10-20 s of
     compilation), reused by every solve.
@@ -362,7 +387,7 @@ def cached_ocp(
     """
     if solver not in ("fatrop", "ipopt"):
         raise ValueError(f"solver must be fatrop or ipopt, got {solver!r}")
-    return JerkOptimalOcp(solver, vehicle, max_iter=max_iter, jit=jit)  # type: ignore[arg-type]
+    return JerkOptimalOcp(solver, vehicle, max_iter=max_iter, jit=jit, variant=variant)  # type: ignore[arg-type]
 
 
 OTHER_SOLVER: dict[str, SolverName] = {"fatrop": "ipopt", "ipopt": "fatrop"}
@@ -381,6 +406,7 @@ def solve_cold(
     fallback: bool = True,
     jit: bool = False,
     vehicle: VehicleProfile = PAPER,
+    variant: str = "free-a0",
 ) -> Solution:
     """A cold solve with a fallback chain (``mp-rbfn solve``, batch solves; not the warm-started flood fill).
 
@@ -393,11 +419,10 @@ def solve_cold(
     one attempt satisfies ``converged``; the returned Solution is that attempt's (else the first's), with
     ``attempts`` listing every run and ``solve_time_s`` / ``iterations`` summed over them.
     """
-    query = np.asarray(query, dtype=np.float64).reshape(5)
-    first = cached_ocp(solver, max_iter, jit, vehicle).solve(query)
+    first = cached_ocp(solver, max_iter, jit, vehicle, variant).solve(query)
     runs = [first]
     if fallback and not converged(first) and first.constraint_violation < FALLBACK_MAX_VIOLATION:
-        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER), jit, vehicle)
+        other = cached_ocp(OTHER_SOLVER[solver], max(max_iter, FALLBACK_MIN_ITER), jit, vehicle, variant)
         runs.append(other.solve(query, warm_start=first))
         if not converged(runs[-1]):
             runs.append(other.solve(query))

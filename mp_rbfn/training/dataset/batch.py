@@ -34,6 +34,7 @@ class BatchResult:
     constraint_violation: np.ndarray
     attempt: np.ndarray
     attempts: np.ndarray
+    accelerations: np.ndarray  # [N, 31] a(t) [m/s^2] of the OCP (NaN where infeasible)
 
     def as_npz_dict(self) -> dict[str, np.ndarray]:
         return {
@@ -46,23 +47,30 @@ class BatchResult:
             "constraint_violation": self.constraint_violation,
             "attempt": self.attempt,
             "attempts": self.attempts,
+            "accelerations": self.accelerations.astype(np.float32),
         }
 
 
-Row = tuple[bool, np.ndarray, str, int, float, float, str, int]
+Row = tuple[bool, np.ndarray, str, int, float, float, str, int, np.ndarray]
 
 
 def _solve_chunk(
-    chunk: np.ndarray, solver: str, max_iter: int, fallback: bool, jit: bool = False, vehicle: VehicleProfile = PAPER
+    chunk: np.ndarray,
+    solver: str,
+    max_iter: int,
+    fallback: bool,
+    jit: bool = False,
+    vehicle: VehicleProfile = PAPER,
+    variant: str = "free-a0",
 ) -> list[Row]:
     from mp_rbfn.training.ocp import solve_cold
 
     out: list[Row] = []
     for q in chunk:
-        s = solve_cold(q, solver, max_iter, fallback=fallback, jit=jit, vehicle=vehicle)
+        s = solve_cold(q, solver, max_iter, fallback=fallback, jit=jit, vehicle=vehicle, variant=variant)
         attempt = s.attempt if s.feasible else ""
         out.append((s.feasible, s.trajectory(), s.status, s.iterations, s.solve_time_s, s.constraint_violation,
-                    attempt, len(s.attempts)))  # fmt: skip
+                    attempt, len(s.attempts), s.states[:, 5]))  # fmt: skip
     return out
 
 
@@ -75,6 +83,7 @@ def solve_batch(
     fallback: bool = True,
     jit: bool = False,
     vehicle: VehicleProfile = PAPER,
+    variant: str = "free-a0",
 ) -> BatchResult:
     """Cold-start solve of every query (independent of order and of the number of workers); ``jit``: each worker
     compiles its OCP first (``JerkOptimalOcp``)."""
@@ -83,12 +92,12 @@ def solve_batch(
     rows: list[Row] = []
     if workers == 1:
         for chunk in chunks:
-            rows += _solve_chunk(chunk, solver, max_iter, fallback, jit, vehicle)
+            rows += _solve_chunk(chunk, solver, max_iter, fallback, jit, vehicle, variant)
             if progress:
                 progress(len(chunk))
     else:
         solve = functools.partial(
-            _solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback, jit=jit, vehicle=vehicle
+            _solve_chunk, solver=solver, max_iter=max_iter, fallback=fallback, jit=jit, vehicle=vehicle, variant=variant
         )
         with cf.ProcessPoolExecutor(workers) as pool:
             for chunk, part in zip(chunks, pool.map(solve, chunks), strict=True):
@@ -98,6 +107,8 @@ def solve_batch(
     feasible = np.array([r[0] for r in rows], dtype=bool)
     traj = np.stack([r[1] for r in rows]) if rows else np.zeros((0, N_NODES, 5))
     traj[~feasible] = np.nan
+    accel = np.stack([r[8] for r in rows]) if rows else np.zeros((0, N_NODES))
+    accel[~feasible] = np.nan
     return BatchResult(
         queries=queries,
         feasible=feasible,
@@ -108,4 +119,5 @@ def solve_batch(
         constraint_violation=np.array([r[5] for r in rows]),
         attempt=np.array([r[6] for r in rows], dtype="<U16"),
         attempts=np.array([r[7] for r in rows], dtype=np.int32),
+        accelerations=accel,
     )

@@ -52,7 +52,7 @@ class FloodResult:
 def shifted_warm_start(ocp: JerkOptimalOcp, parent: Solution, query: np.ndarray) -> Solution:
     """The parent's solution with x, y, theta bent linearly in time onto the new end pose."""
     primal = parent.primal.copy()
-    delta_end = query[2:5] - parent.query[2:5]  # [dxf, dyf, dthetaf]
+    delta_end = query[-3:] - parent.query[-3:]  # [dxf, dyf, dthetaf]: the last three of either variant
     for col, d in zip((IX, IY, ITHETA), delta_end, strict=True):
         primal[ocp.state_index[:, col]] += d * _TIME_FRACTION
     return replace(parent, primal=primal)

@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -38,8 +38,11 @@ from mp_rbfn.kernel.contract import (
     N_NODES,
     OCP_MAX_ITER,
     THETAF_RANGE_RAD,
+    VARIANTS,
     SamplingGrid,
+    initial_acceleration_range,
     initial_state_admissible,
+    query_fields,
 )
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict
 from mp_rbfn.training.dataset.domain import steering_edge, task_grid
@@ -98,6 +101,14 @@ class GeneratorSettings:
     steering_count: int = field(
         default=15, metadata=flag("--steering-count", "continuous preset: initial steering values per speed")
     )
+    variant: Literal["free-a0", "a0"] = field(
+        default="free-a0",
+        metadata=flag("--variant", "the OCP: free-a0 (the paper's, a(0) free) or a0 (a(0) = a0 fixed, queries "
+                      "(v0, delta0, a0, xf, yf, thetaf); continuous preset only)"),
+    )  # fmt: skip
+    accel_count: int = field(
+        default=6, metadata=flag("--accel-count", "a0 variant: initial accelerations per (v0, delta0)")
+    )
     # The vehicle profile (SPEC "Vehicle profiles"); the CLI's --vehicle NAME|FILE sets it.
     vehicle: VehicleProfile = PAPER
 
@@ -115,6 +126,12 @@ class GeneratorSettings:
                 f"the paper grid preset belongs to the paper vehicle; for {self.vehicle.name!r} use --preset "
                 "continuous (its initial steering spread over that vehicle's own limit)"
             )
+        if self.variant not in VARIANTS:
+            raise GenerationError(f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
+        if self.variant == "a0" and self.preset != "continuous":
+            raise GenerationError("the a0 variant has the continuous preset only (--preset continuous)")
+        if self.accel_count < 1:
+            raise GenerationError(f"accel_count must be >= 1, got {self.accel_count}")
         if self.steering_count < 2:
             raise GenerationError(f"steering_count must be >= 2, got {self.steering_count}")
         for name in ("v0_range", "delta0_range", "thetaf_range"):
@@ -132,8 +149,12 @@ class GeneratorSettings:
 
     def to_json(self) -> dict[str, object]:
         data = asdict(self)
-        if self.vehicle == PAPER:  # paper datasets predate profiles: their identity (and hash) stays what it was
+        # Datasets of the paper's vehicle and OCP predate profiles and variants: their identity (and hash) stays
+        # what it was. The a0 fields belong to the a0 variant's identity only.
+        if self.vehicle == PAPER:
             del data["vehicle"]
+        if self.variant == "free-a0":
+            del data["variant"], data["accel_count"]
         return data
 
     @staticmethod
@@ -169,6 +190,7 @@ class GeneratorSettings:
         seeded shuffle: any prefix (an interrupted run, --max-count) is an even sample of the whole domain.
         """
         rng = np.random.default_rng([self.seed, 11])
+        accel_rng = np.random.default_rng([self.seed, 13])  # its own stream: the free-a0 tasks stay what they were
         n = self.steering_count
         base = np.linspace(-1.0, 1.0, n)
         tasks: list[Task] = []
@@ -182,7 +204,7 @@ class GeneratorSettings:
             for j in range(n):
                 d0 = float(np.arctan(unit[j] * np.tan(edge)))
                 if self.delta0_range[0] - 1e-9 <= d0 <= self.delta0_range[1] + 1e-9:
-                    tasks.append(Task(v0, d0, self, index=(iv, j)))
+                    tasks += self._accelerations(Task(v0, d0, self, index=(iv, j)), accel_rng)
         if not tasks:
             raise GenerationError(f"no continuous tasks with v0 in {self.v0_range} and delta0 in {self.delta0_range}")
         order = rng.permutation(len(tasks))
@@ -193,6 +215,19 @@ class GeneratorSettings:
         # poses, most with a large delta0), so a partial dataset still covers them fully.
         tasks.sort(key=lambda t: t.v0 >= LOW_SPEEDS_FIRST_M_S)
         return tasks
+
+    def _accelerations(self, task: Task, rng: np.random.Generator) -> list[Task]:
+        """The a0 variant: ``accel_count`` tasks of (v0, delta0), a0 stratified over what the g-g ellipse admits
+        at t = 0 (``initial_acceleration_range``, to 0.995 of each side), one jittered value per stratum. The free
+        variant: the task itself."""
+        if self.variant == "free-a0":
+            return [task]
+        lo, hi = (float(x) * 0.995 for x in initial_acceleration_range(task.v0, task.delta0, self.vehicle))
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            return []  # even a0 = 0 breaks the ellipse at t = 0: no start state to learn from
+        unit = (np.arange(self.accel_count) + rng.uniform(0.0, 1.0, self.accel_count)) / self.accel_count
+        assert task.index is not None
+        return [replace(task, a0=float(lo + (hi - lo) * u), index=(*task.index, m)) for m, u in enumerate(unit)]
 
     def _stratified_share(self, tasks: list[Task]) -> list[Task]:
         """``fraction`` of the admissible tasks of every v0, evenly spaced in delta0; each v0 keeps one at least.
@@ -230,10 +265,13 @@ class Task:
     v0: float
     delta0: float
     settings: GeneratorSettings
-    index: tuple[int, int] | None = None  # continuous preset: (v0 index, steering index)
+    index: tuple[int, ...] | None = None  # continuous preset: (v0 index, steering index[, a0 index])
+    a0: float | None = None  # the a0 variant's initial acceleration [m/s^2]
 
     @property
     def name(self) -> str:
+        if self.index is not None and len(self.index) == 3:
+            return f"shard-c{self.index[0]:03d}-s{self.index[1]:02d}-a{self.index[2]:02d}"
         if self.index is not None:
             return f"shard-c{self.index[0]:03d}-s{self.index[1]:02d}"
         # v0 in dm/s and delta0 in mrad: exact integers on the grid, so names never collide.
@@ -244,7 +282,8 @@ class Task:
         """Seed of the end-pose jitter (continuous preset only), fixed by the settings' seed and the index."""
         if self.index is None:
             return None
-        return (self.settings.seed * 1_000_003 + self.index[0]) * 101 + self.index[1]
+        seed = (self.settings.seed * 1_000_003 + self.index[0]) * 101 + self.index[1]
+        return seed if len(self.index) == 2 else seed * 16 + self.index[2] + 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -258,18 +297,21 @@ def run_task(task: Task, jit: bool = False) -> tuple[str, bytes, dict[str, float
 
     t0 = time.perf_counter()
     settings = task.settings
-    grid = task_grid(task.v0, task.delta0, settings.grid, settings.vehicle, jitter_seed=task.jitter_seed)
+    grid = task_grid(task.v0, task.delta0, settings.grid, settings.vehicle, jitter_seed=task.jitter_seed, a0=task.a0)
     in_theta = (grid.thetaf >= settings.thetaf_range[0] - 1e-9) & (grid.thetaf <= settings.thetaf_range[1] + 1e-9)
     grid.candidate[:, :, ~in_theta] = False
     grid.admissible[:, :, ~in_theta] = False
-    result, attempted = flood_fill(cached_ocp(settings.solver, settings.max_iter, jit, settings.vehicle), grid)
+    result, attempted = flood_fill(
+        cached_ocp(settings.solver, settings.max_iter, jit, settings.vehicle, settings.variant), grid
+    )
     n_feas = len(result.feasible_queries)
+    width = len(query_fields(settings.variant))  # 5, or 6 in the a0 variant
     arrays: dict[str, np.ndarray] = {
-        "queries": _stack(result.feasible_queries, (5,)).astype(np.float32),
+        "queries": _stack(result.feasible_queries, (width,)).astype(np.float32),
         "trajectories": _stack(result.trajectories, (N_NODES, 5)).astype(np.float32),
         "accelerations": _stack(result.accelerations, (N_NODES,)).astype(np.float32),
         "costs": np.asarray(result.costs, dtype=np.float64),
-        "infeasible_queries": _stack(result.infeasible_queries, (5,)).astype(np.float32),
+        "infeasible_queries": _stack(result.infeasible_queries, (width,)).astype(np.float32),
     }
     counts = TaskCounts(
         candidates=int(grid.candidate.sum()),

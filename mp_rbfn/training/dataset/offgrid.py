@@ -69,6 +69,7 @@ def build_testset(
     return {
         "queries": solved.queries[feasible].astype(np.float32),  # [F, 5]
         "trajectories": solved.trajectories[feasible].astype(np.float32),  # [F, 31, 5]
+        "accelerations": solved.accelerations[feasible].astype(np.float32),  # [F, 31] the OCP's a(t)
         "infeasible_queries": solved.queries[~feasible].astype(np.float32),  # solved, no solution
         "screened_queries": queries[~admissible].astype(np.float32),  # fail a necessary condition
         "seed": np.array(seed),
