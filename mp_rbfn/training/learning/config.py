@@ -110,8 +110,10 @@ class TrainConfig:
     # k-means initialisation, and the head is solved again on this run's data (--epochs 0: only that).
     init_from: str = field(
         default="",
-        metadata=flag("--init-from", "start from this model.pt (same architecture flags): its features are kept "
-                      "and the head is solved again on this data; with --epochs 0 that is all", metavar="MODEL_PT"),
+        metadata=flag("--init-from", "start from this model.pt (same architecture flags) or a published version "
+                      "(models/mp-rbfn/3: its folded graph's features, e.g. for another vehicle): the features are "
+                      "kept and the head is solved again on this data; with --epochs 0 that is all",
+                      metavar="MODEL_PT|VERSION_DIR"),
     )  # fmt: skip
     device: Device = field(  # not part of the run's identity: a run may resume on another device
         default="cpu",

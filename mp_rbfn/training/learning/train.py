@@ -37,6 +37,7 @@ from mp_rbfn.training.learning.config import TrainingError as TrainingError
 from mp_rbfn.training.learning.data import Dataset, extent, mirrored, split
 from mp_rbfn.training.learning.metrics import trajectory_errors
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel, head_column_fixed
+from mp_rbfn.training.learning.transfer import is_published_graph, transplant_features
 
 log = logging.getLogger(__name__)
 
@@ -186,7 +187,16 @@ class Trainer:
         torch.manual_seed(config.seed)
         q = torch.as_tensor(self.train.queries, dtype=torch.float32)
         y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
-        if config.init_from:
+        if config.init_from and is_published_graph(Path(config.init_from)):
+            # a published model's features, the statistics of this data (training.learning.transfer)
+            self.model = TrajectoryModel(config.model)
+            self.model.fit_statistics(q, y, seed=config.seed)
+            transplant_features(self.model, Path(config.init_from), q)
+            source = Path(config.init_from)
+            onnx_file = source / "model.onnx" if source.is_dir() else source
+            self.data_summary["init_from"] = {"path": config.init_from, "sha256": file_hash(onnx_file),
+                                              "features": "folded graph"}  # fmt: skip
+        elif config.init_from:
             self.model = initial_model(Path(config.init_from), config.model)
             self.data_summary["init_from"] = {"path": config.init_from, "sha256": file_hash(Path(config.init_from))}
         else:

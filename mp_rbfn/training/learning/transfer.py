@@ -1,0 +1,67 @@
+"""Features from a published model: a new vehicle's model starts from the shipped model's RBF features.
+
+A published MP-RBFN is a folded ONNX graph (``export.py``): its first Gemm holds ``A`` [5, K] and ``a`` [K] with
+``d = q A + a = (Z ((q - mu) / sigma) - c) * eps``. Those are the features (latent map, centres, widths) in raw SI
+query units, whatever statistics they were trained with. ``transplant_features`` writes them into a model whose
+statistics were fitted to *this* data (mu', sigma'): with eps = 1, Z = (A * sigma')^T and c = -(a + mu' A) give the
+same d for every query. Then the least-squares head is solved on the new data (``mp-rbfn train --init-from
+models/mp-rbfn/3 --epochs 0``: one solve) or the features are trained further by Adam.
+
+Why: at 2048 units most of what the model knows is the head; features fitted on one vehicle's OCP solutions cover
+the query space of another (the same domain, a few per cent other limits), so a new vehicle costs one solve of the
+head instead of hours of Adam epochs (docs/training.md, "A model for your own vehicle").
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mp_rbfn.training.learning.config import TrainingError
+from mp_rbfn.training.learning.models import _STAT_ROWS, LatentRbfLayer, TrajectoryModel
+
+FOLDED_INPUTS = ("A", "a")
+
+
+def is_published_graph(path: Path) -> bool:
+    """A published version directory (model.onnx + manifest.json) or an .onnx file, rather than a model.pt."""
+    return path.suffix == ".onnx" or (path.is_dir() and (path / "model.onnx").is_file())
+
+
+def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(A [5, K], a [K]) float64 of a folded MP-RBFN graph (a version directory or its model.onnx)."""
+    import onnx
+    from onnx import numpy_helper
+
+    file = path / "model.onnx" if path.is_dir() else path
+    try:
+        graph = onnx.load_model_from_string(file.read_bytes()).graph
+    except Exception as exc:  # onnx raises DecodeError and its own errors, unexported: any means unreadable
+        raise TrainingError(f"--init-from {path}: not a readable ONNX graph ({exc})") from None
+    constants = {t.name: numpy_helper.to_array(t).astype(np.float64) for t in graph.initializer}
+    if not set(FOLDED_INPUTS) <= set(constants):
+        raise TrainingError(f"--init-from {path}: not a folded MP-RBFN graph (no initializers A and a); give a "
+                            "model.pt, or a version published with the folded graph")  # fmt: skip
+    return constants["A"], constants["a"]
+
+
+def transplant_features(model: TrajectoryModel, path: Path, q: torch.Tensor) -> None:
+    """Write the folded graph's features into ``model`` (statistics already fitted on this data's queries ``q``
+    [N, 5]) and recompute its feature mean; TrainingError when the widths differ."""
+    latent_a, latent_b = folded_features(path)
+    features = model.features
+    if not isinstance(features, LatentRbfLayer) or features.z.weight.shape[0] != latent_a.shape[1]:
+        width = latent_a.shape[1]
+        raise TrainingError(
+            f"--init-from {path}: a folded graph of {width} latent units; the flags ask for "
+            f"{model.config.as_dict()} (give --arch mp-rbfn --latent {width})"
+        )
+    mu, sigma = model.q_mean.double().numpy(), model.q_std.double().numpy()
+    with torch.no_grad():
+        features.z.weight.copy_(torch.from_numpy((latent_a * sigma[:, None]).T))
+        features.centre.copy_(torch.from_numpy(-(latent_b + mu @ latent_a)))
+        features.log_eps.zero_()
+        scaled = (q[:_STAT_ROWS] - model.q_mean) / model.q_std
+        model.phi_mean.copy_(features(scaled).mean(0))

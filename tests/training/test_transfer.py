@@ -1,0 +1,46 @@
+"""Starting a run from a published model's features (``--init-from VERSION_DIR``): the folded graph's features
+reproduce the original's for every query, whatever statistics the new data has, and one head solve trains."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mp_rbfn.training.learning.config import TrainingError
+from mp_rbfn.training.learning.data import Dataset
+from mp_rbfn.training.learning.export import export_onnx, random_domain_queries
+from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainResult
+
+from .conftest import SMALL_MODEL
+
+
+def test_the_transplanted_features_are_the_published_ones(
+    trained_run: TrainResult, tiny_dataset: Dataset, tmp_path: Path
+) -> None:
+    version = tmp_path / "mp-rbfn" / "1"
+    version.mkdir(parents=True)
+    (version / "model.onnx").write_bytes(export_onnx(trained_run.model))
+    # other data (fewer MPs, other statistics) and no epochs: the features come from the graph, the head is solved
+    half = tiny_dataset.subset(np.arange(0, len(tiny_dataset), 2))
+    config = TrainConfig(model=SMALL_MODEL, epochs=0, init_from=str(version), test_fraction=0.3)
+    result = Trainer(half, config, tmp_path / "run").run()
+    q = torch.as_tensor(random_domain_queries(500, seed=3))
+    original, moved = trained_run.model, result.model
+    assert not torch.allclose(original.q_mean, moved.q_mean)  # the statistics are this data's ...
+    with torch.no_grad():
+        raw_original = original.features((q - original.q_mean) / original.q_std)
+        raw_moved = moved.features((q - moved.q_mean) / moved.q_std)
+    torch.testing.assert_close(raw_moved, raw_original, atol=2e-4, rtol=1e-3)  # ... the features the graph's
+    assert result.metrics["position_m"] < 1.0 and result.data_summary["init_from"]["features"] == "folded graph"
+
+
+def test_a_graph_of_another_width_is_refused(trained_run: TrainResult, tiny_dataset: Dataset, tmp_path: Path) -> None:
+    graph = tmp_path / "model.onnx"
+    graph.write_bytes(export_onnx(trained_run.model))
+    config = TrainConfig(model=replace(SMALL_MODEL, latent=32), epochs=0, init_from=str(graph))
+    with pytest.raises(TrainingError, match="64 latent units"):
+        Trainer(tiny_dataset, config, tmp_path / "run")
