@@ -28,8 +28,10 @@ DEFAULT_STEPS = {"overtake": 120, "junction": 100}
 def register(sub: Any) -> None:
     from mp_rbfn.kernel.contract import REPO_MODELS_DIR
     from mp_rbfn.planner.commonroad import cli as commonroad_cli
+    from mp_rbfn.planner.commonroad import compare_cli
 
     commonroad_cli.register(sub)  # mp-rbfn drive SCENARIO.xml
+    compare_cli.register(sub)  # mp-rbfn compare SCENARIO.xml...: beside CommonRoad's reactive planner
 
     demo = sub.add_parser(
         "demo", help="run the sampling-planner demo (overtake, junction) against the service",
