@@ -206,6 +206,22 @@ def test_reactive_defaults_are_its_own(short_overtake: Path) -> None:
     assert run.config["debug"] == {"multiproc": True, "num_workers": 6}
 
 
+@needs_commonroad
+def test_a_solution_off_the_ks_model_says_which_transition(
+    worker: CommonRoadWorker, short_overtake: Path, tmp_path: Path
+) -> None:
+    # the tuned reactive planner's drive is a valid KS solution; turned by 0.2 rad at one step, that step cannot be
+    # reached with any input within the bounds, and the solution checker's reconstruction stops there
+    problem = load(short_overtake, worker)
+    run = compare.run_reactive(short_overtake, compare.REACTIVE_TUNED["ZAM_Over"][1])
+    ks = run.states[:, 1:6].copy()
+    assert compare.check_states(worker, problem, ks, tmp_path / "as-driven")["solution_valid"]
+    ks[10, 4] += 0.2
+    check = compare.check_states(worker, problem, ks, tmp_path / "turned")
+    assert check["goal_reached"] and check["collision_free"] and not check["solution_valid"]
+    assert check["solution_reason"].endswith(f"no input for transition 10 of {len(ks) - 1}")
+
+
 # ------------------------------------------------------------------ the comparison
 
 

@@ -412,8 +412,8 @@ class _Session:
         path = os.path.join(out_dir, name)
         written = CommonRoadSolutionReader.open(path)
         try:
-            valid, _ = valid_solution(self.scenario, self.problems, written)
-            reason = "valid" if valid else "infeasible under the KS model (solution_feasible)"
+            valid, results = valid_solution(self.scenario, self.problems, written)
+            reason = "valid" if valid else _infeasible(results, len(ks) - 1)
         except Exception as exc:  # the checker raises on the first failed test; its message says which
             valid, reason = False, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         return {
@@ -426,6 +426,13 @@ class _Session:
             "commonroad_io": _version("commonroad-io"),
             "drivability_checker": _version("commonroad-drivability-checker"),
         }
+
+
+def _infeasible(results: dict[int, Any], transitions: int) -> str:
+    """The solution checker's KS verdict in words: its input reconstruction stops at the first transition that no
+    input within the bounds reproduces (that one last in its list)."""
+    reached = min((len(r[1].state_list) for r in results.values() if not r[0]), default=0)
+    return f"infeasible under the KS model (solution_feasible): no input for transition {reached} of {transitions}"
 
 
 def _version(dist: str) -> str:
