@@ -140,7 +140,7 @@ def run_predict(args: argparse.Namespace) -> int:
 
     from mp_rbfn.kernel.contract import STATE_ORDER, TIME_GRID
     from mp_rbfn.kernel.errors import InvalidQueryError
-    from mp_rbfn.service.clients.rest_client import RestClient
+    from mp_rbfn.service.clients.rest_client import RestClient, checked_queries
 
     if args.queries is not None:
         if args.out is None or args.out.suffix != ".npz":
@@ -148,10 +148,10 @@ def run_predict(args: argparse.Namespace) -> int:
         from mp_rbfn.kernel.queries_io import load_queries
 
         queries = load_queries(args.queries)
-    elif len(args.query) == 5:
-        queries = np.array([args.query])
-    else:
-        raise InvalidQueryError(f"a query is 5 numbers (V0 DELTA0 XF YF THETAF), got {len(args.query)}")
+    elif not args.query:
+        raise InvalidQueryError("give one query, V0 DELTA0 XF YF THETAF, or --queries FILE --out FILE.npz")
+    else:  # the clients' own check and messages: the width, finite numbers (nan on the command line)
+        queries = checked_queries(args.query)
     logging.getLogger("httpx").setLevel(logging.WARNING)  # no INFO line per request
     try:
         with RestClient(args.url, token=_client_token(args.token_file), root_cert=args.root_cert) as client:

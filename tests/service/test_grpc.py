@@ -111,8 +111,8 @@ def test_a_planning_loop_of_50_steps_on_one_stream(client: GrpcClient, reference
     with client.stream() as stream:
         for step in range(50):
             if step == 25:  # a bad request in the middle: an error answer, the stream goes on
-                with pytest.raises(ServiceError, match="INVALID_ARGUMENT: query 0: xf is nan") as info:
-                    stream.predict(np.array([[5.0, 0.0, np.nan, 0.0, 0.0]]))
+                with pytest.raises(ServiceError, match="INVALID_ARGUMENT: query 0: v0 = -5.0 m/s is negative") as info:
+                    stream.predict(np.array([[-5.0, 0.0, 30.0, 0.0, 0.0]]))  # NaN: the client's own check refuses it
                 assert info.value.status == "INVALID_ARGUMENT"
                 continue
             if step % 10 == 9:
@@ -133,7 +133,8 @@ def test_a_planning_loop_of_50_steps_on_one_stream(client: GrpcClient, reference
 
 def test_the_stream_answers_malformed_messages_and_keeps_going(channel: grpc.Channel) -> None:
     good = mppb.StreamRequest(predict=predict_request([GOOD], request_id="a")).SerializeToString()
-    nan = mppb.StreamRequest(predict=predict_request([[np.nan] * 5], request_id="b")).SerializeToString()
+    nan_queries = np.full(5, np.nan, "<f4").tobytes()  # built by hand: the client's predict_request refuses NaN
+    nan = mppb.StreamRequest(predict=mppb.PredictRequest(queries=nan_queries, n=1, request_id="b")).SerializeToString()
     empty = mppb.StreamRequest().SerializeToString()
     call = channel.stream_stream(f"/{MOTION}/PredictStream")
     responses = [

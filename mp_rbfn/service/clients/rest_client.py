@@ -37,8 +37,9 @@ class Trajectories:
     (inside the training data's support), ``p_feasible`` float32 [N] (probability that the OCP has a
     solution; NaN when no classifier serves the model) and ``kinematic_violation`` float32 [N] (largest
     normalised constraint violation of the trajectory; 0: none). ``feasibility``: (classifier name, version,
-    threshold) or None; p_feasible >= threshold counts as feasible. Grid answers add ``queries`` [N, 5] and
-    ``dropped`` (feasible_only: grid points left out, by reason)."""
+    threshold) or None; p_feasible >= threshold counts as feasible. Grid answers add ``queries`` [N, 5],
+    ``dropped`` (feasible_only: grid points left out, by reason) and, when no point is left (N = 0),
+    ``empty_reason`` (why: none lies in the model's domain, or feasible_only dropped them all)."""
 
     model: str
     version: int
@@ -49,6 +50,7 @@ class Trajectories:
     kinematic_violation: np.ndarray | None = None
     feasibility: tuple[str, int, float] | None = None
     dropped: dict[str, int] | None = None
+    empty_reason: str | None = None
 
     @property
     def feasible(self) -> np.ndarray:
@@ -59,20 +61,64 @@ class Trajectories:
 
 
 def as_queries(queries: Any) -> np.ndarray:
-    """Any accepted query form (module docstring) as contiguous little-endian float32 (a flat query -> [1, 5])."""
+    """Any accepted query form (module docstring) as contiguous little-endian float32 [N, 5] (a flat query -> [1, 5]).
+
+    Checked before anything is sent, with the messages of ``mp-rbfn predict``: the width (a query is 5 numbers),
+    numbers only (no bools, no strings), finite values within float32 (NaN is not JSON, and a raw body would carry
+    it to the server's 400 anyway). The ranges of the values (speed, steering) are the server's to check: they
+    depend on the model's vehicle.
+    """
     if isinstance(queries, Mapping):
         queries = [queries]
     if isinstance(queries, list | tuple) and queries and isinstance(queries[0], Mapping):
         try:
-            queries = [[float(q[name]) for name in QUERY_FIELDS] for q in queries]
+            queries = [[q[name] for name in QUERY_FIELDS] for q in queries]
         except KeyError as exc:
             raise InvalidQueryError(
                 f"a query object needs the fields {', '.join(QUERY_FIELDS)}; {exc} is missing"
             ) from None
-    q = np.ascontiguousarray(queries, dtype="<f4")
-    if q.ndim == 1 and q.size == len(QUERY_FIELDS):
+    return checked_queries(queries)
+
+
+def checked_queries(queries: Any) -> np.ndarray:
+    """Rows of numbers [N, 5] (or one flat query [5]) as contiguous little-endian float32 [N, 5]; InvalidQueryError
+    naming the query and the field otherwise (the part of the server's checks that needs no model)."""
+    fields = ", ".join(QUERY_FIELDS)
+    numeric = isinstance(queries, np.ndarray) and queries.dtype.kind in "fiu"
+    # Anything else as objects, so that a bool or a string is still itself when checked (np.asarray([True, 0.5])
+    # would make it 1.0) and rows of different lengths do not fail the conversion.
+    q = queries if numeric else np.asarray(queries, dtype=object)
+    if q.size == 0:
+        raise InvalidQueryError("no queries: the batch is empty")
+    if q.ndim == 1 and isinstance(q[0], list | tuple | np.ndarray):  # rows of different lengths
+        for row, values in enumerate(q):
+            width = len(values) if isinstance(values, list | tuple | np.ndarray) else 1
+            if width != len(QUERY_FIELDS):
+                raise InvalidQueryError(f"query {row}: a query is 5 numbers ({fields}), got {width}")
+    if q.ndim == 1 and q.size != len(QUERY_FIELDS):
+        raise InvalidQueryError(f"a query is 5 numbers ({fields}), got {q.size}")
+    if q.ndim == 1:
         q = q[None, :]
-    return q  # other shapes go to the server, which answers 400 naming the shape
+    if q.ndim == 2 and q.shape[1] != len(QUERY_FIELDS):
+        raise InvalidQueryError(f"query 0: a query is 5 numbers ({fields}), got {q.shape[1]}")
+    if q.ndim != 2:
+        raise InvalidQueryError(f"queries must have shape [N, 5] ({fields}), got {list(q.shape)}")
+    if not numeric and not set(map(type, q.ravel())) <= _NUMBER_TYPES:
+        for (row, col), value in np.ndenumerate(q):
+            if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+                raise InvalidQueryError(f"query {row}: {QUERY_FIELDS[col]} = {value!r} is not a number")
+    wide = q.astype(np.float64)
+    bad = ~np.isfinite(wide) | (np.abs(wide) > _F32_MAX)
+    if bad.any():
+        row, col = map(int, np.argwhere(bad)[0])
+        value = wide[row, col]
+        why = "must be finite" if not np.isfinite(value) else "exceeds the float32 range of a query"
+        raise InvalidQueryError(f"query {row}: {QUERY_FIELDS[col]} is {value} ({why})")
+    return np.ascontiguousarray(wide, dtype="<f4")
+
+
+_NUMBER_TYPES = {int, float, np.float32, np.float64, np.int32, np.int64}
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def origin_dict(origin: tuple[float, float, float] | None) -> dict[str, float] | None:
@@ -261,4 +307,5 @@ def _decode_raw(response: Any, with_queries: bool) -> Trajectories:
         arrays["trajectories"].reshape(n, N_NODES, len(STATE_ORDER)), arrays["in_domain"].astype(bool),
         arrays["queries"].reshape(n, 5) if "queries" in arrays else None, arrays.get("p_feasible"),
         arrays.get("kinematic_violation"), parse_feasibility(response.headers.get("X-Feasibility")), dropped,
+        response.headers.get("X-Empty-Reason") if with_queries else None,
     )  # fmt: skip
