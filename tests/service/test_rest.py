@@ -33,7 +33,7 @@ def test_json_predict_matches_bare_onnxruntime(server: Server, reference: Refere
     assert body["in_domain"] == InputDomain().contains(q).tolist()
 
 
-@pytest.mark.parametrize("accept", ["application/octet-stream", "application/x-npy", "application/x-npz"])
+@pytest.mark.parametrize("accept", ["application/octet-stream", "application/x-npz"])
 @pytest.mark.parametrize("send", ["json", "raw", "npy"])
 def test_binary_encodings_carry_the_same_numbers(server: Server, reference: Reference, accept: str, send: str) -> None:
     q = sample_queries(300, seed=2)
@@ -55,14 +55,24 @@ def test_binary_encodings_carry_the_same_numbers(server: Server, reference: Refe
         in_domain = np.frombuffer(r.content, np.uint8, count=300, offset=300 * 155 * 4).astype(bool)
         violation = np.frombuffer(r.content, "<f4", offset=300 * (155 * 4 + 1 + 4))
         np.testing.assert_array_equal(violation, kinematic_violation(reference(q)))
-    elif accept == "application/x-npy":
-        traj, in_domain = np.load(io.BytesIO(r.content)), None
     else:
         with np.load(io.BytesIO(r.content)) as z:
             traj, in_domain = z["trajectories"], z["in_domain"]
+            assert {"p_feasible", "kinematic_violation"} <= set(z.files)
     np.testing.assert_array_equal(traj, reference(q))
-    if in_domain is not None:
-        np.testing.assert_array_equal(in_domain, InputDomain().contains(q))
+    np.testing.assert_array_equal(in_domain, InputDomain().contains(q))
+
+
+def test_an_npy_answer_is_refused_with_a_pointer_to_npz_and_raw(server: Server) -> None:
+    """One .npy array would carry the trajectories without the trust fields (issue 26): 406 naming the two encodings
+    that carry them all; an Accept list naming npz after npy gets npz."""
+    url = f"{server.http_url}/v1/trajectories"
+    r = httpx.post(url, json={"queries": [[10, 0, 30, 2, 0.16]]}, headers={"Accept": "application/x-npy"})
+    assert r.status_code == 406 and "application/x-npz" in r.json()["error"]
+    assert "application/octet-stream" in r.json()["error"] and "p_feasible" in r.json()["error"]
+    both = httpx.post(url, json={"queries": [[10, 0, 30, 2, 0.16]]},
+                      headers={"Accept": "application/x-npy, application/x-npz"})  # fmt: skip
+    assert both.status_code == 200 and both.headers["content-type"] == "application/x-npz"
 
 
 def test_the_python_client_and_an_origin_pose(server: Server, reference: Reference) -> None:
@@ -138,7 +148,7 @@ GOOD = [10.0, 0.0, 30.0, 0.0, 0.0]
 @pytest.mark.parametrize(
     ("path", "kwargs", "status", "message"),
     [
-        ("/v1/trajectories", {"json": {"queries": [[10, 0, 30, 0]]}}, 400, "queries.0: List should have at least 5"),
+        ("/v1/trajectories", {"json": {"queries": [[10, 0, 30, 0]]}}, 400, "queries.0: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"),
         ("/v1/trajectories", {"json": {"queries": []}}, 400, "the batch is empty"),
         ("/v1/trajectories", {"json": {"queries": [[-1, 0, 30, 0, 0]]}}, 400, "v0 = -1.0 m/s is negative"),
         ("/v1/trajectories", {"json": {"queries": [[10, 3, 30, 0, 0]]}}, 400, "exceeds the steering limit"),

@@ -1,13 +1,13 @@
 """The Open Inference Protocol v2 (KServe / Triton): the transport-neutral tensor and metadata codec.
 
 Tensor names are the ONNX model's (``queries`` FP32 [N, 5] -> ``trajectories`` FP32 [N, 31, 5]), so the
-stock ``tritonclient`` works unchanged. Two extra outputs, FP32 [N], are returned only when a request names
-them in ``outputs``: ``p_feasible`` and ``kinematic_violation`` (SPEC "Answers a planner can trust"); a
-request without ``outputs`` gets ``trajectories`` alone. The REST routes implement the binary tensor data extension: a
-request whose ``Inference-Header-Content-Length`` header is n carries an n-byte JSON header followed by
-the binary inputs; outputs asked for with ``binary_data`` come back the same way. The REST routes are in
-``transports/rest_v2.py``, the gRPC servicer in ``transports/grpc_server.py``; both use this codec, which
-imports no web framework.
+stock ``tritonclient`` works unchanged. Three extra outputs [N] are returned only when a request names
+them in ``outputs``: ``p_feasible`` and ``kinematic_violation`` (FP32) and ``in_domain`` (BOOL, one byte each in
+binary form) (SPEC "Answers a planner can trust"); a request without ``outputs`` gets ``trajectories`` alone.
+The REST routes implement the binary tensor data extension: a request whose ``Inference-Header-Content-Length``
+header is n carries an n-byte JSON header followed by the binary inputs; outputs asked for with ``binary_data``
+come back the same way. The REST routes are in ``transports/rest_v2.py``, the gRPC servicer in
+``transports/grpc_server.py``; both use this codec, which imports no web framework.
 """
 
 from __future__ import annotations
@@ -22,14 +22,18 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Strict
 from mp_rbfn import __version__
 from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
 from mp_rbfn.kernel.errors import MalformedRequestError, ModelNotFoundError
+from mp_rbfn.service.core.jsonbody import load_json
 
 if TYPE_CHECKING:
     from mp_rbfn.service.core.dataplane import InferenceCore
 
 PLATFORM = "onnxruntime_onnx"
 HEADER_LENGTH = "Inference-Header-Content-Length"
-EXTRA_OUTPUTS = ("p_feasible", "kinematic_violation")
+EXTRA_OUTPUTS = ("p_feasible", "kinematic_violation", "in_domain")
 OUTPUTS = (OUTPUT_NAME, *EXTRA_OUTPUTS)
+# Each output's protocol datatype and numpy dtype (BOOL travels as one byte per element, as in Triton).
+OUTPUT_DATATYPES = {OUTPUT_NAME: "FP32", "p_feasible": "FP32", "kinematic_violation": "FP32", "in_domain": "BOOL"}
+_OUTPUT_DTYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "BOOL": np.dtype(np.bool_)}
 _DTYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"), "FP16": np.dtype("<f2")}
 
 
@@ -47,7 +51,7 @@ def model_metadata(core: InferenceCore, name: str, version: int | None) -> dict[
         "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, len(QUERY_FIELDS)]}],
         "outputs": [
             {"name": OUTPUT_NAME, "datatype": "FP32", "shape": [-1, N_NODES, len(STATE_ORDER)]},
-            *({"name": name, "datatype": "FP32", "shape": [-1]} for name in EXTRA_OUTPUTS),
+            *({"name": name, "datatype": OUTPUT_DATATYPES[name], "shape": [-1]} for name in EXTRA_OUTPUTS),
         ],
     }
 
@@ -70,13 +74,32 @@ def decode_input(name: str, datatype: str, shape: list[int], raw: bytes | None, 
             )
         values = np.frombuffer(raw, dtype=dtype)
     else:
-        try:
-            values = np.asarray(data, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            raise MalformedRequestError(f"input {name!r}: data must be numbers") from None
+        values = _numbers(name, data)
         if values.size != count:
             raise MalformedRequestError(f"input {name!r}: {values.size} values do not fill shape {shape}")
     return values.reshape(shape).astype(np.float32, copy=False)
+
+
+_NUMBER_TYPES = {int, float}
+
+
+def _numbers(name: str, data: Any) -> np.ndarray:
+    """An input's ``data`` as float64 [n]: JSON numbers (flat or nested lists), never a bool or a string, which
+    ``np.asarray(data, float)`` turned into 1.0 or parsed. gRPC's typed contents arrive as an array already."""
+    if isinstance(data, np.ndarray) and data.dtype.kind == "f":
+        return data.reshape(-1).astype(np.float64, copy=False)
+    try:
+        flat = np.asarray(data, dtype=object).reshape(-1)
+    except ValueError:
+        raise MalformedRequestError(f"input {name!r}: data must be numbers") from None
+    if not set(map(type, flat)) <= _NUMBER_TYPES:
+        index, value = next((i, v) for i, v in enumerate(flat) if type(v) not in _NUMBER_TYPES)
+        if isinstance(value, list):  # nested rows of different lengths: numpy kept the rows as objects
+            raise MalformedRequestError(f"input {name!r}: data must be numbers: rows of different lengths")
+        field = f" ({QUERY_FIELDS[index % len(QUERY_FIELDS)]} of query {index // len(QUERY_FIELDS)})"
+        shown = orjson.dumps(value).decode() if isinstance(value, bool | str | None) else type(value).__name__
+        raise MalformedRequestError(f"input {name!r}: data[{index}]{field} is {shown}, not a number")
+    return flat.astype(np.float64)
 
 
 def check_output_name(name: object) -> str:
@@ -87,8 +110,21 @@ def check_output_name(name: object) -> str:
 
 
 def output_tensors(names: list[str], result: Any) -> list[tuple[str, np.ndarray]]:
-    """(name, FP32 array) of each requested output of a ``Prediction``, in request order (none: trajectories)."""
-    return [(name, np.asarray(getattr(result, name), dtype=np.float32)) for name in (names or [OUTPUT_NAME])]
+    """(name, array) of each requested output of a ``Prediction``, in request order (none: trajectories); each
+    array of its output's dtype (``OUTPUT_DATATYPES``)."""
+    return [
+        (name, np.asarray(getattr(result, name), dtype=_OUTPUT_DTYPES[OUTPUT_DATATYPES[name]]))
+        for name in (names or [OUTPUT_NAME])
+    ]
+
+
+def tensor_bytes(array: np.ndarray) -> bytes:
+    """An output's raw contents: little-endian FP32, or one byte (0 / 1) per BOOL."""
+    return array.tobytes() if array.dtype == np.bool_ else array.astype("<f4", copy=False).tobytes()
+
+
+def datatype_of(array: np.ndarray) -> str:
+    return "BOOL" if array.dtype == np.bool_ else "FP32"
 
 
 def decimal(text: str | None) -> int | None:
@@ -177,10 +213,7 @@ def split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], 
         if length is None or length > len(body):
             raise MalformedRequestError(f"{HEADER_LENGTH} {header_length!r} does not fit a {len(body)}-byte body")
         json_part, binary = body[:length], body[length:]
-    try:
-        header = orjson.loads(json_part)
-    except orjson.JSONDecodeError as exc:
-        raise MalformedRequestError(f"the inference request header is not valid JSON: {exc}") from None
+    header = load_json(json_part, "the inference request header")
     if not isinstance(header, dict) or not isinstance(header.get("inputs"), list) or not header["inputs"]:
         raise MalformedRequestError('the inference request needs "inputs": [{name, shape, datatype, data}]')
     return header, binary
@@ -223,9 +256,9 @@ def encode_reply(
         reply["id"] = request_id
     raws: list[bytes] = []
     for name, array in tensors:
-        tensor: dict[str, Any] = {"name": name, "datatype": "FP32", "shape": list(array.shape)}
+        tensor: dict[str, Any] = {"name": name, "datatype": datatype_of(array), "shape": list(array.shape)}
         if wants_binary:
-            raws.append(array.astype("<f4", copy=False).tobytes())
+            raws.append(tensor_bytes(array))
             tensor["parameters"] = {"binary_data_size": len(raws[-1])}
         else:
             tensor["data"] = array.reshape(-1)

@@ -23,6 +23,7 @@ import orjson
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from mp_rbfn.kernel.errors import BatchTooLargeError, MalformedRequestError
+from mp_rbfn.service.core.jsonbody import load_json
 
 PIECE_QUERIES = 4096  # queries validated per step: ~2-5 ms of one C call each
 _JSON_PIECE = 1024  # trajectories encoded per step: ~1.7 MB of JSON, a few ms of one orjson call
@@ -148,10 +149,7 @@ def _validated_rows(
 def _parse_whole(
     model: type[ModelT], body: bytes, max_queries: int, message: Callable[[Any], str]
 ) -> tuple[ModelT, np.ndarray]:
-    try:
-        raw = orjson.loads(body)
-    except orjson.JSONDecodeError as exc:
-        raise MalformedRequestError(f"the body is not valid JSON: {exc}") from None
+    raw = load_json(body)
     rows = raw.get("queries") if isinstance(raw, dict) else None
     if not isinstance(rows, list):  # not the fast shape: pydantic reports what is wrong
         _validate(model, raw, message)

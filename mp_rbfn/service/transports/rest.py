@@ -26,6 +26,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from mp_rbfn import __version__
 from mp_rbfn.kernel.atomic import npz_bytes
+from mp_rbfn.kernel.contract import QUERY_FIELDS
 from mp_rbfn.kernel.errors import (
     BatchTooLargeError,
     MalformedRequestError,
@@ -36,6 +37,7 @@ from mp_rbfn.kernel.errors import (
 )
 from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore, Prediction
 from mp_rbfn.service.core.geometry import Pose
+from mp_rbfn.service.core.jsonbody import load_json
 from mp_rbfn.service.transports import large
 from mp_rbfn.service.transports.rest_v2 import register_v2_routes
 from mp_rbfn.service.transports.schemas import (
@@ -56,7 +58,7 @@ from mp_rbfn.service.transports.schemas import (
 
 log = logging.getLogger(__name__)
 
-_RESPONSE_TYPES = (JSON, RAW, NPY, NPZ)
+_RESPONSE_TYPES = (JSON, RAW, NPZ)  # not .npy: one array cannot carry the trust fields (negotiate)
 _LAYOUT = "trajectories,in_domain,p_feasible,kinematic_violation"
 # JSON bodies from this size on (~1 000 queries) are parsed on a codec thread, in pieces (transports.large).
 _LARGE_BODY_BYTES = 64 * 1024
@@ -67,10 +69,7 @@ BodyT = TypeVar("BodyT", bound=BaseModel)
 
 
 def parse_body(model: type[BodyT], body: bytes) -> BodyT:
-    try:
-        raw = orjson.loads(body)
-    except orjson.JSONDecodeError as exc:
-        raise MalformedRequestError(f"the body is not valid JSON: {exc}") from None
+    raw = load_json(body)
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
@@ -78,28 +77,64 @@ def parse_body(model: type[BodyT], body: bytes) -> BodyT:
 
 
 _UNION_TAGS = ("list[float]", "QueryObject")  # the members of a query's union (a row or an object)
+_A_QUERY = f"a query is a list of 5 numbers [{', '.join(QUERY_FIELDS)}] or an object with those fields"
+
+
+def _shown(value: Any) -> str:
+    """A value as the client wrote it (JSON), shortened."""
+    try:
+        text = orjson.dumps(value).decode()
+    except TypeError:
+        text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _with_input(error: Any) -> dict[str, Any]:
+    """A pydantic error whose message shows what was sent where a value of another type belongs (true, "10"),
+    and a query row's width where a row is too short or too long."""
+    kind, sent = str(error.get("type", "")), error.get("input")
+    if kind in ("too_short", "too_long") and isinstance(sent, list) and error.get("loc", ())[:1] == ("queries",):
+        return {**error, "msg": f"a query is 5 numbers ({', '.join(QUERY_FIELDS)}), got {len(sent)}"}
+    if kind.endswith("_type") and "input" in error:
+        return {**error, "msg": f"{error.get('msg')}, got {_shown(sent)}"}
+    return dict(error)
 
 
 def _errors_without_union_tags(errors: Any) -> list[dict[str, Any]]:
     """Pydantic reports a bad query once per union member; keep the member's errors that match what was sent
-    (a list or an object) and drop the tag from the location."""
+    (a list or an object), drop the tag from the location, name a row's field (queries.0.v0, not queries.0.0) and
+    say a row's width. A flat list of numbers where the list of queries belongs is one mistake, said once."""
     out: list[dict[str, Any]] = []
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for e in errors:
         loc = tuple(e.get("loc", ()))
         tags = [p for p in loc if p in _UNION_TAGS]
         if not tags:
-            out.append(dict(e))
+            out.append(_with_input(e))
             continue
         cut = loc.index(tags[0])
-        groups.setdefault(loc[:cut], []).append({**e, "loc": loc[:cut] + loc[cut + 1 :]})
+        rest = loc[cut + 1 :]
+        if tags[0] == "list[float]" and len(rest) == 1 and isinstance(rest[0], int) and rest[0] < len(QUERY_FIELDS):
+            rest = (QUERY_FIELDS[rest[0]],)  # the row's column: its field's name
+        groups.setdefault(loc[:cut], []).append({**e, "loc": loc[:cut] + rest})
+    numbers: list[dict[str, Any]] = []  # items that are a number where a query belongs
     for where, items in groups.items():
-        relevant = [e for e in items if e.get("type") not in ("list_type", "model_type", "dict_type")]
-        if relevant:
-            out.extend(relevant)
-        else:
-            msg = "a query is a list of 5 numbers or an object with v0, delta0, xf, yf, thetaf"
-            out.append({"loc": where, "msg": msg})
+        relevant = [_with_input(e) for e in items if e.get("type") not in ("list_type", "model_type", "dict_type")]
+        out.extend(relevant)
+        if not relevant:
+            item = {"loc": where, "msg": f"{_A_QUERY}, got {_shown(items[0].get('input'))}"}
+            (numbers if _is_number(items[0].get("input")) else out).append(item)
+    first = [e["loc"][-1] for e in numbers]
+    if len(numbers) >= 2 and len(numbers) == len(groups) and first == list(range(len(numbers))):
+        # [10, 0, 30, 2, 0.16] where [[10, 0, 30, 2, 0.16]] belongs: one mistake, said once (not once per number)
+        msg = f"a list of queries ({_A_QUERY}); got a flat list of numbers: one query is [[v0, delta0, xf, yf, thetaf]]"
+        out.insert(0, {"loc": numbers[0]["loc"][:-1], "msg": msg})
+    else:
+        out.extend(numbers)
     return out
 
 
@@ -126,6 +161,12 @@ def negotiate(accept: str | None) -> str:
             return media
         if media in ("*/*", "application/*"):
             return JSON
+    if any(part.split(";")[0].strip().lower() == NPY for part in accept.split(",")):
+        raise NotAcceptableError(
+            f"an answer is not sent as {NPY}: one .npy array would hold the trajectories without in_domain, "
+            f"p_feasible and kinematic_violation; ask for {NPZ} (the same arrays by name, np.load) or {RAW} "
+            "(back to back, header X-Layout)"
+        )
     raise NotAcceptableError(f"cannot answer in {accept!r}; use one of {', '.join(_RESPONSE_TYPES)}")
 
 
@@ -179,6 +220,8 @@ def _headers(result: Prediction, with_queries: bool) -> dict[str, str]:
         headers["X-Feasibility"] = f"{info.model}/{info.version};threshold={info.threshold!r}"
     if with_queries:
         headers["X-Dropped"] = ",".join(f"{k}={v}" for k, v in result.dropped.items())
+        if result.empty_reason:
+            headers["X-Empty-Reason"] = result.empty_reason
     return headers
 
 
@@ -190,6 +233,7 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
         if with_queries:
             payload["queries"] = result.queries
             payload["dropped"] = result.dropped
+            payload["empty_reason"] = result.empty_reason
         payload["trajectories"] = result.trajectories
         payload["in_domain"] = result.in_domain
         payload["p_feasible"] = result.p_feasible  # NaN (no classifier) is written as null
@@ -210,10 +254,6 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
             "queries," if with_queries else ""
         ) + "trajectories,in_domain,p_feasible,kinematic_violation"
         return Response(_concat_bytes(parts), media_type=RAW, headers=headers)
-    if media == NPY:
-        buf = io.BytesIO()
-        np.save(buf, result.trajectories)
-        return Response(buf.getvalue(), media_type=media, headers=headers)
     arrays = {"trajectories": result.trajectories, "in_domain": result.in_domain, "queries": result.queries,
               "p_feasible": result.p_feasible, "kinematic_violation": result.kinematic_violation}  # fmt: skip
     return Response(npz_bytes(arrays), media_type=media, headers=headers)
@@ -238,6 +278,7 @@ async def respond(core: InferenceCore, result: Prediction, media: str, with_quer
     del head["query_fields"]
     if with_queries:
         head["dropped"] = result.dropped
+        head["empty_reason"] = result.empty_reason
     arrays = {"queries": result.queries} if with_queries else {}
     arrays["trajectories"] = result.trajectories
     f = result.feasibility
@@ -368,7 +409,8 @@ def create_app(core: InferenceCore) -> FastAPI:
         "/v1/trajectories",
         summary="Trajectories for a batch of queries",
         description="JSON, raw float32 or .npy queries in; the answer in the encoding the Accept header names "
-        "(JSON default; application/octet-stream, application/x-npy, application/x-npz).",
+        "(JSON default; application/octet-stream, application/x-npz; not application/x-npy, 406: one array cannot "
+        "carry in_domain, p_feasible and kinematic_violation).",
         openapi_extra=json_body(TrajectoriesBody, binary=True),
         responses=prediction_responses(TrajectoriesResponse),
     )

@@ -27,14 +27,20 @@ _V2_BODY: dict[str, Any] = {
     "requestBody": {
         "required": True,
         "description": "An Open Inference Protocol v2 request: one input 'queries' FP32 [N, 5]; outputs "
-        "'trajectories' (default), 'p_feasible', 'kinematic_violation'. With the binary tensor extension the JSON "
-        "header (Inference-Header-Content-Length bytes) is followed by the raw tensors.",
+        "'trajectories' (default), 'p_feasible', 'kinematic_violation' (FP32 [N]), 'in_domain' (BOOL [N]). With "
+        "the binary tensor extension the JSON header (Inference-Header-Content-Length bytes) is followed by the raw "
+        "tensors.",
         "content": {
             "application/json": {
                 "schema": {"type": "object", "required": ["inputs"]},
                 "example": {
                     "inputs": [{"name": "queries", "datatype": "FP32", "shape": [1, 5], "data": [10, 0, 30, 2, 0.16]}],
-                    "outputs": [{"name": "trajectories"}, {"name": "p_feasible"}, {"name": "kinematic_violation"}],
+                    "outputs": [
+                        {"name": "trajectories"},
+                        {"name": "p_feasible"},
+                        {"name": "kinematic_violation"},
+                        {"name": "in_domain"},
+                    ],
                 },
             },
             "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
 from mp_rbfn.kernel.contract import QUERY_FIELDS, VEHICLE
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
@@ -24,8 +24,10 @@ RAW = "application/octet-stream"
 NPY = "application/x-npy"
 NPZ = "application/x-npz"
 
+# Strict: a number is a JSON number (an integer is fine); true or "10" where a number belongs is a 400 naming the field
+# (pydantic's lax mode served [true, 0, 30, 2, 0.16] as v0 = 1 m/s). Every model below is strict for the same reason.
 QueryRow = Annotated[
-    list[float],
+    list[StrictFloat],
     Field(
         min_length=5, max_length=5,
         description="[v0 m/s, delta0 rad, xf m, yf m, thetaf rad] in the vehicle frame at the rear axle at t = 0",
@@ -43,7 +45,7 @@ _STEER: dict[str, Any] = {"minimum": -VEHICLE.delta_max_rad, "maximum": VEHICLE.
 class QueryObject(BaseModel):
     """One query with named fields (the same as the 5-number row, in any order)."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [
         {"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0, "thetaf": 0.16}]})  # fmt: skip
     v0: float = Field(description="initial speed [m/s], 0 .. 28", json_schema_extra=_SPEED)
     delta0: float = Field(
@@ -61,7 +63,9 @@ class QueryObject(BaseModel):
 class OriginBody(BaseModel):
     """A global pose of the vehicle at t = 0: trajectories come back in the frame in which it stands here."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"x": 100.0, "y": -3.5, "theta": 0.1}]})
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [{"x": 100.0, "y": -3.5, "theta": 0.1}]}
+    )
     x: float = Field(description="[m]")
     y: float = Field(description="[m]")
     theta: float = Field(description="heading [rad], counter-clockwise from the global x axis")
@@ -78,7 +82,7 @@ class TrajectoriesBody(BaseModel):
     """A batch of queries. Binary alternative: Content-Type application/octet-stream (little-endian float32
     [N, 5]) or application/x-npy, with model, version, origin=x,y,theta and strict in the query string."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [
         {"queries": [[10.0, 0.0, 30.0, 2.0, 0.16]]},
         {"queries": [{"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0, "thetaf": 0.16}], "version": 1,
          "origin": {"x": 100.0, "y": -3.5, "theta": 0.1}},
@@ -101,7 +105,9 @@ class TrajectoriesBody(BaseModel):
 class RangeBody(BaseModel):
     """min, min + step, ..., up to max (inclusive)."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"min": 15.0, "max": 60.0, "step": 3.0}]})
+    model_config = ConfigDict(
+        extra="forbid", strict=True, json_schema_extra={"examples": [{"min": 15.0, "max": 60.0, "step": 3.0}]}
+    )
     min: float
     max: float
     step: Annotated[float, Field(gt=0)]
@@ -110,7 +116,7 @@ class RangeBody(BaseModel):
 class GridBody(BaseModel):
     """The planner's candidate set: every end pose of a grid (in the vehicle frame) for one start state."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+    model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [
         {"v0": 15.0, "delta0": 0.02, "feasible_only": True},
         {"v0": 20.0, "delta0": 0.0, "xf": {"min": 30, "max": 66, "step": 3}, "yf": {"min": -4, "max": 4, "step": 0.5},
          "thetaf": {"min": -0.2, "max": 0.2, "step": 0.05}, "origin": {"x": 0, "y": 0, "theta": 0},
@@ -150,8 +156,8 @@ class FeasibilityInfo(BaseModel):
 class TrajectoriesResponse(BaseModel):
     """Raw (Accept: application/octet-stream): little-endian float32 trajectories [N, 31, 5], N uint8 in_domain,
     float32 p_feasible [N], float32 kinematic_violation [N] back to back (header X-Layout names them, X-Shape
-    the trajectories' shape); application/x-npz holds the same arrays by name; application/x-npy the
-    trajectories only."""
+    the trajectories' shape); application/x-npz holds the same arrays by name. application/x-npy is not an answer
+    encoding (406): one array would drop in_domain, p_feasible and kinematic_violation."""
 
     model: str = Field(examples=["mp-rbfn"])
     version: int = Field(description="the version that answered", examples=[1])
@@ -179,6 +185,12 @@ class GridResponse(TrajectoriesResponse):
     queries: list[QueryRow] = Field(description="[N][5] the grid points answered (after the filters)")
     dropped: dict[str, int] = Field(
         description="feasible_only: grid points dropped, by reason (p_feasible, kinematic_violation)"
+    )
+    empty_reason: str | None = Field(
+        None,
+        description="set only when the grid answer holds no point (N = 0, still a 200): why, e.g. the start state "
+        "breaks the lateral-acceleration limit at t = 0, no end pose lies in the domain, or feasible_only dropped "
+        "every point; raw and npz answers carry it in the X-Empty-Reason header",
     )
 
 
@@ -229,7 +241,7 @@ _ERRORS = {
     400: "bad input: wrong shape, a non-finite or impossible value, malformed JSON, an out-of-domain query with "
     "strict (the message names the query and the field)",
     404: "unknown model or version",
-    406: "an Accept header naming no supported encoding",
+    406: "an Accept header naming no supported answer encoding (application/x-npy included: use application/x-npz)",
     413: "more queries than --max-queries, or a body over --max-body-mb",
     415: "a Content-Type the route does not read",
     500: "a published version whose files fail their checksum, or a bug (logged)",
@@ -268,8 +280,7 @@ def json_body(model: type[BaseModel], binary: bool = False) -> dict[str, Any]:
 
 def prediction_responses(model: type[BaseModel]) -> dict[int | str, dict[str, Any]]:
     binary = {"schema": {"type": "string", "format": "binary"}}
-    return {200: {"description": "the answer", "content": {JSON: {"schema": ref(model)}, RAW: binary, NPY: binary,
-                                                            NPZ: binary}}}  # fmt: skip
+    return {200: {"description": "the answer", "content": {JSON: {"schema": ref(model)}, RAW: binary, NPZ: binary}}}
 
 
 def _components() -> dict[str, Any]:

@@ -28,7 +28,7 @@ def header(**over: Any) -> dict[str, Any]:
 
 def test_server_metadata() -> None:
     assert v2.server_metadata() == {"name": "mp-rbfn", "version": __version__, "extensions": ["binary_tensor_data"]}
-    assert v2.OUTPUTS == ("trajectories", "p_feasible", "kinematic_violation")
+    assert v2.OUTPUTS == ("trajectories", "p_feasible", "kinematic_violation", "in_domain")
     assert v2.HEADER_LENGTH == "Inference-Header-Content-Length"
 
 
@@ -53,7 +53,8 @@ def test_model_metadata_from_a_real_core(tmp_path: Path) -> None:
         "inputs": [{"name": "queries", "datatype": "FP32", "shape": [-1, 5]}],
         "outputs": [{"name": "trajectories", "datatype": "FP32", "shape": [-1, 31, 5]},
                     {"name": "p_feasible", "datatype": "FP32", "shape": [-1]},
-                    {"name": "kinematic_violation", "datatype": "FP32", "shape": [-1]}],
+                    {"name": "kinematic_violation", "datatype": "FP32", "shape": [-1]},
+                    {"name": "in_domain", "datatype": "BOOL", "shape": [-1]}],
     }  # fmt: skip
     assert one["versions"] == ["1"] and one["outputs"] == every["outputs"]
 
@@ -85,8 +86,10 @@ def test_json_inputs_nested_or_flat() -> None:
         (("queries", "FP32", [2, 5], b"\0" * 39, None), r"39 bytes do not hold \[2, 5\] FP32 \(40 bytes\)"),
         (("queries", "FP64", [1, 5], b"\0" * 20, None), r"20 bytes do not hold \[1, 5\] FP64 \(40 bytes\)"),
         (("queries", "FP32", [2, 5], None, [1, 2, 3]), r"3 values do not fill shape \[2, 5\]"),
-        (("queries", "FP32", [1, 5], None, ["a", 1, 2, 3, 4]), "data must be numbers"),
-        (("queries", "FP32", [1, 5], None, [[1, 2], [3]]), "data must be numbers"),
+        (("queries", "FP32", [1, 5], None, ["a", 1, 2, 3, 4]), 'data\\[0\\] \\(v0 of query 0\\) is "a", not a number'),
+        (("queries", "FP32", [1, 5], None, [1, 2, True, 3, 4]), r"data\[2\] \(xf of query 0\) is true, not a number"),
+        (("queries", "FP32", [1, 5], None, [1, 2, 3, 4, None]), r"data\[4\] \(thetaf of query 0\) is null"),
+        (("queries", "FP32", [1, 5], None, [[1, 2], [3]]), "data must be numbers: rows of different lengths"),
     ],
 )
 def test_bad_inputs_are_named(args: tuple[Any, ...], message: str) -> None:
