@@ -132,6 +132,125 @@ def test_feasible_only_grids_drop_what_the_classifier_rejects_and_what_breaks_th
     assert min(r.json()["p_feasible"]) >= THRESHOLD
 
 
+# Issue 26: far away (xf = 1e20) the classifier's float32 arithmetic gave NaN, served as null; beyond r_max(v0) and at a
+# start that breaks the lateral limit at t = 0 (8 m/s, delta0 = -0.2: 4.99 m/s^2) the OCP provably has no solution.
+IMPOSSIBLE = [[10.0, 0.0, 1e20, 2.0, 0.16], [10.0, 0.0, 3e38, -3e38, 0.0], [8.0, -0.2, 20.0, -6.0, -0.8],
+              [10.0, 0.0, 200.0, 0.0, 0.0]]  # fmt: skip
+
+
+def _outside_but_reachable(n: int) -> np.ndarray:
+    """Domain queries turned to a final heading beyond the domain's 1.6 rad: in_domain false, nothing impossible."""
+    q = sample_queries(n, seed=11)
+    q[:, 4] = np.where(q[:, 4] >= 0, 2.2, -2.2)
+    return q
+
+
+def test_p_feasible_is_a_number_and_never_above_the_threshold_outside_the_domain(
+    srv: Server, registry: Path, THRESHOLD: float
+) -> None:
+    outside = _outside_but_reachable(300)
+    bare = _bare(registry / CLASSIFIER / "1" / "model.onnx", "p_feasible", outside)
+    assert (bare >= THRESHOLD).sum() > 50  # the classifier alone calls many of them feasible
+    cap = np.nextafter(np.float32(THRESHOLD), np.float32(0))
+    body = httpx.post(f"{srv.http_url}/v1/trajectories", json={"queries": IMPOSSIBLE}).json()
+    assert body["p_feasible"] == [0.0] * len(IMPOSSIBLE) and body["in_domain"] == [False] * len(IMPOSSIBLE)
+    with RestClient(srv.http_url, binary_threshold=100) as rest, GrpcClient(srv.grpc_target) as client:
+        for r in (rest.predict(IMPOSSIBLE), client.predict(IMPOSSIBLE)):
+            assert r.p_feasible is not None and r.p_feasible.tolist() == [0.0] * len(IMPOSSIBLE)
+        for r in (rest.predict(outside), rest.predict(outside[:50]), client.predict(outside)):
+            n = len(r.trajectories)
+            assert r.p_feasible is not None and not r.in_domain.any() and (r.p_feasible < THRESHOLD).all()
+            np.testing.assert_allclose(r.p_feasible, np.minimum(bare[:n], cap), atol=1e-6)  # below the cap: as is
+            assert not r.feasible.any()
+        # A grid with its out-of-domain points and feasible_only: none of them passes as feasible.
+        grid = rest.grid(10.0, 0.0, xf=(3.0, 30.0, 3.0), yf=(-6.0, 6.0, 1.0), thetaf=(1.5, 2.3, 0.16),
+                         in_domain_only=False, version=2)  # fmt: skip
+        assert grid.p_feasible is not None and grid.queries is not None and not grid.in_domain.all()
+        assert (grid.p_feasible[~grid.in_domain] < THRESHOLD).all()
+        kept = rest.grid(10.0, 0.0, xf=(3.0, 30.0, 3.0), yf=(-6.0, 6.0, 1.0), thetaf=(1.5, 2.3, 0.16),
+                         in_domain_only=False, feasible_only=True, version=2)  # fmt: skip
+        assert kept.in_domain.all() and len(kept.trajectories) > 0
+    oip = {"inputs": [{"name": "queries", "datatype": "FP32", "shape": [4, 5], "data": np.ravel(IMPOSSIBLE).tolist()}],
+           "outputs": [{"name": "p_feasible"}]}  # fmt: skip
+    assert httpx.post(f"{srv.http_url}/v2/models/{MODEL}/infer", json=oip).json()["outputs"][0]["data"] == [0.0] * 4
+
+
+def test_a_classifier_whose_own_data_covers_a_query_keeps_its_answer_there(tmp_path: Path) -> None:
+    """ "Unless the data shows it": a classifier whose manifest records its training data's support (final
+    headings to 2.5 rad here) answers as it is where the trajectory model's domain ends (1.6 rad)."""
+    from mp_rbfn.kernel.contract import steering_support
+    from mp_rbfn.service.registry import publish
+
+    from .conftest import small_classifier
+
+    publish_small(tmp_path, seed=1)
+    seen = sample_queries(2000, seed=3)
+    support = {"rule": "data-support-v1", "thetaf_rad": [-2.5, 2.5], "steering_support": steering_support(seen),
+               "data_extent": {"thetaf": [-2.5, 2.5]}}  # fmt: skip
+    onnx_bytes = small_classifier(5)[0]
+    manifest = {"kind": "feasibility", "threshold": 0.5, "architecture": {}, "time_grid_s": [], "state_order": [],
+                "vehicle": {}, "ocp_weights": {}, "training_data": {}, "metrics": {}, "training_time_s": 0.0,
+                "library_versions": {}, "input_domain": support}  # fmt: skip
+    publish(tmp_path, CLASSIFIER, onnx_bytes, manifest)
+    outside = _outside_but_reachable(200)
+    bare = _bare(tmp_path / CLASSIFIER / "1" / "model.onnx", "p_feasible", outside)
+    with start_server(tmp_path) as server, RestClient(server.http_url) as rest:
+        r = rest.predict(outside)
+        assert not r.in_domain.any() and r.p_feasible is not None
+        np.testing.assert_allclose(r.p_feasible, bare, atol=1e-6)
+        assert rest.predict(IMPOSSIBLE).p_feasible.tolist() == [0.0] * len(IMPOSSIBLE)  # a proof beats any data
+
+
+def test_an_empty_grid_is_an_answer_with_its_reason(srv: Server) -> None:
+    """No point in the domain (the start breaks the lateral limit) and every point dropped by feasible_only: both a
+    200 with N = 0 and ``empty_reason``, on every route (issue 26: the first was a 400 that did not say why)."""
+    impossible_start = {"v0": 25.0, "delta0": 0.5}
+    all_dropped = {"v0": 10.0, "xf": (200.0, 210.0, 3.0), "yf": (0.0, 0.0, 1.0), "thetaf": (0.0, 0.0, 0.1),
+                   "in_domain_only": False, "feasible_only": True}  # fmt: skip
+    body = httpx.post(f"{srv.http_url}/v1/trajectories/grid", json=impossible_start)
+    assert body.status_code == 200 and body.json()["queries"] == [] and body.json()["trajectories"] == []
+    assert "breaks the lateral-acceleration limit at t = 0" in body.json()["empty_reason"]
+    full = httpx.post(f"{srv.http_url}/v1/trajectories/grid", json={"v0": 10.0}).json()
+    assert full["empty_reason"] is None and len(full["queries"]) > 0
+    with RestClient(srv.http_url) as rest, GrpcClient(srv.grpc_target) as client, client.stream() as stream:
+        for source in (rest, client, stream):
+            r = source.grid(**impossible_start)
+            assert len(r.trajectories) == 0 and r.empty_reason is not None
+            assert "v0^2 tan|delta0| / wheelbase = 131 m/s^2 > 4.9 m/s^2" in r.empty_reason
+            r = source.grid(**all_dropped)  # type: ignore[arg-type]
+            assert len(r.trajectories) == 0 and r.dropped == {"p_feasible": 4, "kinematic_violation": 0}
+            assert r.empty_reason is not None and "feasible_only dropped every one of the grid's 4 points" in (
+                r.empty_reason
+            )
+            assert source.grid(10.0).empty_reason is None
+
+
+def test_the_oip_carries_in_domain_as_a_bool_output(srv: Server) -> None:
+    import tritonclient.grpc as tgrpc
+    import tritonclient.http as thttp
+
+    q = np.concatenate([sample_queries(10, seed=9), _outside_but_reachable(5)])
+    with RestClient(srv.http_url) as rest:
+        want = rest.predict(q).in_domain
+    assert want.any() and not want.all()
+    for module, url in ((thttp, srv.http_url.removeprefix("http://")), (tgrpc, srv.grpc_target)):
+        client = module.InferenceServerClient(url)
+        meta = client.get_model_metadata(MODEL)
+        outputs = meta["outputs"] if isinstance(meta, dict) else [
+            {"name": o.name, "datatype": o.datatype} for o in meta.outputs
+        ]  # fmt: skip
+        assert {"name": "in_domain", "datatype": "BOOL"} in [{k: o[k] for k in ("name", "datatype")} for o in outputs]
+        inp = module.InferInput("queries", [15, 5], "FP32")
+        inp.set_data_from_numpy(q)
+        res = client.infer(MODEL, [inp], outputs=[module.InferRequestedOutput("in_domain")])
+        got = res.as_numpy("in_domain")
+        assert got.dtype == np.bool_ and got.tolist() == want.tolist()
+    oip = {"inputs": [{"name": "queries", "datatype": "FP32", "shape": [15, 5], "data": q.ravel().tolist()}],
+           "outputs": [{"name": "in_domain"}]}  # fmt: skip
+    (out,) = httpx.post(f"{srv.http_url}/v2/models/{MODEL}/infer", json=oip).json()["outputs"]
+    assert out["datatype"] == "BOOL" and out["data"] == want.tolist()
+
+
 def test_publishing_never_changes_the_default_promote_does_and_refuses_worse(srv: Server, registry: Path) -> None:
     def described() -> dict[str, Any]:
         return httpx.get(f"{srv.http_url}/v1/models/{MODEL}").json()
@@ -213,13 +332,16 @@ def test_queries_as_objects_and_flat_single_queries(srv: Server) -> None:
     bad = httpx.post(url, json={"queries": [{"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0}]})
     assert bad.status_code == 400 and "thetaf" in bad.json()["error"] and "list" not in bad.json()["error"]
     short = httpx.post(url, json={"queries": [[1, 2, 3, 4]]})
-    assert short.status_code == 400 and short.json()["error"].startswith("queries.0: List should have at least 5")
+    assert (
+        short.status_code == 400
+        and short.json()["error"] == "queries.0: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"
+    )
     with RestClient(srv.http_url) as rest, GrpcClient(srv.grpc_target) as client:
         for r in (rest.predict(row), rest.predict(named), client.predict(row), client.predict([named])):
             assert r.trajectories.shape == (1, 31, 5)
             np.testing.assert_allclose(r.trajectories[0], a["trajectories"][0], atol=1e-6)
-        with pytest.raises(ServiceError) as err:
-            rest.predict([[1.0, 2.0]])
+        with pytest.raises(ServiceError) as err:  # the width is the client's to check; the range the server's
+            rest.predict([[1.0, 2.0, 3.0, 4.0, 5.0]], strict=True)
         assert err.value.status == 400
 
 

@@ -134,7 +134,7 @@ def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Traje
             "kinematic_violation": int(response.dropped_kinematic),
         }
     return Trajectories(response.model, int(response.version), trajectories, in_domain, queries, p_feasible,
-                        violation, feasibility, dropped)  # fmt: skip
+                        violation, feasibility, dropped, response.empty_reason or None)  # fmt: skip
 
 
 def _error(exc: grpc.RpcError) -> ServiceError:
@@ -166,15 +166,14 @@ def in_pieces(
 
 def grid_in_pieces(request: mppb.GridRequest, send: Callable[[mppb.GridRequest], Trajectories]) -> Trajectories:
     """``send(request)``; refused for the server's answer cap, the same grid as one request per xf value (each
-    pinned to the version that answered the first), answers joined in order. Pieces whose points all lie outside
-    the domain are skipped (the server refuses an empty grid); the whole grid had points, or it was not refused."""
+    pinned to the version that answered the first), answers joined in order (a piece whose points all lie outside
+    the domain answers none)."""
     try:
         return send(request)
     except ServiceError as exc:
         pieces = _grid_pieces(request) if _over_answer_cap(exc) else []
         if not 2 <= len(pieces) <= _MAX_GRID_PIECES:
             raise
-        refusal = exc
     answers: list[Trajectories] = []
     version = request.version
     for piece in pieces:
@@ -182,15 +181,11 @@ def grid_in_pieces(request: mppb.GridRequest, send: Callable[[mppb.GridRequest],
         try:
             answers.append(send(piece))
         except ServiceError as exc:
-            if exc.status == "INVALID_ARGUMENT" and "has no point in the model's domain" in exc.message:
-                continue
             raise ServiceError(
                 exc.status, f"{exc.message} (in the request of xf = {piece.xf.min}: over the server's gRPC answer cap, "
                 f"the grid went as one request per xf value)",
             ) from None  # fmt: skip
         version = answers[-1].version
-    if not answers:
-        raise refusal
     return _joined(answers, grid=True)
 
 
@@ -232,10 +227,13 @@ def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
     if grid:
         dropped = {reason: sum((a.dropped or {}).get(reason, 0) for a in answers)
                    for reason in ("p_feasible", "kinematic_violation")}  # fmt: skip
+    empty_reason = None
+    if grid and not len(trajectories):  # every piece empty: the first one's reason (feasible_only dropped them all)
+        empty_reason = next((a.empty_reason for a in answers if a.empty_reason), None)
     return Trajectories(first.model, first.version, trajectories, in_domain,
                         cat([a.queries for a in answers]) if grid else None,
                         cat([a.p_feasible for a in answers]), cat([a.kinematic_violation for a in answers]),
-                        first.feasibility, dropped)  # fmt: skip
+                        first.feasibility, dropped, empty_reason)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------

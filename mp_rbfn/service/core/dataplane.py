@@ -4,9 +4,10 @@ wire format to these calls and back.
 ``predict`` validates a batch, picks the model version, marks in-domain queries, runs the (batched)
 onnxruntime session and frames the result; ``predict_grid`` builds the planner's candidate grid first.
 Every answer carries, per query, ``in_domain``, ``p_feasible`` (the feasibility classifier serving that
-version: the one its manifest pins, else the default of ``settings.feasibility_model``; NaN when none) and
-``kinematic_violation`` (``core.kinematics``). ``feasible_only`` grid requests classify first and run the
-trajectory model only on the accepted queries, then drop trajectories over ``KINEMATIC_TOLERANCE``.
+version: the one its manifest pins, else the default of ``settings.feasibility_model``; NaN when none; never
+above its threshold outside the domain: ``trusted_p_feasible``) and ``kinematic_violation`` (``core.kinematics``).
+``feasible_only`` grid requests classify first and run the trajectory model only on the accepted queries, then
+drop trajectories over ``KINEMATIC_TOLERANCE``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures as cf
 import contextlib
+import dataclasses
 import functools
 import logging
 import time
@@ -23,9 +25,19 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID, validate_queries
+from mp_rbfn.kernel.contract import (
+    QUERY_FIELDS,
+    STATE_ORDER,
+    TIME_GRID,
+    initial_state_admissible,
+    initial_steering_limit,
+    lateral_acceleration,
+    r_max,
+    r_min,
+    validate_queries,
+)
 from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError, MpRbfnError, ServerShuttingDownError
-from mp_rbfn.service.core.geometry import GridSpec, Pose, to_global
+from mp_rbfn.service.core.geometry import GridSpec, InputDomain, Pose, to_global
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
 from mp_rbfn.service.core.memory import heap_trimmer
 from mp_rbfn.service.core.metrics import Metrics
@@ -65,6 +77,7 @@ class Prediction:
     kinematic_violation: np.ndarray  # float32 [N] >= 0 (core.kinematics)
     feasibility: Feasibility | None = None  # the classifier that answered p_feasible
     dropped: dict[str, int] = field(default_factory=dict)  # feasible_only: queries dropped, by reason
+    empty_reason: str | None = None  # grid answers with no point: why (none in the domain, or all dropped)
 
 
 @dataclass(frozen=True)
@@ -210,20 +223,21 @@ class InferenceCore:
     ) -> Prediction:
         """The candidate grid of ``spec`` and its trajectories. ``feasible_only``: only the queries whose
         p_feasible reaches the threshold and whose trajectory's kinematic_violation is within
-        KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others). ``check_size``: a transport's own limit,
-        called with the grid's query count before inference (it raises to refuse the request)."""
+        KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others). A grid left with no point (none in the
+        model's domain, or all dropped) is an answer with N = 0 and ``empty_reason`` saying which. ``check_size``:
+        a transport's own limit, called with the grid's query count before inference (it raises to refuse it)."""
         with self._request(transport) as scope:
             loaded = await self._get(model or self.settings.default_model, version)
             validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]])  # the start state must be valid
             batch = await self.off_loop(spec.queries, loaded.domain, self.settings.max_queries)
-            if len(batch) == 0:
-                raise InvalidQueryError(
-                    f"the grid for v0={spec.v0}, delta0={spec.delta0} has no point in the model's domain"
-                )
             self._check_size(len(batch))
             if check_size is not None:
                 check_size(len(batch))
-            return scope.answered(await self._run(loaded, batch, origin, strict=False, feasible_only=feasible_only))
+            result = await self._run(loaded, batch, origin, strict=False, feasible_only=feasible_only)
+            if len(result.queries) == 0:  # an empty grid is an answer (N = 0), with the reason (SPEC)
+                why = _dropped_reason(result) if len(batch) else _outside_reason(spec, loaded.domain)
+                result = dataclasses.replace(result, empty_reason=why)
+            return scope.answered(result)
 
     def _check(self, queries: Any) -> np.ndarray:
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
@@ -267,6 +281,7 @@ class InferenceCore:
         dropped: dict[str, int] = {}
         if feasible_only and classifier is not None and len(batch):
             p_feasible = await loop.run_in_executor(self.executor, classifier.run, batch)
+            p_feasible = trusted_p_feasible(p_feasible, batch, in_domain, classifier)
             keep = p_feasible >= classifier.threshold
             dropped["p_feasible"] = int(len(batch) - keep.sum())
             batch, in_domain, p_feasible = batch[keep], in_domain[keep], p_feasible[keep]
@@ -279,6 +294,8 @@ class InferenceCore:
         else:
             probabilities = self._p_feasible(classifier, batch) if p_feasible is None else p_feasible
             violation = await checked
+        if p_feasible is None and classifier is not None:
+            probabilities = trusted_p_feasible(probabilities, batch, in_domain, classifier)
         p_feasible = probabilities
         if feasible_only:
             keep = violation <= KINEMATIC_TOLERANCE
@@ -418,6 +435,69 @@ def _pinned_classifier(loaded: LoadedModel) -> tuple[str, int] | None:
     if isinstance(pin, dict) and isinstance(pin.get("model"), str) and isinstance(pin.get("version"), int):
         return pin["model"], pin["version"]
     return None
+
+
+def trusted_p_feasible(
+    p_feasible: np.ndarray, queries: np.ndarray, in_domain: np.ndarray, classifier: LoadedModel
+) -> np.ndarray:
+    """The classifier's p_feasible [N] as served: a probability the data can back (SPEC "Answers a planner can trust").
+
+    - 0 where the query provably has no solution: its start breaks the g-g ellipse at t = 0 (exact: v0 and delta0
+      are fixed) or its end lies beyond r_max(v0), the farthest the vehicle can drive in 3 s; and where the
+      classifier's answer is not a number (its float32 arithmetic overflows far away, xf = 1e20: NaN, once
+      served as null);
+    - at most the largest float32 below the threshold (so it never counts as feasible) where ``in_domain`` is
+      false, unless the query lies inside the classifier's own recorded data support (its manifest's
+      ``input_domain`` with a ``steering_support``): outside the trajectory model's training data and the
+      classifier's, nothing showed the OCP solvable there (issue 26: (8, -0.2, 20, -6, -0.8) got 1.000, infeasible).
+    """
+    finite = np.isfinite(p_feasible)
+    if in_domain.all() and finite.all():  # the common case: nothing to change, no copy
+        return p_feasible
+    p = np.where(finite, p_feasible, np.float32(0.0)).astype(np.float32, copy=False)
+    outside = np.nonzero(~in_domain)[0]
+    q = queries[outside].astype(np.float64)
+    reachable = initial_state_admissible(q[:, 0], q[:, 1]) & (
+        np.hypot(q[:, 2], q[:, 3]) <= r_max(q[:, 0]) * (1 + 1e-6) + 1e-6
+    )
+    cap = np.nextafter(np.float32(classifier.threshold or 0.0), np.float32(0.0))
+    capped = np.where(reachable, np.minimum(p[outside], cap), np.float32(0.0))
+    if classifier.manifest.get("input_domain", {}).get("steering_support") is not None:
+        seen = classifier.domain.contains(queries[outside]) & reachable  # the classifier's data covers these
+        capped = np.where(seen, p[outside], capped)
+    p[outside] = capped
+    return p
+
+
+def _outside_reason(spec: GridSpec, domain: InputDomain) -> str:
+    """Why no point of a grid lies in the model's domain (``GridSpec.queries`` with ``in_domain_only``)."""
+    start = f"the start state v0 = {spec.v0:g} m/s, delta0 = {spec.delta0:g} rad"
+    lateral = float(lateral_acceleration(spec.v0, min(abs(spec.delta0), 1.5)))
+    if lateral > domain.a_max_lat_m_s2 * (1 + 1e-6):
+        return (
+            f"no grid point lies in the model's domain: {start} breaks the lateral-acceleration limit at t = 0 "
+            f"(v0^2 tan|delta0| / wheelbase = {lateral:.3g} m/s^2 > {domain.a_max_lat_m_s2:g} m/s^2; at this speed "
+            f"|delta0| <= {float(initial_steering_limit(spec.v0)):.4f} rad), so no trajectory starts there"
+        )
+    lo, hi = domain.v0_m_s
+    if not lo <= spec.v0 <= hi:
+        return f"no grid point lies in the model's domain: {start} is outside its speed range {lo:g} .. {hi:g} m/s"
+    return (
+        f"no grid point lies in the model's domain: for {start} the end poses must lie between r_min = "
+        f"{float(r_min(spec.v0)):.3g} m and r_max = {float(r_max(spec.v0)):.3g} m from the start, with final heading "
+        f"{domain.thetaf_rad[0]:g} .. {domain.thetaf_rad[1]:g} rad; the grid's ranges hold none"
+    )
+
+
+def _dropped_reason(result: Prediction) -> str:
+    """Why ``feasible_only`` left no point of a grid (``Prediction.dropped``)."""
+    infeasible, violating = result.dropped.get("p_feasible", 0), result.dropped.get("kinematic_violation", 0)
+    threshold = f" {result.feasibility.threshold:.4g}" if result.feasibility else ""
+    return (
+        f"feasible_only dropped every one of the grid's {infeasible + violating} points: {infeasible} with p_feasible "
+        f"below the threshold{threshold}, {violating} whose trajectory breaks the constraints by more than "
+        f"{KINEMATIC_TOLERANCE} (kinematic_violation)"
+    )
 
 
 def _rows(queries: Any) -> int:

@@ -45,11 +45,13 @@ from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore, Predict
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.core.v2 import (
     check_output_name,
+    datatype_of,
     decode_input,
     model_metadata,
     output_tensors,
     parse_version,
     server_metadata,
+    tensor_bytes,
 )
 from mp_rbfn.service.grpc_gen._pool import POOL, add_file
 from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
@@ -73,7 +75,7 @@ _QUERY_BYTES = len(QUERY_FIELDS) * 4
 M = TypeVar("M", bound=Message)
 
 # The largest answer per query [bytes], a grid's: trajectory float32 [31, 5], in_domain uint8, p_feasible and
-# kinematic_violation float32, the query float32 [5] (649; Predict 629, ModelInfer of every output 628).
+# kinematic_violation float32, the query float32 [5] (649; Predict 629, ModelInfer of every output 629).
 ANSWER_BYTES_PER_QUERY = N_NODES * len(STATE_ORDER) * 4 + 1 + 4 + 4 + _QUERY_BYTES
 # Beyond the arrays: names, ids, field keys; a request_id is echoed, so a client's huge one is bounded by this.
 _ANSWER_SLACK_BYTES = 1 << 20
@@ -151,8 +153,7 @@ async def _serialized(message: Message | bytes) -> Message | bytes:
     return await asyncio.to_thread(message.SerializeToString)
 
 
-def _f32(array: np.ndarray) -> bytes:
-    return array.astype("<f4", copy=False).tobytes()
+_CONFIG_TYPES = {"FP32": configpb.TYPE_FP32, "BOOL": configpb.TYPE_BOOL}
 
 
 Unary = Callable[[Any], Awaitable[Message | bytes]]
@@ -254,7 +255,8 @@ class InferenceServicer:
         config = configpb.ModelConfig(
             name=meta["name"], platform=meta["platform"], backend="onnxruntime", max_batch_size=0,
             input=[configpb.ModelInput(name=inp["name"], data_type=configpb.TYPE_FP32, dims=inp["shape"])],
-            output=[configpb.ModelOutput(name=o["name"], data_type=configpb.TYPE_FP32, dims=o["shape"]) for o in outs],
+            output=[configpb.ModelOutput(name=o["name"], data_type=_CONFIG_TYPES[o["datatype"]], dims=o["shape"])
+                    for o in outs],
         )  # fmt: skip
         return v2pb.ModelConfigResponse(config=config)
 
@@ -271,8 +273,8 @@ class InferenceServicer:
         meta = v2pb.ModelInferResponse.InferOutputTensor
         return v2pb.ModelInferResponse(
             model_name=result.model, model_version=str(result.version), id=request.id,
-            outputs=[meta(name=name, datatype="FP32", shape=array.shape) for name, array in tensors],
-            raw_output_contents=[_f32(array) for _, array in tensors],
+            outputs=[meta(name=name, datatype=datatype_of(array), shape=array.shape) for name, array in tensors],
+            raw_output_contents=[tensor_bytes(array) for _, array in tensors],
         )  # fmt: skip
 
     async def stream_answer(self, data: bytes) -> v2pb.ModelStreamInferResponse:
@@ -436,7 +438,7 @@ def encode_prediction(result: Prediction, request_id: str, with_queries: bool, s
         feasibility_model=info.model if info else "", feasibility_version=info.version if info else 0,
         feasibility_threshold=info.threshold if info else 0.0,
         dropped_infeasible=result.dropped.get("p_feasible", 0),
-        dropped_kinematic=result.dropped.get("kinematic_violation", 0),
+        dropped_kinematic=result.dropped.get("kinematic_violation", 0), empty_reason=result.empty_reason or "",
     )  # fmt: skip
     arrays: list[tuple[int, np.ndarray]] = [
         (_TRAJECTORIES_FIELD, result.trajectories), (_IN_DOMAIN_FIELD, result.in_domain.astype(np.uint8, copy=False)),
