@@ -6,13 +6,14 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mp_rbfn.flags import add_flags, from_args
-from mp_rbfn.kernel.contract import QUERY_FIELDS, STATE_ORDER, TIME_GRID
+from mp_rbfn.kernel.contract import OCP_CONTROL_ORDER, OCP_STATE_ORDER, QUERY_FIELDS, STATE_ORDER, TIME_GRID
 from mp_rbfn.kernel.errors import InvalidQueryError
 
 SOLVE_HELP = """\
@@ -156,7 +157,7 @@ def _solve_one(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {
         "query": dict(zip(QUERY_FIELDS, query.tolist(), strict=True)),
         "feasible": sol.feasible, "status": sol.status, "iterations": sol.iterations,
-        "solve_time_ms": round(sol.solve_time_s * 1e3, 3), "constraint_violation": sol.constraint_violation,
+        "solve_time_s": round(sol.solve_time_s, 6), "constraint_violation": sol.constraint_violation,
         "cost": sol.cost, "attempt": sol.attempt if sol.feasible else None,
     }  # fmt: skip
     if args.json:
@@ -164,6 +165,10 @@ def _solve_one(args: argparse.Namespace) -> int:
         report["time"] = TIME_GRID.tolist()
         report["states"] = list(STATE_ORDER)
         report["trajectory"] = sol.trajectory().tolist() if sol.feasible else None
+        # the table's other columns: the OCP's acceleration state and its controls at each sample
+        report["a"] = sol.states[:, OCP_STATE_ORDER.index("a")].tolist() if sol.feasible else None
+        for k, name in enumerate(OCP_CONTROL_ORDER):
+            report[name] = sol.controls[:, k].tolist() if sol.feasible else None
         print(json.dumps(report, indent=2))
         return 0 if sol.feasible else 1
     print(f"{'t':>5} " + " ".join(f"{s:>9}" for s in STATE_ORDER) + f" {'a':>9} {'j_long':>9} {'v_delta':>9}")
@@ -190,9 +195,19 @@ def _solve_file(args: argparse.Namespace) -> int:
     if args.out.suffix != ".npz":
         raise InvalidQueryError(f"--out must end in .npz, got {args.out}")
     workers = min(args.workers, len(queries))
+    log, started, solved = LogProgress(len(queries)), time.monotonic(), [0]
+
+    def progress(n: int) -> None:
+        bar.update(n)
+        solved[0] += n
+        now = time.monotonic()
+        if bar.disable and log.due(solved[0], now):  # not a terminal (a log file): a line now and then
+            print(f"solve: {solved[0]}/{len(queries)} queries, {solved[0] / max(now - started, 1e-9):.1f} OCP/s",
+                  flush=True)  # fmt: skip
+
     with tqdm(total=len(queries), unit="OCP", desc="solve", disable=None) as bar:
         result = solve_batch(
-            queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=bar.update,
+            queries, workers=workers, solver=args.solver, max_iter=args.max_iter, progress=progress,
             fallback=not args.no_fallback, jit=args.jit,
         )  # fmt: skip
     import io
@@ -213,6 +228,23 @@ def _solve_file(args: argparse.Namespace) -> int:
     return 0
 
 
+class LogProgress:
+    """When a command without a terminal (a log file, compose, CI) prints a progress line: at the start, after each
+    ~5 % of the work, at least once a minute while work finishes, and at the end."""
+
+    def __init__(self, total: int, min_interval_s: float = 60.0) -> None:
+        self.total, self.step, self.min_interval_s = total, max(1, total // 20), min_interval_s
+        self._last: tuple[int, float] | None = None  # (work done, time) of the last line
+
+    def due(self, done: int, now: float) -> bool:
+        last = self._last
+        same_bucket = last is not None and done != self.total and done // self.step == last[0] // self.step
+        if last is not None and same_bucket and (done == last[0] or now - last[1] < self.min_interval_s):
+            return False
+        self._last = (done, now)
+        return True
+
+
 # ----------------------------------------------------------------------------------------------
 def run_generate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
@@ -226,20 +258,23 @@ def run_generate(args: argparse.Namespace) -> int:
         raise InvalidQueryError(f"--max-count must be >= 1, got {args.max_count}")
     n_tasks = len(settings.tasks())
     bar = tqdm(total=n_tasks, unit="task", desc="generate", disable=True if args.no_progress else None)
-    start_feasible: list[int] = []
-    every = max(1, n_tasks // 20)
+    log = LogProgress(n_tasks)
+    # The rate counts this run only: the MPs stored since the first call (the tasks done before) over the time since
+    # then, on our own clock (tqdm's "elapsed" is 0 while the bar is disabled: every log said ~1.7e12 MP/s).
+    first: list[tuple[int, float]] = []
 
     def progress(finished: int, counts: TaskCounts) -> None:
-        if not start_feasible:
-            start_feasible.append(counts.feasible)
+        now = time.monotonic()
+        if not first:
+            first.append((counts.feasible, now))
+        rate = (counts.feasible - first[0][0]) / max(now - first[0][1], 1e-9)
         bar.n = finished
-        rate = (counts.feasible - start_feasible[0]) / max(bar.format_dict["elapsed"], 1e-9)
         bar.set_postfix(feasible=counts.feasible, infeasible=counts.infeasible, mp_per_s=f"{rate:.0f}")
         bar.refresh()
-        if bar.disable and not args.no_progress and (finished % every == 0 or finished == n_tasks):
-            # not a terminal (a log file): a line per ~5 % of the tasks
+        if bar.disable and not args.no_progress and log.due(finished, now):  # not a terminal (a log file)
+            shown = f"{rate:.0f} MP/s" if now > first[0][1] else "starting"
             print(f"generate: {finished}/{n_tasks} tasks, {counts.feasible} feasible, {counts.infeasible} "
-                  f"infeasible, {rate:.0f} MP/s", flush=True)  # fmt: skip
+                  f"infeasible, {shown}", flush=True)  # fmt: skip
 
     summary = generate(args.out, settings, workers=args.workers, scheduler=args.scheduler, max_count=args.max_count,
                        progress=progress, jit=args.jit)  # fmt: skip

@@ -31,6 +31,9 @@ def test_solve_one_query_prints_the_trajectory_as_json() -> None:
     traj = np.array(report["trajectory"])
     assert traj.shape == (31, 5)
     np.testing.assert_allclose(traj[:, 2], 10.0, atol=1e-6)  # v column
+    # the table's other columns and the npz's name for the time (issue 26: dropped, and solve_time_ms)
+    assert all(len(report[k]) == 31 for k in ("a", "j_long", "v_delta")) and report["j_long"][-1] == 0.0
+    assert report["solve_time_s"] > 0 and "solve_time_ms" not in report
 
 
 def test_solve_reports_an_unreachable_query_as_infeasible() -> None:
@@ -50,6 +53,7 @@ def test_solve_a_file_on_two_workers(tmp_path: Path, suffix: str) -> None:
     out_file = tmp_path / "result.npz"
     out = mp_rbfn("solve", "--queries", str(src), "--out", str(out_file), "--workers", "2")
     assert out.returncode == 0, out.stderr
+    assert "solve: 4/4 queries" in out.stdout  # no terminal: progress lines (a log showed nothing until the end)
     with np.load(out_file) as data:
         np.testing.assert_allclose(data["queries"], queries)
         assert data["feasible"].tolist() == [True, False, True, True]
@@ -112,6 +116,29 @@ def test_generate_runs_a_small_slice_and_prints_a_summary(tmp_path: Path) -> Non
     assert "feasible:" in out.stdout and "content hash" in out.stdout
     manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
     assert manifest["counts"]["feasible"] > 0
+
+
+def test_generate_logs_a_true_rate_without_a_terminal(tmp_path: Path) -> None:
+    """Piped (a log, compose, CI), the progress lines' MP/s is this run's feasible MPs over its time (issue 26: the
+    rate divided by tqdm's elapsed, 0 with the bar off, and every log said ~1.7e12 MP/s)."""
+    out = mp_rbfn("generate", "--out", str(tmp_path / "d"), "--v0", "3", "4", "--delta0", "0", "0",
+                  "--thetaf", "0", "0", "--workers", "1")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("generate: ")]
+    assert lines[0].endswith("starting") and lines[-1].startswith("generate: 2/2 tasks")
+    rate = float(lines[-1].split(", ")[-1].removesuffix(" MP/s"))
+    feasible = json.loads((tmp_path / "d" / "manifest.json").read_text())["counts"]["feasible"]
+    wall = float(next(ln for ln in out.stdout.splitlines() if ln.startswith("this run:")).split()[2])
+    assert 0.5 < rate / (feasible / wall) < 2.0, (rate, feasible, wall)
+
+
+def test_log_progress_lines_come_every_5_percent_and_every_minute() -> None:
+    from mp_rbfn.training.cli import LogProgress
+
+    log = LogProgress(100)
+    assert log.due(0, 0.0) and not log.due(3, 10.0) and log.due(5, 11.0)  # the start, then each 5 %
+    assert not log.due(6, 30.0) and log.due(7, 80.0)  # within a bucket: once a minute while work finishes
+    assert not log.due(7, 200.0) and log.due(100, 201.0)  # nothing new: no line; the end: always
 
 
 def test_unreadable_query_files_get_a_clear_error(tmp_path: Path) -> None:
