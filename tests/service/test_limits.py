@@ -227,7 +227,7 @@ def test_large_json_bodies_parse_as_small_ones(server: Server) -> None:
         mixed[4321] = [1, 2, "x", 4, 5]
         r = client.post("/v1/trajectories", content=orjson.dumps({"queries": mixed}),
                         headers={"content-type": "application/json"})  # fmt: skip
-        assert r.status_code == 400 and "queries.4321.2" in r.json()["error"], r.text
+        assert r.status_code == 400 and 'queries.4321.xf: Input should be a valid number, got "x"' in r.json()["error"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -648,8 +648,10 @@ def test_the_client_splits_batches_over_the_cap(capped: Server, reference: Any) 
             assert answer.p_feasible is not None and len(answer.p_feasible) == len(q)
             assert answer.kinematic_violation is not None and len(answer.kinematic_violation) == len(q)
         bad = q.copy()
-        bad[CAP + 70, 2] = np.nan
-        with pytest.raises(ServiceError, match=r"query 70: xf is nan.*in the request of queries 100\.\.199"):
+        bad[CAP + 70, 0] = -1.0  # the server's check (NaN the client refuses itself, naming query CAP + 70)
+        with pytest.raises(
+            ServiceError, match=r"query 70: v0 = -1.0 m/s is negative.*in the request of queries 100\.\.199"
+        ):
             client.predict(bad)
         assert stream.predict(q[:1]).trajectories.shape == (1, 31, 5)  # the stream goes on
     with GrpcClient(capped.grpc_target) as client, pytest.raises(ServiceError, match="RESOURCE_EXHAUSTED"):
