@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,8 @@ from mp_rbfn.kernel.errors import InvalidQueryError
 
 
 def load_queries(path: Path) -> np.ndarray:
-    """float64 [N, 5]. CSV: comma-separated, an optional header line of field names, '#' comments."""
+    """float64 [N, 5]. CSV: values separated by commas or whitespace (``10 0 30 2 0.16`` as ``10,0,30,2,0.16``), an
+    optional header line of field names, '#' comments."""
     path = Path(path)
     if not path.is_file():
         raise InvalidQueryError(f"{path}: no such file")
@@ -38,13 +40,13 @@ def _load_csv(path: Path) -> np.ndarray:
         raise InvalidQueryError(f"{path}: not a text CSV file") from None
     lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
     rows = [ln for ln in lines if ln]
-    if rows and not any(_is_number(c) for c in rows[0].split(",")):
+    if rows and not any(_is_number(c) for c in _cells(rows[0])):
         rows = rows[1:]  # a header: no cell of it is a number
     if not rows:
         raise InvalidQueryError(f"{path}: no queries in file")
     out = []
     for lineno, row in enumerate(rows, start=1):
-        cells = [c.strip() for c in row.split(",")]
+        cells = _cells(row)
         try:
             out.append([float(c) for c in cells])
         except ValueError:
@@ -52,6 +54,14 @@ def _load_csv(path: Path) -> np.ndarray:
         if len(cells) != 5:
             raise InvalidQueryError(f"{path}: data row {lineno} has {len(cells)} values, expected 5: {row!r}")
     return np.asarray(out)
+
+
+_SEPARATOR = re.compile(r"\s*,\s*|\s+")  # a comma (spaces around it allowed), or spaces and tabs alone
+
+
+def _cells(row: str) -> list[str]:
+    """A row's cells: "1, 0,2" and "1 0 2" both give ["1", "0", "2"] (a space-separated file was "no queries")."""
+    return _SEPARATOR.split(row.strip())
 
 
 def _is_number(text: str) -> bool:

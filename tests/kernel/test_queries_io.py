@@ -30,6 +30,14 @@ def test_csv_without_header_keeps_its_first_row(tmp_path: Path) -> None:
         load_queries(write(tmp_path, "h.csv", "v0,1,xf,yf,thetaf\n1,0,2,3,0\n"))
 
 
+def test_csv_separated_by_spaces_or_tabs(tmp_path: Path) -> None:
+    """Issue 26: a file of ``10 0 30 2 0.16`` lines was taken for one header line and said "no queries in file"."""
+    path = write(tmp_path, "q.csv", "v0 delta0 xf yf thetaf\n10 0 30 2 0.16\n5\t0.1  20\t-1 0\n")
+    assert load_queries(path).tolist() == [[10, 0, 30, 2, 0.16], [5, 0.1, 20, -1, 0]]
+    with pytest.raises(InvalidQueryError, match="data row 1 has 4 values, expected 5: '10 0 30 2'"):
+        load_queries(write(tmp_path, "s.csv", "10 0 30 2\n"))
+
+
 def test_npy_any_case_suffix(tmp_path: Path) -> None:
     path = tmp_path / "q.NPY"
     with path.open("wb") as fh:
