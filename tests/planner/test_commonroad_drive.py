@@ -78,7 +78,12 @@ def assert_solved(result: DriveResult) -> None:
 
 def test_drive_overtake_cli_json_solution_and_figures(server: ServerProcess, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     code = main(["drive", str(OVERTAKE), "--grpc", server.grpc_target, "--out", str(tmp_path), "--json"])
-    summary = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)  # stdout: the SPEC object alone; progress goes to stderr
+    # issue 26: a drive printed nothing for ~50 s; now a line per ~10 % of the steps and one per phase
+    progress = [line for line in captured.err.splitlines() if line.startswith("drive ZAM_Over-1_1: ")]
+    assert "step 1 of at most" in progress[0] and len(progress) >= 5, captured.err
+    assert any("CommonRoad checks" in line for line in progress) and "drawing the figures" in progress[-1]
     assert set(summary) == SPEC_KEYS and set(summary["step_latency_ms"]) == {"p50", "p99"}
     assert summary["scenario"] == "ZAM_Over-1_1"
     assert summary["goal_reached"] and summary["collision_free"] and summary["solution_valid"], summary
@@ -97,6 +102,10 @@ def test_drive_overtake_cli_json_solution_and_figures(server: ServerProcess, tmp
     )
     assert (tmp_path / "ZAM_Over-1_1.png").stat().st_size > 30_000
     assert 10_000 < (tmp_path / "ZAM_Over-1_1.gif").stat().st_size < 3_000_000
+    from PIL import Image
+
+    with Image.open(tmp_path / "ZAM_Over-1_1.gif") as gif:
+        assert gif.size == (640, 640) and gif.n_frames > 20  # was 360 x 360
 
 
 def test_drive_junction_over_rest(server: ServerProcess, worker: CommonRoadWorker, tmp_path: Path) -> None:
@@ -106,6 +115,37 @@ def test_drive_junction_over_rest(server: ServerProcess, worker: CommonRoadWorke
     # the goal is the lanelet after the turn at time step 146-147: on time, turned left by more than 60 degrees
     assert result.cg_states()[-1, 0] in (146, 147)
     assert result.ks[-1, 4] - result.ks[0, 4] > 1.0
+    _figures_show_the_ego(result)
+
+
+def _figures_show_the_ego(result: DriveResult) -> None:
+    """Issue 26: the figures framed the whole ~190 m goal region (the vehicles a few pixels) and the still had no start
+    or time markers. The still frames the driven path and the goal near it; the animation follows the ego."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from mp_rbfn.planner.commonroad import plots
+
+    goal = np.vstack(result.problem.goal.polygons)
+    x0, x1, y0, y1 = plots._view(result)
+    path = result.ks[:, :2]
+    assert (path >= [x0, y0]).all() and (path <= [x1, y1]).all()
+    assert np.ptp(goal[:, 1]) > 150 and y1 - y0 < np.ptp(path[:, 1]) + 2 * (plots.GOAL_VIEW_M + 12.0) + 1e-6
+    half = plots._follow_half_m(result)
+    assert 20.0 <= half <= 45.0
+    for k in range(len(result.plans)):
+        fx0, fx1, fy0, fy1 = plots._follow(result, k, half)
+        for x, y in (result.ks[k, :2], result.plans[k][-1, :2]):  # the ego and where its plan ends: in the frame
+            assert fx0 < x < fx1 and fy0 < y < fy1, k
+    fig, ax = plt.subplots()
+    plots._markers(ax, result, 5)
+    labels = [t.get_text() for t in ax.texts]
+    assert labels[:3] == ["2 s", "4 s", "6 s"] and "ego start" in ax.get_legend_handles_labels()[1]
+    assert len(ax.collections) == 2 + len(result.problem.scenario.obstacles)  # ego, start, each other vehicle
+    plt.close(fig)
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -91,8 +93,11 @@ def run_drive(args: argparse.Namespace) -> int:
             address = server.grpc_target
             if not args.json:
                 print(f"started a server on {server.http_url} (REST) and {server.grpc_target} (gRPC)")
+        report = DriveProgress(problem_id)
         try:
-            result = drive.drive(args.scenario, transport, address, out, worker, max_steps=args.max_steps)
+            result = drive.drive(
+                args.scenario, transport, address, out, worker, max_steps=args.max_steps, progress=report
+            )
         finally:
             if server is not None:
                 server.stop()
@@ -103,6 +108,7 @@ def run_drive(args: argparse.Namespace) -> int:
         from mp_rbfn.planner.commonroad import plots
 
         name = problem_id.replace(":", "_")
+        report.say("drawing the figures (PNG" + ("" if args.no_gif else " and GIF") + ")")
         written.append(plots.plot_still(result, out / f"{name}.png"))
         if not args.no_gif:
             written.append(plots.plot_animation(result, out / f"{name}.gif"))
@@ -114,6 +120,29 @@ def run_drive(args: argparse.Namespace) -> int:
         for path in written:
             print(f"wrote {path}")
     return 0 if result.ok else 1
+
+
+class DriveProgress:
+    """Progress of a drive on stderr (stdout stays the summary, or the --json object alone): a line every ~10 % of
+    the steps or every 5 s, whichever comes first, and one per phase (a drive used to print nothing for ~50 s)."""
+
+    def __init__(self, scenario: str, every_s: float = 5.0) -> None:
+        self.scenario, self.every_s = scenario, every_s
+        self.started = time.monotonic()
+        self._last_line, self._last_step = self.started, 0
+
+    def say(self, text: str) -> None:
+        print(f"drive {self.scenario}: {text} ({time.monotonic() - self.started:.0f} s)", file=sys.stderr, flush=True)
+        self._last_line = time.monotonic()
+
+    def __call__(self, phase: str, step: int, steps: int, speed_m_s: float) -> None:
+        if phase == "check":
+            self.say(f"{step} steps driven; CommonRoad checks collisions, the goal and the solution")
+            return
+        tenth = max(1, steps // 10)
+        if step == 1 or step // tenth != self._last_step // tenth or time.monotonic() - self._last_line >= self.every_s:
+            self.say(f"step {step} of at most {steps}, v = {speed_m_s:.1f} m/s")
+        self._last_step = step
 
 
 def _finite(obj: Any) -> Any:

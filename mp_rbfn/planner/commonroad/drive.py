@@ -14,6 +14,7 @@ goal test, and the written CommonRoad solution (KS, BMW 320i) with the solution 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -178,9 +179,12 @@ def drive(
     commit_margin: float | None = 0.1,
     seed: int = 0,
     residual_limit_rad: float = DRIVE_RESIDUAL_LIMIT_RAD,
+    progress: Callable[[str, int, int, float], None] | None = None,
 ) -> DriveResult:
     """Drive the scenario at ``path`` against the server at ``target`` (``transport`` grpc: HOST:PORT, rest: a
-    URL) and check the result; the solution is written to ``out_dir``."""
+    URL) and check the result; the solution is written to ``out_dir``. ``progress(phase, step, steps, v)``: after
+    each step ("step": steps done, the most there can be, the ego's speed [m/s]) and before CommonRoad's checks
+    ("check")."""
     problem = load(path, worker)
     dt = problem.dt
     if abs(dt - DT_S) > 1e-9:  # a plan's remainder is kept only when a step is one sample of the model
@@ -259,6 +263,8 @@ def drive(
             scoring_s.append(step.scoring_s)
             fallback += step.fallback
             model, version = step.candidates.model, step.candidates.version
+            if progress is not None:
+                progress("step", k + 1, limit, float(x[3]))
             if _goal(worker, problem, x, k + 1):
                 stopped = "goal reached"
                 break
@@ -274,6 +280,8 @@ def drive(
         stopped=stopped, model=model, version=version,
     )  # fmt: skip
     result.min_distance_m = min_distance(problem, ks_arr, times)
+    if progress is not None:
+        progress("check", len(plans), limit, float(ks_arr[-1, 3]))
     result.check = worker.call("check", states=result.cg_states().tolist(), out_dir=str(Path(out_dir).resolve()))
     return result
 

@@ -14,7 +14,7 @@ import numpy as np
 from mp_rbfn.planner.commonroad.drive import DriveResult
 from mp_rbfn.planner.commonroad.problem import FAR_AWAY_M, rectangle_of
 from mp_rbfn.planner.geometry import Footprint
-from mp_rbfn.planner.plots import EGO_COLOUR, FAN_COLOUR, OBSTACLE_COLOUR, REJECTED_COLOUR, _pyplot
+from mp_rbfn.planner.plots import EGO_COLOUR, FAN_COLOUR, MARKER_EVERY_S, OBSTACLE_COLOUR, REJECTED_COLOUR, _pyplot
 
 GOAL_COLOUR = "#2ca02c"
 ROAD_COLOUR = "#f0f0f0"
@@ -43,13 +43,58 @@ def _obstacle_poses(result: DriveResult) -> list[np.ndarray]:
     return [ob.predict(result.times) for ob in result.problem.scenario.obstacles]
 
 
+GOAL_VIEW_M = 30.0  # the still shows the goal region only this far around the driven path [m]
+TIME_LABEL_EVERY_S = 2.0  # the still writes the time beside the ego's marker this often [s]
+
+
 def _view(result: DriveResult, margin: float = 12.0) -> tuple[float, float, float, float]:
-    pts = [result.ks[:, :2]]
+    """The driven path and the part of the goal region near it (a goal region can be ~190 m long: framed whole, the
+    vehicles were a few pixels), or the goal's nearest point when none of it is near."""
+    path = result.ks[:, :2]
+    lo, hi = path.min(axis=0) - GOAL_VIEW_M, path.max(axis=0) + GOAL_VIEW_M
+    pts = [path]
     for poly in result.problem.goal.polygons:
-        pts.append(poly)
+        near = poly[((poly >= lo) & (poly <= hi)).all(axis=1)]
+        pts.append(near if len(near) else poly[[np.argmin(np.linalg.norm(poly - path[-1], axis=1))]])
     p = np.vstack(pts)
     (x0, y0), (x1, y1) = p.min(axis=0) - margin, p.max(axis=0) + margin
     return float(x0), float(x1), float(y0), float(y1)
+
+
+def _follow(result: DriveResult, k: int, half_m: float) -> tuple[float, float, float, float]:
+    """The animation's window at frame ``k``: ``half_m`` around a point a third of the way along the plan from the
+    ego, so the ego, its plan and the vehicles near it fill the frame."""
+    here = result.ks[k, :2]
+    ahead = result.plans[k][-1, :2] if k < len(result.plans) else here
+    cx, cy = here + (ahead - here) / 3.0
+    return float(cx - half_m), float(cx + half_m), float(cy - half_m), float(cy + half_m)
+
+
+def _follow_half_m(result: DriveResult) -> float:
+    """One window size for the whole animation (a window that changed size would pulse): the longest plan's reach
+    from the ego, two thirds of it ahead of the window's centre, within 20 .. 45 m."""
+    if not len(result.plans):
+        return 20.0
+    reach = np.linalg.norm(result.plans[:, -1, :2] - result.ks[: len(result.plans), :2], axis=1)
+    return float(np.clip(0.75 * reach.max() + 6.0, 20.0, 45.0))
+
+
+def _markers(ax: Any, result: DriveResult, every: int) -> None:
+    """The ego's start, a marker every MARKER_EVERY_S on every vehicle and the time beside the ego's every
+    TIME_LABEL_EVERY_S (as the demo's still has them)."""
+    e, dt = result.ks, float(result.times[1] - result.times[0]) if len(result.times) > 1 else 0.1
+    ax.scatter(e[::every, 0], e[::every, 1], s=12, color=EGO_COLOUR, zorder=5)
+    ax.scatter(e[0, 0], e[0, 1], s=90, marker="*", color=EGO_COLOUR, ec="k", lw=0.5, zorder=6, label="ego start")
+    label_every = max(1, round(TIME_LABEL_EVERY_S / dt))
+    for k in range(label_every, len(e), label_every):
+        ax.annotate(f"{result.times[k]:.0f} s", (e[k, 0], e[k, 1]), xytext=(4, 4), textcoords="offset points",
+                    fontsize=7, color=EGO_COLOUR, zorder=7)  # fmt: skip
+    for pose in _obstacle_poses(result):
+        present = pose[:, 0] < FAR_AWAY_M / 2
+        marks = np.zeros(len(pose), dtype=bool)
+        marks[::every] = True
+        ax.scatter(pose[marks & present, 0], pose[marks & present, 1], s=12, color=OBSTACLE_COLOUR, marker="s",
+                   zorder=5)  # fmt: skip
 
 
 def _title(result: DriveResult) -> str:
@@ -84,6 +129,7 @@ def plot_still(result: DriveResult, path: Path, fan_every_s: float = 2.0) -> Pat
     second = max(1, round(1.0 / dt))
     e = result.ks
     ax.plot(e[:, 0], e[:, 1], color=EGO_COLOUR, lw=1.6, zorder=4, label="ego (driven, rear axle)")
+    _markers(ax, result, max(1, round(MARKER_EVERY_S / dt)))
     for k in range(0, len(e), second):
         _rect(ax, sc.ego_footprint, e[k, [0, 1, 4]], EGO_COLOUR, 0.18, zorder=3)
     for i, (ob, pose) in enumerate(zip(sc.obstacles, _obstacle_poses(result), strict=True)):
@@ -98,7 +144,7 @@ def plot_still(result: DriveResult, path: Path, fan_every_s: float = 2.0) -> Pat
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(_title(result), fontsize=9)
+    ax.set_title(f"{_title(result)}; markers every {MARKER_EVERY_S} s", fontsize=9)
     ax.legend(loc="best", fontsize=7, framealpha=0.9)
     ax_v = fig.add_subplot(grid[1])
     ax_v.plot(result.times, e[:, 3], color=EGO_COLOUR, label="ego")
@@ -118,8 +164,10 @@ def plot_still(result: DriveResult, path: Path, fan_every_s: float = 2.0) -> Pat
     return path
 
 
-def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int = 60) -> Path:
-    """An animated GIF: every few steps the candidate fan (a sample), the tracked plan and all vehicles."""
+def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int = 100) -> Path:
+    """An animated GIF, 640 x 640 pixels: every few steps the candidate fan (a sample), the tracked plan and all
+    vehicles, in a window that follows the ego (``_follow``: the whole goal region framed at once left the
+    vehicles a few pixels in 360 x 360)."""
     plt = _pyplot()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -127,12 +175,13 @@ def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int =
     steps = len(result.plans)
     stride = max(1, int(np.ceil(steps / frames)))
     ks = list(range(0, max(steps, 1), stride))
-    x0, x1, y0, y1 = _view(result)
-    fig, ax = plt.subplots(figsize=(8, 8 * (y1 - y0) / (x1 - x0) + 0.8) if x1 - x0 > y1 - y0 else (6, 6), dpi=dpi)
+    half = _follow_half_m(result)
+    fig, ax = plt.subplots(figsize=(6.4, 6.4), dpi=dpi)
     _draw_lanelets(ax, result)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
+    ax.scatter(result.ks[0, 0], result.ks[0, 1], s=90, marker="*", color=EGO_COLOUR, ec="k", lw=0.5, zorder=6)
     ax.set_aspect("equal")
+    ax.set_xlabel("x [m]", fontsize=8)
+    ax.set_ylabel("y [m]", fontsize=8)
     fan_lines = [ax.plot([], [], lw=0.5, zorder=2)[0] for _ in range(result.fans.shape[1])]
     (plan_line,) = ax.plot([], [], color=EGO_COLOUR, lw=1.6, zorder=5)
     (past_line,) = ax.plot([], [], color=EGO_COLOUR, lw=1.0, alpha=0.5, zorder=4)
@@ -155,6 +204,9 @@ def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int =
         for ob, pose in zip(sc.obstacles, poses, strict=True):
             if pose[k, 0] < FAR_AWAY_M / 2:
                 patches.append(_rect(ax, rectangle_of(ob), pose[k], OBSTACLE_COLOUR, 0.6, zorder=6))
+        x0, x1, y0, y1 = _follow(result, k, half)
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
         title.set_text(f"{result.problem.scenario_id}  t = {result.times[k]:4.1f} s  v = {result.ks[k, 3]:4.1f} m/s")
         return [*fan_lines, plan_line, past_line, *patches, title]
 
