@@ -45,7 +45,8 @@ run (finished shards are kept, nothing is recomputed). OUT/manifest.json records
 settings, counts, timing and a content hash.
 
 Examples:
-  mp-rbfn generate --out data/full --workers 2                  # the whole grid (hours)
+  mp-rbfn generate --out data/full --workers 2                  # the whole grid (~20 min on 2 cores)
+  mp-rbfn generate --preset continuous --out data/continuous    # off the grid (hours)
   mp-rbfn generate --out data/quick --v0 5 8 --fraction 0.2     # a small slice
   mp-rbfn generate --out data/dask --scheduler tcp://host:8786  # on a Dask cluster
 """

@@ -40,6 +40,8 @@ EXPECTED: dict[str, list[str]] = {
                       "Target: median per feasible solve"],
     "bench_ocp_fallback": ["| fixture feasible |", "| fixture 'infeasible' |", "| the issue's 4 grid queries |",
                            "| chain |", "Median per feasible solve, chain / baseline", "extra cost of the chain"],
+    "bench_trust": ["| trajectory version | rule | feasible accepted |", "| mp-rbfn/3 | without |", "| mp-rbfn/3 | with |",
+                    "Goals: feasible accepted >= 0.99"],
     "bench_versions": ["| version | threads | queries | median [ms] | ratio to first |", "| mp-rbfn/1 | 2 | 500 |"],
     "bench_load": ["| rest-binary | 1 |", "| rest-binary | 128 |", "| grpc-unary | 32 |", "req/s at concurrency 128",
                    "| peak above idle (VmHWM) |", "| gRPC health p99, idle / during |"],
