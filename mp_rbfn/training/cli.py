@@ -150,8 +150,8 @@ def run_solve(args: argparse.Namespace) -> int:
 
 
 def _solve_one(args: argparse.Namespace) -> int:
-    from mp_rbfn.kernel.contract import validate_queries
-    from mp_rbfn.training.ocp import solve_cold
+    from mp_rbfn.kernel.contract import r_max, validate_queries
+    from mp_rbfn.training.ocp import UNREACHABLE_STATUS, solve_cold
 
     query = validate_queries(args.query)[0]
     sol = solve_cold(query, args.solver, args.max_iter, fallback=not args.no_fallback, jit=args.jit)
@@ -170,8 +170,13 @@ def _solve_one(args: argparse.Namespace) -> int:
         report["a"] = sol.states[:, OCP_STATE_ORDER.index("a")].tolist() if sol.feasible else None
         for k, name in enumerate(OCP_CONTROL_ORDER):
             report[name] = sol.controls[:, k].tolist() if sol.feasible else None
-        print(json.dumps(report, indent=2))
+        print(json.dumps(_finite(report), indent=2))  # NaN / inf as null: JSON has neither
         return 0 if sol.feasible else 1
+    if sol.status == UNREACHABLE_STATUS:  # no iterate to show: no solve ran
+        reach = float(np.hypot(query[2], query[3]))
+        print(f"INFEASIBLE: the end pose is {reach:g} m away, beyond r_max(v0) = {float(r_max(query[0])):.1f} m, the "
+              "farthest the vehicle drives in 3 s; no solve was run", file=sys.stderr)  # fmt: skip
+        return 1
     print(f"{'t':>5} " + " ".join(f"{s:>9}" for s in STATE_ORDER) + f" {'a':>9} {'j_long':>9} {'v_delta':>9}")
     traj = sol.trajectory()
     for k, t in enumerate(TIME_GRID):
@@ -227,6 +232,17 @@ def _solve_file(args: argparse.Namespace) -> int:
         f"wrote {args.out}"
     )
     return 0
+
+
+def _finite(obj: Any) -> Any:
+    """NaN / inf as None, in nested dicts and lists (json.dumps writes them as NaN / Infinity, which are no JSON)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 class LogProgress:

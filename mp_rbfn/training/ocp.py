@@ -30,6 +30,7 @@ from mp_rbfn.kernel.contract import (
     OCP_TO_SERVED,
     VEHICLE,
     VehicleParams,
+    r_max,
 )
 from mp_rbfn.kernel.errors import MpRbfnError
 
@@ -373,6 +374,29 @@ def converged(sol: Solution) -> bool:
     return sol.success and sol.status not in NOT_CONVERGED_STATUSES and sol.constraint_violation < FEASIBILITY_TOL
 
 
+# An end pose beyond r_max(v0) (paper eq. 17: the farthest the vehicle drives in 3 s) has no solution; from this far
+# beyond it on, ``solve_cold`` says so without a solve: fatrop did not return from (10, 0, 1e10, 0, 0) (issue 26).
+# The slack keeps the screen clear of the discretisation's own reach (Heun steps), which may pass r_max slightly.
+UNREACHABLE_FACTOR, UNREACHABLE_SLACK_M = 1.05, 1.0
+UNREACHABLE_STATUS = "UNREACHABLE"
+
+
+def unreachable(query: np.ndarray) -> bool:
+    """The end pose of ``query`` lies farther than any trajectory reaches in 3 s (beyond 1.05 r_max(v0) + 1 m)."""
+    v0, _, xf, yf, _ = (float(v) for v in np.asarray(query, dtype=np.float64).reshape(5))
+    return bool(np.hypot(xf, yf) > UNREACHABLE_FACTOR * float(r_max(v0)) + UNREACHABLE_SLACK_M)
+
+
+def _unreachable_solution(query: np.ndarray) -> Solution:
+    nan = float("nan")
+    attempt = Attempt("screen", UNREACHABLE_STATUS, 0, 0.0, nan, False)
+    return Solution(
+        query=query, states=np.full((N_NODES, NX), nan), controls=np.full((N_NODES, NU), nan), feasible=False,
+        success=False, status=UNREACHABLE_STATUS, iterations=0, solve_time_s=0.0, constraint_violation=nan, cost=nan,
+        primal=np.zeros(0), dual_g=np.zeros(0), dual_x=np.zeros(0), attempt="screen", attempts=(attempt,),
+    )  # fmt: skip
+
+
 def solve_cold(
     query: np.ndarray,
     solver: str = "fatrop",
@@ -387,11 +411,14 @@ def solve_cold(
        fatrop's stall short of its tolerance), the other solver warm-started from its iterate and multipliers;
     3. if that fails too, the other solver from the initial guess.
 
+    An end pose beyond r_max(v0) (``unreachable``) is answered infeasible, status UNREACHABLE, without a solve.
     Attempts 2 and 3 run with ``max(max_iter, FALLBACK_MIN_ITER)`` iterations. A query counts as feasible when
     one attempt satisfies ``converged``; the returned Solution is that attempt's (else the first's), with
     ``attempts`` listing every run and ``solve_time_s`` / ``iterations`` summed over them.
     """
     query = np.asarray(query, dtype=np.float64).reshape(5)
+    if unreachable(query):  # provably infeasible, and a solver may not return from it
+        return _unreachable_solution(query)
     first = cached_ocp(solver, max_iter, jit).solve(query)
     runs = [first]
     if fallback and not converged(first) and first.constraint_violation < FALLBACK_MAX_VIOLATION:

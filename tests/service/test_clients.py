@@ -4,6 +4,7 @@ is not InvalidQueryError would show that the request was sent."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from typing import Any
@@ -39,6 +40,26 @@ def test_both_clients_refuse_before_sending(case: str, queries: Any, message: st
             with pytest.raises(InvalidQueryError) as err:
                 predict(queries)
             assert message in str(err.value), err.value
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"v0": NAN}, "v0 is nan (must be finite)"),
+        ({"v0": 10.0, "delta0": "0"}, "delta0 = '0' is not a number"),
+        ({"v0": 10.0, "xf": (0.0, np.inf, 3.0)}, "xf[1] is inf (must be finite)"),
+        ({"v0": 10.0, "origin": (0.0, NAN, 0.0)}, "origin[1] is nan (must be finite)"),
+    ],
+)
+def test_both_clients_check_a_grid_and_an_origin_before_sending(kwargs: dict[str, Any], message: str) -> None:
+    with RestClient(NOWHERE_HTTP, timeout_s=2) as rest, GrpcClient(NOWHERE_GRPC, timeout_s=2) as client:
+        for grid in (rest.grid, client.grid):
+            with pytest.raises(InvalidQueryError, match=re.escape(message)):
+                grid(**kwargs)
+        if "origin" in kwargs:
+            for predict in (rest.predict, client.predict):
+                with pytest.raises(InvalidQueryError, match=r"origin\[1\] is nan"):
+                    predict([10, 0, 30, 2, 0.16], origin=kwargs["origin"])
 
 
 def test_good_queries_keep_their_values() -> None:

@@ -42,6 +42,23 @@ def test_solve_reports_an_unreachable_query_as_infeasible() -> None:
     assert "feasible=False" in out.stdout and "INFEASIBLE" in out.stderr
 
 
+def test_solve_answers_an_end_pose_beyond_r_max_without_a_solve(tmp_path: Path) -> None:
+    """Issue 26 (beyond its list): fatrop did not return from xf = 1e10 (the command hung); beyond r_max(v0) no
+    trajectory exists, and the command says so at once, as JSON too (valid JSON: no NaN)."""
+    out = mp_rbfn("solve", "10", "0", "1e10", "0", "0")
+    assert out.returncode == 1 and "beyond r_max(v0) = 65.0 m" in out.stderr and "no solve was run" in out.stderr
+    out = mp_rbfn("solve", "10", "0", "1e10", "0", "0", "--json")
+    report = json.loads(out.stdout)
+    assert out.returncode == 1 and report["feasible"] is False and report["status"] == "UNREACHABLE"
+    assert report["constraint_violation"] is None and report["trajectory"] is None
+    src = tmp_path / "q.csv"
+    src.write_text("10 0 1e10 0 0\n10 0 30 0 0\n")
+    out = mp_rbfn("solve", "--queries", str(src), "--out", str(tmp_path / "r.npz"), "--workers", "1")
+    assert out.returncode == 0, out.stderr
+    with np.load(tmp_path / "r.npz") as data:
+        assert data["feasible"].tolist() == [False, True] and data["status"][0] == "UNREACHABLE"
+
+
 @pytest.mark.parametrize("suffix", [".npy", ".csv"])
 def test_solve_a_file_on_two_workers(tmp_path: Path, suffix: str) -> None:
     queries = np.array([[10, 0, 30, 0, 0], [28, 0, 3, 0, 0], [8, 0.1, 21, 5, 0.64], [5, -0.2, 15, -3, -0.64]], float)

@@ -31,7 +31,7 @@ import grpc
 import numpy as np
 
 from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid, r_max
-from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries
+from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries, check_finite
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
@@ -85,6 +85,7 @@ def predict_request(
     request_id: str = "",
 ) -> mppb.PredictRequest:
     q = as_queries(queries)
+    check_finite(origin=origin)
     request = mppb.PredictRequest(
         model=model or "", version=version or 0, queries=q.tobytes(), n=q.shape[0] if q.ndim else 0,
         origin=_pose(origin), request_id=request_id,
@@ -107,6 +108,7 @@ def grid_request(
     request_id: str = "",
     feasible_only: bool = False,
 ) -> mppb.GridRequest:
+    check_finite(v0=v0, delta0=delta0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
     return mppb.GridRequest(
         model=model or "", version=version or 0, v0=v0, delta0=delta0, xf=_range(xf), yf=_range(yf),
         thetaf=_range(thetaf), include_out_of_domain=not in_domain_only, origin=_pose(origin), request_id=request_id,

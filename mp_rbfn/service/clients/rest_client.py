@@ -118,6 +118,23 @@ def checked_queries(queries: Any) -> np.ndarray:
 
 
 _NUMBER_TYPES = {int, float, np.float32, np.float64, np.int32, np.int64}
+
+
+def check_finite(**values: float | tuple[float, ...] | None) -> None:
+    """The other numbers of a request (``v0``, ``delta0``, a range (min, max, step), an origin (x, y, theta)) are
+    finite numbers; InvalidQueryError naming the argument otherwise (before, NaN there raised the JSON encoder's
+    bare ValueError on REST and reached the server on gRPC)."""
+    for name, value in values.items():
+        if value is None:
+            continue
+        for i, v in enumerate(value if isinstance(value, tuple | list) else (value,)):
+            where = name if not isinstance(value, tuple | list) else f"{name}[{i}]"
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+                raise InvalidQueryError(f"{where} = {v!r} is not a number")
+            if not np.isfinite(v):
+                raise InvalidQueryError(f"{where} is {v} (must be finite)")
+
+
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -184,6 +201,7 @@ class RestClient:
         which the vehicle is there; ``strict``: reject the batch (400) if any query is outside the domain.
         """
         q = as_queries(queries)
+        check_finite(origin=origin)
         headers = {"Accept": "application/octet-stream"}
         if q.ndim == 2 and len(q) >= self.binary_threshold:
             params: dict[str, str] = {}
@@ -228,6 +246,7 @@ class RestClient:
         def rng(r: tuple[float, float, float] | None) -> dict[str, float] | None:
             return None if r is None else {"min": r[0], "max": r[1], "step": r[2]}
 
+        check_finite(v0=v0, delta0=delta0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
         body = {
             "v0": v0, "delta0": delta0, "xf": rng(xf), "yf": rng(yf), "thetaf": rng(thetaf),
             "in_domain_only": in_domain_only, "model": model, "version": version, "origin": origin_dict(origin),
