@@ -177,7 +177,7 @@ def run_predict(args: argparse.Namespace) -> int:
         print(json.dumps({"model": result.model, "version": result.version, "time": TIME_GRID.tolist(),
                           "states": list(STATE_ORDER), "trajectory": traj.tolist(),
                           "in_domain": bool(result.in_domain[0]), "p_feasible": None if p != p else p,
-                          "kinematic_violation": violation,
+                          "kinematic_violation": None if violation != violation else violation,
                           "feasibility_threshold": result.feasibility[2] if result.feasibility else None},
                          indent=2))  # fmt: skip
         return 0
