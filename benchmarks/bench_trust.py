@@ -42,15 +42,18 @@ def main(argv: list[str] | None = None) -> int:
         threshold = float(info["threshold"])
         lines += [f"Classifier {info['model']}/{info['version']}, threshold {threshold:.4f}; "
                   + ", ".join(f"{len(v)} {k}" for k, v in sets.items()) + " queries.", ""]  # fmt: skip
-        rows, ratios = [], []
+        rows: list[list[object]] = []
+        ratios: list[str] = []
         for version in args.versions:
             answers = {k: client.predict(q, version=version) for k, q in sets.items()}
             outside = {k: int((~a.in_domain).sum()) for k, a in answers.items()}
             shares: dict[str, tuple[float, float]] = {}
+            served = {k: np.asarray(a.p_feasible, dtype=np.float32) for k, a in answers.items()}
             for rule in ("without", "with"):
-                accepted = {
-                    k: (classifier.run(q.astype(np.float32)) if rule == "without" else answers[k].p_feasible)
-                    >= threshold
+                accepted: dict[str, np.ndarray] = {
+                    k: np.asarray(
+                        (classifier.run(q.astype(np.float32)) if rule == "without" else served[k]) >= threshold
+                    )
                     for k, q in sets.items()
                 }
                 infeasible = np.concatenate([~accepted["solved infeasible"], ~accepted["screened"]])

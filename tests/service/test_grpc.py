@@ -111,7 +111,9 @@ def test_a_planning_loop_of_50_steps_on_one_stream(client: GrpcClient, reference
     with client.stream() as stream:
         for step in range(50):
             if step == 25:  # a bad request in the middle: an error answer, the stream goes on
-                with pytest.raises(ServiceError, match="INVALID_ARGUMENT: query 0: v0 = -5.0 m/s is negative") as info:
+                with pytest.raises(
+                    ServiceError, match=r"INVALID_ARGUMENT: query 0: v0 = -5\.0 m/s is negative"
+                ) as info:
                     stream.predict(np.array([[-5.0, 0.0, 30.0, 0.0, 0.0]]))  # NaN: the client's own check refuses it
                 assert info.value.status == "INVALID_ARGUMENT"
                 continue
