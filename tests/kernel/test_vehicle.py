@@ -78,7 +78,7 @@ def test_a_bad_profile_is_refused_with_the_field_named(tmp_path: Path, text: str
 
 
 def test_unknown_names_and_missing_files_are_refused(tmp_path: Path) -> None:
-    with pytest.raises(VehicleProfileError, match="unknown vehicle profile 'ford'.*paper, ford-escort"):
+    with pytest.raises(VehicleProfileError, match=r"unknown vehicle profile 'ford'.*paper, ford-escort"):
         resolve("ford")
     with pytest.raises(VehicleProfileError, match="cannot read it"):
         resolve(tmp_path / "missing.toml")

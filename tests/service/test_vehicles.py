@@ -5,7 +5,6 @@ Real server on loopback, real onnxruntime."""
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -37,7 +36,7 @@ def test_a_query_is_checked_against_the_answering_models_vehicle(srv: Server) ->
     with RestClient(srv.http_url) as rest:
         paper = rest.predict([steep])
         assert paper.in_domain.tolist() == [True] and np.isfinite(paper.p_feasible).all()
-        with pytest.raises(ServiceError, match="0.91 rad of vehicle 'ford-escort'") as refused:
+        with pytest.raises(ServiceError, match=r"0\.91 rad of vehicle 'ford-escort'") as refused:
             rest.predict([steep], model=FORD_MODEL, strict=False)
         assert refused.value.status == 400
     with GrpcClient(srv.grpc_target) as client, pytest.raises(ServiceError, match="ford-escort") as grpc_refused:

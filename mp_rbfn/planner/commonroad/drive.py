@@ -14,6 +14,7 @@ goal test, and the written CommonRoad solution (KS, BMW 320i) with the solution 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -181,12 +182,15 @@ def drive(
     commit_margin: float | None = 0.1,
     seed: int = 0,
     residual_limit_rad: float = DRIVE_RESIDUAL_LIMIT_RAD,
+    progress: Callable[[str, int, int, float], None] | None = None,
     model: str | None = None,
 ) -> DriveResult:
     """Drive the scenario at ``path`` against the server at ``target`` (``transport`` grpc: HOST:PORT, rest: a
     URL) with ``model`` (None: the server's default) and check the result; the solution is written to
     ``out_dir``. The ego is the CommonRoad vehicle of the model's profile (``commonroad_vehicle_type``): its
-    rectangle for the collision checks, its KS model and bounds for the simulation and the solution."""
+    rectangle for the collision checks, its KS model and bounds for the simulation and the solution.
+    ``progress(phase, step, steps, v)``: after each step ("step": steps done, the most there can be, the ego's
+    speed [m/s]) and before CommonRoad's checks ("check")."""
     vehicle = model_vehicle(transport, target, model)
     problem = load(path, worker, vehicle, commonroad_vehicle_type(vehicle))
     dt = problem.dt
@@ -268,6 +272,8 @@ def drive(
             scoring_s.append(step.scoring_s)
             fallback += step.fallback
             model, version = step.candidates.model, step.candidates.version
+            if progress is not None:
+                progress("step", k + 1, limit, float(x[3]))
             if _goal(worker, problem, x, k + 1):
                 stopped = "goal reached"
                 break
@@ -283,6 +289,8 @@ def drive(
         stopped=stopped, model=model, version=version,
     )  # fmt: skip
     result.min_distance_m = min_distance(problem, ks_arr, times)
+    if progress is not None:
+        progress("check", len(plans), limit, float(ks_arr[-1, 3]))
     result.check = worker.call("check", states=result.cg_states().tolist(), out_dir=str(Path(out_dir).resolve()))
     return result
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import HORIZON_S, N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid
 from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S, VehicleProfile, from_dict
-from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries
+from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries, check_finite
 from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
 from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2_grpc as v2grpc
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
@@ -88,6 +88,7 @@ def predict_request(
     request_id: str = "",
 ) -> mppb.PredictRequest:
     q = as_queries(queries)
+    check_finite(origin=origin)
     request = mppb.PredictRequest(
         model=model or "", version=version or 0, queries=q.tobytes(), n=q.shape[0] if q.ndim else 0,
         origin=_pose(origin), request_id=request_id,
@@ -110,6 +111,7 @@ def grid_request(
     request_id: str = "",
     feasible_only: bool = False,
 ) -> mppb.GridRequest:
+    check_finite(v0=v0, delta0=delta0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
     return mppb.GridRequest(
         model=model or "", version=version or 0, v0=v0, delta0=delta0, xf=_range(xf), yf=_range(yf),
         thetaf=_range(thetaf), include_out_of_domain=not in_domain_only, origin=_pose(origin), request_id=request_id,
@@ -137,7 +139,7 @@ def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Traje
             "kinematic_violation": int(response.dropped_kinematic),
         }
     return Trajectories(response.model, int(response.version), trajectories, in_domain, queries, p_feasible,
-                        violation, feasibility, dropped)  # fmt: skip
+                        violation, feasibility, dropped, response.empty_reason or None)  # fmt: skip
 
 
 def _error(exc: grpc.RpcError) -> ServiceError:
@@ -169,15 +171,14 @@ def in_pieces(
 
 def grid_in_pieces(request: mppb.GridRequest, send: Callable[[mppb.GridRequest], Trajectories]) -> Trajectories:
     """``send(request)``; refused for the server's answer cap, the same grid as one request per xf value (each
-    pinned to the version that answered the first), answers joined in order. Pieces whose points all lie outside
-    the domain are skipped (the server refuses an empty grid); the whole grid had points, or it was not refused."""
+    pinned to the version that answered the first), answers joined in order (a piece whose points all lie outside
+    the domain answers none)."""
     try:
         return send(request)
     except ServiceError as exc:
         pieces = _grid_pieces(request) if _over_answer_cap(exc) else []
         if not 2 <= len(pieces) <= _MAX_GRID_PIECES:
             raise
-        refusal = exc
     answers: list[Trajectories] = []
     version = request.version
     for piece in pieces:
@@ -185,15 +186,11 @@ def grid_in_pieces(request: mppb.GridRequest, send: Callable[[mppb.GridRequest],
         try:
             answers.append(send(piece))
         except ServiceError as exc:
-            if exc.status == "INVALID_ARGUMENT" and "has no point in the model's domain" in exc.message:
-                continue
             raise ServiceError(
                 exc.status, f"{exc.message} (in the request of xf = {piece.xf.min}: over the server's gRPC answer cap, "
                 f"the grid went as one request per xf value)",
             ) from None  # fmt: skip
         version = answers[-1].version
-    if not answers:
-        raise refusal
     return _joined(answers, grid=True)
 
 
@@ -237,10 +234,13 @@ def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
     if grid:
         dropped = {reason: sum((a.dropped or {}).get(reason, 0) for a in answers)
                    for reason in ("p_feasible", "kinematic_violation")}  # fmt: skip
+    empty_reason = None
+    if grid and not len(trajectories):  # every piece empty: the first one's reason (feasible_only dropped them all)
+        empty_reason = next((a.empty_reason for a in answers if a.empty_reason), None)
     return Trajectories(first.model, first.version, trajectories, in_domain,
                         cat([a.queries for a in answers]) if grid else None,
                         cat([a.p_feasible for a in answers]), cat([a.kinematic_violation for a in answers]),
-                        first.feasibility, dropped)  # fmt: skip
+                        first.feasibility, dropped, empty_reason)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------
