@@ -1,0 +1,51 @@
+"""``mp-rbfn drive --model``: the planner and the CommonRoad ego follow the called model's vehicle profile.
+
+The model here is the shipped paper model's graph under a manifest that says ``ford-escort``: what is checked is
+the plumbing (the profile from the service's metadata, the Ford's limits in the planner, a Ford Escort as the KS
+ego, a KS1 solution that CommonRoad's checker accepts), not that model's accuracy for the Ford.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from mp_rbfn.kernel.contract import REPO_MODELS_DIR
+from mp_rbfn.kernel.vehicle import built_in
+from mp_rbfn.planner.commonroad.bridge import CommonRoadWorker
+from mp_rbfn.planner.commonroad.drive import drive
+from mp_rbfn.service.launch import ServerProcess, start_server
+
+from .test_commonroad_drive import OVERTAKE, assert_solved, pytestmark  # noqa: F401  (the same skips)
+
+FORD = built_in("ford-escort")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    root = tmp_path_factory.mktemp("ford-registry")
+    shutil.copytree(REPO_MODELS_DIR / "mp-rbfn" / "3", root / "mp-rbfn" / "1")
+    ford = root / "mp-rbfn-ford-escort" / "1"
+    shutil.copytree(REPO_MODELS_DIR / "mp-rbfn" / "3", ford)
+    manifest = json.loads((ford / "manifest.json").read_text())
+    manifest["vehicle"] = FORD.as_dict()  # the sha256 is the graph's: a manifest edit keeps the version valid
+    (ford / "manifest.json").write_text(json.dumps(manifest))
+    srv = start_server(root)
+    yield srv
+    assert srv.stop() == 0
+
+
+def test_a_ford_model_drives_a_ford_escort(server: ServerProcess, tmp_path: Path) -> None:
+    with CommonRoadWorker() as worker:
+        result = drive(OVERTAKE, "grpc", server.grpc_target, tmp_path, worker, model="mp-rbfn-ford-escort")
+    assert result.model == "mp-rbfn-ford-escort"
+    assert result.problem.scenario.vehicle == FORD  # the planner's limits, from the service's metadata
+    ks = result.problem.vehicle  # the CommonRoad ego: vehicle type 1
+    assert (ks.length_m, ks.width_m, round(ks.wheelbase_m, 5)) == (4.298, 1.674, 2.39268)
+    assert abs(result.ks[:, 2]).max() <= FORD.delta_max_rad + 1e-6  # never steered beyond the Ford's limit
+    assert "KS1" in Path(result.check["solution_path"]).name
+    assert_solved(result)
