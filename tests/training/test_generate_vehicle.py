@@ -20,7 +20,7 @@ FORD = built_in("ford-escort")
 # One continuous task near 8 m/s, final yaw within +-0.2 rad: a few hundred MPs in seconds.
 SLICE = {"v0_range": (7.9, 8.3), "thetaf_range": (-0.2, 0.2), "fraction": 0.05}
 # The settings keys of every dataset generated before profiles (their identity must not change).
-LEGACY_KEYS = {f.name for f in fields(GeneratorSettings)} - {"vehicle"}
+LEGACY_KEYS = {f.name for f in fields(GeneratorSettings)} - {"vehicle", "variant", "accel_count"}
 
 
 def test_a_ford_dataset_is_generated_within_the_fords_limits(tmp_path: Path) -> None:
