@@ -8,10 +8,10 @@ Hard checks (a failing candidate is rejected):
   theta' = v tan(delta) / wheelbase gives (``heading_residual``). A safety net against model extrapolation:
   OCP solutions keep all of these; the default model breaks them mostly where it was not trained (at speeds
   above ~11 m/s the paper's grid holds only delta0 = 0, so every query with delta0 != 0 there extrapolates);
-- collision: no disc of the ego's footprint overlaps a disc of another vehicle's footprint at any sample,
-  the others predicted at constant velocity;
 - road: every corner of the footprint stays within the scenario's drivable band at every sample (or, if
-  the ego is already over an edge, gets no further over it).
+  the ego is already over an edge, gets no further over it);
+- collision: no disc of the ego's footprint overlaps a disc of another vehicle's footprint at any sample,
+  the others predicted at constant velocity.
 
 Costs (each a weight of ``CostWeights`` times a term; the planner picks the smallest sum):
 
@@ -29,19 +29,21 @@ footprint-on-road projection runs on the survivors only.
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from mp_rbfn.kernel.contract import DT_S, TIME_GRID, VEHICLE, lateral_acceleration
-from mp_rbfn.planner.geometry import disc_clearance, wrap_angle
+from mp_rbfn.planner.geometry import Footprint, footprint_clearance, wrap_angle
 from mp_rbfn.planner.scenarios import A_LAT_LIMIT_M_S2, DELTA_LIMIT_RAD, Scenario
 
 X, Y, V, DELTA, THETA = range(5)  # STATE_ORDER
-REJECTIONS = ("kinematics", "collision", "road")
+REJECTIONS = ("kinematics", "collision", "road")  # indices of rejected_by (checked: kinematics, road, collision)
 # The heading may depart from theta' = v tan(delta) / L by this much per 0.1 s (kinematics_ok).
 RESIDUAL_LIMIT_RAD = 0.01
 FALLBACK_PENALTY = 100.0  # cost per unit of kinematic excess when nothing is feasible
+Obstacles = list[tuple[np.ndarray, Footprint]]  # per other vehicle: its poses [31, 3] and its footprint
 TERMS = ("velocity", "lateral", "lateral_end", "heading", "proximity", "lateral_acceleration")
 
 
@@ -71,13 +73,15 @@ class Evaluation:
     first hard check it failed (``rejected_by``: -1 none, else an index into REJECTIONS), the smallest disc
     clearance to the other vehicles (inf: none or not computed) and ``relaxed``: for the candidates that fail
     only the kinematic check, their cost plus FALLBACK_PENALTY times their ``kinematic_excess`` (computed
-    only when no candidate passes everything; else inf)."""
+    only when no candidate passes everything; else inf). ``collision_s``: the time spent checking collisions [s]
+    (the rest of ``evaluate`` is the other checks and the costs)."""
 
     total: np.ndarray
     terms: dict[str, np.ndarray]
     rejected_by: np.ndarray
     clearance: np.ndarray
     relaxed: np.ndarray
+    collision_s: float = 0.0
 
     @property
     def feasible(self) -> np.ndarray:
@@ -120,13 +124,24 @@ def kinematic_excess(traj: np.ndarray, residual_limit_rad: float = RESIDUAL_LIMI
     return out
 
 
-def obstacle_discs(scenario: Scenario, t0: float) -> list[tuple[np.ndarray, float]]:
-    """Per other vehicle: its disc centres [31, n_discs, 2] over the horizon from ``t0`` and their radius."""
-    out = []
-    for ob in scenario.obstacles:
-        pose = ob.predict(t0 + TIME_GRID)
-        out.append((ob.footprint.discs(pose[:, 0], pose[:, 1], pose[:, 2]), ob.footprint.disc_radius))
-    return out
+def _gaps(
+    traj: np.ndarray, ego: Footprint, obstacles: list[tuple[np.ndarray, Footprint]], ev: Evaluation
+) -> np.ndarray:
+    """[n, 31] the disc clearance [m] of candidates ``traj`` [n, 31, 5] to the nearest other vehicle at each sample
+    (``footprint_clearance``); its time counts in ``ev.collision_s``."""
+    started = time.perf_counter()
+    tr = traj.astype(np.float64)
+    x, y, theta = tr[..., X], tr[..., Y], tr[..., THETA]
+    gaps = footprint_clearance(ego, x, y, theta, obstacles[0][1], obstacles[0][0])
+    for pose, footprint in obstacles[1:]:
+        np.minimum(gaps, footprint_clearance(ego, x, y, theta, footprint, pose), out=gaps)
+    ev.collision_s += time.perf_counter() - started
+    return gaps
+
+
+def obstacle_poses(scenario: Scenario, t0: float) -> Obstacles:
+    """Per other vehicle: its poses [31, 3] (x, y, theta) over the horizon from ``t0`` and its footprint."""
+    return [(ob.predict(t0 + TIME_GRID), ob.footprint) for ob in scenario.obstacles]
 
 
 def evaluate(
@@ -144,7 +159,9 @@ def evaluate(
     )  # fmt: skip
     kinematic = kinematics_ok(traj, residual_limit_rad)
     ev.rejected_by[~kinematic] = 0
-    obstacles = obstacle_discs(scenario, t0)
+    started = time.perf_counter()
+    obstacles = obstacle_poses(scenario, t0)  # the others' predicted poses: part of the collision check
+    ev.collision_s += time.perf_counter() - started
     alive, cost = _check_and_score(traj, np.nonzero(kinematic)[0], scenario, weights, obstacles, ev)
     ev.total[alive] = cost
     if alive.size == 0:  # nothing passes: score the kinematic violators too, for the planner's fallback
@@ -154,6 +171,11 @@ def evaluate(
         alive, cost = _check_and_score(traj, rejected, scenario, weights, obstacles, scratch)
         ev.relaxed[alive] = cost + FALLBACK_PENALTY * kinematic_excess(traj[alive], residual_limit_rad)
         ev.clearance[rejected] = scratch.clearance[rejected]
+        ev.collision_s += scratch.collision_s
+        unknown = np.nonzero(np.isinf(ev.clearance))[0]
+        if obstacles and unknown.size and not np.isfinite(ev.relaxed).any():
+            # the planner's last resort (the largest clearance) needs every candidate's, the road's rejects too
+            ev.clearance[unknown] = _gaps(traj[unknown], scenario.ego_footprint, obstacles, ev).min(axis=1)
     return ev
 
 
@@ -162,30 +184,23 @@ def _check_and_score(
     alive: np.ndarray,
     scenario: Scenario,
     weights: CostWeights,
-    obstacles: list[tuple[np.ndarray, float]],
+    obstacles: Obstacles,
     ev: Evaluation,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Collision and road checks, then the costs, of candidates ``alive``; fills ``ev`` (rejections, clearance,
-    terms) and returns the survivors and their total cost."""
+    """Road and collision checks, then the costs, of candidates ``alive``; fills ``ev`` (rejections, clearance,
+    terms) and returns the survivors and their total cost.
+
+    The road first: it rejects most candidates (~80-90 % of a CommonRoad drive's fan), and its first test costs one
+    projection a candidate, so the collision check (every sample against every other vehicle) runs only on the
+    candidates that stay on the road: ~4x less of it than in the other order, the same candidates kept."""
     ego = scenario.ego_footprint
     lo, hi = scenario.road
-    proximity = np.zeros(alive.size)
-    if obstacles and alive.size:
-        tr = traj[alive].astype(np.float64)
-        mine = ego.discs(tr[..., X], tr[..., Y], tr[..., THETA])  # [n, 31, D, 2]
-        gaps = np.min([disc_clearance(mine, centres[None], ego.disc_radius, r) for centres, r in obstacles], axis=0)
-        hit = (gaps <= 0).any(axis=1)
-        ev.clearance[alive] = gaps.min(axis=1)
-        ev.rejected_by[alive[hit]] = 1
-        proximity = np.exp(-np.maximum(gaps, 0.0) / weights.proximity_scale_m).mean(axis=1)[~hit]
-        alive = alive[~hit]
-
     # road, cheap first: the rear axle at the last sample must lie in the band ...
     if alive.size:
         end = scenario.reference.project(traj[alive, -1, :2])
         inside = (end.d >= lo) & (end.d <= hi)
         ev.rejected_by[alive[~inside]] = 2
-        alive, proximity = alive[inside], proximity[inside]
+        alive = alive[inside]
     # ... then the rear axle at every sample: the footprint contains the axle, so where the axle is further off
     # the band than the footprint may be at t = 0, a corner is too (exact for a straight band; for a curve of
     # radius much larger than the footprint up to a negligible second-order term) ...
@@ -198,11 +213,11 @@ def _check_and_score(
         coarse = scenario.reference.project(tr[:, ::3, :2]).d  # [n, 11]
         inside = (np.maximum(lo - coarse, coarse - hi) <= allowed).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
-        alive, proximity, tr, allowed = alive[inside], proximity[inside], tr[inside], allowed[inside]
+        alive, tr, allowed = alive[inside], tr[inside], allowed[inside]
         axle = scenario.reference.project(tr[..., :2])  # [n, 31], reused by the costs
         inside = (np.maximum(lo - axle.d, axle.d - hi) <= allowed).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
-        alive, proximity, axle = alive[inside], proximity[inside], axle.take(inside)
+        alive, axle = alive[inside], axle.take(inside)
     # ... then every footprint corner at every sample (exact projection onto the reference)
     if alive.size:
         tr = traj[alive].astype(np.float64)
@@ -210,8 +225,18 @@ def _check_and_score(
         excess = np.maximum(lo - cd, cd - hi).max(axis=2)  # how far off the band [n, 31]
         inside = (excess <= np.maximum(excess[:, :1], 0.0) + 1e-6).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
-        alive, proximity = alive[inside], proximity[inside]
+        alive = alive[inside]
         axle = axle.take(inside) if axle is not None else None
+    # collisions of the candidates on the road
+    proximity = np.zeros(alive.size)
+    if obstacles and alive.size:
+        gaps = _gaps(traj[alive], ego, obstacles, ev)  # [n, 31]
+        clear = np.asarray(~(gaps <= 0).any(axis=1))
+        ev.clearance[alive] = gaps.min(axis=1)
+        ev.rejected_by[alive[~clear]] = 1
+        proximity = np.exp(-np.maximum(gaps, 0.0) / weights.proximity_scale_m).mean(axis=1)[clear]
+        alive = alive[clear]
+        axle = axle.take(clear) if axle is not None else None
     if alive.size == 0 or axle is None:
         return alive, np.zeros(0)
 
