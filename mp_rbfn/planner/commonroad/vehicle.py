@@ -14,6 +14,8 @@ State ``[x, y, delta, v, theta]`` of the rear axle (m, m, rad, m/s, rad), as in 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mp_rbfn.planner.commonroad.problem import VehicleParameters
@@ -26,36 +28,49 @@ STEERING_WEIGHT = 1.0  # [m^2 / rad^2]: a steering angle departing from the plan
 HEADING_WEIGHT_M = 2.0  # heading error [rad] counts like a lateral error [m] of this many metres per rad
 
 
-def _constrained(x: np.ndarray, u: np.ndarray, p: VehicleParameters) -> tuple[float, float]:
+def _constrained(delta: float, v: float, rate: float, acc: float, p: VehicleParameters) -> tuple[float, float]:
     """CommonRoad's steering and acceleration constraints (vehiclemodels' KS model applies them inside)."""
-    delta, v = float(x[2]), float(x[3])
-    rate = float(np.clip(u[0], -p.steering_rate_max_rad_s, p.steering_rate_max_rad_s))
+    rate = min(max(rate, -p.steering_rate_max_rad_s), p.steering_rate_max_rad_s)
     if (delta <= -p.steering_max_rad and rate <= 0) or (delta >= p.steering_max_rad and rate >= 0):
         rate = 0.0
     upper = p.a_max_m_s2 * p.v_switch_m_s / v if v > p.v_switch_m_s else p.a_max_m_s2
-    acc = float(np.clip(u[1], -p.a_max_m_s2, upper))
+    acc = min(max(acc, -p.a_max_m_s2), upper)
     if v >= p.v_max_m_s and acc >= 0:
         acc = 0.0
     return rate, acc
 
 
-def _derivative(x: np.ndarray, u: np.ndarray, p: VehicleParameters) -> np.ndarray:
-    rate, acc = _constrained(x, u, p)
-    delta, v, theta = x[2], x[3], x[4]
-    return np.array([v * np.cos(theta), v * np.sin(theta), rate, acc, v / p.wheelbase_m * np.tan(delta)])
+State = tuple[float, float, float, float, float]
+
+
+def _derivative(x: State, u: tuple[float, float], p: VehicleParameters) -> State:
+    rate, acc = _constrained(x[2], x[3], u[0], u[1], p)
+    v, theta = x[3], x[4]
+    return v * math.cos(theta), v * math.sin(theta), rate, acc, v / p.wheelbase_m * math.tan(x[2])
 
 
 def simulate(x: np.ndarray, u: np.ndarray, dt: float, p: VehicleParameters) -> np.ndarray:
-    """The KS state after ``dt`` [s] from ``x`` under constant input ``u`` = (steering rate, acceleration)."""
+    """The KS state after ``dt`` [s] from ``x`` under constant input ``u`` = (steering rate, acceleration).
+
+    RK4 in ``SUBSTEPS`` steps on Python floats: a step's 80 derivatives took ~1 ms so against ~5 ms on numpy
+    5-vectors (numpy's cost per call dominates arrays this small), with the same values bit for bit."""
     h = dt / SUBSTEPS
-    x = np.asarray(x, dtype=np.float64).copy()
+    s: State = tuple(float(v) for v in x)  # type: ignore[assignment]
+    inputs = (float(u[0]), float(u[1]))
     for _ in range(SUBSTEPS):
-        k1 = _derivative(x, u, p)
-        k2 = _derivative(x + 0.5 * h * k1, u, p)
-        k3 = _derivative(x + 0.5 * h * k2, u, p)
-        k4 = _derivative(x + h * k3, u, p)
-        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
+        k1 = _derivative(s, inputs, p)
+        k2 = _derivative(_axpy(s, 0.5 * h, k1), inputs, p)
+        k3 = _derivative(_axpy(s, 0.5 * h, k2), inputs, p)
+        k4 = _derivative(_axpy(s, h, k3), inputs, p)
+        s = tuple(
+            a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4, strict=True)
+        )  # type: ignore[assignment]
+    return np.array(s)
+
+
+def _axpy(x: State, a: float, k: State) -> State:
+    """x + a k, element by element."""
+    return tuple(xi + a * ki for xi, ki in zip(x, k, strict=True))  # type: ignore[return-value]
 
 
 def tracking_input(x: np.ndarray, target_delta: float, target_v: float, dt: float, p: VehicleParameters) -> np.ndarray:
