@@ -21,6 +21,7 @@ answer holds the same points in the same order) and joined the same way.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import queue
 from collections.abc import Callable, Iterator
@@ -232,10 +233,12 @@ def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
     if grid:
         dropped = {reason: sum((a.dropped or {}).get(reason, 0) for a in answers)
                    for reason in ("p_feasible", "kinematic_violation")}  # fmt: skip
+    spent = [a.server_s for a in answers]
+    server_s = None if any(t is None for t in spent) else sum(t for t in spent if t is not None)
     return Trajectories(first.model, first.version, trajectories, in_domain,
                         cat([a.queries for a in answers]) if grid else None,
                         cat([a.p_feasible for a in answers]), cat([a.kinematic_violation for a in answers]),
-                        first.feasibility, dropped)  # fmt: skip
+                        first.feasibility, dropped, server_s)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------
@@ -426,7 +429,8 @@ class PredictStream:
         if response.WhichOneof("kind") == "error":
             code = _CODE_NAMES.get(response.error.code, str(response.error.code))
             raise ServiceError(code, response.error.message)
-        return trajectories_of(response.result, with_queries)
+        answer = trajectories_of(response.result, with_queries)
+        return dataclasses.replace(answer, server_s=response.server_time_s) if response.server_time_s else answer
 
     def close(self) -> None:
         """Half-close the request stream and wait for the server to end the call."""

@@ -38,7 +38,8 @@ class Trajectories:
     solution; NaN when no classifier serves the model) and ``kinematic_violation`` float32 [N] (largest
     normalised constraint violation of the trajectory; 0: none). ``feasibility``: (classifier name, version,
     threshold) or None; p_feasible >= threshold counts as feasible. Grid answers add ``queries`` [N, 5] and
-    ``dropped`` (feasible_only: grid points left out, by reason)."""
+    ``dropped`` (feasible_only: grid points left out, by reason). ``server_s``: the server's own time for the
+    answer [s] where it says (REST ``Server-Timing``, gRPC stream ``server_time_s``), else None."""
 
     model: str
     version: int
@@ -49,6 +50,7 @@ class Trajectories:
     kinematic_violation: np.ndarray | None = None
     feasibility: tuple[str, int, float] | None = None
     dropped: dict[str, int] | None = None
+    server_s: float | None = None
 
     @property
     def feasible(self) -> np.ndarray:
@@ -261,4 +263,21 @@ def _decode_raw(response: Any, with_queries: bool) -> Trajectories:
         arrays["trajectories"].reshape(n, N_NODES, len(STATE_ORDER)), arrays["in_domain"].astype(bool),
         arrays["queries"].reshape(n, 5) if "queries" in arrays else None, arrays.get("p_feasible"),
         arrays.get("kinematic_violation"), parse_feasibility(response.headers.get("X-Feasibility")), dropped,
+        server_timing_s(response.headers.get("Server-Timing")),
     )  # fmt: skip
+
+
+def server_timing_s(header: str | None) -> float | None:
+    """The ``app`` duration of a ``Server-Timing`` header (``app;dur=1.234``, milliseconds) in seconds, else None."""
+    for metric in (header or "").split(","):
+        name, *params = (part.strip() for part in metric.split(";"))
+        if name != "app":
+            continue
+        for param in params:
+            key, _, value = param.partition("=")
+            if key == "dur":
+                try:
+                    return float(value) / 1e3
+                except ValueError:
+                    return None
+    return None

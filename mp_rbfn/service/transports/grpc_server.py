@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 import weakref
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
@@ -363,7 +364,9 @@ class MotionPrimitivesServicer:
         )  # fmt: skip
 
     async def stream_answer(self, data: bytes) -> mppb.StreamResponse | bytes:
-        """The serialized ``StreamResponse`` of an answer, or one with the error of a failed request."""
+        """The serialized ``StreamResponse`` of an answer (with the server's own time for it, ``server_time_s``), or
+        one with the error of a failed request."""
+        started = time.perf_counter()
         request_id = ""
         try:
             request = parse(mppb.StreamRequest, data)
@@ -371,11 +374,11 @@ class MotionPrimitivesServicer:
             if kind == "predict":
                 request_id = request.predict.request_id
                 result = await self._predict(request.predict)
-                return await _encoded(self.core, result, request.predict.request_id, False, stream_id=request_id)
+                return await _encoded(self.core, result, request_id, False, stream_id=request_id, started=started)
             if kind == "grid":
                 request_id = request.grid.request_id
                 result = await self._predict_grid(request.grid)
-                return await _encoded(self.core, result, request.grid.request_id, True, stream_id=request_id)
+                return await _encoded(self.core, result, request_id, True, stream_id=request_id, started=started)
             raise MalformedRequestError("a StreamRequest must set one of predict or grid")
         except Exception as exc:
             code, message = status_of(exc)
@@ -415,16 +418,24 @@ def _range(request: mppb.GridRequest, field: str) -> Range | None:
 
 
 async def _encoded(
-    core: InferenceCore, result: Prediction, request_id: str, with_queries: bool, stream_id: str | None = None
+    core: InferenceCore,
+    result: Prediction,
+    request_id: str,
+    with_queries: bool,
+    stream_id: str | None = None,
+    started: float | None = None,
 ) -> bytes:
     """``encode_prediction``, on a codec thread for large answers (the copy of the arrays into the message)."""
     if len(result.trajectories) < OFF_LOOP_ROWS:
-        return encode_prediction(result, request_id, with_queries, stream_id)
-    return await core.off_loop(encode_prediction, result, request_id, with_queries, stream_id)
+        return encode_prediction(result, request_id, with_queries, stream_id, started)
+    return await core.off_loop(encode_prediction, result, request_id, with_queries, stream_id, started)
 
 
-def encode_prediction(result: Prediction, request_id: str, with_queries: bool, stream_id: str | None = None) -> bytes:
-    """The serialized ``PredictResponse`` of ``result`` (with ``stream_id``: the ``StreamResponse`` holding it).
+def encode_prediction(
+    result: Prediction, request_id: str, with_queries: bool, stream_id: str | None = None, started: float | None = None
+) -> bytes:
+    """The serialized ``PredictResponse`` of ``result`` (with ``stream_id``: the ``StreamResponse`` holding it, its
+    ``server_time_s`` the time since ``started``, a ``time.perf_counter()`` value, when given).
 
     Written directly in the protobuf wire format: the scalar fields serialized by the message class, each array's
     little-endian bytes appended as its length-delimited field (fields may come in any order), all joined once,
@@ -452,7 +463,8 @@ def encode_prediction(result: Prediction, request_id: str, with_queries: bool, s
     if stream_id is None:
         return b"".join(parts)
     size = sum(len(p) if isinstance(p, bytes) else p.nbytes for p in parts)
-    tail = mppb.StreamResponse(request_id=stream_id).SerializeToString()
+    spent = time.perf_counter() - started if started is not None else 0.0
+    tail = mppb.StreamResponse(request_id=stream_id, server_time_s=spent).SerializeToString()
     return b"".join([_key(_STREAM_RESULT_FIELD, size), *parts, tail])
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import logging
+import time
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -247,6 +248,14 @@ async def respond(core: InferenceCore, result: Prediction, media: str, with_quer
     return StreamingResponse(large.stream_json(head, arrays, tail), media_type=JSON, headers=headers)
 
 
+def timed(response: Response, started: float) -> Response:
+    """``response`` with a ``Server-Timing: app;dur=<ms>`` header (W3C Server Timing): the route's own time since
+    ``started`` (a ``time.perf_counter()`` value), body read and parsed, answer computed and encoded (a streamed
+    answer: until its first piece), so that a client can tell the server's time from its round trip."""
+    response.headers["Server-Timing"] = f"app;dur={(time.perf_counter() - started) * 1e3:.3f}"
+    return response
+
+
 async def read_json_body(request: Request, max_queries: int) -> bytes:
     """The body, its queries estimated as it arrives (``large.count_queries``): an oversize batch is a 413 before
     anything parses it. The whole body is read first, so the client gets the answer rather than a reset."""
@@ -373,6 +382,7 @@ def create_app(core: InferenceCore) -> FastAPI:
         responses=prediction_responses(TrajectoriesResponse),
     )
     async def trajectories(request: Request) -> Response:
+        started = time.perf_counter()
         media = negotiate(request.headers.get("accept"))
         content_type = (request.headers.get("content-type") or JSON).split(";")[0].strip().lower()
         limit = core.settings.max_queries
@@ -402,7 +412,7 @@ def create_app(core: InferenceCore) -> FastAPI:
         result = await core.predict(
             queries, model=model, version=version, origin=origin, strict=strict, transport="rest"
         )
-        return await respond(core, result, media, with_queries=False)
+        return timed(await respond(core, result, media, with_queries=False), started)
 
     @app.post(
         "/v1/trajectories/grid",
@@ -414,13 +424,14 @@ def create_app(core: InferenceCore) -> FastAPI:
         responses=prediction_responses(GridResponse),
     )
     async def grid(request: Request) -> Response:
+        started = time.perf_counter()
         media = negotiate(request.headers.get("accept"))
         req = parse_body(GridBody, await request.body())
         result = await core.predict_grid(
             req.spec(), model=req.model, version=req.version, origin=req.origin.pose() if req.origin else None,
             feasible_only=req.feasible_only, transport="rest",
         )  # fmt: skip
-        return await respond(core, result, media, with_queries=True)
+        return timed(await respond(core, result, media, with_queries=True), started)
 
     @app.get("/v1/models", summary="Served models, their versions and defaults", response_model=ModelsResponse)
     async def models() -> dict[str, Any]:
