@@ -8,6 +8,7 @@ per-step latencies split into service time and scoring time, and the summary fig
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,6 +20,7 @@ from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights
 from mp_rbfn.planner.geometry import rectangle_distance
 from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
 from mp_rbfn.planner.scenarios import SCENARIOS, Scenario
+from mp_rbfn.planner.timing import StepTimes, phase_lines
 
 FAN_SAMPLE = 48  # candidates kept per step for the figures
 STEP_BUDGET_MS = 100.0  # the replanning period: a whole planning step (request + scoring) must fit in it
@@ -44,6 +46,7 @@ class DemoResult:
     clamped_steps: int
     kept_steps: int  # steps that went on with the plan being executed (no new candidate was better enough)
     dropped: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [K] candidates the server dropped
+    step_times: StepTimes = field(default_factory=StepTimes)  # where each step's time went (planner.timing)
     model: str = ""
     version: int = 0
     summary: dict[str, Any] = field(default_factory=dict)
@@ -67,6 +70,7 @@ class DemoResult:
             + f"; {s['dropped_median']:.0f} candidates a step (median) dropped by the server (feasible_only), "
             f"{s['wire_kb_median']:.0f} kB a step on the wire",
             f"steps without a feasible new candidate: {self.fallback_steps} of {s['steps']}",
+            *phase_lines(s["phases_ms"]),
         ]
         if self.fallback_steps or self.clamped_steps:
             lines.append(
@@ -118,12 +122,14 @@ def run(
     rejections = dict.fromkeys(REJECTIONS, 0)
     fallback = fallback_kept = clamped = kept = 0
     model, served = "", 0
+    step_times = StepTimes()
     with open_source(client_kind, target) as source:
         planner = Planner(
             sc, source, weights, commit_margin=commit_margin, commit_steps=commit_steps,
             residual_limit_rad=residual_limit_rad, feasible_only=feasible_only, version=version,
         )  # fmt: skip
         for k in range(steps):
+            started = time.perf_counter()
             step, state, was_clamped = planner.step(state, k * STEP_S)
             ego.append(state.as_array())
             chosen.append(step.executed)
@@ -147,6 +153,8 @@ def run(
             kept += step.kept
             clamped += was_clamped
             model, served = step.candidates.model, step.candidates.version
+            step_times.add(step.service_s, step.server_s, step.scoring_s, step.collision_s, 0.0,
+                           time.perf_counter() - started)  # fmt: skip
             if progress is not None:
                 progress(k + 1, steps)
     times = STEP_S * np.arange(steps + 1)
@@ -159,6 +167,7 @@ def run(
         n_feasible=np.array(n_feas), rejections=rejections, service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, fallback_kept_steps=fallback_kept,
         clamped_steps=clamped, kept_steps=kept, dropped=np.array(dropped), model=model, version=served,
+        step_times=step_times,
     )  # fmt: skip
     result.summary = summarise(result)
     return result
@@ -223,6 +232,7 @@ def summarise(result: DemoResult) -> dict[str, Any]:
         "total_ms_p99": ms(total, 99),
         "step_budget_ms": STEP_BUDGET_MS,
         "within_budget": bool(ms(total, 99) <= STEP_BUDGET_MS),
+        "phases_ms": result.step_times.summary_ms(),  # planner.timing: where the steps' time went
         "dropped_median": float(np.median(result.dropped)) if len(result.dropped) else 0.0,
         # queries, trajectories, in_domain, p_feasible and kinematic_violation of every candidate that travelled
         "wire_kb_median": float(np.median(result.n_candidates)) * (20 + 620 + 1 + 4 + 4) / 1e3,

@@ -28,6 +28,9 @@ from mp_rbfn.service.clients.rest_client import Trajectories
 
 Triple = tuple[float, float, float]
 STEP_S = DT_S  # the replanning period equals the model's sample spacing: execute one sample per step
+# Planner.road_ranges keeps the grid points whose end point lies within this of the road band [m]: float32 rounding
+# of the served trajectories in the global frame (~1e-5 m), with room to spare.
+END_MARGIN_M = 0.05
 
 
 class CandidateSource(Protocol):
@@ -62,6 +65,8 @@ class PlanStep:
     executed: np.ndarray  # [31, 5] the trajectory whose sample at t = 0.1 s is the next state
     service_s: float  # the request's round trip (client side, decoding included)
     scoring_s: float  # checks, costs and the choice
+    server_s: float = float("nan")  # of service_s, the server's own time (as its answer says; NaN: not said)
+    collision_s: float = 0.0  # of scoring_s, the collision checks
 
 
 def domain_steering_limit(v: float) -> float:
@@ -106,7 +111,10 @@ class Planner:
     (``commit_margin=None``: always execute the best new candidate). ``feasible_only`` (default): the server
     drops the candidates its feasibility classifier rejects and those whose trajectory breaks the OCP's
     constraints, so only the rest travel and get scored; when it returns none, the plan being executed goes
-    on (or, with none, the grid is asked for again without the filter).
+    on (or, with none, the grid is asked for again without the filter). ``trim_to_road`` (default): ask only for
+    the block of the grid whose end points can lie on the road (``road_ranges``); where that block gives nothing to
+    choose from (no candidate, or none passing the road and collision checks), the whole grid is asked for, so
+    every choice is the one the whole grid gives.
     """
 
     def __init__(
@@ -119,7 +127,9 @@ class Planner:
         residual_limit_rad: float = RESIDUAL_LIMIT_RAD,
         feasible_only: bool = True,
         version: int | None = None,
+        trim_to_road: bool = True,
     ) -> None:
+        self.trim_to_road = trim_to_road  # ask only for the lattice block whose end points can be on the road
         self.residual_limit_rad = residual_limit_rad
         self.feasible_only = feasible_only
         self.version = version  # pin a model version (None: the server's default)
@@ -156,8 +166,42 @@ class Planner:
             return xf, _shifted(r.yf, y_rel), _shifted(r.thetaf, theta_rel)
         return xf, _aligned(r.yf, y_rel), _aligned(r.thetaf, theta_rel)
 
-    def request(self, state: EgoState, feasible_only: bool | None = None) -> Trajectories:
+    def road_ranges(self, state: EgoState, xf: Triple, yf: Triple) -> tuple[Triple, Triple]:
+        """The (xf, yf) ranges cut to the lattice rows and columns holding an end point on the road.
+
+        A candidate whose end point lies off the scenario's band is rejected by the road check's first test
+        (``costs``: the rear axle at the last sample), and every served trajectory ends exactly at its query's
+        (xf, yf) (the models' boundary conditions; ``tests/planner/test_planner_speed.py``). So the end points of the
+        (xf, yf) lattice, put in the global frame of ``state`` and projected onto the reference, tell which
+        candidates that test would reject before they are asked for; the ranges keep the smallest block of the
+        lattice (the same points, same step) that holds every end point within ``END_MARGIN_M`` of the band. The
+        points left out are only candidates the planner would reject: the choice is the same, ~half the candidates
+        (and of the server's work) go. Ranges whose lattice has no such end point are kept as they are."""
+        xs, ys = _lattice(xf), _lattice(yf)
+        if not len(xs) or not len(ys):
+            return xf, yf
+        c, s = np.cos(state.theta), np.sin(state.theta)
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")  # [X, Y]
+        end = np.stack([state.x + c * gx - s * gy, state.y + s * gx + c * gy], axis=-1)
+        d = self.scenario.reference.project(end).d
+        lo, hi = self.scenario.road
+        on_road = (d >= lo - END_MARGIN_M) & (d <= hi + END_MARGIN_M)
+        if not on_road.any():
+            return xf, yf
+        rows, cols = np.nonzero(on_road.any(axis=1))[0], np.nonzero(on_road.any(axis=0))[0]
+        return _cut(xf, xs, rows[0], rows[-1]), _cut(yf, ys, cols[0], cols[-1])
+
+    def request(self, state: EgoState, feasible_only: bool | None = None, trim: bool | None = None) -> Trajectories:
+        """The candidates at ``state``: the grid of ``ranges``, cut by ``road_ranges`` when ``trim`` (default: the
+        planner's ``trim_to_road``)."""
         xf, yf, thetaf = self.ranges(state)
+        if self.trim_to_road if trim is None else trim:
+            xf, yf = self.road_ranges(state, xf, yf)
+        return self._ask(state, (xf, yf, thetaf), feasible_only)
+
+    def _ask(self, state: EgoState, ranges: tuple[Triple, Triple, Triple], feasible_only: bool | None = None
+             ) -> Trajectories:  # fmt: skip
+        xf, yf, thetaf = ranges
         return self.source.grid(
             v0=state.v, delta0=state.delta, xf=xf, yf=yf, thetaf=thetaf, in_domain_only=True,
             origin=(state.x, state.y, state.theta), version=self.version,
@@ -166,11 +210,27 @@ class Planner:
 
     def step(self, state: EgoState, t: float) -> tuple[PlanStep, EgoState, bool]:
         started = time.perf_counter()
-        candidates = self.request(state)
+        full = self.ranges(state)
+        cut = (*self.road_ranges(state, full[0], full[1]), full[2]) if self.trim_to_road else full
+        asked = time.perf_counter()
+        candidates = self._ask(state, cut)
+        server_s = _server_s(candidates)
+        if cut != full and len(candidates.trajectories) == 0:  # none on the road's block: the whole grid, as uncut
+            cut, candidates = full, self._ask(state, full)
+            server_s += _server_s(candidates)
         if len(candidates.trajectories) == 0 and self._plan is None:
-            candidates = self.request(state, feasible_only=False)  # nothing to go on with: take every candidate
+            candidates = self._ask(state, full, feasible_only=False)  # nothing to go on with: take every candidate
+            server_s += _server_s(candidates)
         received = time.perf_counter()
+        service_s = received - asked
         evaluation = evaluate(candidates.trajectories, self.scenario, t, self.weights, self.residual_limit_rad)
+        if cut != full and not evaluation.feasible.any() and not np.isfinite(evaluation.relaxed).any():
+            # the last resort (_least_bad: the largest clearance) looks at every candidate: the whole grid, as uncut
+            asked = time.perf_counter()
+            candidates = self._ask(state, full)
+            server_s += _server_s(candidates)
+            service_s += time.perf_counter() - asked
+            evaluation = evaluate(candidates.trajectories, self.scenario, t, self.weights, self.residual_limit_rad)
         fallback = not evaluation.feasible.any()
         kept = False
         if len(candidates.trajectories) == 0:
@@ -181,9 +241,11 @@ class Planner:
             chosen = _least_bad(evaluation) if fallback else int(np.argmin(evaluation.total))
             executed = np.asarray(candidates.trajectories[chosen], dtype=np.float64)
             best = float(evaluation.total[chosen])
+        collision_s = evaluation.collision_s
         if self.commit_margin is not None and self._plan is not None and self._age < self.commit_steps:
             current = remainder(self._plan, self._age)
             score = evaluate(current[None], self.scenario, t, self.weights, self.residual_limit_rad)
+            collision_s += score.collision_s
             if (score.feasible[0] or chosen < 0) and (fallback or float(score.total[0]) <= best + self.commit_margin):
                 kept, executed = True, current
         elif chosen < 0:
@@ -193,10 +255,30 @@ class Planner:
         else:
             self._plan, self._age = executed, 1
         done = time.perf_counter()
-        step = PlanStep(t, state, candidates, evaluation, chosen, fallback, kept, executed, received - started,
-                        done - received)  # fmt: skip
+        step = PlanStep(t, state, candidates, evaluation, chosen, fallback, kept, executed, service_s,
+                        done - started - service_s, server_s, collision_s)  # fmt: skip
         nxt, clamped = clamp_state(state_after_one_step(executed))
         return step, nxt, clamped
+
+
+def _server_s(answer: Trajectories) -> float:
+    """The server's own time for ``answer`` [s] (NaN where the transport does not say)."""
+    return float("nan") if answer.server_s is None else answer.server_s
+
+
+def _lattice(r: Triple) -> np.ndarray:
+    """The values of the range r = (min, max, step) as the server builds them (``service.core.geometry.Range``)."""
+    lo, hi, step = r
+    if step <= 0 or hi < lo:
+        return np.zeros(0)
+    return lo + step * np.arange(int(np.floor((hi - lo) / step + 1e-9)) + 1)
+
+
+def _cut(r: Triple, values: np.ndarray, first: int, last: int) -> Triple:
+    """The range r kept from its ``first`` to its ``last`` lattice value (the same step, so the same points)."""
+    if first == 0 and last == len(values) - 1:
+        return r
+    return (float(values[first]), float(values[last]), r[2])
 
 
 def _shifted(r: Triple, value: float) -> Triple:

@@ -14,6 +14,7 @@ goal test, and the written CommonRoad solution (KS, BMW 320i) with the solution 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -34,8 +35,9 @@ from mp_rbfn.planner.commonroad.vehicle import simulate, track
 from mp_rbfn.planner.costs import CostWeights
 from mp_rbfn.planner.demo import FAN_SAMPLE, _fan_sample, open_source
 from mp_rbfn.planner.geometry import rectangle_distance
-from mp_rbfn.planner.planner import Planner, clamp_state
+from mp_rbfn.planner.planner import Planner, PlanStep, clamp_state
 from mp_rbfn.planner.scenarios import EgoState
+from mp_rbfn.planner.timing import StepTimes, phase_lines
 
 # The heading check of the candidates (costs.heading_residual) per 0.1 s. The demo (0.01 rad) executes the plans'
 # samples themselves; here the ego is the KS model tracking the plan's steering angle and speed, so the driven
@@ -67,6 +69,7 @@ class DriveResult:
     retry_steps: int  # steps that asked a second time, from the steering angle nearest 0 (a fallback at the first)
     stopped: str  # why the drive ended: "goal reached", "time window over", "step limit"
     check: dict[str, Any] = field(default_factory=dict)  # the worker's check answer
+    step_times: StepTimes = field(default_factory=StepTimes)  # where each step's time went (planner.timing)
     min_distance_m: float | None = None
     model: str = ""
     version: int = 0
@@ -97,6 +100,7 @@ class DriveResult:
             "min_distance_m": self.min_distance_m,
             "steps": self.steps,
             "step_latency_ms": self.latency_ms(),
+            "step_phases_ms": self.step_times.summary_ms(),
         }
 
     @property
@@ -141,6 +145,7 @@ class DriveResult:
             f"min distance to the other vehicles (rectangle to rectangle): {dist}",
             f"step latency p50 / p99: {lat['p50']:.1f} / {lat['p99']:.1f} ms (service p50 {s['service_ms_p50']:.1f} "
             f"ms, scoring p50 {s['scoring_ms_p50']:.1f} ms; median {s['candidates_median']:.0f} candidates)",
+            *phase_lines(s["step_phases_ms"]),
             f"solution: {s['solution']}",
         ]
 
@@ -196,12 +201,14 @@ def drive(
     ks, plans, fans, fan_ok = [x], [], [], []
     n_cand, n_feas, service_s, scoring_s = [], [], [], []
     fallback, retries, braked, model, version = 0, 0, 0, "", 0
+    step_times = StepTimes()
     if _goal(worker, problem, x, 0):
         stopped = "goal reached"
         limit = 0
     with open_source(transport, target) as source:
         planner = Planner(base, source, weights, commit_margin=commit_margin, residual_limit_rad=residual_limit_rad)
         for k in range(limit):
+            started = time.perf_counter()
             t = k * dt
             state = EgoState(float(x[0]), float(x[1]), float(x[4]), float(x[3]), float(x[2]))
             s_now = float(base.reference.project(np.array([state.x, state.y])).s)
@@ -229,11 +236,9 @@ def drive(
                 retried = True
                 if again.fallback:
                     planner.restore(first)
-                    step.service_s += again.service_s
-                    step.scoring_s += again.scoring_s
+                    _add_times(step, again)
                 else:
-                    again.service_s += step.service_s
-                    again.scoring_s += step.scoring_s
+                    _add_times(again, step)
                     step = again
             retries += retried
             plan = step.executed
@@ -259,7 +264,12 @@ def drive(
             scoring_s.append(step.scoring_s)
             fallback += step.fallback
             model, version = step.candidates.model, step.candidates.version
-            if _goal(worker, problem, x, k + 1):
+            asked = time.perf_counter()
+            reached = _goal(worker, problem, x, k + 1)
+            done = time.perf_counter()
+            step_times.add(step.service_s, step.server_s, step.scoring_s, step.collision_s, done - asked,
+                           done - started)  # fmt: skip
+            if reached:
                 stopped = "goal reached"
                 break
     ks_arr = np.array(ks)
@@ -271,7 +281,7 @@ def drive(
         fan_feasible=np.array(fan_ok) if fan_ok else np.zeros((0, FAN_SAMPLE), dtype=bool),
         n_candidates=np.array(n_cand), n_feasible=np.array(n_feas), service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, retry_steps=retries, brake_steps=braked,
-        stopped=stopped, model=model, version=version,
+        stopped=stopped, model=model, version=version, step_times=step_times,
     )  # fmt: skip
     result.min_distance_m = min_distance(problem, ks_arr, times)
     result.check = worker.call("check", states=result.cg_states().tolist(), out_dir=str(Path(out_dir).resolve()))
@@ -302,6 +312,14 @@ def braking_plan(x: np.ndarray) -> np.ndarray:
     else:
         px, py = x[0] + s * np.cos(theta0), x[1] + s * np.sin(theta0)
     return np.stack([px, py, v, np.full_like(t, delta), theta], axis=1)
+
+
+def _add_times(step: PlanStep, other: PlanStep) -> None:
+    """Count ``other``'s request and scoring (a second request at the same step) in ``step``'s times."""
+    step.service_s += other.service_s
+    step.scoring_s += other.scoring_s
+    step.server_s += other.server_s
+    step.collision_s += other.collision_s
 
 
 def _goal(worker: CommonRoadWorker, problem: DriveProblem, x: np.ndarray, k: int) -> bool:
