@@ -43,6 +43,10 @@ EXPECTED: dict[str, list[str]] = {
     "bench_versions": ["| version | threads | queries | median [ms] | ratio to first |", "| mp-rbfn/1 | 2 | 500 |"],
     "bench_load": ["| rest-binary | 1 |", "| rest-binary | 128 |", "| grpc-unary | 32 |", "req/s at concurrency 128",
                    "| peak above idle (VmHWM) |", "| gRPC health p99, idle / during |"],
+    "bench_floor": ["| rest-json | 1 |", "| grpc-stream | 50 |", "server / floor p50", "floor's answers equal the "
+                    "server's byte for byte: yes", "Target: every route <= 1.25x its floor"],
+    "bench_step": ["| overtake (shipped) | this checkout |", "| demo junction | this checkout |", "p99 / 50 ms",
+                   "Where a step goes", "| checks_costs |", "Target: step p99 <= 50 ms"],
     "bench_generate": ["| feasible MPs |", "feasible MPs per second", "projected whole grid", "full-occupancy"],
 }  # fmt: skip
 
@@ -58,6 +62,16 @@ def run(script: str, *args: str) -> str:
     return proc.stdout
 
 
+def _commonroad() -> bool:
+    from mp_rbfn.planner.commonroad import bridge
+
+    try:
+        bridge.commonroad_python()
+    except bridge.CommonRoadError:
+        return False
+    return True
+
+
 def test_every_script_is_covered() -> None:
     assert {p.stem for p in BENCH.glob("bench_*.py")} == set(EXPECTED)
 
@@ -67,6 +81,8 @@ def test_every_script_is_covered() -> None:
 def test_quick(script: str) -> None:
     if script == "bench_ocp_jit" and shutil.which("gcc") is None:
         pytest.skip("no gcc: the OCP's JIT needs a C compiler")
+    if script == "bench_step" and not _commonroad():
+        pytest.skip("no CommonRoad environment (scripts/setup-commonroad.sh): bench_step drives CommonRoad scenarios")
     out = run(script)
     missing = [s for s in EXPECTED[script] if s not in out]
     assert not missing, f"{script} --quick printed no {missing}:\n{out}"
