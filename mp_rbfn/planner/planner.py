@@ -171,7 +171,7 @@ class Planner:
 
         A candidate whose end point lies off the scenario's band is rejected by the road check's first test
         (``costs``: the rear axle at the last sample), and every served trajectory ends exactly at its query's
-        (xf, yf) (the models' boundary conditions; ``tests/planner/test_planner_speed.py``). So the end points of the
+        (xf, yf) (the models' boundary conditions; ``tests/planner/test_step_phases.py``). So the end points of the
         (xf, yf) lattice, put in the global frame of ``state`` and projected onto the reference, tell which
         candidates that test would reject before they are asked for; the ranges keep the smallest block of the
         lattice (the same points, same step) that holds every end point within ``END_MARGIN_M`` of the band. The

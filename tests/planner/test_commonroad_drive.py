@@ -21,6 +21,7 @@ from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.planner.commonroad import bridge
 from mp_rbfn.planner.commonroad.bridge import CommonRoadWorker
 from mp_rbfn.planner.commonroad.drive import DriveResult, drive
+from mp_rbfn.planner.timing import PHASES
 from mp_rbfn.service.launch import ServerProcess, start_server
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "fixtures" / "scenarios"
@@ -28,7 +29,7 @@ OVERTAKE = SCENARIOS / "ZAM_Over-1_1_dynamic_1vehicle_10m-s.xml"
 JUNCTION = SCENARIOS / "ZAM_Tjunction-1_23_T-1.xml"
 VARIANTS = Path(bridge.__file__).with_name("variants.py")
 SPEC_KEYS = {"scenario", "goal_reached", "collision_free", "solution_valid", "min_distance_m", "steps",
-             "step_latency_ms"}  # fmt: skip
+             "step_latency_ms", "step_phases_ms"}  # fmt: skip
 
 
 def _python() -> Path | None:
@@ -85,6 +86,11 @@ def test_drive_overtake_cli_json_solution_and_figures(server: ServerProcess, tmp
     assert code == 0
     assert 30 <= summary["steps"] <= 80  # ~155 m at ~20 m/s within the goal's 8 s
     assert summary["min_distance_m"] > 0.0
+    # where a step goes (planner.timing): every phase, the planning step is SPEC's step latency, the whole step more
+    phases = summary["step_phases_ms"]
+    assert set(phases) == set(PHASES) and all(0.0 < p["p50"] <= p["p99"] for p in phases.values())
+    assert phases["planning"] == pytest.approx(summary["step_latency_ms"], rel=1e-9)
+    assert phases["server"]["p50"] < phases["service"]["p50"] and phases["planning"]["p50"] < phases["step"]["p50"]
     details = json.loads((tmp_path / "drive.json").read_text())
     assert details["transport"] == "grpc" and details["solution_check"] == "valid"
     solution = Path(details["solution"])

@@ -11,6 +11,7 @@ from mp_rbfn.planner.geometry import (
     Footprint,
     Polyline,
     disc_clearance,
+    footprint_clearance,
     left_turn_path,
     rectangle_distance,
     straight_path,
@@ -166,3 +167,58 @@ def test_grid_alignment_and_plan_remainder() -> None:
     np.testing.assert_allclose(rest[:, 0], 10.0 * (TIME_GRID + 0.5))
     np.testing.assert_allclose(rest[:, 1], 1.0)
     np.testing.assert_allclose(remainder(plan, 40)[:, 0], 10.0 * (TIME_GRID + 4.0))
+
+
+def _every_segment_at_once(path: Polyline, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest segment and squared distance of points [M, 2], by one broadcast over every segment (the reference
+    the per-segment pass of Polyline.project must equal, ties to the first segment)."""
+    a, ab = path.vertices[:-1], np.diff(path.vertices, axis=0)
+    length = np.diff(path.s)
+    u = ab / length[:, None]
+    rx, ry = points[:, None, 0] - a[None, :, 0], points[:, None, 1] - a[None, :, 1]
+    t = np.minimum(np.maximum(rx * u[None, :, 0] + ry * u[None, :, 1], 0.0), length[None])
+    ex, ey = rx - t * u[None, :, 0], ry - t * u[None, :, 1]
+    dist2 = ex * ex + ey * ey
+    best = np.argmin(dist2, axis=1)
+    return best, dist2[np.arange(len(points)), best]
+
+
+def test_projection_is_the_nearest_of_every_segment_bit_for_bit() -> None:
+    rng = np.random.default_rng(3)
+    path = Polyline(np.cumsum(rng.uniform(-1.0, 3.0, size=(40, 2)), axis=0))  # a wiggly path of 39 segments
+    points = rng.uniform(path.vertices.min(0) - 10, path.vertices.max(0) + 10, size=(5000, 2))
+    points = np.vstack([points, path.vertices, 0.5 * (path.vertices[1:] + path.vertices[:-1])])  # on it, at vertices
+    p = path.project(points)
+    segment, dist2 = _every_segment_at_once(path, points)
+    np.testing.assert_array_equal(p.segment, segment)
+    np.testing.assert_array_equal(np.abs(p.d), np.sqrt(dist2))
+
+
+def test_footprint_clearance_is_the_smallest_disc_pair_gap() -> None:
+    rng = np.random.default_rng(4)
+    ego = Footprint(4.5, 1.8, rear_axle_to_centre_m=1.4, n_discs=5)
+    n, t = 200, 31
+    x, y = rng.uniform(-20, 20, (n, t)), rng.uniform(-20, 20, (n, t))
+    theta = rng.uniform(-np.pi, np.pi, (n, t))
+    for other in (Footprint(5.0, 2.3, rear_axle_to_centre_m=0.0, n_discs=5), Footprint(), Footprint(n_discs=1)):
+        pose = np.column_stack([rng.uniform(-10, 10, t), rng.uniform(-10, 10, t), rng.uniform(-4, 4, t)])
+        pairs = disc_clearance(ego.discs(x, y, theta), other.discs(pose[:, 0], pose[:, 1], pose[:, 2])[None],
+                               ego.disc_radius, other.disc_radius)  # fmt: skip
+        fast = footprint_clearance(ego, x, y, theta, other, pose)
+        assert fast.shape == (n, t)
+        np.testing.assert_allclose(fast, pairs, atol=1e-9)
+        assert ((fast <= 0) == (pairs <= 0)).all()  # the same collisions
+
+
+def test_road_is_checked_before_collisions_and_the_last_resort_still_sees_every_clearance() -> None:
+    sc = _road()
+    hit_then_off = _straight(0.0, v=10.0)  # runs into the stopped car 20 m ahead ...
+    hit_then_off[-3:, 1] = 8.0  # ... and ends off the road
+    drifting_left = _straight(np.linspace(3.5, 12.0, len(TIME_GRID)))  # clear of the car, off the left edge
+    ev = evaluate(np.stack([hit_then_off, _straight(3.5)]), sc, 0.0, CostWeights())
+    np.testing.assert_array_equal(ev.rejected_by, [2, -1])  # the road's rejection: its check comes first
+    assert np.isinf(ev.clearance[0]) and np.isfinite(ev.clearance[1])  # collisions only checked on the road
+    # nothing passes: the planner's last resort (the largest clearance) needs them all, so all are computed
+    ev = evaluate(np.stack([hit_then_off, drifting_left]), sc, 0.0, CostWeights())
+    assert not ev.feasible.any() and np.isinf(ev.relaxed).all()
+    assert np.isfinite(ev.clearance).all() and ev.clearance[0] <= 0 < ev.clearance[1]
