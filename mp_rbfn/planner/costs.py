@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from mp_rbfn.kernel.contract import DT_S, TIME_GRID, VEHICLE, lateral_acceleration
-from mp_rbfn.planner.geometry import Footprint, footprint_clearance, wrap_angle
+from mp_rbfn.planner.geometry import Footprint, Projection, footprint_clearance, wrap_angle
 from mp_rbfn.planner.scenarios import A_LAT_LIMIT_M_S2, DELTA_LIMIT_RAD, Scenario
 
 X, Y, V, DELTA, THETA = range(5)  # STATE_ORDER
@@ -139,6 +139,22 @@ def _gaps(
     return gaps
 
 
+_COARSE_CORNERS = np.arange(3, len(TIME_GRID), 3)  # every third sample after t = 0
+_NOT_COARSE = np.array([k for k in range(len(TIME_GRID)) if k % 3])  # the samples a [::3] test leaves out
+
+
+def _joined(coarse: Projection, rest: Projection) -> Projection:
+    """[n, 31] projections from those of the samples [::3] and of the others (``_NOT_COARSE``)."""
+    n = coarse.s.shape[0]
+    fields = []
+    for a, b in ((coarse.s, rest.s), (coarse.d, rest.d), (coarse.heading, rest.heading),
+                 (coarse.segment, rest.segment)):  # fmt: skip
+        out = np.empty((n, len(TIME_GRID)), dtype=a.dtype)
+        out[:, ::3], out[:, _NOT_COARSE] = a, b
+        fields.append(out)
+    return Projection(*fields)
+
+
 def obstacle_poses(scenario: Scenario, t0: float) -> Obstacles:
     """Per other vehicle: its poses [31, 3] (x, y, theta) over the horizon from ``t0`` and its footprint."""
     return [(ob.predict(t0 + TIME_GRID), ob.footprint) for ob in scenario.obstacles]
@@ -210,22 +226,26 @@ def _check_and_score(
         tr = traj[alive].astype(np.float64)
         start = scenario.reference.project(ego.corners(tr[:, :1, X], tr[:, :1, Y], tr[:, :1, THETA])).d  # [n, 1, 4]
         allowed = np.maximum(np.maximum(lo - start, start - hi).max(axis=2), 0.0) + 1e-6  # [n, 1]
-        coarse = scenario.reference.project(tr[:, ::3, :2]).d  # [n, 11]
-        inside = (np.maximum(lo - coarse, coarse - hi) <= allowed).all(axis=1)
+        coarse = scenario.reference.project(tr[:, ::3, :2])  # [n, 11]
+        inside = (np.maximum(lo - coarse.d, coarse.d - hi) <= allowed).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
         alive, tr, allowed = alive[inside], tr[inside], allowed[inside]
-        axle = scenario.reference.project(tr[..., :2])  # [n, 31], reused by the costs
+        # [n, 31], reused by the costs: the other 20 samples projected, the coarse ones as they are
+        axle = _joined(coarse.take(inside), scenario.reference.project(tr[:, _NOT_COARSE, :2]))
         inside = (np.maximum(lo - axle.d, axle.d - hi) <= allowed).all(axis=1)
         ev.rejected_by[alive[~inside]] = 2
-        alive, axle = alive[inside], axle.take(inside)
-    # ... then every footprint corner at every sample (exact projection onto the reference)
-    if alive.size:
-        tr = traj[alive].astype(np.float64)
-        cd = scenario.reference.project(ego.corners(tr[..., X], tr[..., Y], tr[..., THETA])).d  # [n, 31, 4]
-        excess = np.maximum(lo - cd, cd - hi).max(axis=2)  # how far off the band [n, 31]
-        inside = (excess <= np.maximum(excess[:, :1], 0.0) + 1e-6).all(axis=1)
+        alive, axle, tr, allowed = alive[inside], axle.take(inside), tr[inside], allowed[inside]
+    # ... then every footprint corner at every sample (exact projection onto the reference), no further off the band
+    # than at t = 0 (where ``allowed`` holds the corners' own excess, so sample 0 passes by construction): every
+    # third sample first (two thirds of a drive's candidates that reach this test fail it, most of them there too),
+    # then the other 20 for the rest: the same test, ~40 % fewer corners projected
+    for samples in (_COARSE_CORNERS, _NOT_COARSE):
+        if not alive.size:
+            break
+        cd = scenario.reference.project(ego.corners(tr[:, samples, X], tr[:, samples, Y], tr[:, samples, THETA])).d
+        inside = (np.maximum(lo - cd, cd - hi).max(axis=2) <= allowed).all(axis=1)  # how far off the band [n, k]
         ev.rejected_by[alive[~inside]] = 2
-        alive = alive[inside]
+        alive, tr, allowed = alive[inside], tr[inside], allowed[inside]
         axle = axle.take(inside) if axle is not None else None
     # collisions of the candidates on the road
     proximity = np.zeros(alive.size)
