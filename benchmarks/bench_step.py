@@ -62,14 +62,14 @@ def variant(python: Path, src: Path, out: Path, flags: tuple[str, ...]) -> Path:
 
 
 def run_cli(code: Path | None, args: Sequence[str]) -> subprocess.CompletedProcess[str]:
-    """``mp-rbfn ARGS`` with the package of ``code`` (None: this checkout) first on the path."""
+    """``mp-rbfn ARGS`` with the package of ``code`` (None: this checkout) first on the path, run from ``code``'s
+    parent (``python -m`` puts the working directory before PYTHONPATH: from this checkout it would import its
+    package whatever PYTHONPATH says), serving this checkout's models/ (a checkout holds no models)."""
+    root = code or common.REPO
     env = dict(os.environ)
-    if code is not None:
-        env["PYTHONPATH"] = os.pathsep.join([str(code), env.get("PYTHONPATH", "")])
-    else:
-        env["PYTHONPATH"] = os.pathsep.join([str(common.REPO), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-m", "mp_rbfn.cli", *args], capture_output=True, text=True, env=env,
-                          cwd=common.REPO)  # fmt: skip
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    return subprocess.run([sys.executable, "-m", "mp_rbfn.cli", *args, "--models-dir", str(common.MODELS_DIR)],
+                          capture_output=True, text=True, env=env, cwd=root.parent)  # fmt: skip
 
 
 def drive(code: Path | None, scenario: Path, max_steps: int | None) -> dict[str, Any]:
