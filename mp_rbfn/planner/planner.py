@@ -224,6 +224,7 @@ class Planner:
         received = time.perf_counter()
         service_s = received - asked
         evaluation = evaluate(candidates.trajectories, self.scenario, t, self.weights, self.residual_limit_rad)
+        collision_s = evaluation.collision_s
         if cut != full and not evaluation.feasible.any() and not np.isfinite(evaluation.relaxed).any():
             # the last resort (_least_bad: the largest clearance) looks at every candidate: the whole grid, as uncut
             asked = time.perf_counter()
@@ -231,6 +232,7 @@ class Planner:
             server_s += _server_s(candidates)
             service_s += time.perf_counter() - asked
             evaluation = evaluate(candidates.trajectories, self.scenario, t, self.weights, self.residual_limit_rad)
+            collision_s += evaluation.collision_s
         fallback = not evaluation.feasible.any()
         kept = False
         if len(candidates.trajectories) == 0:
@@ -241,7 +243,6 @@ class Planner:
             chosen = _least_bad(evaluation) if fallback else int(np.argmin(evaluation.total))
             executed = np.asarray(candidates.trajectories[chosen], dtype=np.float64)
             best = float(evaluation.total[chosen])
-        collision_s = evaluation.collision_s
         if self.commit_margin is not None and self._plan is not None and self._age < self.commit_steps:
             current = remainder(self._plan, self._age)
             score = evaluate(current[None], self.scenario, t, self.weights, self.residual_limit_rad)
