@@ -24,7 +24,7 @@ from typing import Any
 import common
 import numpy as np
 
-TARGET_MS = 2.0  # REST p50 for 50 trajectories
+TARGET_MS = 2.0  # REST p50 for 50 trajectories; withdrawn (issue 27): below the stack's floor here (bench_floor.py)
 
 
 JSON_HEADERS = {"Content-Type": "application/json", "Accept": "application/json"}
@@ -213,7 +213,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
         "Round-trip floors (p50 ms): " + "; ".join(f"{k} {common.fmt(v)}" for k, v in floors.items()) + ".",
         f"Max abs difference of every answer to bare onnxruntime: {worst:.1e}.",
-        f"Target: REST p50 for 50 trajectories <= {TARGET_MS:g} ms: "
+        f"Target: REST p50 for 50 trajectories <= {TARGET_MS:g} ms (withdrawn: below the stack's floor on 2 cores; "
+        "what the server adds above its floor is `bench_floor.py`'s figure): "
         + ", ".join(f"{k} {v:.2f} ms ({'met' if v <= TARGET_MS else '**not met**'})" for k, v in p50_small.items())
         + ".",
     ]
