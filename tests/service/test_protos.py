@@ -342,7 +342,7 @@ def test_motion_primitives_messages(generated: list[Path]) -> None:
                             "dropped_infeasible": (13, i64), "dropped_kinematic": (14, i64)},
         "Error": {"code": (1, i32), "message": (2, s)},
         "StreamRequest": {"predict": (1, msg), "grid": (2, msg)},
-        "StreamResponse": {"result": (1, msg), "error": (2, msg), "request_id": (3, s)},
+        "StreamResponse": {"result": (1, msg), "error": (2, msg), "request_id": (3, s), "server_time_s": (4, d)},
     }  # fmt: skip
     for name, fields in expected.items():
         m = mp.DESCRIPTOR.message_types_by_name[name]
