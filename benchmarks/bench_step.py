@@ -72,10 +72,9 @@ def run_cli(code: Path | None, args: Sequence[str]) -> subprocess.CompletedProce
                           capture_output=True, text=True, env=env, cwd=root.parent)  # fmt: skip
 
 
-def drive(code: Path | None, scenario: Path, max_steps: int | None) -> dict[str, Any]:
+def drive(code: Path | None, scenario: Path, max_steps: int | None, out: Path) -> dict[str, Any]:
     extra = ["--max-steps", str(max_steps)] if max_steps else []
-    proc = run_cli(code, ["drive", str(scenario), "--json", "--no-figures", "--out", str(scenario.parent / "out"),
-                          *extra])  # fmt: skip
+    proc = run_cli(code, ["drive", str(scenario), "--json", "--no-figures", "--out", str(out), *extra])
     if proc.returncode not in (0, 1) or not proc.stdout.strip():
         raise RuntimeError(f"mp-rbfn drive {scenario} failed ({proc.returncode}): {proc.stderr[-2000:]}")
     summary: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -132,7 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for i, (name, path) in enumerate(scenarios):
                 for who in order:
                     if path is not None:
-                        summary = drive(codes[who], path, max_steps)
+                        summary = drive(codes[who], path, max_steps, Path(tmp) / f"out-{i}")
                     else:
                         summary = demo(codes[who], name.split()[-1], demo_steps, Path(tmp) / f"demo-{i}-{who}.json")
                     runs.setdefault((name, who), []).append(summary)
