@@ -21,6 +21,7 @@ answer holds the same points in the same order) and joined the same way.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import queue
 from collections.abc import Callable, Iterator
@@ -237,10 +238,12 @@ def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
     empty_reason = None
     if grid and not len(trajectories):  # every piece empty: the first one's reason (feasible_only dropped them all)
         empty_reason = next((a.empty_reason for a in answers if a.empty_reason), None)
+    spent = [a.server_s for a in answers]
+    server_s = None if any(t is None for t in spent) else sum(t for t in spent if t is not None)
     return Trajectories(first.model, first.version, trajectories, in_domain,
                         cat([a.queries for a in answers]) if grid else None,
                         cat([a.p_feasible for a in answers]), cat([a.kinematic_violation for a in answers]),
-                        first.feasibility, dropped, empty_reason)  # fmt: skip
+                        first.feasibility, dropped, empty_reason, server_s)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------
@@ -446,7 +449,8 @@ class PredictStream:
         if response.WhichOneof("kind") == "error":
             code = _CODE_NAMES.get(response.error.code, str(response.error.code))
             raise ServiceError(code, response.error.message)
-        return trajectories_of(response.result, with_queries)
+        answer = trajectories_of(response.result, with_queries)
+        return dataclasses.replace(answer, server_s=response.server_time_s) if response.server_time_s else answer
 
     def close(self) -> None:
         """Half-close the request stream and wait for the server to end the call."""

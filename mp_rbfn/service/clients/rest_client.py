@@ -40,7 +40,9 @@ class Trajectories:
     normalised constraint violation of the trajectory; 0: none). ``feasibility``: (classifier name, version,
     threshold) or None; p_feasible >= threshold counts as feasible. Grid answers add ``queries`` [N, 5],
     ``dropped`` (feasible_only: grid points left out, by reason) and, when no point is left (N = 0),
-    ``empty_reason`` (why: none lies in the model's domain, or feasible_only dropped them all)."""
+    ``empty_reason`` (why: none lies in the model's domain, or feasible_only dropped them all). ``server_s``: the
+    server's own time for the answer [s] where it says (REST ``Server-Timing``, gRPC stream ``server_time_s``),
+    else None."""
 
     model: str
     version: int
@@ -52,6 +54,7 @@ class Trajectories:
     feasibility: tuple[str, int, float] | None = None
     dropped: dict[str, int] | None = None
     empty_reason: str | None = None
+    server_s: float | None = None
 
     @property
     def feasible(self) -> np.ndarray:
@@ -332,4 +335,21 @@ def _decode_raw(response: Any, with_queries: bool) -> Trajectories:
         arrays["queries"].reshape(n, 5) if "queries" in arrays else None, arrays.get("p_feasible"),
         arrays.get("kinematic_violation"), parse_feasibility(response.headers.get("X-Feasibility")), dropped,
         response.headers.get("X-Empty-Reason") if with_queries else None,
+        server_timing_s(response.headers.get("Server-Timing")),
     )  # fmt: skip
+
+
+def server_timing_s(header: str | None) -> float | None:
+    """The ``app`` duration of a ``Server-Timing`` header (``app;dur=1.234``, milliseconds) in seconds, else None."""
+    for metric in (header or "").split(","):
+        name, *params = (part.strip() for part in metric.split(";"))
+        if name != "app":
+            continue
+        for param in params:
+            key, _, value = param.partition("=")
+            if key == "dur":
+                try:
+                    return float(value) / 1e3
+                except ValueError:
+                    return None
+    return None
