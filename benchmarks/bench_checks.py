@@ -25,7 +25,10 @@ from typing import Any
 import common
 import numpy as np
 
-DEFAULT_BASELINE = "4aefd7c"  # the branch point of issue 27
+# The recorded steps are pickled Scenarios, which carry a vehicle profile since 51622be: a baseline must know them.
+# docs/benchmarks.md's figures were measured against 4aefd7c (issue 27's branch point) before vehicle profiles landed;
+# the default is now the first revision with both the profiles and issue 27's checks.
+DEFAULT_BASELINE = "6912a1d"
 FIXTURES = common.REPO / "tests" / "fixtures" / "scenarios"
 HEAD = ["steps of", "request", "steps", "candidates (median)", "before p50 ms", "before p99 ms", "after p50 ms",
         "after p99 ms", "before / after (median per step)", "same"]  # fmt: skip

@@ -148,7 +148,7 @@ def run(
     n_cand, n_feas, service_s, scoring_s, dropped = [], [], [], [], []
     rejections = dict.fromkeys(REJECTIONS, 0)
     fallback = fallback_kept = clamped = kept = 0
-    model, served = "", 0
+    answered, served = "", 0
     step_times = StepTimes()
     with open_source(client_kind, target) as source:
         planner = Planner(
@@ -179,7 +179,7 @@ def run(
             fallback_kept += step.fallback and step.kept
             kept += step.kept
             clamped += was_clamped
-            model, served = step.candidates.model, step.candidates.version
+            answered, served = step.candidates.model, step.candidates.version
             step_times.add(step.service_s, step.server_s, step.scoring_s, step.collision_s, 0.0,
                            time.perf_counter() - started)  # fmt: skip
             if progress is not None:
@@ -193,7 +193,7 @@ def run(
         chosen=np.array(chosen), fans=np.array(fans), fan_feasible=np.array(fan_ok), n_candidates=np.array(n_cand),
         n_feasible=np.array(n_feas), rejections=rejections, service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, fallback_kept_steps=fallback_kept,
-        clamped_steps=clamped, kept_steps=kept, dropped=np.array(dropped), model=model, version=served,
+        clamped_steps=clamped, kept_steps=kept, dropped=np.array(dropped), model=answered, version=served,
         step_times=step_times,
     )  # fmt: skip
     result.summary = summarise(result)

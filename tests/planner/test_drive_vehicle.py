@@ -49,3 +49,14 @@ def test_a_ford_model_drives_a_ford_escort(server: ServerProcess, tmp_path: Path
     assert abs(result.ks[:, 2]).max() <= FORD.delta_max_rad + 1e-6  # never steered beyond the Ford's limit
     assert "KS1" in Path(result.check["solution_path"]).name
     assert_solved(result)
+
+
+def test_the_demo_plans_with_the_called_models_vehicle(server: ServerProcess) -> None:
+    from mp_rbfn.planner import demo
+
+    result = demo.run("overtake", "rest", server.http_url, steps=5, model="mp-rbfn-ford-escort")
+    assert result.model == "mp-rbfn-ford-escort" and result.scenario.vehicle == FORD
+    ego = result.scenario.ego_footprint
+    assert (ego.length_m, ego.width_m, ego.rear_axle_to_centre_m) == (4.298, 1.674, FORD.wheelbase_m / 2)
+    paper = demo.run("overtake", "rest", server.http_url, steps=2)
+    assert paper.model == "mp-rbfn" and paper.scenario.vehicle.name == "paper"

@@ -106,7 +106,8 @@ def test_the_grid_request_builds_the_papers_grid(server: Server, reference: Refe
 
 def test_models_and_manifests(server: Server) -> None:
     with RestClient(server.http_url) as client:
-        assert client.models() == [{"name": MODEL, "kind": "trajectories", "versions": [1], "newest": 1, "default": 1}]
+        assert client.models() == [{"name": MODEL, "kind": "trajectories", "versions": [1], "newest": 1, "default": 1,
+                                    "vehicle": PAPER.as_dict()}]  # fmt: skip
         manifest = client.manifest(MODEL)
         assert manifest["version"] == 1 and client.manifest(MODEL, 1)["sha256"] == manifest["sha256"]
     assert httpx.get(f"{server.http_url}/docs").status_code == 200

@@ -26,7 +26,7 @@ from mp_rbfn.kernel.contract import (
     r_max,
     r_min,
 )
-from mp_rbfn.kernel.vehicle import PAPER
+from mp_rbfn.kernel.vehicle import PAPER, of_manifest
 from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from tests.service.test_kinematics import FIXTURE
 
@@ -90,7 +90,7 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     assert manifest["name"] == "mp-rbfn" and manifest["version"] == version
     assert manifest["time_grid_s"] == pytest.approx(TIME_GRID.tolist())
     assert manifest["state_order"] == list(STATE_ORDER) and manifest["query_fields"] == list(QUERY_FIELDS)
-    assert manifest["vehicle"] == PAPER.as_dict()
+    assert of_manifest(manifest) == PAPER  # shipped before profiles: no name, the paper's numbers
     weights = manifest["ocp_weights"]
     assert isinstance(weights, dict)
     assert weights["j_long_normalisation_m_s3"] == weights["j_lat_normalisation_m_s3"] == 10.0

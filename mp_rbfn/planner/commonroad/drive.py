@@ -211,7 +211,7 @@ def drive(
     x = np.array([start.x, start.y, start.delta, start.v, start.theta])
     ks, plans, fans, fan_ok = [x], [], [], []
     n_cand, n_feas, service_s, scoring_s = [], [], [], []
-    fallback, retries, braked, model, version = 0, 0, 0, "", 0
+    fallback, retries, braked, served, version = 0, 0, 0, "", 0
     step_times = StepTimes()
     if _goal(worker, problem, x, 0):
         stopped = "goal reached"
@@ -276,7 +276,7 @@ def drive(
             service_s.append(step.service_s)
             scoring_s.append(step.scoring_s)
             fallback += step.fallback
-            model, version = step.candidates.model, step.candidates.version
+            served, version = step.candidates.model, step.candidates.version
             if progress is not None:
                 progress("step", k + 1, limit, float(x[3]))
             asked = time.perf_counter()
@@ -296,7 +296,7 @@ def drive(
         fan_feasible=np.array(fan_ok) if fan_ok else np.zeros((0, FAN_SAMPLE), dtype=bool),
         n_candidates=np.array(n_cand), n_feasible=np.array(n_feas), service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, retry_steps=retries, brake_steps=braked,
-        stopped=stopped, model=model, version=version, step_times=step_times,
+        stopped=stopped, model=served, version=version, step_times=step_times,
     )  # fmt: skip
     result.min_distance_m = min_distance(problem, ks_arr, times)
     if progress is not None:

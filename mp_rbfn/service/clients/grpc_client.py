@@ -288,19 +288,20 @@ class GrpcClient:
         return self
 
     def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
-        """The vehicle profile a model answers for, from its Open Inference Protocol metadata (``parameters``:
-        ``vehicle`` and ``vehicle.<field>``)."""
+        """The vehicle profile a model answers for, from its Open Inference Protocol model configuration
+        (``parameters``: ``vehicle`` and ``vehicle.<field>``, Triton's string values)."""
         stub = v2grpc.GRPCInferenceServiceStub(self._channel)
         try:
-            meta = stub.ModelMetadata(v2pb.ModelMetadataRequest(name=name), timeout=self.timeout_s,
+            answer = stub.ModelConfig(v2pb.ModelConfigRequest(name=name), timeout=self.timeout_s,
                                       metadata=self._metadata)  # fmt: skip
         except grpc.RpcError as exc:
             raise _error(exc) from None
-        params = meta.parameters
+        params = {k: v.string_value for k, v in answer.config.parameters.items()}
         if "vehicle" not in params:
-            raise ServiceError("UNKNOWN", f"the metadata of model {name!r} names no vehicle (a server before profiles)")
-        numbers = {k.removeprefix("vehicle."): v.double_param for k, v in params.items() if k.startswith("vehicle.")}
-        return from_dict({"name": params["vehicle"].string_param, **numbers}, f"ModelMetadata {name}")
+            raise ServiceError("UNKNOWN", f"the configuration of model {name!r} names no vehicle (a server before "
+                               "vehicle profiles)")  # fmt: skip
+        numbers = {k.removeprefix("vehicle."): float(v) for k, v in params.items() if k.startswith("vehicle.")}
+        return from_dict({"name": params["vehicle"], **numbers}, f"ModelConfig {name}")
 
     def __exit__(self, *exc: object) -> None:
         self.close()

@@ -247,7 +247,6 @@ class InferenceServicer:
         return v2pb.ModelMetadataResponse(
             name=meta["name"], versions=meta["versions"], platform=meta["platform"],
             inputs=[tensor(**t) for t in meta["inputs"]], outputs=[tensor(**t) for t in meta["outputs"]],
-            parameters={k: _parameter(v) for k, v in meta["parameters"].items()},
         )  # fmt: skip
 
     async def model_config(self, request: v2pb.ModelConfigRequest) -> v2pb.ModelConfigResponse:
