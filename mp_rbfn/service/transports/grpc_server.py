@@ -258,6 +258,8 @@ class InferenceServicer:
             input=[configpb.ModelInput(name=inp["name"], data_type=configpb.TYPE_FP32, dims=inp["shape"])],
             output=[configpb.ModelOutput(name=o["name"], data_type=_CONFIG_TYPES[o["datatype"]], dims=o["shape"])
                     for o in outs],
+            # the vehicle profile (the REST metadata's "parameters"): Triton's config parameters are strings
+            parameters={k: configpb.ModelParameter(string_value=str(v)) for k, v in meta["parameters"].items()},
         )  # fmt: skip
         return v2pb.ModelConfigResponse(config=config)
 
