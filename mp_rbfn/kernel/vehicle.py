@@ -10,6 +10,7 @@ it overrides. Every way in ends in ``VehicleProfile.checked``, so a bad number i
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from collections.abc import Callable, Mapping
@@ -54,14 +55,19 @@ class VehicleProfile:
 
     def numbers(self) -> dict[str, float]:
         """Every number, no name: what makes two profiles the same vehicle."""
-        return {k: v for k, v in asdict(self).items() if k != "name"}
+        return dict(zip(NUMBER_FIELDS, self._number_values, strict=True))
+
+    @functools.cached_property
+    def _number_values(self) -> tuple[float, ...]:
+        # computed once per profile: the service compares a model's profile with its classifier's on every request
+        return tuple(getattr(self, k) for k in NUMBER_FIELDS)
 
     def as_dict(self) -> dict[str, Any]:
         """The manifest / metadata form: the name and every number."""
         return asdict(self)
 
     def same_vehicle(self, other: VehicleProfile) -> bool:
-        return self.numbers() == other.numbers()
+        return self._number_values == other._number_values
 
     def checked(self) -> VehicleProfile:
         """This profile, or VehicleProfileError naming the first field out of its range."""
@@ -210,8 +216,8 @@ def from_dict(data: Mapping[str, object], source: str = "manifest") -> VehiclePr
     """A profile as a manifest records it. A manifest written before profiles (no ``name``) is ``paper``: its
     numbers must be the paper's."""
     raw = dict(data)
+    raw.pop("v_min_m_s", None)  # manifests before profiles recorded it; every profile's is V_MIN_M_S
     if "name" not in raw:
-        raw.pop("v_min_m_s", None)
         legacy = {k: v for k, v in raw.items() if k in NUMBER_FIELDS}
         if any(float(v) != getattr(PAPER, k) for k, v in legacy.items()):  # type: ignore[arg-type]
             raise VehicleProfileError(f"{source}: a vehicle without a name must be the paper's numbers, got {legacy}")
@@ -219,7 +225,6 @@ def from_dict(data: Mapping[str, object], source: str = "manifest") -> VehiclePr
     missing = [k for k in NUMBER_FIELDS if k not in raw]
     if missing:
         raise VehicleProfileError(f"{source}: vehicle {raw['name']!r} misses {missing[0]!r}")
-    raw.pop("v_min_m_s", None)
     unknown = sorted(set(raw) - {"name", *NUMBER_FIELDS})
     if unknown:
         raise VehicleProfileError(f"{source}: vehicle has an unknown key {unknown[0]!r}")

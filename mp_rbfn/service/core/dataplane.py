@@ -386,8 +386,13 @@ class InferenceCore:
         return out
 
     def vehicle_of(self, name: str, version: int | None = None) -> VehicleProfile:
-        """The vehicle profile of a model's version (default: the version an unpinned request gets)."""
-        return of_manifest(self.manifest(name, version))
+        """The vehicle profile of a model's version (default: the version an unpinned request gets): the loaded
+        version's own, else its registry manifest's."""
+        try:
+            return self.store.get(name, version, kind=None).vehicle
+        except VersionNotLoadedError:  # published, not loaded now
+            assert version is not None
+            return of_manifest(self.store.manifest(name, version))
 
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
         try:
