@@ -224,6 +224,7 @@ def torch_model(weights: Path | None = None, latent: int | None = None) -> tuple
         path = weights / "model.pt" if weights.is_dir() else weights
         return load_trained(path), str(path)
     arch = {k: v for k, v in manifest()["architecture"].items() if k in ModelConfig.__dataclass_fields__}
+    arch.setdefault("accelerations", False)  # manifests from before the accelerations output
     if latent is not None:
         arch["latent"] = latent
     torch.manual_seed(0)

@@ -46,6 +46,8 @@ OCP_TO_SERVED: tuple[int, ...] = tuple(OCP_STATE_ORDER.index(s) for s in STATE_O
 # ONNX tensor names (SPEC "Model artifacts"): queries float32 [N, 5] -> trajectories float32 [N, 31, 5].
 INPUT_NAME = "queries"
 OUTPUT_NAME = "trajectories"
+# The optional second output (SPEC "accelerations in the answer"): a(t) [m/s^2] float32 [N, 31], a(T) = 0 exactly.
+ACCELERATIONS_NAME = "accelerations"
 # The repository's registry (a source checkout; installed servers pass --models-dir).
 REPO_MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 # The final-yaw range of the SPEC domain [rad].

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 from pathlib import Path
 from typing import Any
@@ -220,6 +221,8 @@ def run_train(args: argparse.Namespace) -> int:
         raise TrainingError(str(exc)) from None
     torch.set_num_threads(args.threads)
     data = Dataset.load(args.data)
+    # The OCP variant (and with it the query fields) is the data's, not a flag.
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, variant=data.variant))
     trainer = Trainer(data, config, args.out, data_info=dataset_info(args.data))
     print(
         f"{config.model.label}: {trainer.model.n_parameters()} parameters; {len(data)} MPs -> "
@@ -289,7 +292,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     epochs = args.epochs or (1 if args.quick else 60)
     latent = args.latent or (32 if args.quick else 1024)
     data_dir = args.data or _quick_dataset(args.runs_dir / "quick-data")
-    train = TrainConfig(model=ModelConfig(latent=latent), epochs=epochs, batch_size=args.batch_size)
+    model = ModelConfig(latent=latent, accelerations=False)  # the paper's models: trajectories only
+    train = TrainConfig(model=model, epochs=epochs, batch_size=args.batch_size)
     train.validate()
     settings = EvalSettings(train=train, quick=args.quick, timing_repeats=3 if args.quick else 30,
                             ocp_solves=10 if args.quick else None)  # fmt: skip

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 from mp_rbfn.flags import flag
+from mp_rbfn.kernel.contract import query_fields
 from mp_rbfn.kernel.errors import MpRbfnError
 
 
@@ -43,6 +44,19 @@ class ModelConfig:
     kernel: Kernel = field(default="gaussian", metadata=flag("--kernel", "RBF kernel (Table I)"))
     # N: latent units = RBF units for mp-rbfn; centres for rbfn; hidden units for MLPs
     latent: int = field(default=1024, metadata=flag("--latent", "latent / hidden units N = K"))
+    # A second output, a(t) [m/s^2] at the 31 samples (SPEC "accelerations in the answer"), learned from the OCP's
+    # a(t) by the same head; a(T) = 0 (and a(0) = a0 in the a0 variant) by construction with the exact boundary.
+    accelerations: bool = field(
+        default=True,
+        metadata=flag("--no-accelerations", "do not learn the accelerations output (models before it had none)",
+                      invert=True),
+    )  # fmt: skip
+    # The OCP variant of the data ("free-a0": queries of 5 fields; "a0": 6, a0 third): taken from the data, not a flag.
+    variant: str = "free-a0"
+
+    @property
+    def query_fields(self) -> tuple[str, ...]:
+        return query_fields(self.variant)
 
     def validate(self) -> None:
         if self.architecture not in ARCHITECTURES:
@@ -53,6 +67,7 @@ class ModelConfig:
             raise ValueError(f"unknown kernel {self.kernel!r}")
         if self.latent < 1:
             raise ValueError(f"latent must be >= 1, got {self.latent}")
+        query_fields(self.variant)  # a ValueError naming the variants
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -79,6 +94,9 @@ class LossWeights:
     velocity: float = field(default=1.0, metadata=flag("--w-velocity", "loss weight of the v MSE [s^2/m^2]"))
     heading: float = field(default=100.0, metadata=flag("--w-heading", "loss weight of the theta MSE [1/rad^2]"))
     steering: float = field(default=100.0, metadata=flag("--w-steering", "loss weight of the delta MSE [1/rad^2]"))
+    acceleration: float = field(
+        default=1.0, metadata=flag("--w-acceleration", "loss weight of the a(t) MSE [s^4/m^2] (accelerations output)")
+    )
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,11 @@ Mirroring: the OCP is symmetric under y -> -y (the vehicle frame's reflection), 
 (v0, -delta0, xf, -yf, -thetaf) is the reflected solution (x, -y, v, -delta, -theta). Adding the
 reflections a partial dataset lacks to the training split doubles it at no solver cost and makes the
 model symmetric where the sampled delta0 values are not. The split keeps a query and its reflection in
-the same part (on the full grid both are in the data), so no test MP is ever trained on.
+the same part (on the full grid both are in the data), so no test MP is ever trained on. a(t) and a0 keep their
+sign under the reflection.
+
+Queries are [N, 5] (v0, delta0, xf, yf, thetaf) or, a0 variant, [N, 6] (v0, delta0, a0, xf, yf, thetaf): the width
+says which (``fields_of``).
 """
 
 from __future__ import annotations
@@ -16,13 +20,26 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS
+from mp_rbfn.kernel.contract import QUERY_FIELDS, QUERY_FIELDS_A0
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.dataset.format import MANIFEST_FILE, SETTINGS_FILE, dataset_vehicle, load_dataset
 
-# Signs of the reflection y -> -y: queries (v0, delta0, xf, yf, thetaf), states (x, y, v, delta, theta).
-_QUERY_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, -1.0])
+# Fields that change sign under the reflection y -> -y; states (x, y, v, delta, theta) likewise.
+_ODD_FIELDS = ("yf", "thetaf", "delta0")
 _STATE_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, -1.0])
+
+
+def fields_of(queries: np.ndarray) -> tuple[str, ...]:
+    """The query fields of a batch [N, 5] or [N, 6] (the a0 variant)."""
+    width = np.shape(queries)[1]
+    if width not in (len(QUERY_FIELDS), len(QUERY_FIELDS_A0)):
+        raise ValueError(f"queries must have 5 or 6 fields (the a0 variant), got {width}")
+    return QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS
+
+
+def query_mirror(fields: tuple[str, ...]) -> np.ndarray:
+    """[F] signs of the reflection y -> -y on queries of ``fields``."""
+    return np.array([-1.0 if f in _ODD_FIELDS else 1.0 for f in fields])
 
 
 @dataclass(frozen=True)
@@ -36,20 +53,38 @@ class Split:
 
 @dataclass(frozen=True)
 class Dataset:
-    queries: np.ndarray  # [N, 5] float64
+    queries: np.ndarray  # [N, F] float64, F = 5 or 6 (a0 variant)
     trajectories: np.ndarray  # [N, 31, 5] float64
     vehicle: VehicleProfile = PAPER  # the profile the data was generated for
+    accelerations: np.ndarray | None = None  # [N, 31] the OCP's a(t) [m/s^2]; None where the data has none
 
     @staticmethod
     def load(path: Path) -> Dataset:
         data = load_dataset(path)
-        return Dataset(queries=data["queries"], trajectories=data["trajectories"], vehicle=dataset_vehicle(path))
+        return Dataset(queries=data["queries"], trajectories=data["trajectories"], vehicle=dataset_vehicle(path),
+                       accelerations=data.get("accelerations"))  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.queries)
 
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return fields_of(self.queries)
+
+    @property
+    def variant(self) -> str:
+        """The OCP variant of the data: "a0" (six query fields) or "free-a0"."""
+        return "a0" if "a0" in self.fields else "free-a0"
+
     def subset(self, index: np.ndarray) -> Dataset:
-        return Dataset(self.queries[index], self.trajectories[index], self.vehicle)
+        acc = None if self.accelerations is None else self.accelerations[index]
+        return Dataset(self.queries[index], self.trajectories[index], self.vehicle, acc)
+
+    def targets(self) -> np.ndarray:
+        """[N, 31, C]: the trajectories, then a(t) as a sixth column where the data has it (C = 5 or 6)."""
+        if self.accelerations is None:
+            return self.trajectories
+        return np.concatenate([self.trajectories, self.accelerations[..., None]], axis=2)
 
 
 def mirror_groups(queries: np.ndarray) -> np.ndarray:
@@ -59,11 +94,12 @@ def mirror_groups(queries: np.ndarray) -> np.ndarray:
     at 1e-6 resolution (the grid's values are exact multiples of much coarser steps).
     """
     q = np.asarray(queries, dtype=np.float64)
-    odd = q[:, [3, 4, 1]]  # the fields that change sign
+    fields = fields_of(q)
+    odd = q[:, [fields.index(f) for f in _ODD_FIELDS]]  # the fields that change sign
     first = np.argmax(np.abs(odd) > 1e-9, axis=1)
     sign = np.sign(odd[np.arange(len(q)), first])
     sign[sign == 0] = 1.0
-    canonical = np.round(np.where(_QUERY_MIRROR < 0, q * sign[:, None], q) * 1e6).astype(np.int64)
+    canonical = np.round(np.where(query_mirror(fields) < 0, q * sign[:, None], q) * 1e6).astype(np.int64)
     return np.unique(canonical, axis=0, return_inverse=True)[1].reshape(-1)
 
 
@@ -90,20 +126,23 @@ def mirrored(data: Dataset) -> Dataset:
     """``data`` plus the reflections it lacks: MPs whose mirror partner is absent and that are not their own
     reflection (yf = delta0 = thetaf = 0)."""
     q = data.queries
+    fields = data.fields
     groups = mirror_groups(q)
     alone = np.bincount(groups)[groups] == 1
-    self_mirror = (np.abs(q[:, [1, 3, 4]]) < 1e-9).all(axis=1)
+    self_mirror = (np.abs(q[:, [fields.index(f) for f in _ODD_FIELDS]]) < 1e-9).all(axis=1)
     add = alone & ~self_mirror
+    acc = data.accelerations
     return Dataset(
-        np.concatenate([q, q[add] * _QUERY_MIRROR]),
+        np.concatenate([q, q[add] * query_mirror(fields)]),
         np.concatenate([data.trajectories, data.trajectories[add] * _STATE_MIRROR]),
         data.vehicle,
+        None if acc is None else np.concatenate([acc, acc[add]]),  # a(t) is even under the reflection
     )
 
 
 def extent(queries: np.ndarray) -> dict[str, list[float]]:
     """[min, max] of every query field."""
-    return {f: [float(queries[:, i].min()), float(queries[:, i].max())] for i, f in enumerate(QUERY_FIELDS)}
+    return {f: [float(queries[:, i].min()), float(queries[:, i].max())] for i, f in enumerate(fields_of(queries))}
 
 
 def dataset_info(path: Path) -> dict[str, Any]:

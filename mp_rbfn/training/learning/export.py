@@ -1,14 +1,18 @@
-"""ONNX export (SPEC I/O: ``queries`` float32 [N, 5] -> ``trajectories`` float32 [N, 31, 5], N dynamic)
-and the parity check against PyTorch that every export must pass before it is published.
+"""ONNX export (SPEC I/O: ``queries`` float32 [N, F] -> ``trajectories`` float32 [N, 31, 5] and, where the model
+has it, ``accelerations`` float32 [N, 31]; N dynamic, F = 5 or 6 in the a0 variant) and the parity check against
+PyTorch that every export must pass before it is published.
 
 MP-RBFN (the served architecture) is exported as a *folded* graph built here, not traced: every fixed
 affine step is folded into the weights in float64 at export, so the graph is five kernels,
 
-    d    = q A + a                 Gemm   [N, 5] x [5, K]     input scaling, latent map Z, centres, eps
+    d    = q A + a                 Gemm   [N, F] x [F, K]     input scaling, latent map Z, centres, eps
     phi  = rho(d * d)              Mul + the kernel's element-wise tail (gaussian: Neg, Exp)
-    g    = q G + c                 Gemm   [N, 5] x [5, 155]   eq. 14's interpolation g(q), output offsets
+    g    = q G + c                 Gemm   [N, F] x [F, 155]   eq. 14's interpolation g(q), output offsets
     out  = phi W + g               Gemm   [N, K] x [K, 155]   head, output scale, feature mean, envelope e(t)
     out -> [N, 31, 5]              Reshape
+
+With accelerations the head has 186 columns, ordered [the 155 of the trajectories | a(t) at the 31 samples], and a
+Split cuts ``out`` into the two outputs (one copy of [N, 186], against a second pass over phi [N, K] for two Gemms).
 
 against the traced graph's 59 nodes (32 of them computing: Mul x9, Sub x3, Exp x2, Add x2, Div, MatMul, Neg, Gemm,
 slices and a Concat), many a pass over [N, K] or [N, 155] (docs/benchmarks.md, "Bare inference"). Where the
@@ -29,19 +33,21 @@ import numpy as np
 import torch
 
 from mp_rbfn.kernel.contract import (
+    ACCELERATIONS_NAME,
     INPUT_NAME,
     N_NODES,
     OUTPUT_NAME,
-    QUERY_FIELDS,
     STATE_ORDER,
     SamplingGrid,
+    initial_acceleration_range,
     initial_steering_limit,
+    query_fields,
     r_max,
     r_min,
 )
 from mp_rbfn.kernel.errors import MpRbfnError
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
-from mp_rbfn.training.learning.models import LatentRbfLayer, TrajectoryModel
+from mp_rbfn.training.learning.models import N_STATES, LatentRbfLayer, TrajectoryModel
 
 log = logging.getLogger(__name__)
 
@@ -80,24 +86,45 @@ def traced_graph(model: TrajectoryModel) -> Any:
     import onnx
 
     buf = io.BytesIO()
+    names = output_names(model)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # the legacy exporter is chosen on purpose
         torch.onnx.export(
-            model,
-            (torch.zeros(2, len(QUERY_FIELDS)),),
+            _Outputs(model),
+            (torch.zeros(2, len(model.fields)),),
             buf,  # type: ignore[arg-type]  # file-like objects are accepted
             input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
+            output_names=list(names),
+            dynamic_axes={INPUT_NAME: {0: "N"}, **{name: {0: "N"} for name in names}},
             opset_version=OPSET,
             dynamo=False,  # the TorchScript exporter: no onnxscript dependency, a plain static graph
         )
     proto = onnx.load_from_string(buf.getvalue())
     # The exporter cannot see through the reshape to [-1, 31, 5]: state the static dims of the SPEC.
-    (output,) = proto.graph.output
-    dims = output.type.tensor_type.shape.dim
-    dims[1].dim_value, dims[2].dim_value = N_NODES, len(STATE_ORDER)
+    for output, static in zip(proto.graph.output, ((N_NODES, len(STATE_ORDER)), (N_NODES,)), strict=False):
+        dims = output.type.tensor_type.shape.dim
+        for i, value in enumerate(static, start=1):
+            dims[i].dim_value = value
     return proto
+
+
+class _Outputs(torch.nn.Module):
+    """The model as the graph's outputs: trajectories [N, 31, 5] (and accelerations [N, 31])."""
+
+    def __init__(self, model: TrajectoryModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = self.model.outputs(q)
+        if self.model.n_columns > N_STATES:
+            return out[..., :N_STATES], out[..., N_STATES]
+        return (out,)
+
+
+def output_names(model: TrajectoryModel) -> tuple[str, ...]:
+    """The graph's outputs: ``trajectories``, and ``accelerations`` where the model has it."""
+    return (OUTPUT_NAME, ACCELERATIONS_NAME) if model.n_columns > N_STATES else (OUTPUT_NAME,)
 
 
 # The element-wise tail of each kernel, rho as a function of r2 = (eps r)^2 (models.rbf): ONNX ops applied
@@ -112,9 +139,10 @@ _KERNEL_TAIL: dict[str, list[tuple[str, list[str]]]] = {
 def folded_weights(model: TrajectoryModel) -> dict[str, np.ndarray]:
     """The folded graph's constants, computed in float64 and stored as float32 (see the module docstring).
 
-    A [5, K], a [K]: d = (Z ((q - mu) / sigma) - c) * eps = q A + a.
-    W [K, 155], c [155]: out = g(q) + e * ((phi - phi_mean) H^T + b) * s + m) = q G + phi W + c.
-    G [5, 155]: g(q) is linear in q, so G's rows are g of the unit queries.
+    A [F, K], a [K]: d = (Z ((q - mu) / sigma) - c) * eps = q A + a.
+    W [K, 31 C], c [31 C]: out = g(q) + e * ((phi - phi_mean) H^T + b) * s + m) = q G + phi W + c.
+    G [F, 31 C]: g(q) is linear in q, so G's rows are g of the unit queries.
+    Columns in the graph's order: the trajectories' 155 (sample-major, STATE_ORDER within), then a(t)'s 31.
     """
     features = model.features
     if not isinstance(features, LatentRbfLayer):
@@ -130,9 +158,32 @@ def folded_weights(model: TrajectoryModel) -> dict[str, np.ndarray]:
         head_w, head_b = f64["head.weight"], f64["head.bias"]  # [155, K], [155]
         weights = head_w.T * gain  # [K, 155]
         offset = (head_b - head_w @ f64["phi_mean"]) * gain + f64["out_mean"] * envelope
-        guess = model.guess(torch.eye(5, dtype=torch.float32)).double().reshape(5, -1)  # [5, 155]
+        n_in = len(model.fields)
+        guess = model.guess(torch.eye(n_in, dtype=torch.float32)).double().reshape(n_in, -1)  # [F, 31 C]
+        order = torch.from_numpy(output_column_order(model.n_columns))
+        weights, guess, offset = weights[:, order], guess[:, order], offset[order]
     arrays = {"A": latent_a, "a": latent_b, "W": weights, "G": guess, "c": offset}
     return {k: np.ascontiguousarray(v.numpy().astype(np.float32)) for k, v in arrays.items()}
+
+
+def output_column_order(n_columns: int) -> np.ndarray:
+    """[31 C] the model's head columns (sample-major, C per sample) in the graph's order: every sample's five
+    trajectory states first, then a(t) at each sample (C = 6)."""
+    cols = np.arange(N_NODES * n_columns).reshape(N_NODES, n_columns)
+    return np.concatenate([cols[:, :N_STATES].reshape(-1), cols[:, N_STATES:].T.reshape(-1)])
+
+
+def output_nodes(flat: str, n_columns: int) -> list[Any]:
+    """The graph's tail from ``flat`` [N, 31 C] (graph order): ``trajectories`` [N, 31, 5], and with C = 6 a Split
+    that also writes ``accelerations`` [N, 31]."""
+    from onnx import helper
+
+    if n_columns == N_STATES:
+        return [helper.make_node("Reshape", [flat, "shape"], [OUTPUT_NAME])]
+    return [
+        helper.make_node("Split", [flat, "split"], ["flat_states", ACCELERATIONS_NAME], axis=1),
+        helper.make_node("Reshape", ["flat_states", "shape"], [OUTPUT_NAME]),
+    ]
 
 
 def folded_graph(model: TrajectoryModel) -> Any:
@@ -144,7 +195,7 @@ def folded_graph(model: TrajectoryModel) -> Any:
     nodes += [
         helper.make_node("Gemm", [INPUT_NAME, "G", "c"], ["g"]),
         helper.make_node("Gemm", ["phi", "W", "g"], ["flat"]),
-        helper.make_node("Reshape", ["flat", "shape"], [OUTPUT_NAME]),
+        *output_nodes("flat", model.n_columns),
     ]
     return graph_model(nodes, folded_weights(model), "mp-rbfn-folded")
 
@@ -163,11 +214,18 @@ def kernel_tail_nodes(tail: Sequence[tuple[str, list[str]]], previous: str) -> l
 
 
 def graph_model(nodes: list[Any], constants: dict[str, np.ndarray], name: str) -> Any:
-    """An ``onnx.ModelProto`` of ``nodes`` from ``queries`` [N, 5] to ``trajectories`` [N, 31, 5], with the
-    ``constants`` the nodes use as initialisers (float32, int64 kept), plus ``one`` [1] and the output ``shape``."""
+    """An ``onnx.ModelProto`` of ``nodes`` from ``queries`` [N, F] (F: the rows of ``constants["G"]``) to
+    ``trajectories`` [N, 31, 5] (and ``accelerations`` [N, 31] where a node writes it), with the ``constants`` the
+    nodes use as initialisers (float32, int64 kept), plus ``one`` [1], the output ``shape`` and the ``split``."""
     from onnx import TensorProto, helper, numpy_helper
 
-    constants = constants | {"one": np.ones(1), "shape": np.array([-1, N_NODES, len(STATE_ORDER)], np.int64)}
+    n_in = constants["G"].shape[0]
+    constants = constants | {"one": np.ones(1), "shape": np.array([-1, N_NODES, len(STATE_ORDER)], np.int64),
+                             "split": np.array([N_NODES * N_STATES, N_NODES], np.int64)}  # fmt: skip
+    written = {name for node in nodes for name in node.output}
+    outputs = [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", N_NODES, len(STATE_ORDER)])]
+    if ACCELERATIONS_NAME in written:
+        outputs.append(helper.make_tensor_value_info(ACCELERATIONS_NAME, TensorProto.FLOAT, ["N", N_NODES]))
     used = {name for node in nodes for name in node.input}
     initializers = [
         numpy_helper.from_array(v if v.dtype == np.int64 else np.ascontiguousarray(v, np.float32), k)
@@ -177,8 +235,8 @@ def graph_model(nodes: list[Any], constants: dict[str, np.ndarray], name: str) -
     graph = helper.make_graph(
         nodes,
         name,
-        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", len(QUERY_FIELDS)])],
-        [helper.make_tensor_value_info(OUTPUT_NAME, TensorProto.FLOAT, ["N", N_NODES, len(STATE_ORDER)])],
+        [helper.make_tensor_value_info(INPUT_NAME, TensorProto.FLOAT, ["N", n_in])],
+        outputs,
         initializers,
     )
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="mp-rbfn")
@@ -199,9 +257,12 @@ def verified_export(model: TrajectoryModel) -> tuple[bytes, float, str]:
     return traced, check_parity(model, traced), "traced"
 
 
-def random_domain_queries(n: int, seed: int = 0, vehicle: VehicleProfile = PAPER) -> np.ndarray:
+def random_domain_queries(
+    n: int, seed: int = 0, vehicle: VehicleProfile = PAPER, variant: str = "free-a0"
+) -> np.ndarray:
     """n queries drawn uniformly in the SPEC domain of ``vehicle``: v0, admissible delta0, thetaf, (xf, yf) in the
-    annulus. Parity is a property of the graph, not of a vehicle: the export checks it on the paper's domain."""
+    annulus; in the a0 variant also a0, uniform over the g-g ellipse's range at t = 0 (the third field). Parity is a
+    property of the graph, not of a vehicle: the export checks it on the paper's domain."""
     grid = SamplingGrid()
     rng = np.random.default_rng(seed)
     v0 = rng.uniform(grid.v0_min, grid.v0_max, n)
@@ -212,6 +273,10 @@ def random_domain_queries(n: int, seed: int = 0, vehicle: VehicleProfile = PAPER
     bearing = rng.uniform(-0.8, 0.8, n)
     thetaf = rng.uniform(grid.thetaf_min, grid.thetaf_max, n)
     q = np.stack([v0, delta0, radius * np.cos(bearing), radius * np.sin(bearing), thetaf], axis=1)
+    if "a0" in query_fields(variant):
+        lo, hi = initial_acceleration_range(v0, delta0, vehicle)
+        a0 = lo + rng.uniform(0.0, 1.0, n) * (hi - lo)
+        q = np.insert(q, 2, np.nan_to_num(a0), axis=1)
     return q.astype(np.float32)
 
 
@@ -223,10 +288,10 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
     The tolerance is PARITY_TOLERANCE, or PARITY_FLOAT32_MARGIN x PyTorch's own float32 difference where
     that is larger (float32 cannot do better than its own rounding of the function).
     """
-    queries = random_domain_queries(n, seed)
-    got, want = onnx_answers(onnx_bytes, queries), float64_answers(model, queries)
+    queries = random_domain_queries(n, seed, variant=model.config.variant)
+    got, want = onnx_outputs(onnx_bytes, queries), float64_outputs(model, queries)
     with torch.no_grad():
-        torch_float32 = model.eval()(torch.from_numpy(queries)).double().numpy()
+        torch_float32 = model.eval().outputs(torch.from_numpy(queries)).double().numpy()
     if got.shape != want.shape:
         raise ExportError(f"ONNX output shape {list(got.shape)} differs from PyTorch's {list(want.shape)}")
     diff = float(np.abs(got - want).max())
@@ -241,16 +306,29 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
 
 
 def onnx_answers(onnx_bytes: bytes, queries: np.ndarray) -> np.ndarray:
-    """The graph's trajectories of float32 ``queries`` [N, 5] through onnxruntime, as float64 [N, 31, 5]."""
+    """The graph's trajectories of float32 ``queries`` [N, F] through onnxruntime, as float64 [N, 31, 5]."""
+    return onnx_outputs(onnx_bytes, queries)[..., :N_STATES]
+
+
+def onnx_outputs(onnx_bytes: bytes, queries: np.ndarray) -> np.ndarray:
+    """Every output of the graph as the model's columns [N, 31, C] float64: the trajectories, then a(t) where the
+    graph has ``accelerations``."""
     import onnxruntime as ort
 
     session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
-    out: np.ndarray = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
-    return out.astype(np.float64)
+    names = [o.name for o in session.get_outputs()]
+    out = session.run(names, {INPUT_NAME: queries})
+    columns = [out[0]] + ([out[names.index(ACCELERATIONS_NAME)][..., None]] if ACCELERATIONS_NAME in names else [])
+    return np.concatenate(columns, axis=2).astype(np.float64)
 
 
 def float64_answers(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
     """The reference of every export check: the PyTorch model evaluated in float64 (a copy; ``model`` stays
     float32), [N, 31, 5]."""
+    return float64_outputs(model, queries)[..., :N_STATES]
+
+
+def float64_outputs(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
+    """``float64_answers`` with every output column [N, 31, C] (``TrajectoryModel.outputs``)."""
     with torch.no_grad():
-        return copy.deepcopy(model).eval().double()(torch.from_numpy(queries).double()).numpy()
+        return copy.deepcopy(model).eval().double().outputs(torch.from_numpy(queries).double()).numpy()

@@ -29,16 +29,17 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME, QUERY_FIELDS
+from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, QUERY_FIELDS
 from mp_rbfn.training.learning.export import (
     _KERNEL_TAIL,
     ExportError,
     checked_bytes,
-    float64_answers,
+    float64_outputs,
     folded_weights,
     graph_model,
     kernel_tail_nodes,
-    onnx_answers,
+    onnx_outputs,
+    output_nodes,
     random_domain_queries,
 )
 from mp_rbfn.training.learning.models import TrajectoryModel
@@ -92,6 +93,9 @@ def fast_graph_of(
     initialisers of a folded ONNX graph) and the model's kernel."""
     from onnx import helper
 
+    if f["A"].shape[0] != len(QUERY_FIELDS):
+        raise ExportError(f"the fast variant takes the paper's {len(QUERY_FIELDS)} query fields, this graph "
+                          f"{f['A'].shape[0]}")  # fmt: skip
     p_mat, q_mat = lowrank_head(f, kernel, rank)
     constants: dict[str, np.ndarray] = {"G": f["G"], "c": f["c"], "P": p_mat, "Q": q_mat}
     nodes = []
@@ -135,8 +139,8 @@ def fast_graph_of(
     nodes += [
         helper.make_node("Gemm", [INPUT_NAME, "G", "c"], ["g"]),
         helper.make_node("MatMul", ["phi", "P"], ["h"]),  # [N, r]
-        helper.make_node("Gemm", ["h", "Q", "g"], ["flat"]),  # [N, 155]
-        helper.make_node("Reshape", ["flat", "shape"], [OUTPUT_NAME]),
+        helper.make_node("Gemm", ["h", "Q", "g"], ["flat"]),  # [N, 31 C]
+        *output_nodes("flat", q_mat.shape[1] // N_NODES),
     ]
     return graph_model(nodes, constants, f"mp-rbfn-folded-rank{p_mat.shape[1]}")
 
@@ -145,7 +149,7 @@ def added_error(model: TrajectoryModel, onnx_bytes: bytes, n: int = CHECK_QUERIE
     """The graph against the float64 PyTorch model on n random in-domain queries: mean and max over queries of the
     mean position difference [m], and the max abs difference of any state."""
     queries = random_domain_queries(n, seed)
-    diff = onnx_answers(onnx_bytes, queries) - float64_answers(model, queries)
+    diff = onnx_outputs(onnx_bytes, queries) - float64_outputs(model, queries)
     position = np.hypot(diff[..., 0], diff[..., 1]).mean(axis=1)
     return {
         "position_mean_m": float(position.mean()),

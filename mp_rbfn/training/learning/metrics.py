@@ -1,6 +1,7 @@
 """Accuracy against the OCP (paper Tables II and III), in numpy so every model and baseline is scored alike.
 
-All inputs are [N, 31, 5] trajectories in SPEC order [x, y, v, delta, theta] and queries [N, 5].
+All inputs are [N, 31, 5] trajectories in SPEC order [x, y, v, delta, theta] and queries [N, 5] (or [N, 6], the a0
+variant; thetaf is the last field in both).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def trajectory_errors(pred: np.ndarray, truth: np.ndarray, queries: np.ndarray) 
         "max_position_m": float(dist.max()) if dist.size else 0.0,
     }
     for yaw in YAW_BINS_RAD:
-        in_bin = np.abs(np.abs(queries[:, 4]) - yaw) < _BIN_TOLERANCE_RAD
+        in_bin = np.abs(np.abs(queries[:, -1]) - yaw) < _BIN_TOLERANCE_RAD
         out[f"position_m_yaw_{yaw:.1f}"] = float(dist[in_bin].mean()) if in_bin.any() else float("nan")
         out[f"n_yaw_{yaw:.1f}"] = int(in_bin.sum())
     return out

@@ -11,13 +11,14 @@ from typing import Any
 import numpy as np
 
 from mp_rbfn.kernel.contract import (
+    ACCELERATIONS_NAME,
     INPUT_NAME,
     JERK_NORMALISATION_M_S3,
     OUTPUT_NAME,
-    QUERY_FIELDS,
     STATE_ORDER,
     THETAF_RANGE_RAD,
     TIME_GRID,
+    query_fields,
 )
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict, of_manifest
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME, ModelVersion, Registry, publish, read_manifest
@@ -90,8 +91,20 @@ def check_vehicle(run: dict[str, Any], models_dir: Path, name: str) -> VehiclePr
     if data_dir.is_dir() and not dataset_vehicle(data_dir).same_vehicle(vehicle):
         raise TrainingError(f"the run records vehicle {vehicle.name!r}, its data {data_dir} was generated for "
                             f"{dataset_vehicle(data_dir).name!r}: train again on that data")  # fmt: skip
-    check_registry_vehicle(models_dir, name, vehicle, model_name_for(vehicle))
+    check_registry_vehicle(models_dir, name, vehicle, model_name_for(vehicle, run_variant(run)))
+    check_registry_fields(models_dir, name, list(query_fields(run_variant(run))))
     return vehicle
+
+
+def check_registry_fields(models_dir: Path, name: str, fields: list[str]) -> None:
+    """TrainingError unless every version already published under ``name`` takes queries of ``fields``: a client
+    of a model keeps its query width from one version to the next (manifests before query_fields: the paper's)."""
+    registry = Registry(models_dir)
+    for version in registry.versions(name):
+        theirs = read_manifest(registry.root / name / str(version)).get("query_fields", list(query_fields("free-a0")))
+        if theirs != fields:
+            raise TrainingError(f"{name} version {version} takes queries ({', '.join(theirs)}), this model "
+                                f"({', '.join(fields)}): publish it under its own name")  # fmt: skip
 
 
 def check_registry_vehicle(models_dir: Path, name: str, vehicle: VehicleProfile, suggestion: str) -> None:
@@ -106,27 +119,45 @@ def check_registry_vehicle(models_dir: Path, name: str, vehicle: VehicleProfile,
             )
 
 
-def model_name_for(vehicle: VehicleProfile) -> str:
-    """SPEC: the default model is ``mp-rbfn`` (paper); a model of another profile is ``mp-rbfn-<profile>``."""
-    return DEFAULT_MODEL_NAME if vehicle.same_vehicle(PAPER) else f"{DEFAULT_MODEL_NAME}-{vehicle.name}"
+def model_name_for(vehicle: VehicleProfile, variant: str = "free-a0") -> str:
+    """SPEC: the default model is ``mp-rbfn`` (paper); a model of another profile is ``mp-rbfn-<profile>``; the a0
+    variant's are ``mp-rbfn-a0`` and ``mp-rbfn-a0-<profile>``."""
+    stem = f"{DEFAULT_MODEL_NAME}-a0" if variant == "a0" else DEFAULT_MODEL_NAME
+    return stem if vehicle.same_vehicle(PAPER) else f"{stem}-{vehicle.name}"
+
+
+def run_variant(run: dict[str, Any]) -> str:
+    """The OCP variant a run's model answers (runs from before the a0 variant: the paper's, free-a0)."""
+    return str(run["config"]["model"].get("variant", "free-a0"))
+
+
+def run_outputs(run: dict[str, Any]) -> list[str]:
+    """The graph's outputs of a run's model: trajectories, and accelerations where it learned them."""
+    return [OUTPUT_NAME, ACCELERATIONS_NAME] if run["config"]["model"].get("accelerations") else [OUTPUT_NAME]
 
 
 def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph: str = "traced") -> dict[str, Any]:
     config = run["config"]
     metrics = run["test"]
     vehicle = run_vehicle(run)
+    fields = query_fields(run_variant(run))
+    outputs = {OUTPUT_NAME: ["N", len(TIME_GRID), len(STATE_ORDER)], ACCELERATIONS_NAME: ["N", len(TIME_GRID)]}
     return {
         "architecture": {**config["model"], "parameters": n_parameters},
         "training": {k: v for k, v in config.items() if k != "model"},
         "io": {
-            "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(QUERY_FIELDS)]},
-            "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": ["N", len(TIME_GRID), len(STATE_ORDER)]},
+            "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(fields)]},
+            "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": outputs[OUTPUT_NAME]},
+            # every output of the graph (SPEC: accelerations [N, 31] m/s^2 where the model has it)
+            "outputs": [{"name": n, "dtype": "float32", "shape": outputs[n]} for n in run_outputs(run)],
             "opset": OPSET,
             # "folded" (mp_rbfn.training.learning.export's five kernels), "traced", or "folded-lowrank" (the fast
             # variant of mp_rbfn.training.learning.fast_export, manifest "variant")
             "graph": graph,
         },
-        "query_fields": list(QUERY_FIELDS),
+        "query_fields": list(fields),
+        "ocp_variant": run_variant(run),  # "free-a0" (the paper's: a(0) free) or "a0" (a(0) = a0, the third field)
+        "outputs": run_outputs(run),
         "time_grid_s": [round(float(t), 6) for t in TIME_GRID],
         "state_order": list(STATE_ORDER),
         "vehicle": vehicle.as_dict(),
@@ -171,7 +202,7 @@ def publish_run(
         run = json.loads((run_dir / METRICS_FILE).read_text())
     except FileNotFoundError:
         raise TrainingError(f"{run_dir}: no {METRICS_FILE}; train to the end first (mp-rbfn train)") from None
-    name = name or model_name_for(run_vehicle(run))
+    name = name or model_name_for(run_vehicle(run), run_variant(run))
     check_vehicle(run, models_dir, name)
     model = load_model(run_dir / MODEL_FILE)
     variant = None

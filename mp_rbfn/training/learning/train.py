@@ -64,9 +64,11 @@ ProgressFn = Callable[[int, int, dict[str, float]], None]  # (epoch, epochs, fig
 
 
 # ----------------------------------------------------------------------------------------------
-def per_state_weights(weights: LossWeights) -> torch.Tensor:
-    """[5] loss weights in STATE_ORDER (x, y, v, delta, theta)."""
-    return torch.tensor([weights.position, weights.position, weights.velocity, weights.steering, weights.heading])
+def per_state_weights(weights: LossWeights, n_columns: int = 5) -> torch.Tensor:
+    """[C] loss weights of the output columns: STATE_ORDER (x, y, v, delta, theta), then a where C = 6."""
+    per_column = [weights.position, weights.position, weights.velocity, weights.steering, weights.heading,
+                  weights.acceleration]  # fmt: skip
+    return torch.tensor(per_column[:n_columns])
 
 
 def weighted_mse(pred: torch.Tensor, truth: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -94,11 +96,31 @@ def model_device(model: torch.nn.Module) -> torch.device:
 
 @torch.no_grad()
 def predict(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
-    """[N, 5] -> [N, 31, 5] float64, in chunks, on the model's device."""
+    """Trajectories [N, 31, 5] float64 of queries [N, F], in chunks, on the model's device."""
+    return predict_outputs(model, queries)[..., :5]
+
+
+@torch.no_grad()
+def predict_outputs(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
+    """Every output column [N, 31, C] float64 (``TrajectoryModel.outputs``) of queries [N, F], in chunks."""
     model.eval()
     dev = model_device(model)
-    out = [model(torch.as_tensor(c, dtype=torch.float32, device=dev)).double().cpu().numpy() for c in _chunks(queries)]
-    return np.concatenate(out) if out else np.zeros((0, 31, 5))
+    out = [model.outputs(torch.as_tensor(c, dtype=torch.float32, device=dev)).double().cpu().numpy()
+           for c in _chunks(queries)]  # fmt: skip
+    return np.concatenate(out) if out else np.zeros((0, 31, model.n_columns))
+
+
+def acceleration_errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """|a - a_OCP| [m/s^2] over all MPs and samples of a(t) [N, 31]: mean, p99 and max, and max |a(T)|."""
+    err = np.abs(np.asarray(pred, np.float64) - np.asarray(truth, np.float64))
+    if not err.size:
+        return {}
+    return {
+        "acceleration_m_s2": float(err.mean()),
+        "acceleration_p99_m_s2": float(np.quantile(err, 0.99)),
+        "acceleration_max_m_s2": float(err.max()),
+        "acceleration_end_max_abs_m_s2": float(np.abs(pred[:, -1]).max()),
+    }
 
 
 def _chunks(a: np.ndarray, size: int = _EVAL_CHUNK) -> list[np.ndarray]:
@@ -163,6 +185,12 @@ class Trainer:
         config.validate()
         if len(data) < 10:
             raise TrainingError(f"the dataset holds {len(data)} MPs; training needs at least 10")
+        if config.model.variant != data.variant:
+            raise TrainingError(f"the model is of the {config.model.variant} variant, the data of {data.variant} "
+                                f"({len(data.fields)} query fields)")  # fmt: skip
+        if config.model.accelerations and data.accelerations is None:
+            raise TrainingError("the data holds no a(t) to learn the accelerations output from: "
+                                "give --no-accelerations")  # fmt: skip
         self.config = config
         self.run_dir = Path(run_dir)
         self.data = data
@@ -185,8 +213,9 @@ class Trainer:
         self.device = resolve_device(config.device)
         self.data_summary["device"] = str(self.device)
         torch.manual_seed(config.seed)
+        self.with_accelerations = config.model.accelerations
         q = torch.as_tensor(self.train.queries, dtype=torch.float32)
-        y = torch.as_tensor(self.train.trajectories, dtype=torch.float32)
+        y = torch.as_tensor(self._targets(self.train), dtype=torch.float32)  # [N, 31, C]
         if config.init_from and is_published_graph(Path(config.init_from)):
             # a published model's features, the statistics of this data (training.learning.transfer)
             self.model = TrajectoryModel(config.model)
@@ -205,7 +234,7 @@ class Trainer:
             self.model.fit_statistics(q, y, seed=config.seed)
         self.model.to(self.device)
         self.q, self.y = q.to(self.device), y.to(self.device)
-        self.weights = per_state_weights(config.weights).to(self.device)
+        self.weights = per_state_weights(config.weights, self.model.n_columns).to(self.device)
         self.history: list[dict[str, float]] = []
         self.best: dict[str, Any] = {"val_loss": math.inf, "epoch": -1, "state": None}
         self.epoch = 0
@@ -217,6 +246,10 @@ class Trainer:
         steps = max(config.epochs, 1)  # --epochs 0 (head re-solve only) has no schedule to run
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda e: self._lr_factor(e, steps))
         self.rng = torch.Generator().manual_seed(config.seed + 1)  # on the CPU: the same batches on every device
+
+    def _targets(self, data: Dataset) -> np.ndarray:
+        """What the model learns [N, 31, C]: the trajectories, with a(t) as a sixth column where it has it."""
+        return data.targets() if self.with_accelerations else data.trajectories
 
     def _lr_factor(self, epoch: int, epochs: int) -> float:
         if self.config.lr_schedule == "constant":
@@ -296,7 +329,7 @@ class Trainer:
         total, count = 0.0, 0
         for start in range(0, len(order), self.config.batch_size):
             idx = order[start : start + self.config.batch_size].to(self.device)
-            loss = weighted_mse(self.model(self.q[idx]), self.y[idx], self.weights)
+            loss = weighted_mse(self.model.outputs(self.q[idx]), self.y[idx], self.weights)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
@@ -311,11 +344,11 @@ class Trainer:
         solve_head(self.model, self.q[rows], self.y[rows], self.config.ridge)
 
     def _record(self, train_loss: float, seconds: float) -> dict[str, float]:
-        pred = predict(self.model, self.val.queries)
+        pred = predict_outputs(self.model, self.val.queries)
         val_loss = float(
-            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.val.trajectories), self.weights.cpu().double())
+            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self._targets(self.val)), self.weights.cpu().double())
         )
-        errors = trajectory_errors(pred, self.val.trajectories, self.val.queries)
+        errors = trajectory_errors(pred[..., :5], self.val.trajectories, self.val.queries)
         figures = {
             "epoch": self.epoch,
             "train_loss": train_loss,
@@ -337,12 +370,16 @@ class Trainer:
         """Best weights by validation loss, scored once on the test split; writes the run's files."""
         self.model.load_state_dict(self.best["state"])
         self.model.eval()
-        pred = predict(self.model, self.test.queries)
+        outputs = predict_outputs(self.model, self.test.queries)
+        pred = outputs[..., :5]
         self.model.to("cpu")  # the saved and returned model lives on the CPU, whatever it trained on
         metrics = trajectory_errors(pred, self.test.trajectories, self.test.queries)
+        test_targets = self._targets(self.test)
         metrics["mse_weighted"] = float(
-            weighted_mse(torch.as_tensor(pred), torch.as_tensor(self.test.trajectories), self.weights.cpu().double())
+            weighted_mse(torch.as_tensor(outputs), torch.as_tensor(test_targets), self.weights.cpu().double())
         )
+        if self.with_accelerations:
+            metrics |= acceleration_errors(outputs[..., 5], test_targets[..., 5])
         metrics["best_epoch"] = self.best["epoch"]
         save_model(self.run_dir / MODEL_FILE, self.model)
         atomic_write_json(self.run_dir / HISTORY_FILE, self.history)
@@ -398,7 +435,8 @@ def load_model(path: Path) -> TrajectoryModel:
         raise TrainingError(f"{path}: no trained model there (run mp-rbfn train first)") from None
     except Exception as exc:
         raise TrainingError(f"{path}: not a model file ({exc})") from None
-    model = TrajectoryModel(ModelConfig(**raw["config"]))
+    config = {"accelerations": False, **raw["config"]}  # model files from before the accelerations output
+    model = TrajectoryModel(ModelConfig(**config))
     model.load_state_dict(raw["state"])
     model.eval()
     return model

@@ -31,7 +31,7 @@ def is_published_graph(path: Path) -> bool:
 
 
 def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(A [5, K], a [K]) float64 of a folded MP-RBFN graph (a version directory or its model.onnx)."""
+    """(A [F, K], a [K]) float64 of a folded MP-RBFN graph (a version directory or its model.onnx)."""
     import onnx
     from onnx import numpy_helper
 
@@ -51,6 +51,9 @@ def transplant_features(model: TrajectoryModel, path: Path, q: torch.Tensor) -> 
     """Write the folded graph's features into ``model`` (statistics already fitted on this data's queries ``q``
     [N, 5]) and recompute its feature mean; TrainingError when the widths differ."""
     latent_a, latent_b = folded_features(path)
+    if latent_a.shape[0] != len(model.fields):
+        raise TrainingError(f"--init-from {path}: a graph of {latent_a.shape[0]} query fields; this data has "
+                            f"{len(model.fields)} ({', '.join(model.fields)})")  # fmt: skip
     features = model.features
     if not isinstance(features, LatentRbfLayer) or features.z.weight.shape[0] != latent_a.shape[1]:
         width = latent_a.shape[1]

@@ -37,19 +37,24 @@ class Entry:
     config: ModelConfig
 
 
+def paper_config(architecture: Any, boundary: Any, kernel: Any = "gaussian") -> ModelConfig:
+    """The paper's models output trajectories only (no accelerations head): their parameter counts are Table II's."""
+    return ModelConfig(architecture, boundary, kernel, accelerations=False)
+
+
 # Table I: the kernels (MP-RBFN with its interpolation branch, as in the paper); Table II: the models.
 KERNELS = (
-    Entry("mp-rbfn-gaussian", ModelConfig("mp-rbfn", "interp", "gaussian")),
-    Entry("mp-rbfn-inverse-quadratic", ModelConfig("mp-rbfn", "interp", "inverse_quadratic")),
-    Entry("mp-rbfn-inverse-multiquadric", ModelConfig("mp-rbfn", "interp", "inverse_multiquadric")),
+    Entry("mp-rbfn-gaussian", paper_config("mp-rbfn", "interp", "gaussian")),
+    Entry("mp-rbfn-inverse-quadratic", paper_config("mp-rbfn", "interp", "inverse_quadratic")),
+    Entry("mp-rbfn-inverse-multiquadric", paper_config("mp-rbfn", "interp", "inverse_multiquadric")),
 )
 MODELS = (
-    Entry("mlp-sigmoid", ModelConfig("mlp-sigmoid", "none")),
-    Entry("mlp-tanh", ModelConfig("mlp-tanh", "none")),
-    Entry("rbfn", ModelConfig("rbfn", "none")),
-    Entry("mp-rbfn-none", ModelConfig("mp-rbfn", "none")),
+    Entry("mlp-sigmoid", paper_config("mlp-sigmoid", "none")),
+    Entry("mlp-tanh", paper_config("mlp-tanh", "none")),
+    Entry("rbfn", paper_config("rbfn", "none")),
+    Entry("mp-rbfn-none", paper_config("mp-rbfn", "none")),
     KERNELS[0],
-    Entry("mp-rbfn-exact", ModelConfig("mp-rbfn", "exact")),
+    Entry("mp-rbfn-exact", paper_config("mp-rbfn", "exact")),
 )
 # The paper's figures (Tables I-IV); None where the paper has none.
 PAPER_MSE = {"gaussian": 0.24, "inverse_quadratic": 0.36, "inverse_multiquadric": 0.34}
