@@ -100,7 +100,8 @@ def small_classifier(seed: int) -> tuple[bytes, object]:
     """A seeded random 8-unit feasibility classifier exported to ONNX, and its network."""
     import torch
 
-    from mp_rbfn.training.learning.feasibility import FeasibilityNet, export_classifier
+    from mp_rbfn.training.learning.feasibility_artifact import export_classifier
+    from mp_rbfn.training.learning.feasibility_net import FeasibilityNet
 
     torch.manual_seed(seed)
     net = FeasibilityNet(hidden=8, layers=2)

@@ -14,14 +14,10 @@ import onnxruntime as ort
 from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.registry import Registry
 from mp_rbfn.training.dataset.domain import end_pose_admissible
-from mp_rbfn.training.learning.feasibility import (
-    CLASSIFIER_JSON,
-    CLASSIFIER_ONNX,
-    ClassifierConfig,
-    calibrate,
-    labelled_queries,
-    mirrored,
-)
+from mp_rbfn.training.learning.feasibility import ClassifierConfig
+from mp_rbfn.training.learning.feasibility_artifact import CLASSIFIER_JSON, CLASSIFIER_ONNX
+from mp_rbfn.training.learning.feasibility_labels import labelled_queries, mirrored
+from mp_rbfn.training.learning.feasibility_net import calibrate
 
 
 def test_labels_come_from_the_shards_and_the_screens(tiny_dataset_dir: Path) -> None:

@@ -14,9 +14,9 @@ OFFGRID_FIXTURE = Path(__file__).resolve().parents[3] / "tests" / "fixtures" / "
 
 TRAIN_HELP = """\
 Train the OCP-feasibility classifier (p_feasible) on a generated dataset's feasible and infeasible
-queries (mp_rbfn/training/learning/feasibility.py says which, and how negatives away from the flood
-fill's boundary are labelled), calibrate its threshold on held-out tasks (--target-acceptance of their
-feasible queries accepted), export it to ONNX and write OUT/feasibility.onnx and OUT/feasibility.json
+queries (mp_rbfn/training/learning/feasibility_labels.py says which, and how negatives away from the
+flood fill's boundary are labelled), calibrate its threshold on held-out tasks (--target-acceptance of
+their feasible queries accepted), export it to ONNX and write OUT/feasibility.onnx and OUT/feasibility.json
 (threshold, validation rates and, with --testset, the rates on an off-grid test set it never saw).
 
 examples:
@@ -90,7 +90,8 @@ def register(sub: Any) -> None:
 def run_train(args: argparse.Namespace) -> int:
     import torch
 
-    from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityError, train_and_write
+    from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityError
+    from mp_rbfn.training.learning.feasibility_artifact import train_and_write
 
     if args.threads < 1 or args.epochs < 1:
         raise FeasibilityError("--threads and --epochs must be >= 1")
@@ -121,7 +122,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    from mp_rbfn.training.learning.feasibility import recalibrate
+    from mp_rbfn.training.learning.feasibility_artifact import recalibrate
 
     metrics = recalibrate(args.classifier, args.calibration, args.target_acceptance, args.testset)["metrics"]
     c = metrics["calibration"]

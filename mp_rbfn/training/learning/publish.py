@@ -197,7 +197,7 @@ def publish_classifier(classifier_dir: Path, models_dir: Path, name: str | None)
     its own model ``name`` (kind ``feasibility``: model.onnx maps queries to p_feasible; the manifest holds the
     served threshold and the measured rates). Trajectory versions use the classifier model's default. ``name``
     None: ``mp-rbfn-feasibility`` for paper, ``mp-rbfn-<profile>-feasibility`` for another vehicle."""
-    from mp_rbfn.training.learning.feasibility import read_classifier
+    from mp_rbfn.training.learning.feasibility_artifact import read_classifier
 
     onnx_bytes, manifest = read_classifier(Path(classifier_dir))
     vehicle = of_manifest(manifest)
