@@ -13,9 +13,8 @@ Its stages, one module each, each importing only the ones before it:
 - ``feasibility_net``: the network, its training on those queries split by task, and the threshold's
   calibration on the held-out tasks;
 - ``feasibility_artifact``: the trained classifier as a model artifact: its ONNX export, the directory
-  ``feasibility.onnx`` + ``feasibility.json`` that ``mp-rbfn publish-feasibility`` puts in the registry as its own
-  model (``mp-rbfn-feasibility``, see ``docs/planner-guide.md``), and the threshold recalibrated on an off-grid
-  calibration set.
+  ``feasibility.onnx`` + ``feasibility.json``, the threshold recalibrated on an off-grid calibration set, and its
+  publication in the registry as its own model (``mp-rbfn-feasibility``, see ``docs/planner-guide.md``).
 
 ``mp_rbfn.training.learning.feasibility_cli`` is ``mp-rbfn train-feasibility``, ``calibrate-feasibility`` and
 ``publish-feasibility``.

@@ -1,7 +1,7 @@
 """The trained feasibility classifier as a model artifact (SPEC "Model artifacts"): its ONNX export, checked for
 parity with the network; the directory ``feasibility.onnx`` + ``feasibility.json`` (threshold, rates, training
-summary) that ``mp-rbfn train-feasibility`` writes and ``mp-rbfn publish-feasibility`` puts in the registry (see
-``docs/planner-guide.md``); and its threshold recalibrated on an off-grid set.
+summary) that ``mp-rbfn train-feasibility`` writes; its threshold recalibrated on an off-grid set; and its
+publication in the registry as its own model (``mp-rbfn publish-feasibility``, see ``docs/planner-guide.md``).
 
 It exists apart from the network and its training (``feasibility_net``): this is the form the server loads (the
 exported bytes and their manifest) and how a trained network gets there; ``train_and_write`` is the whole
@@ -11,6 +11,9 @@ exported bytes and their manifest) and how a trained network gets there; ``train
 The threshold: ``feasibility_net`` calibrates it on the validation tasks; ``recalibrate`` sets it, better, from
 the feasible queries of an off-grid calibration set (``mp-rbfn testset --seed S``, S other than the test set's 0):
 the distribution planners query and the test set measures, which the lattice tasks are not.
+
+Publishing goes through ``mp_rbfn.training.learning.publish`` (its vehicle check and the library versions of the
+manifest), never the other way round.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from torch import nn
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
 from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS
+from mp_rbfn.kernel.vehicle import PAPER, of_manifest
+from mp_rbfn.service.registry import ModelVersion, publish
 from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityError
 from mp_rbfn.training.learning.feasibility_labels import labelled_queries
 from mp_rbfn.training.learning.feasibility_net import (
@@ -38,6 +43,7 @@ from mp_rbfn.training.learning.feasibility_net import (
     predict_probability,
     train_classifier,
 )
+from mp_rbfn.training.learning.publish import check_registry_vehicle, library_versions
 
 log = logging.getLogger(__name__)
 
@@ -113,8 +119,6 @@ def evaluate_testset(onnx_bytes: bytes, threshold: float, testset: dict[str, np.
 
 def classifier_manifest(trained: TrainedClassifier, data_dir: Path, testset: dict[str, Any] | None) -> dict[str, Any]:
     """What ``feasibility.json`` and the registry manifest hold besides the registry's own fields."""
-    from mp_rbfn.training.learning.publish import library_versions
-
     return {
         "kind": KIND,
         "architecture": {
@@ -227,3 +231,18 @@ def train_and_write(
     manifest = classifier_manifest(trained, data_dir, test)
     write_classifier(Path(out_dir), trained.onnx_bytes, manifest)
     return manifest
+
+
+def publish_classifier(classifier_dir: Path, models_dir: Path, name: str | None) -> ModelVersion:
+    """Publish a trained feasibility classifier (``mp-rbfn train-feasibility --out DIR``) as the next version of
+    its own model ``name`` (kind ``feasibility``: model.onnx maps queries to p_feasible; the manifest holds the
+    served threshold and the measured rates). Trajectory versions use the classifier model's default. ``name``
+    None: ``mp-rbfn-feasibility`` for paper, ``mp-rbfn-<profile>-feasibility`` for another vehicle."""
+    onnx_bytes, manifest = read_classifier(Path(classifier_dir))
+    vehicle = of_manifest(manifest)
+    default_name = "mp-rbfn-feasibility" if vehicle.same_vehicle(PAPER) else f"mp-rbfn-{vehicle.name}-feasibility"
+    name = name or default_name
+    check_registry_vehicle(models_dir, name, vehicle, default_name)
+    published = publish(models_dir, name, onnx_bytes, manifest)
+    log.info("published feasibility classifier %s version %d at %s", name, published.version, published.path)
+    return published

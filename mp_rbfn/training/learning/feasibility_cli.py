@@ -136,7 +136,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def run_publish(args: argparse.Namespace) -> int:
-    from mp_rbfn.training.learning.publish import publish_classifier
+    from mp_rbfn.training.learning.feasibility_artifact import publish_classifier
 
     published = publish_classifier(args.classifier, args.models_dir, args.name)
     print(f"published {published.name} version {published.version} at {published.path} "

@@ -190,20 +190,3 @@ def publish_run(
     published = publish(models_dir, name, onnx_bytes, manifest)
     log.info("published %s version %d at %s", name, published.version, published.path)
     return published
-
-
-def publish_classifier(classifier_dir: Path, models_dir: Path, name: str | None) -> ModelVersion:
-    """Publish a trained feasibility classifier (``mp-rbfn train-feasibility --out DIR``) as the next version of
-    its own model ``name`` (kind ``feasibility``: model.onnx maps queries to p_feasible; the manifest holds the
-    served threshold and the measured rates). Trajectory versions use the classifier model's default. ``name``
-    None: ``mp-rbfn-feasibility`` for paper, ``mp-rbfn-<profile>-feasibility`` for another vehicle."""
-    from mp_rbfn.training.learning.feasibility_artifact import read_classifier
-
-    onnx_bytes, manifest = read_classifier(Path(classifier_dir))
-    vehicle = of_manifest(manifest)
-    default_name = "mp-rbfn-feasibility" if vehicle.same_vehicle(PAPER) else f"mp-rbfn-{vehicle.name}-feasibility"
-    name = name or default_name
-    check_registry_vehicle(models_dir, name, vehicle, default_name)
-    published = publish(models_dir, name, onnx_bytes, manifest)
-    log.info("published feasibility classifier %s version %d at %s", name, published.version, published.path)
-    return published
