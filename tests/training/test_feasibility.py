@@ -1,5 +1,6 @@
-"""The feasibility classifier in CI-small form: labelled from a tiny generated dataset, trained, calibrated,
-exported to ONNX, published as its own model and served beside a trajectory model."""
+"""The feasibility classifier end to end in CI-small form, through the CLI: trained on a tiny generated dataset,
+exported to ONNX, recalibrated, published as its own model, and pinned by a trajectory version. Its labels and its
+calibration have their own tests (``tests/training/learning/test_feasibility_{labels,net}.py``)."""
 
 from __future__ import annotations
 
@@ -11,39 +12,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from mp_rbfn.kernel.vehicle import PAPER
 from mp_rbfn.service.registry import Registry
-from mp_rbfn.training.dataset.domain import end_pose_admissible
-from mp_rbfn.training.learning.feasibility import ClassifierConfig
 from mp_rbfn.training.learning.feasibility_artifact import CLASSIFIER_JSON, CLASSIFIER_ONNX
-from mp_rbfn.training.learning.feasibility_labels import labelled_queries, mirrored
-from mp_rbfn.training.learning.feasibility_net import calibrate
-
-
-def test_labels_come_from_the_shards_and_the_screens(tiny_dataset_dir: Path) -> None:
-    data = labelled_queries(tiny_dataset_dir, ClassifierConfig(synthetic_per_task=400, screened_draws=3000))
-    counts = data.counts
-    assert counts["feasible"] > 0 and counts["boundary"] > 0 and counts["beyond_boundary"] > 0
-    assert counts["screened"] > 0 and counts["tasks"] >= 4
-    screened = data.queries[data.source == 3]
-    assert not end_pose_admissible(
-        screened, vehicle=PAPER
-    ).any()  # certainly infeasible: a sound screen rejects every one
-    assert data.feasible[data.source == 0].all() and not data.feasible[data.source > 0].any()
-    # Beyond the boundary: no feasible query of the same task within one lattice cell.
-    good = data.queries[data.source == 0]
-    far = data.queries[data.source == 2]
-    same = np.isclose(far[:, None, 0], good[None, :, 0]) & np.isclose(far[:, None, 1], good[None, :, 1])
-    cells = np.abs(far[:, None, 2:] - good[None, :, 2:]) / np.array([3.0, 1.0, 0.16])
-    near = same & (np.max(cells, axis=2) < 0.5)
-    assert not near.any()
-    np.testing.assert_array_equal(mirrored(mirrored(data.queries)), data.queries)
-
-
-def test_calibrate_accepts_the_target_share() -> None:
-    p = np.random.default_rng(0).uniform(size=10_000).astype(np.float32)
-    threshold = calibrate(p, 0.99)
-    assert 0.989 <= (p >= threshold).mean() <= 0.9912
 
 
 def test_train_publish_and_serve(tiny_dataset_dir: Path, tmp_path: Path) -> None:
