@@ -29,13 +29,15 @@ def test_the_graph_has_the_spec_interface(onnx_bytes: bytes) -> None:
     proto = onnx.load_from_string(onnx_bytes)
     onnx.checker.check_model(proto, full_check=True)
     assert max(op.version for op in proto.opset_import if op.domain in ("", "ai.onnx")) >= 17
-    (inp,), (out,) = proto.graph.input, proto.graph.output
-    assert inp.name == "queries" and out.name == "trajectories"
+    (inp,), (out, acc) = proto.graph.input, proto.graph.output
+    assert inp.name == "queries" and out.name == "trajectories" and acc.name == "accelerations"
     assert inp.type.tensor_type.elem_type == out.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
     in_dims = [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim]
     out_dims = [d.dim_param or d.dim_value for d in out.type.tensor_type.shape.dim]
+    acc_dims = [d.dim_param or d.dim_value for d in acc.type.tensor_type.shape.dim]
     assert isinstance(in_dims[0], str) and in_dims[1:] == [5]
     assert isinstance(out_dims[0], str) and out_dims[1:] == [31, 5]
+    assert acc_dims == out_dims[:2] and acc.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
 
 
 @pytest.mark.parametrize("n", [1, 777])
@@ -111,7 +113,7 @@ def _random_model(kernel: str, boundary: str, seed: int = 0) -> TrajectoryModel:
     torch.manual_seed(seed)
     model = TrajectoryModel(ModelConfig(architecture="mp-rbfn", kernel=kernel, boundary=boundary, latent=64))  # type: ignore[arg-type]
     q = torch.from_numpy(random_domain_queries(2000, seed))
-    model.fit_statistics(q, model.guess(q) + 0.3 * torch.randn(2000, 31, 5), seed)
+    model.fit_statistics(q, model.guess(q) + 0.3 * torch.randn(2000, 31, model.n_columns), seed)
     with torch.no_grad():
         model.head.weight.normal_(0.0, 0.05)
     return model.eval()
@@ -123,7 +125,8 @@ def test_the_folded_graph_computes_the_model_in_five_kernels(kernel: str, bounda
     model = _random_model(kernel, boundary)
     graph = export_onnx(model)
     ops = [node.op_type for node in onnx.load_from_string(graph).graph.node]
-    assert ops[:2] == ["Gemm", "Mul"] and ops[-3:] == ["Gemm", "Gemm", "Reshape"] and len(ops) <= 8
+    tail = ["Gemm", "Gemm", "Split", "Reshape"]  # g, the head, then the two outputs (trajectories, accelerations)
+    assert ops[:2] == ["Gemm", "Mul"] and ops[-4:] == tail and len(ops) <= 9
     assert check_parity(model, graph, n=2000) <= 1e-4  # against the float64 model
     if boundary == "exact":  # the fixed samples are the boundary values exactly, not to within rounding
         q = random_domain_queries(500, seed=3)

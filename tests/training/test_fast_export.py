@@ -36,7 +36,7 @@ def test_the_low_rank_head_stays_within_the_bound_of_the_fp32_graph(trained_run:
     fp32 = _run(export_onnx(model), q)
     fast = checked_bytes(fast_graph(model, rank=16, front=front))
     ops = [node.op_type for node in onnx.load_from_string(fast).graph.node]
-    assert ops[-3:] == ["MatMul", "Gemm", "Reshape"]
+    assert ops[-4:] == ["MatMul", "Gemm", "Split", "Reshape"]
     assert ("Neg" not in ops) == (front == "quadratic")  # the quadratic front's MatMul gives -r2 directly
     got = _run(fast, q)
     assert _added_position_m(got, fp32) <= ADDED_TOLERANCE_M
@@ -45,7 +45,7 @@ def test_the_low_rank_head_stays_within_the_bound_of_the_fp32_graph(trained_run:
     np.testing.assert_array_equal(got[:, -1, 0], q[:, 2])
     np.testing.assert_array_equal(got[:, -1, 1], q[:, 3])
     # More rank, less error; at full rank the factorisation is W itself (float32 rounding only).
-    errors = [_added_position_m(_run(checked_bytes(fast_graph(model, r, front)), q), fp32) for r in (4, 16, 155)]
+    errors = [_added_position_m(_run(checked_bytes(fast_graph(model, r, front)), q), fp32) for r in (4, 16, model.n_outputs)]
     assert errors[0] >= errors[1] >= errors[2] and errors[2] < 1e-4
 
 
@@ -55,7 +55,7 @@ def test_the_quadratic_front_computes_every_kernel(kernel: str) -> None:
     config = ModelConfig(architecture="mp-rbfn", kernel=kernel, boundary="exact", latent=64)  # type: ignore[arg-type]
     model = TrajectoryModel(config)
     q = torch.from_numpy(random_domain_queries(2000, 0))
-    model.fit_statistics(q, model.guess(q) + 0.3 * torch.randn(2000, 31, 5), 0)
+    model.fit_statistics(q, model.guess(q) + 0.3 * torch.randn(2000, 31, model.n_columns), 0)
     model.eval()
     queries = random_domain_queries(1000, seed=2)
     with torch.no_grad():

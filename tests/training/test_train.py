@@ -39,7 +39,7 @@ def test_hybrid_training_beats_the_interpolation_guess(trained_run: TrainResult,
     assert history[-1]["val_loss"] <= history[0]["val_loss"]  # Adam steps never end worse than the first solve
     parts = split(tiny_dataset.queries, seed=0)
     test = tiny_dataset.subset(parts.test)
-    guess = TrajectoryModel(ModelConfig(boundary="interp", latent=8)).guess(torch.tensor(test.queries)).numpy()
+    guess = TrajectoryModel(ModelConfig(boundary="interp", latent=8)).guess(torch.tensor(test.queries)).numpy()[..., :5]
     guess_error = trajectory_errors(guess, test.trajectories, test.queries)["position_m"]
     assert trained_run.metrics["position_m"] < 0.2 * guess_error
     assert (trained_run.run_dir / "training_curve.png").stat().st_size > 10_000
@@ -76,7 +76,7 @@ def test_exact_variant_meets_the_boundary_conditions_for_any_weights(trained_run
 def test_plain_variant_does_not_meet_them_by_construction(tiny_dataset: Dataset) -> None:
     model = TrajectoryModel(ModelConfig(boundary="none", latent=16))
     model.fit_statistics(torch.tensor(tiny_dataset.queries, dtype=torch.float32),
-                         torch.tensor(tiny_dataset.trajectories, dtype=torch.float32))  # fmt: skip
+                         torch.tensor(tiny_dataset.targets(), dtype=torch.float32))  # fmt: skip
     errors = _boundary_errors(tiny_dataset.queries[:50], predict(model, tiny_dataset.queries[:50]))
     assert errors["x(T)"] > 1e-2  # the test above could fail
 
@@ -84,12 +84,12 @@ def test_plain_variant_does_not_meet_them_by_construction(tiny_dataset: Dataset)
 @pytest.mark.parametrize(
     ("config", "parameters"),
     [
-        (ModelConfig("mp-rbfn", "interp", "gaussian"), 166_043),  # paper: 165k
-        (ModelConfig("mp-rbfn", "none", "inverse_quadratic"), 166_043),
-        (ModelConfig("mp-rbfn", "exact", "inverse_multiquadric"), 166_043),
-        (ModelConfig("rbfn", "none", "gaussian"), 165_019),  # paper: 165k
-        (ModelConfig("mlp-tanh", "none"), 165_019),  # paper: 164k
-        (ModelConfig("mlp-sigmoid", "none"), 165_019),
+        (ModelConfig("mp-rbfn", "interp", "gaussian", accelerations=False), 166_043),  # paper: 165k
+        (ModelConfig("mp-rbfn", "none", "inverse_quadratic", accelerations=False), 166_043),
+        (ModelConfig("mp-rbfn", "exact", "inverse_multiquadric", accelerations=False), 166_043),
+        (ModelConfig("rbfn", "none", "gaussian", accelerations=False), 165_019),  # paper: 165k
+        (ModelConfig("mlp-tanh", "none", accelerations=False), 165_019),  # paper: 164k
+        (ModelConfig("mlp-sigmoid", "none", accelerations=False), 165_019),
     ],
 )
 def test_every_model_of_the_paper_trains(

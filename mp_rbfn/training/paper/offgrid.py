@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, OUTPUT_NAME, STATE_ORDER
+from mp_rbfn.kernel.contract import ACCELERATIONS_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER
 from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.sessions import make_session, run_in_slices
@@ -108,7 +108,24 @@ def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[st
     domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), vehicle)
     report = score(queries, testset["trajectories"], pred, domain.contains(queries))
     report["model"] = f"{name}/{version}"
+    outputs = {o.name for o in session.get_outputs()}
+    if ACCELERATIONS_NAME in outputs and "accelerations" in testset:
+        accel = run_in_slices(session, ACCELERATIONS_NAME, queries, (N_NODES,), os.cpu_count() or 1)
+        report["accelerations"] = acceleration_summary(accel, testset["accelerations"])
     return report
+
+
+def acceleration_summary(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """|a - a_OCP| [m/s^2] of the accelerations output [N, 31] over all samples: mean, p99 and max; per MP (the
+    mean over its samples): p99; and the largest |a(T)| (0 by construction)."""
+    err = np.abs(np.asarray(pred, np.float64) - np.asarray(truth, np.float64))
+    return {
+        "acceleration_m_s2": float(err.mean()),
+        "p99_acceleration_m_s2": float(np.percentile(err, 99)),
+        "max_acceleration_m_s2": float(err.max()),
+        "p99_mp_acceleration_m_s2": float(np.percentile(err.mean(axis=1), 99)),
+        "end_max_abs_m_s2": float(np.abs(pred[:, -1]).max()),
+    }
 
 
 def to_json(reports: list[dict[str, Any]]) -> str:
@@ -150,6 +167,12 @@ def report_markdown(reports: list[dict[str, Any]], testset: dict[str, np.ndarray
     for label, part, key, goal in rows:
         cells = [f"{r[part][key]:.4f}" if r[part].get("n") else "-" for r in reports]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {goal} |")
+    for label, key in (("acceleration output, mean abs error [m/s^2]", "acceleration_m_s2"),
+                       ("acceleration output, p99 abs error per sample [m/s^2]", "p99_acceleration_m_s2"),
+                       ("acceleration output, max abs a(T) [m/s^2]", "end_max_abs_m_s2")):  # fmt: skip
+        if any("accelerations" in r for r in reports):
+            cells = [f"{r['accelerations'][key]:.4f}" if "accelerations" in r else "-" for r in reports]
+            lines.append(f"| {label} | " + " | ".join(cells) + " | |")
     lines.append("| in-domain share | " + " | ".join(f"{r['in_domain_share']:.3f}" for r in reports) + " | |")
     lines.append("| goals met | " + " | ".join(str(all(r["goals_met"].values())) for r in reports) + " | |")
     return "\n".join(lines) + "\n"
