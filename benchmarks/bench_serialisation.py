@@ -44,14 +44,11 @@ def steps(pred: Any) -> dict[str, Callable[[], object]]:
     from mp_rbfn.service.clients.grpc_client import predict_request, trajectories_of
     from mp_rbfn.service.core.geometry import InputDomain
     from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
-    from mp_rbfn.service.transports import grpc_server
-    from mp_rbfn.service.transports.grpc_server import parse
-    from mp_rbfn.service.transports.rest import decode_queries, encode_prediction, parse_body
-
-    try:  # the REST schemas moved to their own module; before that they lived in rest.py
-        from mp_rbfn.service.transports.schemas import JSON, RAW, TrajectoriesBody
-    except ImportError:
-        from mp_rbfn.service.transports.rest import JSON, RAW, TrajectoriesBody  # type: ignore[attr-defined]
+    from mp_rbfn.service.transports import grpc_domain as grpc_server
+    from mp_rbfn.service.transports.grpc_common import parse
+    from mp_rbfn.service.transports.rest_encoding import decode_queries, encode_prediction
+    from mp_rbfn.service.transports.rest_validation import parse_body
+    from mp_rbfn.service.transports.schemas import JSON, RAW, TrajectoriesBody
 
     q, traj, n = pred.queries, pred.trajectories, len(pred.queries)
     domain = InputDomain.from_manifest(common.manifest().get("input_domain", {}))

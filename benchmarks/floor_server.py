@@ -50,7 +50,7 @@ def grpc_handlers(answers: Answers) -> Any:
     import grpc
 
     from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
-    from mp_rbfn.service.transports.grpc_server import _key
+    from mp_rbfn.service.transports.grpc_domain import _key
 
     async def predict(data: bytes, context: Any) -> bytes:
         request = mppb.PredictRequest()

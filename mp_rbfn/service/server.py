@@ -23,7 +23,8 @@ from mp_rbfn.service.core.memory import bound_heap
 from mp_rbfn.service.settings import ServeSettings
 from mp_rbfn.service.transports.auth import BearerAuth
 from mp_rbfn.service.transports.http_limits import RequestLimits, limited_http
-from mp_rbfn.service.transports.rest import BodyLimit, create_app
+from mp_rbfn.service.transports.rest import create_app
+from mp_rbfn.service.transports.rest_body_limit import BodyLimit
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,97 @@
+"""REST request bodies: parsed with orjson and validated with the pydantic models of ``schemas``, pydantic's errors
+turned into one clear message per mistake (``validation_message``)."""
+
+from __future__ import annotations
+
+from typing import Any, TypeVar
+
+import orjson
+from pydantic import BaseModel, ValidationError
+
+from mp_rbfn.kernel.contract import QUERY_FIELDS
+from mp_rbfn.kernel.errors import (
+    MalformedRequestError,
+)
+from mp_rbfn.service.core.jsonbody import load_json
+
+BodyT = TypeVar("BodyT", bound=BaseModel)
+
+
+def parse_body(model: type[BodyT], body: bytes) -> BodyT:
+    raw = load_json(body)
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        raise MalformedRequestError(validation_message(exc.errors())) from None
+
+
+_UNION_TAGS = ("list[float]", "QueryObject")  # the members of a query's union (a row or an object)
+_A_QUERY = f"a query is a list of 5 numbers [{', '.join(QUERY_FIELDS)}] or an object with those fields"
+
+
+def _shown(value: Any) -> str:
+    """A value as the client wrote it (JSON), shortened."""
+    try:
+        text = orjson.dumps(value).decode()
+    except TypeError:
+        text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _with_input(error: Any) -> dict[str, Any]:
+    """A pydantic error whose message shows what was sent where a value of another type belongs (true, "10"),
+    and a query row's width where a row is too short or too long."""
+    kind, sent = str(error.get("type", "")), error.get("input")
+    if kind in ("too_short", "too_long") and isinstance(sent, list) and error.get("loc", ())[:1] == ("queries",):
+        return {**error, "msg": f"a query is 5 numbers ({', '.join(QUERY_FIELDS)}), got {len(sent)}"}
+    if kind.endswith("_type") and "input" in error:
+        return {**error, "msg": f"{error.get('msg')}, got {_shown(sent)}"}
+    return dict(error)
+
+
+def _errors_without_union_tags(errors: Any) -> list[dict[str, Any]]:
+    """Pydantic reports a bad query once per union member; keep the member's errors that match what was sent
+    (a list or an object), drop the tag from the location, name a row's field (queries.0.v0, not queries.0.0) and
+    say a row's width. A flat list of numbers where the list of queries belongs is one mistake, said once."""
+    out: list[dict[str, Any]] = []
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        tags = [p for p in loc if p in _UNION_TAGS]
+        if not tags:
+            out.append(_with_input(e))
+            continue
+        cut = loc.index(tags[0])
+        rest = loc[cut + 1 :]
+        if tags[0] == "list[float]" and len(rest) == 1 and isinstance(rest[0], int) and rest[0] < len(QUERY_FIELDS):
+            rest = (QUERY_FIELDS[rest[0]],)  # the row's column: its field's name
+        groups.setdefault(loc[:cut], []).append({**e, "loc": loc[:cut] + rest})
+    numbers: list[dict[str, Any]] = []  # items that are a number where a query belongs
+    for where, items in groups.items():
+        relevant = [_with_input(e) for e in items if e.get("type") not in ("list_type", "model_type", "dict_type")]
+        out.extend(relevant)
+        if not relevant:
+            item = {"loc": where, "msg": f"{_A_QUERY}, got {_shown(items[0].get('input'))}"}
+            (numbers if _is_number(items[0].get("input")) else out).append(item)
+    first = [e["loc"][-1] for e in numbers]
+    if len(numbers) >= 2 and len(numbers) == len(groups) and first == list(range(len(numbers))):
+        # [10, 0, 30, 2, 0.16] where [[10, 0, 30, 2, 0.16]] belongs: one mistake, said once (not once per number)
+        msg = f"a list of queries ({_A_QUERY}); got a flat list of numbers: one query is [[v0, delta0, xf, yf, thetaf]]"
+        out.insert(0, {"loc": numbers[0]["loc"][:-1], "msg": msg})
+    else:
+        out.extend(numbers)
+    return out
+
+
+def validation_message(errors: Any) -> str:
+    errors = _errors_without_union_tags(errors)
+    parts = []
+    for e in list(errors)[:5]:
+        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"
+        parts.append(f"{loc}: {e.get('msg')}")
+    more = len(list(errors)) - 5
+    return "; ".join(parts) + (f"; and {more} more" if more > 0 else "")
