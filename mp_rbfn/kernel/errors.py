@@ -101,3 +101,17 @@ class ServerBusyError(MpRbfnError):
 
     http_status = 503
     grpc_code = "RESOURCE_EXHAUSTED"
+
+
+class QueryWidthError(InvalidQueryError):
+    """A query of another width than the answering model's query fields (SPEC "Initial acceleration": a model's
+    manifest declares its fields; the a0 variant takes six). The one message of server and clients alike."""
+
+    def __init__(self, model: str, fields: tuple[str, ...] | list[str], got: int, row: int | None = None) -> None:
+        where = f"query {row}: " if row is not None else ""
+        super().__init__(f"{where}model {model} takes {len(fields)} fields ({', '.join(fields)}), got {got}")
+        self.model, self.fields, self.got = model, tuple(fields), got
+
+
+class OutputNotAvailableError(MpRbfnError):
+    """An output asked of a model that does not have it (e.g. ``accelerations`` of a model published before them)."""

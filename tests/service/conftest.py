@@ -19,20 +19,22 @@ __all__ = [
 MODEL = "mp-rbfn"
 
 
-def small_model_onnx(seed: int, weight_std: float = 0.5) -> bytes:
+def small_model_onnx(seed: int, weight_std: float = 0.5, accelerations: bool = True, variant: str = "free-a0") -> bytes:
     """A 16-unit exact-boundary MP-RBFN with seeded random weights, exported to ONNX (no data needed).
 
     ``weight_std`` 0.5: trajectories far from any OCP solution (they break the constraints); 0: the boundary
-    interpolation alone (kinematic_violation 0)."""
+    interpolation alone (kinematic_violation 0). ``accelerations``: the graph's second output (models published since
+    the a0 variant have it); ``variant`` "a0": six query fields (v0, delta0, a0, xf, yf, thetaf)."""
     import torch
 
     from mp_rbfn.training.learning.export import export_onnx
     from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
 
     torch.manual_seed(seed)
-    model = TrajectoryModel(ModelConfig(latent=16))
+    model = TrajectoryModel(ModelConfig(latent=16, accelerations=accelerations, variant=variant))
+    scale = {"v0": 10.0, "delta0": 0.5, "a0": 3.0, "xf": 30.0, "yf": 10.0, "thetaf": 1.0}
     with torch.no_grad():
-        model.q_std.copy_(torch.tensor([10.0, 0.5, 30.0, 10.0, 1.0]))
+        model.q_std.copy_(torch.tensor([scale[f] for f in model.fields]))
         for p in model.parameters():
             p.normal_(std=weight_std)
     return export_onnx(model)
@@ -45,18 +47,34 @@ def publish_small(
     test_metrics: dict[str, float] | None = None,
     weight_std: float = 0.5,
     vehicle: dict[str, object] | None = None,
+    accelerations: bool = True,
+    variant: str = "free-a0",
+    interface: bool = True,
 ) -> int:
     """Publish a small random model; ``test_metrics``: its manifest's held-out metrics (what promote compares);
-    ``vehicle``: its manifest's vehicle profile (None: none recorded, so ``paper``)."""
+    ``vehicle``: its manifest's vehicle profile (None: none recorded, so ``paper``); ``accelerations``: the graph's
+    second output; ``variant``: the OCP variant ("a0": six query fields); ``interface``: the manifest declares
+    query_fields, ocp_variant, outputs and io as ``build_manifest`` writes them (False: a manifest from before)."""
+    from mp_rbfn.kernel.contract import query_fields
     from mp_rbfn.service.registry import publish
 
     metrics = {"test": test_metrics} if test_metrics else {}
-    manifest = {
+    manifest: dict[str, object] = {
         "architecture": {"architecture": "mp-rbfn", "latent": 16}, "time_grid_s": [], "state_order": [],
         "vehicle": vehicle or {}, "ocp_weights": {}, "training_data": {"seed": seed}, "metrics": metrics,
         "training_time_s": 0.0, "library_versions": {}, "input_domain": {"rule": "spec-annulus-v1"},
     }  # fmt: skip
-    return publish(models_dir, name, small_model_onnx(seed, weight_std), manifest).version
+    if interface:
+        fields = list(query_fields(variant))
+        outputs = ["trajectories", "accelerations"] if accelerations else ["trajectories"]
+        shapes = {"trajectories": ["N", 31, 5], "accelerations": ["N", 31]}
+        manifest |= {
+            "query_fields": fields, "ocp_variant": variant, "outputs": outputs,
+            "io": {"input": {"name": "queries", "dtype": "float32", "shape": ["N", len(fields)]},
+                   "outputs": [{"name": o, "dtype": "float32", "shape": shapes[o]} for o in outputs]},
+        }  # fmt: skip
+    onnx_bytes = small_model_onnx(seed, weight_std, accelerations, variant)
+    return publish(models_dir, name, onnx_bytes, manifest).version
 
 
 @pytest.fixture(scope="session")
@@ -87,10 +105,10 @@ def reference(models_dir: Path) -> object:
     return run
 
 
-def sample_queries(n: int, seed: int = 0) -> np.ndarray:
+def sample_queries(n: int, seed: int = 0, variant: str = "free-a0") -> np.ndarray:
     from mp_rbfn.training.learning.export import random_domain_queries
 
-    return random_domain_queries(n, seed)
+    return random_domain_queries(n, seed, variant=variant)
 
 
 CLASSIFIER = "mp-rbfn-feasibility"

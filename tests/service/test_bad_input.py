@@ -72,7 +72,7 @@ REST_CASES = [
     ("json version as a string", "POST", "/v1/trajectories", {"json": {"queries": [GOOD], "version": "1"}}, 400, "version: Input should be a valid integer"),
     ("json origin as strings", "POST", "/v1/trajectories", {"json": {"queries": [GOOD], "origin": {"x": "1", "y": 0, "theta": 0}}}, 400, "origin.x: Input should be a valid number"),
     ("json flat query", "POST", "/v1/trajectories", {"json": {"queries": GOOD}}, 400, "queries: a list of queries"),
-    ("json query of 4 numbers", "POST", "/v1/trajectories", {"json": {"queries": [GOOD[:4]]}}, 400, "queries.0: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"),
+    ("json query of 4 numbers", "POST", "/v1/trajectories", {"json": {"queries": [GOOD[:4]]}}, 400, "model mp-rbfn takes 5 fields (v0, delta0, xf, yf, thetaf), got 4"),
     ("json NaN", "POST", "/v1/trajectories", {"content": b'{"queries": [[NaN, 0, 30, 2, 0.16]]}', "headers": {"Content-Type": "application/json"}}, 400, "NaN at character 14 is not a JSON number"),
     ("json -Infinity", "POST", "/v1/trajectories", {"content": b'{"queries": [[10, -Infinity, 30, 2, 0.16]]}', "headers": {"Content-Type": "application/json"}}, 400, "-Infinity at character 18 is not a JSON number"),
     ("grid v0 as a string", "POST", "/v1/trajectories/grid", {"json": {"v0": "10"}}, 400, 'v0: Input should be a valid number, got "10"'),

@@ -83,7 +83,8 @@ def test_the_rest_app_in_process_maps_domain_errors_once(registry: Path) -> None
             ok = await client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2, 0.16]]})
             assert ok.status_code == 200 and ok.json()["version"] == 2
             bad = await client.post("/v1/trajectories", json={"queries": [[10, 0, 30, 2]]})
-            assert bad.status_code == 400 and "a query is 5 numbers" in bad.json()["error"]
+            assert bad.status_code == 400
+            assert "takes 5 fields (v0, delta0, xf, yf, thetaf), got 4" in bad.json()["error"]
             missing = await client.get("/v1/models/nope")
             assert missing.status_code == 404 and "nope" in missing.json()["error"]
             ready = await client.get("/v2/health/ready")

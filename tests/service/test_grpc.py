@@ -6,6 +6,7 @@ reflection, and every kind of bad input."""
 from __future__ import annotations
 
 import queue
+import re
 import signal
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -27,6 +28,8 @@ from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2_grpc as mpgrpc
 
 from .conftest import MODEL, Server, publish_small, sample_queries, start_server
+
+WIDTH_4 = "model mp-rbfn takes 5 fields (v0, delta0, xf, yf, thetaf), got 4"  # a 4-wide query's one message
 
 Reference = Callable[[np.ndarray], np.ndarray]
 INFERENCE = "inference.GRPCInferenceService"
@@ -220,7 +223,7 @@ def test_v2_with_the_stock_tritonclient(server: Server, reference: Reference) ->
     _same_bytes(result.as_numpy("trajectories"), reference(q))
     bad = triton.InferInput("queries", [2, 4], "FP32")
     bad.set_data_from_numpy(np.zeros((2, 4), np.float32))
-    with pytest.raises(triton.InferenceServerException, match=r"shape must be \[N, 5\]") as info:
+    with pytest.raises(triton.InferenceServerException, match=re.escape(WIDTH_4)) as info:
         client.infer(MODEL, [bad])
     assert info.value.status() == "StatusCode.INVALID_ARGUMENT"
     with pytest.raises(triton.InferenceServerException, match="unknown model 'nope'") as info:
@@ -244,7 +247,7 @@ def test_v2_streaming_with_the_stock_tritonclient(server: Server, reference: Ref
     client.stop_stream()
     client.close()
     errors = [e for _, e in got if e is not None]
-    assert len(errors) == 1 and "shape must be [N, 5]" in errors[0].message()
+    assert len(errors) == 1 and WIDTH_4 in errors[0].message()
     results = {r.get_response().id: r for r, e in got if e is None}
     assert sorted(results, key=int) == [str(i) for i in range(10) if i != 4]
     for rid, result in results.items():
@@ -375,7 +378,7 @@ INVALID, NOT_FOUND, EXHAUSTED = (
 @pytest.mark.parametrize(
     ("method", "body", "code", "message"),
     [
-        (PREDICT, mppb.PredictRequest(queries=np.zeros(5, "<f4").tobytes(), n=2).SerializeToString(), INVALID, "n = 2 queries need 40 bytes (float32 [n, 5], 20 bytes a query), but queries holds 20 bytes"),
+        (PREDICT, mppb.PredictRequest(queries=np.zeros(5, "<f4").tobytes(), n=2).SerializeToString(), INVALID, "n = 2 queries need 40 bytes (float32 [n, 5] for model mp-rbfn: v0, delta0, xf, yf, thetaf; 20 bytes a query), but queries holds 20 bytes"),
         (PREDICT, mppb.PredictRequest(queries=np.zeros(8, "<f4").tobytes(), n=2).SerializeToString(), INVALID, "n = 2 queries need 40 bytes"),
         (PREDICT, mppb.PredictRequest(queries=b"\x00" * 21, n=1).SerializeToString(), INVALID, "holds 21 bytes"),
         (PREDICT, mppb.PredictRequest(n=-1).SerializeToString(), INVALID, "n = -1 queries"),
@@ -402,7 +405,7 @@ INVALID, NOT_FOUND, EXHAUSTED = (
         (INFER, _infer(model="nope"), NOT_FOUND, "unknown model 'nope'"),
         (INFER, _infer(version="x"), NOT_FOUND, "version 'x' is not a positive integer"),
         (INFER, _infer(version="7"), NOT_FOUND, "has no version 7"),
-        (INFER, _infer(shape=(2, 4)), INVALID, "shape must be [N, 5] with N >= 1, got [2, 4]"),
+        (INFER, _infer(shape=(2, 4)), INVALID, "model mp-rbfn takes 5 fields (v0, delta0, xf, yf, thetaf), got 4"),
         (INFER, _infer(shape=(2, 5)), INVALID, "20 bytes do not hold [2, 5] FP32 (40 bytes)"),
         (INFER, _infer(name="q"), INVALID, "unknown input 'q'"),
         (INFER, _infer(datatype="INT8"), INVALID, "datatype 'INT8' unsupported"),

@@ -5,6 +5,7 @@ and every kind of bad input."""
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Callable
 
 import httpx
@@ -18,6 +19,8 @@ from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.kinematics import kinematic_violation
 
 from .conftest import MODEL, Server, sample_queries
+
+WIDTH_4 = "model mp-rbfn takes 5 fields (v0, delta0, xf, yf, thetaf), got 4"  # a 4-wide query's one message
 
 Reference = Callable[[np.ndarray], np.ndarray]
 
@@ -107,7 +110,8 @@ def test_the_grid_request_builds_the_papers_grid(server: Server, reference: Refe
 def test_models_and_manifests(server: Server) -> None:
     with RestClient(server.http_url) as client:
         assert client.models() == [{"name": MODEL, "kind": "trajectories", "versions": [1], "newest": 1, "default": 1,
-                                    "vehicle": PAPER.as_dict()}]  # fmt: skip
+                                    "vehicle": PAPER.as_dict(), "query_fields": ["v0", "delta0", "xf", "yf", "thetaf"],
+                                    "ocp_variant": "free-a0", "outputs": ["trajectories", "accelerations"]}]  # fmt: skip
         manifest = client.manifest(MODEL)
         assert manifest["version"] == 1 and client.manifest(MODEL, 1)["sha256"] == manifest["sha256"]
     assert httpx.get(f"{server.http_url}/docs").status_code == 200
@@ -132,7 +136,7 @@ def test_v2_with_the_stock_tritonclient(server: Server, reference: Reference) ->
         np.testing.assert_allclose(result.as_numpy("trajectories"), reference(q), atol=1e-6)
     inp = triton.InferInput("queries", [2, 4], "FP32")
     inp.set_data_from_numpy(np.zeros((2, 4), np.float32))
-    with pytest.raises(triton.InferenceServerException, match=r"shape must be \[N, 5\]"):
+    with pytest.raises(triton.InferenceServerException, match=re.escape(WIDTH_4)):
         client.infer(MODEL, [inp])
 
 
@@ -150,7 +154,7 @@ GOOD = [10.0, 0.0, 30.0, 0.0, 0.0]
 @pytest.mark.parametrize(
     ("path", "kwargs", "status", "message"),
     [
-        ("/v1/trajectories", {"json": {"queries": [[10, 0, 30, 0]]}}, 400, "queries.0: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"),
+        ("/v1/trajectories", {"json": {"queries": [[10, 0, 30, 0]]}}, 400, "model mp-rbfn takes 5 fields (v0, delta0, xf, yf, thetaf), got 4"),
         ("/v1/trajectories", {"json": {"queries": []}}, 400, "the batch is empty"),
         ("/v1/trajectories", {"json": {"queries": [[-1, 0, 30, 0, 0]]}}, 400, "v0 = -1.0 m/s is negative"),
         ("/v1/trajectories", {"json": {"queries": [[10, 3, 30, 0, 0]]}}, 400, "exceeds the steering limit"),

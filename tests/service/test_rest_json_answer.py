@@ -66,7 +66,8 @@ def test_the_json_answer_is_the_documented_one_with_onnxruntimes_numbers(srv: Se
     body = r.json()
 
     schema = _response_schema(httpx.get(f"{srv.http_url}/openapi.json").json())
-    assert set(body) == set(schema["properties"]) == set(TrajectoriesResponse.model_fields)
+    # every documented field but accelerations, which come only when asked (issue 25)
+    assert set(body) | {"accelerations"} == set(schema["properties"]) == set(TrajectoriesResponse.model_fields)
     assert set(schema["required"]) <= set(body)
     TrajectoriesResponse.model_validate(body)  # every field of the documented type
 

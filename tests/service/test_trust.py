@@ -335,7 +335,7 @@ def test_queries_as_objects_and_flat_single_queries(srv: Server) -> None:
     short = httpx.post(url, json={"queries": [[1, 2, 3, 4]]})
     assert (
         short.status_code == 400
-        and short.json()["error"] == "queries.0: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"
+        and short.json()["error"] == "model mp-rbfn takes 5 fields (v0, delta0, xf, yf, thetaf), got 4"
     )
     with RestClient(srv.http_url) as rest, GrpcClient(srv.grpc_target) as client:
         for r in (rest.predict(row), rest.predict(named), client.predict(row), client.predict([named])):

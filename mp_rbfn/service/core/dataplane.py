@@ -26,9 +26,13 @@ from typing import Any, TypeVar
 import numpy as np
 
 from mp_rbfn.kernel.contract import (
+    ACCELERATIONS_NAME,
+    N_NODES,
     QUERY_FIELDS,
     STATE_ORDER,
     TIME_GRID,
+    initial_acceleration_range,
+    initial_gg_use,
     initial_state_admissible,
     initial_steering_limit,
     lateral_acceleration,
@@ -36,7 +40,14 @@ from mp_rbfn.kernel.contract import (
     r_min,
     validate_queries,
 )
-from mp_rbfn.kernel.errors import BatchTooLargeError, InvalidQueryError, MpRbfnError, ServerShuttingDownError
+from mp_rbfn.kernel.errors import (
+    BatchTooLargeError,
+    InvalidQueryError,
+    MpRbfnError,
+    OutputNotAvailableError,
+    QueryWidthError,
+    ServerShuttingDownError,
+)
 from mp_rbfn.kernel.vehicle import VehicleProfile, of_manifest
 from mp_rbfn.service.core.geometry import GridSpec, InputDomain, Pose, to_global
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE, kinematic_violation
@@ -47,7 +58,11 @@ from mp_rbfn.service.core.sessions import (
     TRAJECTORIES,
     DynamicBatcher,
     LoadedModel,
+    Outputs,
     background_priority,
+    manifest_fields,
+    manifest_outputs,
+    manifest_variant,
 )
 from mp_rbfn.service.core.store import ModelStore, VersionNotLoadedError
 from mp_rbfn.service.settings import ServeSettings
@@ -71,7 +86,7 @@ _TIME_S = tuple(round(float(t), 6) for t in TIME_GRID)  # the answers' sample ti
 class Prediction:
     model: str
     version: int
-    queries: np.ndarray  # float32 [N, 5], as served (the grid's points for grid requests)
+    queries: np.ndarray  # float32 [N, F], as served (the grid's points for grid requests); F = len(fields)
     trajectories: np.ndarray  # float32 [N, 31, 5], SPEC state order, vehicle frame unless an origin was given
     in_domain: np.ndarray  # bool [N]
     p_feasible: np.ndarray  # float32 [N] in 0..1; NaN where no feasibility classifier serves the model
@@ -79,6 +94,8 @@ class Prediction:
     feasibility: Feasibility | None = None  # the classifier that answered p_feasible
     dropped: dict[str, int] = field(default_factory=dict)  # feasible_only: queries dropped, by reason
     empty_reason: str | None = None  # grid answers with no point: why (none in the domain, or all dropped)
+    accelerations: np.ndarray | None = None  # float32 [N, 31] m/s^2, only when the request asked for them
+    fields: tuple[str, ...] = QUERY_FIELDS  # the answering model's query fields (the columns of queries)
 
 
 @dataclass(frozen=True)
@@ -190,7 +207,7 @@ class InferenceCore:
 
         return DynamicBatcher(
             model.run, self.executor, self.settings.runners, self.settings.max_batch_queries,
-            self.settings.max_queue_delay_ms / 1e3, on_batch,
+            self.settings.max_queue_delay_ms / 1e3, on_batch, model.run_outputs,
         )  # fmt: skip
 
     # -- requests ---------------------------------------------------------------------------------
@@ -202,13 +219,18 @@ class InferenceCore:
         version: int | None = None,
         origin: Pose | None = None,
         strict: bool | None = None,
+        accelerations: bool = False,
         transport: str = "core",
     ) -> Prediction:
-        """Trajectories for a batch of queries [N, 5]; raises a domain error naming what is wrong."""
+        """Trajectories for a batch of queries [N, F] (F: the model's query fields); raises a domain error naming
+        what is wrong. ``accelerations``: also the model's accelerations [N, 31] (OutputNotAvailableError for a
+        model without them)."""
         with self._request(transport) as scope:
             loaded = await self._get(model or self.settings.default_model, version)
-            batch = await self._maybe_off_loop(_rows(queries), self._check, queries, loaded.vehicle)
-            result = await self._run(loaded, batch, origin, self.settings.strict if strict is None else strict)
+            check_output(loaded, accelerations)
+            batch = await self._maybe_off_loop(_rows(queries), self._check, queries, loaded)
+            strict = self.settings.strict if strict is None else strict
+            result = await self._run(loaded, batch, origin, strict, accelerations=accelerations)
             return scope.answered(result)
 
     async def predict_grid(
@@ -221,36 +243,44 @@ class InferenceCore:
         feasible_only: bool = False,
         transport: str = "core",
         check_size: Callable[[int], None] | None = None,
+        accelerations: bool = False,
     ) -> Prediction:
         """The candidate grid of ``spec`` and its trajectories. ``feasible_only``: only the queries whose
         p_feasible reaches the threshold and whose trajectory's kinematic_violation is within
         KINEMATIC_TOLERANCE (``Prediction.dropped`` counts the others). A grid left with no point (none in the
         model's domain, or all dropped) is an answer with N = 0 and ``empty_reason`` saying which. ``check_size``:
-        a transport's own limit, called with the grid's query count before inference (it raises to refuse it)."""
+        a transport's own limit, called with the grid's query count before inference (it raises to refuse it).
+        A model of the a0 variant needs ``spec.a0`` (there is no default initial acceleration: the planner's own is
+        the one that matters); a model of the paper's refuses it."""
         with self._request(transport) as scope:
             loaded = await self._get(model or self.settings.default_model, version)
-            validate_queries([[spec.v0, spec.delta0, 0.0, 0.0, 0.0]], loaded.vehicle)  # the start state must be valid
+            check_output(loaded, accelerations)
+            check_grid_start(loaded, spec)
+            validate_queries([[*spec.start, 0.0, 0.0, 0.0]], loaded.vehicle, loaded.fields)  # a valid start state
             batch = await self.off_loop(spec.queries, loaded.domain, self.settings.max_queries)
             self._check_size(len(batch))
             if check_size is not None:
                 check_size(len(batch))
-            result = await self._run(loaded, batch, origin, strict=False, feasible_only=feasible_only)
+            result = await self._run(
+                loaded, batch, origin, strict=False, feasible_only=feasible_only, accelerations=accelerations
+            )
             if len(result.queries) == 0:  # an empty grid is an answer (N = 0), with the reason (SPEC)
                 why = _dropped_reason(result) if len(batch) else _outside_reason(spec, loaded.domain)
                 result = dataclasses.replace(result, empty_reason=why)
             return scope.answered(result)
 
-    def _check(self, queries: Any, vehicle: VehicleProfile) -> np.ndarray:
+    def _check(self, queries: Any, loaded: LoadedModel) -> np.ndarray:
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
             self._check_size(len(queries))  # before any copy of a huge batch
-        checked = validate_queries(queries, vehicle)
+        check_width(queries, loaded.name, loaded.fields)
+        checked = validate_queries(queries, loaded.vehicle, loaded.fields)
         self._check_size(len(checked))
         batch = checked.astype(np.float32)
         overflow = ~np.isfinite(batch)
         if overflow.any():  # finite in float64, inf in float32 (|value| > 3.4e38)
             row, col = map(int, np.argwhere(overflow)[0])
             raise InvalidQueryError(
-                f"query {row}: {QUERY_FIELDS[col]} = {checked[row, col]} exceeds the float32 range of a query"
+                f"query {row}: {loaded.fields[col]} = {checked[row, col]} exceeds the float32 range of a query"
             )
         return batch
 
@@ -259,7 +289,13 @@ class InferenceCore:
             raise BatchTooLargeError(f"{n} queries in one request; the limit is {self.settings.max_queries}")
 
     async def _run(
-        self, loaded: LoadedModel, batch: np.ndarray, origin: Pose | None, strict: bool, feasible_only: bool = False
+        self,
+        loaded: LoadedModel,
+        batch: np.ndarray,
+        origin: Pose | None,
+        strict: bool,
+        feasible_only: bool = False,
+        accelerations: bool = False,
     ) -> Prediction:
         in_domain = await self._maybe_off_loop(len(batch), loaded.domain.contains, batch)
         if strict and not in_domain.all():
@@ -281,24 +317,31 @@ class InferenceCore:
         p_feasible: np.ndarray | None = None
         dropped: dict[str, int] = {}
         if feasible_only and classifier is not None and len(batch):
-            p_feasible = await loop.run_in_executor(self.executor, classifier.run, batch)
-            p_feasible = trusted_p_feasible(p_feasible, batch, in_domain, classifier)
+            p_feasible = await loop.run_in_executor(self.executor, _classify, classifier, batch, loaded.fields)
+            p_feasible = trusted_p_feasible(p_feasible, batch, in_domain, classifier, loaded.fields)
             keep = p_feasible >= classifier.threshold
             dropped["p_feasible"] = int(len(batch) - keep.sum())
             batch, in_domain, p_feasible = batch[keep], in_domain[keep], p_feasible[keep]
-        out = await self._trajectories(loaded, batch) if len(batch) else np.zeros((0, 31, 5), np.float32)
+        if len(batch):
+            out, acc = await self._trajectories(loaded, batch, accelerations)
+        else:
+            out, acc = np.zeros((0, N_NODES, len(STATE_ORDER)), np.float32), None
+        if accelerations and acc is None:
+            acc = np.zeros((len(out), N_NODES), np.float32)
         checked = self._maybe_off_loop(
             len(out), _checked_violation, batch, out, self.settings.chunk_queries, loaded.vehicle
         )
         if p_feasible is None and len(batch) > INLINE_ROWS:
             # the classifier's onnxruntime call and the kinematic check side by side, on their own threads
-            classified = loop.run_in_executor(self.executor, self._p_feasible, classifier, batch)
+            classified = loop.run_in_executor(self.executor, self._p_feasible, classifier, batch, loaded.fields)
             probabilities, violation = await asyncio.gather(classified, checked)
         else:
-            probabilities = self._p_feasible(classifier, batch) if p_feasible is None else p_feasible
+            probabilities = self._p_feasible(classifier, batch, loaded.fields) if p_feasible is None else p_feasible
             violation = await checked
+        if acc is not None:
+            _check_finite_accelerations(batch, acc)
         if p_feasible is None and classifier is not None:
-            probabilities = trusted_p_feasible(probabilities, batch, in_domain, classifier)
+            probabilities = trusted_p_feasible(probabilities, batch, in_domain, classifier, loaded.fields)
         p_feasible = probabilities
         if feasible_only:
             keep = violation <= KINEMATIC_TOLERANCE
@@ -311,6 +354,7 @@ class InferenceCore:
                     violation[keep],
                     out[keep],
                 )
+                acc = acc[keep] if acc is not None else None
         if origin is not None:
             out = await self._maybe_off_loop(len(out), to_global, out if out.flags.writeable else out.copy(), origin)
         labels = (loaded.name, str(loaded.version))
@@ -318,26 +362,29 @@ class InferenceCore:
         self.metrics.request_size.labels(*labels).observe(len(batch))
         for reason, count in dropped.items():
             self.metrics.dropped.labels(*labels, reason).inc(count)
-        return Prediction(loaded.name, loaded.version, batch, out, in_domain, p_feasible, violation, info, dropped)
+        return Prediction(loaded.name, loaded.version, batch, out, in_domain, p_feasible, violation, info, dropped,
+                          accelerations=acc, fields=loaded.fields)  # fmt: skip
 
-    async def _trajectories(self, loaded: LoadedModel, batch: np.ndarray) -> np.ndarray:
+    async def _trajectories(self, loaded: LoadedModel, batch: np.ndarray, accelerations: bool) -> Outputs:
+        """The trajectories of ``batch`` and, with ``accelerations``, its accelerations (else None)."""
         if loaded.batcher is not None:
-            return await loaded.batcher.submit(batch)
+            return await loaded.batcher.submit_outputs(batch, accelerations)
         start = time.perf_counter()
-        out: np.ndarray
+        out: Outputs
         if len(batch) <= INLINE_ROWS:
-            out = loaded.run(batch)
+            out = loaded.run_outputs(batch, accelerations)
         else:
-            out = await asyncio.get_running_loop().run_in_executor(self.executor, loaded.run, batch)
+            loop = asyncio.get_running_loop()
+            out = await loop.run_in_executor(self.executor, loaded.run_outputs, batch, accelerations)
         self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
         self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
         return out
 
     @staticmethod
-    def _p_feasible(classifier: LoadedModel | None, batch: np.ndarray) -> np.ndarray:
+    def _p_feasible(classifier: LoadedModel | None, batch: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
         if classifier is None or not len(batch):
             return np.full(len(batch), np.nan, dtype=np.float32)
-        return classifier.run(batch)
+        return _classify(classifier, batch, fields)
 
     async def _get(self, name: str, version: int | None, kind: str = TRAJECTORIES) -> LoadedModel:
         """``store.get``; a published version that is not loaded now is loaded off the event loop."""
@@ -351,7 +398,8 @@ class InferenceCore:
     def classifier_for(self, loaded: LoadedModel) -> LoadedModel | None:
         """The feasibility classifier of a trajectory version: the one its manifest pins (``feasibility``:
         ``{"model": name, "version"?: int}``), else the default of ``settings.feasibility_model``; None when
-        that is not loaded or was trained for other vehicle parameters."""
+        that is not loaded, was trained for other vehicle parameters or takes a field the model's queries lack (a
+        paper-variant classifier serves an a0 model of its vehicle on the queries without a0: ``_classify``)."""
         pin = loaded.manifest.get("feasibility")
         name = pin.get("model") if isinstance(pin, dict) else self.settings.feasibility_model
         version = pin.get("version") if isinstance(pin, dict) else None
@@ -363,6 +411,8 @@ class InferenceCore:
             return None
         if not loaded.vehicle.same_vehicle(classifier.vehicle):
             return None  # trained for another vehicle: its probabilities do not apply
+        if not set(classifier.fields) <= set(loaded.fields):
+            return None  # it needs a field (a0) that the model's queries do not have
         return classifier
 
     def _request(self, transport: str) -> _RequestScope:
@@ -381,9 +431,26 @@ class InferenceCore:
             out.append({
                 "name": name, "kind": self.store.kind(name), "versions": sorted(versions), "newest": max(versions),
                 "default": default.version if default else max(versions),
-                "vehicle": self.vehicle_of(name).as_dict(),
+                "vehicle": self.vehicle_of(name).as_dict(), **self.interface(name),
             })  # fmt: skip
         return out
+
+    def interface(self, name: str, version: int | None = None) -> dict[str, Any]:
+        """A version's ``query_fields``, ``ocp_variant`` and ``outputs`` (default: the version an unpinned request
+        gets): the loaded version's own, else its registry manifest's."""
+        try:
+            loaded = self.store.get(name, version, kind=None)
+            fields, variant, outputs = loaded.fields, loaded.variant, loaded.outputs
+        except VersionNotLoadedError:  # published, not loaded now
+            assert version is not None
+            manifest = self.store.manifest(name, version)
+            fields = manifest_fields(manifest)
+            variant, outputs = manifest_variant(manifest, fields), manifest_outputs(manifest)
+        return {"query_fields": list(fields), "ocp_variant": variant, "outputs": list(outputs)}
+
+    def query_fields(self, name: str | None, version: int | None = None) -> tuple[str, ...]:
+        """The query fields of the version a request for ``name`` (None: the default model) and ``version`` gets."""
+        return tuple(self.interface(name or self.settings.default_model, version)["query_fields"])
 
     def vehicle_of(self, name: str, version: int | None = None) -> VehicleProfile:
         """The vehicle profile of a model's version (default: the version an unpinned request gets): the loaded
@@ -427,6 +494,7 @@ class InferenceCore:
             "name": name, "kind": loaded.kind, "versions": versions, "newest": max(versions),
             "default": default.as_dict() if default else {"version": loaded.version, "why": "newest"},
             "vehicle": loaded.vehicle.as_dict(),
+            "query_fields": list(loaded.fields), "ocp_variant": loaded.variant, "outputs": list(loaded.outputs),
             "manifest": loaded.manifest,
         }  # fmt: skip
         if loaded.kind != FEASIBILITY:
@@ -450,19 +518,84 @@ def _pinned_classifier(loaded: LoadedModel) -> tuple[str, int] | None:
     return None
 
 
+def check_output(loaded: LoadedModel, accelerations: bool) -> None:
+    """OutputNotAvailableError when ``accelerations`` are asked of a model without them, naming the ones it has."""
+    if accelerations and not loaded.has_accelerations:
+        raise OutputNotAvailableError(
+            f"model {loaded.name} version {loaded.version} has no {ACCELERATIONS_NAME} output; its outputs are "
+            f"{', '.join(loaded.outputs)} (models published since the a0 variant have {ACCELERATIONS_NAME})"
+        )
+
+
+def check_grid_start(loaded: LoadedModel, spec: GridSpec) -> None:
+    """A grid's start state has the model's fields: a0 for (and only for) an a0-variant model."""
+    if "a0" in loaded.fields and spec.a0 is None:
+        raise InvalidQueryError(
+            f"model {loaded.name} takes {len(loaded.fields)} fields ({', '.join(loaded.fields)}): a grid request to it "
+            "needs a0, the initial acceleration [m/s^2] (there is no default: send the vehicle's own)"
+        )
+    if "a0" not in loaded.fields and spec.a0 is not None:
+        raise InvalidQueryError(
+            f"model {loaded.name} takes {len(loaded.fields)} fields ({', '.join(loaded.fields)}), no a0: leave a0 out "
+            "of the grid request, or ask a model of the a0 variant (e.g. mp-rbfn-a0)"
+        )
+
+
+def check_width(queries: Any, model: str, fields: tuple[str, ...]) -> None:
+    """QueryWidthError naming the model's fields when ``queries`` (an array [N, W], one flat query [W], or rows)
+    hold queries of another width W (a row of another width: that row named)."""
+    width = len(fields)
+    if isinstance(queries, np.ndarray) and queries.dtype != object:
+        got = queries.shape[-1] if queries.ndim in (1, 2) and queries.size else width
+        if got != width:
+            raise QueryWidthError(model, fields, got)
+        return
+    if not isinstance(queries, list | tuple) or not queries:
+        return  # validate_queries names what is wrong
+    if all(isinstance(row, list | tuple | np.ndarray) for row in queries):
+        widths = {len(values) for values in queries}
+        if len(widths) == 1 and width not in widths:  # the whole batch of another width: said once
+            raise QueryWidthError(model, fields, widths.pop())
+        for row, values in enumerate(queries):
+            if len(values) != width:
+                raise QueryWidthError(model, fields, len(values), row)
+    elif not any(isinstance(row, list | tuple | np.ndarray) for row in queries) and len(queries) != width:
+        raise QueryWidthError(model, fields, len(queries))
+
+
+def _columns(queries: np.ndarray, fields: tuple[str, ...], wanted: tuple[str, ...]) -> np.ndarray:
+    """The ``wanted`` columns of queries [N, len(fields)] (the queries themselves when they are all)."""
+    if wanted == fields:
+        return queries
+    return np.ascontiguousarray(queries[:, [fields.index(f) for f in wanted]])
+
+
+def _classify(classifier: LoadedModel, batch: np.ndarray, fields: tuple[str, ...]) -> np.ndarray:
+    """The classifier's p_feasible of queries of ``fields``, on the fields it takes (a paper-variant classifier
+    answers an a0 model's queries without a0: the probability that the OCP with a(0) free is solvable, which the
+    a0 variant needs; ``trusted_p_feasible`` then sets 0 where a0 breaks the g-g ellipse at t = 0)."""
+    return classifier.run(_columns(batch, fields, classifier.fields))
+
+
 def trusted_p_feasible(
-    p_feasible: np.ndarray, queries: np.ndarray, in_domain: np.ndarray, classifier: LoadedModel
+    p_feasible: np.ndarray,
+    queries: np.ndarray,
+    in_domain: np.ndarray,
+    classifier: LoadedModel,
+    fields: tuple[str, ...] = QUERY_FIELDS,
 ) -> np.ndarray:
     """The classifier's p_feasible [N] as served: a probability the data can back (SPEC "Answers a planner can trust").
 
     - 0 where the query provably has no solution: its start breaks the g-g ellipse at t = 0 (exact: v0 and delta0
-      are fixed) or its end lies beyond r_max(v0), the farthest the vehicle can drive in 3 s; and where the
-      classifier's answer is not a number (its float32 arithmetic overflows far away, xf = 1e20: NaN, once
-      served as null);
+      are fixed, and in the a0 variant a0 too) or its end lies beyond r_max(v0), the farthest the vehicle can drive
+      in 3 s; and where the classifier's answer is not a number (its float32 arithmetic overflows far away,
+      xf = 1e20: NaN, once served as null);
     - at most the largest float32 below the threshold (so it never counts as feasible) where ``in_domain`` is
       false, unless the query lies inside the classifier's own recorded data support (its manifest's
       ``input_domain`` with a ``steering_support``): outside the trajectory model's training data and the
       classifier's, nothing showed the OCP solvable there (issue 26: (8, -0.2, 20, -6, -0.8) got 1.000, infeasible).
+
+    ``fields``: the queries' fields (the trajectory model's).
     """
     finite = np.isfinite(p_feasible)
     if in_domain.all() and finite.all():  # the common case: nothing to change, no copy
@@ -470,14 +603,17 @@ def trusted_p_feasible(
     p = np.where(finite, p_feasible, np.float32(0.0)).astype(np.float32, copy=False)
     outside = np.nonzero(~in_domain)[0]
     q = queries[outside].astype(np.float64)
+    col = {name: q[:, i] for i, name in enumerate(fields)}
     vehicle = classifier.vehicle  # the trajectory model's too (classifier_for)
-    reachable = initial_state_admissible(q[:, 0], q[:, 1], vehicle) & (
-        np.hypot(q[:, 2], q[:, 3]) <= r_max(q[:, 0], vehicle) * (1 + 1e-6) + 1e-6
-    )
+    start = initial_state_admissible(col["v0"], col["delta0"], vehicle)
+    if "a0" in col:
+        start &= initial_gg_use(col["v0"], np.clip(col["delta0"], -1.5, 1.5), col["a0"], vehicle) <= 1 + 1e-9
+    reachable = start & (np.hypot(col["xf"], col["yf"]) <= r_max(col["v0"], vehicle) * (1 + 1e-6) + 1e-6)
     cap = np.nextafter(np.float32(classifier.threshold or 0.0), np.float32(0.0))
     capped = np.where(reachable, np.minimum(p[outside], cap), np.float32(0.0))
     if classifier.manifest.get("input_domain", {}).get("steering_support") is not None:
-        seen = classifier.domain.contains(queries[outside]) & reachable  # the classifier's data covers these
+        own = _columns(queries[outside], fields, classifier.fields)
+        seen = classifier.domain.contains(own) & reachable  # the classifier's data covers these
         capped = np.where(seen, p[outside], capped)
     p[outside] = capped
     return p
@@ -493,6 +629,13 @@ def _outside_reason(spec: GridSpec, domain: InputDomain) -> str:
             f"no grid point lies in the model's domain: {start} breaks the lateral-acceleration limit at t = 0 "
             f"(v0^2 tan|delta0| / wheelbase = {lateral:.3g} m/s^2 > {domain.a_max_lat_m_s2:g} m/s^2; at this speed "
             f"|delta0| <= {float(initial_steering_limit(spec.v0, vehicle)):.4f} rad), so no trajectory starts there"
+        )
+    if spec.a0 is not None and float(initial_gg_use(spec.v0, min(abs(spec.delta0), 1.5), spec.a0, vehicle)) > 1 + 1e-6:
+        lo_a, hi_a = (float(x) for x in initial_acceleration_range(spec.v0, spec.delta0, vehicle))
+        room = f"at this v0 and delta0, {lo_a:.3g} <= a0 <= {hi_a:.3g} m/s^2" if lo_a == lo_a else "no a0 at all"
+        return (
+            f"no grid point lies in the model's domain: {start}, a0 = {spec.a0:g} m/s^2 breaks the g-g ellipse at "
+            f"t = 0 ({room}), so no trajectory starts there"
         )
     lo, hi = domain.v0_m_s
     if not lo <= spec.v0 <= hi:
@@ -558,6 +701,17 @@ def _check_finite(batch: np.ndarray, trajectories: np.ndarray, violation: np.nda
             f"query {row} = {batch[row].tolist()}: the model's answer overflows (the query lies far outside the "
             "model's domain); the batch is refused"
         )
+
+
+def _check_finite_accelerations(batch: np.ndarray, accelerations: np.ndarray) -> None:
+    """As ``_check_finite``, for the accelerations asked for."""
+    if np.isfinite(accelerations).all():
+        return
+    row = int(np.argmax(~np.isfinite(accelerations).all(axis=1)))
+    raise InvalidQueryError(
+        f"query {row} = {batch[row].tolist()}: the model's accelerations overflow (the query lies far outside the "
+        "model's domain); the batch is refused"
+    )
 
 
 class _RequestScope:

@@ -12,6 +12,7 @@ from mp_rbfn.kernel.contract import (
     QUERY_FIELDS,
     SamplingGrid,
     SteeringBounds,
+    initial_gg_use,
     lateral_acceleration,
     r_max,
     r_min,
@@ -41,9 +42,13 @@ class InputDomain:
     # ([min, max], keys of QUERY_FIELDS) and its per-speed initial-steering range (kernel steering_support).
     extent: dict[str, tuple[float, float]] | None = None
     steering: dict[str, Any] | None = None
+    # The model's query fields (QUERY_FIELDS, or QUERY_FIELDS_A0: a0 adds the g-g ellipse at t = 0 with a(0) = a0).
+    fields: tuple[str, ...] = QUERY_FIELDS
 
     @staticmethod
-    def from_manifest(domain: dict[str, Any], vehicle: VehicleProfile = PAPER) -> InputDomain:
+    def from_manifest(
+        domain: dict[str, Any], vehicle: VehicleProfile = PAPER, fields: tuple[str, ...] = QUERY_FIELDS
+    ) -> InputDomain:
         """A manifest's ``input_domain``; ranges it does not record are the vehicle's own."""
         default = InputDomain.of_vehicle(vehicle)
         steering = domain.get("steering_support")
@@ -56,6 +61,7 @@ class InputDomain:
             a_max_lat_m_s2=float(domain.get("a_max_lat_m_s2", default.a_max_lat_m_s2)),
             extent={k: (float(v[0]), float(v[1])) for k, v in extent.items()} if extent else None,
             steering=steering,
+            fields=fields,
         )
 
     @staticmethod
@@ -69,12 +75,14 @@ class InputDomain:
         )
 
     def contains(self, queries: np.ndarray, data_support: bool = True) -> np.ndarray:
-        """[N] bool for queries [N, 5]: speed, steering and final-yaw ranges, the g-g ellipse at t = 0,
+        """[N] bool for queries [N, F] of ``fields``: speed, steering and final-yaw ranges, the g-g ellipse at
+        t = 0 (the lateral limit; in the a0 variant the whole ellipse with a(0) = a0, ``initial_gg_use`` <= 1),
         the reachable annulus r_min(v0) <= |(xf, yf)| <= r_max(v0) of paper eqs. 16-17 and, for models
         whose manifest records it and with ``data_support``, the support of the training data (extent of
         every field and the initial-steering range covered at that speed)."""
         q = np.asarray(queries, dtype=np.float64)
-        v0, d0, xf, yf = q.T[:4]
+        column = {name: q[:, i] for i, name in enumerate(self.fields)}
+        v0, d0, xf, yf = column["v0"], column["delta0"], column["xf"], column["yf"]
         radius = np.hypot(xf, yf)
         lateral = lateral_acceleration(v0, np.minimum(np.abs(d0), 1.5), self.vehicle)
         lo, hi = self._boxes[data_support]
@@ -84,6 +92,8 @@ class InputDomain:
             & (radius >= r_min(v0, self.vehicle) - _EPS)
             & (radius <= r_max(v0, self.vehicle) + _EPS)
         )
+        if "a0" in column:
+            inside &= initial_gg_use(v0, np.clip(d0, -1.5, 1.5), column["a0"], self.vehicle) <= 1 + _EPS
         if self._steering_bounds is not None and data_support:
             inside &= within_steering_bounds(v0, d0, self._steering_bounds)
         return inside
@@ -96,8 +106,8 @@ class InputDomain:
         ranges = {"v0": self.v0_m_s, "delta0": self.delta0_rad, "thetaf": self.thetaf_rad}
         boxes = {}
         for data_support in (False, True):
-            lo, hi = np.full(len(QUERY_FIELDS), -np.inf), np.full(len(QUERY_FIELDS), np.inf)
-            for column, name in enumerate(QUERY_FIELDS):
+            lo, hi = np.full(len(self.fields), -np.inf), np.full(len(self.fields), np.inf)
+            for column, name in enumerate(self.fields):
                 bounds = [ranges[name]] if name in ranges else []
                 if data_support and self.extent is not None and name in self.extent:
                     bounds.append(self.extent[name])
@@ -186,8 +196,14 @@ class GridSpec:
 
     Unset ranges: xf from 0 to r_max(v0) in 3 m steps, yf over +-r_max(v0) in 1 m steps, thetaf over
     -1.6..1.6 rad in 0.16 rad steps. ``in_domain_only`` (default) keeps only the reachable points of the model's
-    input domain; the full rectangle at high speed holds ~100 000 points, mostly unreachable.
+    input domain; the full rectangle at high speed holds ~100 000 points, mostly unreachable. With ``a0`` (models of
+    the a0 variant) every point is (v0, delta0, a0, xf, yf, thetaf).
     """
+
+    @property
+    def start(self) -> list[float]:
+        """The start state's fields: (v0, delta0) or, with a0, (v0, delta0, a0)."""
+        return [self.v0, self.delta0] if self.a0 is None else [self.v0, self.delta0, self.a0]
 
     v0: float
     delta0: float
@@ -195,6 +211,7 @@ class GridSpec:
     yf: Range | None = None
     thetaf: Range | None = None
     in_domain_only: bool = True
+    a0: float | None = None  # the a0 variant's initial acceleration [m/s^2]: a third query field; None for the paper's
 
     def queries(self, domain: InputDomain, max_queries: int) -> np.ndarray:
         reach = float(r_max(self.v0, domain.vehicle)) if np.isfinite(self.v0) else 0.0
@@ -214,11 +231,12 @@ class GridSpec:
         # never held whole (it took ~500 MB in float64 in one piece), only what is kept (<= max_queries) is.
         kept: list[np.ndarray] = []
         n_kept = 0
+        initial = self.start
         for start in range(0, total, _GRID_SLAB):
             ix, iy, it = np.unravel_index(np.arange(start, min(start + _GRID_SLAB, total)), shape)
-            q = np.empty((len(ix), 5), dtype=np.float32)
-            q[:, 0], q[:, 1] = self.v0, self.delta0
-            q[:, 2], q[:, 3], q[:, 4] = axes[0][ix], axes[1][iy], axes[2][it]
+            q = np.empty((len(ix), len(initial) + 3), dtype=np.float32)
+            q[:, : len(initial)] = initial
+            q[:, -3], q[:, -2], q[:, -1] = axes[0][ix], axes[1][iy], axes[2][it]
             if self.in_domain_only:
                 # Reachability only: the start state is the caller's, so the training data's steering support at
                 # that speed would keep all or none of the fan. The answer's in_domain flags still apply it.

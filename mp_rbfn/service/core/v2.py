@@ -1,13 +1,14 @@
 """The Open Inference Protocol v2 (KServe / Triton): the transport-neutral tensor and metadata codec.
 
-Tensor names are the ONNX model's (``queries`` FP32 [N, 5] -> ``trajectories`` FP32 [N, 31, 5]), so the
-stock ``tritonclient`` works unchanged. Three extra outputs [N] are returned only when a request names
-them in ``outputs``: ``p_feasible`` and ``kinematic_violation`` (FP32) and ``in_domain`` (BOOL, one byte each in
-binary form) (SPEC "Answers a planner can trust"); a request without ``outputs`` gets ``trajectories`` alone.
+Tensor names are the ONNX model's (``queries`` FP32 [N, F] -> ``trajectories`` FP32 [N, 31, 5], F the model's query
+fields: 5, or 6 in the a0 variant), so the stock ``tritonclient`` works unchanged. ``accelerations`` FP32 [N, 31]
+(models that have it) and three extra outputs [N] are returned only when a request names them in ``outputs``:
+``p_feasible`` and ``kinematic_violation`` (FP32) and ``in_domain`` (BOOL, one byte each in binary form) (SPEC
+"Answers a planner can trust"); a request without ``outputs`` gets ``trajectories`` alone.
 The REST routes implement the binary tensor data extension: a request whose ``Inference-Header-Content-Length``
 header is n carries an n-byte JSON header followed by the binary inputs; outputs asked for with ``binary_data``
 come back the same way. The REST routes are in ``transports/rest_v2.py``, the gRPC servicer in
-``transports/grpc_server.py``; both use this codec, which imports no web framework.
+``transports/grpc_v2.py``; both use this codec, which imports no web framework.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ import orjson
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr, ValidationError
 
 from mp_rbfn import __version__
-from mp_rbfn.kernel.contract import INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
-from mp_rbfn.kernel.errors import MalformedRequestError, ModelNotFoundError
+from mp_rbfn.kernel.contract import ACCELERATIONS_NAME, INPUT_NAME, N_NODES, OUTPUT_NAME, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.kernel.errors import MalformedRequestError, ModelNotFoundError, OutputNotAvailableError, QueryWidthError
 from mp_rbfn.service.core.jsonbody import load_json
 
 if TYPE_CHECKING:
@@ -30,9 +31,12 @@ if TYPE_CHECKING:
 PLATFORM = "onnxruntime_onnx"
 HEADER_LENGTH = "Inference-Header-Content-Length"
 EXTRA_OUTPUTS = ("p_feasible", "kinematic_violation", "in_domain")
-OUTPUTS = (OUTPUT_NAME, *EXTRA_OUTPUTS)
+# Every output a model may have (a model's own: model_outputs).
+OUTPUTS = (OUTPUT_NAME, ACCELERATIONS_NAME, *EXTRA_OUTPUTS)
 # Each output's protocol datatype and numpy dtype (BOOL travels as one byte per element, as in Triton).
-OUTPUT_DATATYPES = {OUTPUT_NAME: "FP32", "p_feasible": "FP32", "kinematic_violation": "FP32", "in_domain": "BOOL"}
+OUTPUT_DATATYPES = {OUTPUT_NAME: "FP32", ACCELERATIONS_NAME: "FP32", "p_feasible": "FP32",
+                    "kinematic_violation": "FP32", "in_domain": "BOOL"}  # fmt: skip
+_OUTPUT_SHAPES = {OUTPUT_NAME: [-1, N_NODES, len(STATE_ORDER)], ACCELERATIONS_NAME: [-1, N_NODES]}
 _OUTPUT_DTYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "BOOL": np.dtype(np.bool_)}
 _DTYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"), "FP16": np.dtype("<f2")}
 
@@ -41,34 +45,68 @@ def server_metadata() -> dict[str, Any]:
     return {"name": "mp-rbfn", "version": __version__, "extensions": ["binary_tensor_data"]}
 
 
+def model_outputs(graph_outputs: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """The outputs a request may name for a model whose graph has ``graph_outputs``: those, then the trust fields."""
+    return (*graph_outputs, *EXTRA_OUTPUTS)
+
+
+ModelInterface = tuple[tuple[str, ...], str, tuple[str, ...]]  # query fields, model name, outputs a request may name
+
+
+def model_interface(core: InferenceCore, name: str, version: int | None) -> ModelInterface:
+    """What a request to ``name`` (``version``) is checked against: its query fields and its outputs."""
+    interface = core.interface(name, version)
+    return tuple(interface["query_fields"]), name, model_outputs(interface["outputs"])
+
+
 def model_metadata(core: InferenceCore, name: str, version: int | None) -> dict[str, Any]:
     _, served = core.resolve(name, version)
     versions = [str(v) for v in core.versions(name)]
     vehicle = core.vehicle_of(name, version)
+    interface = core.interface(name, version)
+    fields, graph_outputs = interface["query_fields"], interface["outputs"]
     return {
         "name": name,
         "versions": versions if version is None else [str(served)],
         "platform": PLATFORM,
-        "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, len(QUERY_FIELDS)]}],
+        "inputs": [{"name": INPUT_NAME, "datatype": "FP32", "shape": [-1, len(fields)]}],
         "outputs": [
-            {"name": OUTPUT_NAME, "datatype": "FP32", "shape": [-1, N_NODES, len(STATE_ORDER)]},
-            *({"name": name, "datatype": OUTPUT_DATATYPES[name], "shape": [-1]} for name in EXTRA_OUTPUTS),
+            *({"name": n, "datatype": "FP32", "shape": _OUTPUT_SHAPES[n]} for n in graph_outputs
+              if n in _OUTPUT_SHAPES),
+            *({"name": n, "datatype": OUTPUT_DATATYPES[n], "shape": [-1]} for n in EXTRA_OUTPUTS),
         ],
-        # mp-rbfn's own: the vehicle profile the model was trained for (SPEC "Vehicle profiles")
-        "parameters": {"vehicle": vehicle.name, **{f"vehicle.{k}": v for k, v in vehicle.numbers().items()}},
-    }
+        # mp-rbfn's own: the vehicle profile the model was trained for (SPEC "Vehicle profiles"), and its query
+        # fields, OCP variant and graph outputs (comma-separated: Triton's config parameters are strings)
+        "parameters": {
+            "vehicle": vehicle.name, **{f"vehicle.{k}": v for k, v in vehicle.numbers().items()},
+            "query_fields": ",".join(fields), "ocp_variant": interface["ocp_variant"],
+            "outputs": ",".join(graph_outputs),
+        },
+    }  # fmt: skip
 
 
-def decode_input(name: str, datatype: str, shape: list[int], raw: bytes | None, data: Any) -> np.ndarray:
-    """One input tensor (raw little-endian bytes or JSON ``data``) as float32 [N, 5]; names what is wrong."""
+def decode_input(
+    name: str,
+    datatype: str,
+    shape: list[int],
+    raw: bytes | None,
+    data: Any,
+    fields: tuple[str, ...] = QUERY_FIELDS,
+    model: str | None = None,
+) -> np.ndarray:
+    """One input tensor (raw little-endian bytes or JSON ``data``) as float32 [N, F]; names what is wrong. ``fields``:
+    the answering ``model``'s query fields (F of them); a tensor of another width is refused naming them."""
+    width = len(fields)
     if name != INPUT_NAME:
-        raise MalformedRequestError(f"unknown input {name!r}; the model takes one input {INPUT_NAME!r} [N, 5]")
+        raise MalformedRequestError(f"unknown input {name!r}; the model takes one input {INPUT_NAME!r} [N, {width}]")
     dtype = _DTYPES.get(datatype)
     if dtype is None:
         raise MalformedRequestError(f"input {name!r}: datatype {datatype!r} unsupported; send FP32")
     shape = [int(d) for d in shape]
-    if len(shape) != 2 or shape[1] != len(QUERY_FIELDS) or shape[0] < 1:
-        raise MalformedRequestError(f"input {name!r}: shape must be [N, 5] with N >= 1, got {shape}")
+    if len(shape) == 2 and shape[0] >= 1 and shape[1] != width and model is not None:
+        raise QueryWidthError(model, fields, shape[1])
+    if len(shape) != 2 or shape[1] != width or shape[0] < 1:
+        raise MalformedRequestError(f"input {name!r}: shape must be [N, {width}] with N >= 1, got {shape}")
     count = shape[0] * shape[1]
     if raw is not None:
         if len(raw) != count * dtype.itemsize:
@@ -77,7 +115,7 @@ def decode_input(name: str, datatype: str, shape: list[int], raw: bytes | None, 
             )
         values = np.frombuffer(raw, dtype=dtype)
     else:
-        values = _numbers(name, data)
+        values = _numbers(name, data, fields)
         if values.size != count:
             raise MalformedRequestError(f"input {name!r}: {values.size} values do not fill shape {shape}")
     return values.reshape(shape).astype(np.float32, copy=False)
@@ -86,7 +124,7 @@ def decode_input(name: str, datatype: str, shape: list[int], raw: bytes | None, 
 _NUMBER_TYPES = {int, float}
 
 
-def _numbers(name: str, data: Any) -> np.ndarray:
+def _numbers(name: str, data: Any, fields: tuple[str, ...] = QUERY_FIELDS) -> np.ndarray:
     """An input's ``data`` as float64 [n]: JSON numbers (flat or nested lists), never a bool or a string, which
     ``np.asarray(data, float)`` turned into 1.0 or parsed. gRPC's typed contents arrive as an array already."""
     if isinstance(data, np.ndarray) and data.dtype.kind == "f":
@@ -99,17 +137,20 @@ def _numbers(name: str, data: Any) -> np.ndarray:
         index, value = next((i, v) for i, v in enumerate(flat) if type(v) not in _NUMBER_TYPES)
         if isinstance(value, list):  # nested rows of different lengths: numpy kept the rows as objects
             raise MalformedRequestError(f"input {name!r}: data must be numbers: rows of different lengths")
-        field = f" ({QUERY_FIELDS[index % len(QUERY_FIELDS)]} of query {index // len(QUERY_FIELDS)})"
+        field = f" ({fields[index % len(fields)]} of query {index // len(fields)})"
         shown = orjson.dumps(value).decode() if isinstance(value, bool | str | None) else type(value).__name__
         raise MalformedRequestError(f"input {name!r}: data[{index}]{field} is {shown}, not a number")
     return flat.astype(np.float64)
 
 
-def check_output_name(name: object) -> str:
-    """A requested output must be one the server answers (``OUTPUTS``)."""
-    if name not in OUTPUTS:
-        raise MalformedRequestError(f"unknown output {name!r}; the outputs are {', '.join(OUTPUTS)}")
-    return str(name)
+def check_output_name(name: object, outputs: tuple[str, ...] = OUTPUTS, model: str | None = None) -> str:
+    """A requested output must be one the answering model has (``outputs``: ``model_outputs`` of its graph)."""
+    if name in outputs:
+        return str(name)
+    whose = f"model {model}'s outputs" if model else "the outputs"
+    if name in OUTPUTS:  # another model's (accelerations of a model published before them)
+        raise OutputNotAvailableError(f"model {model} has no output {name!r}; {whose} are {', '.join(outputs)}")
+    raise MalformedRequestError(f"unknown output {name!r}; {whose} are {', '.join(outputs)}")
 
 
 def output_tensors(names: list[str], result: Any) -> list[tuple[str, np.ndarray]]:
@@ -222,8 +263,15 @@ def split_body(body: bytes, header_length: str | None) -> tuple[dict[str, Any], 
     return header, binary
 
 
-def decode_request(header: dict[str, Any], binary: bytes) -> InferRequest:
-    """The request header (``split_body``) checked and decoded, with its binary tensor data."""
+def decode_request(
+    header: dict[str, Any],
+    binary: bytes,
+    fields: tuple[str, ...] = QUERY_FIELDS,
+    model: str | None = None,
+    outputs: tuple[str, ...] = OUTPUTS,
+) -> InferRequest:
+    """The request header (``split_body``) checked and decoded, with its binary tensor data, for ``model`` (its query
+    ``fields`` and the ``outputs`` a request may name)."""
     try:
         parsed = _Header.model_validate(header)
     except ValidationError as exc:
@@ -239,15 +287,15 @@ def decode_request(header: dict[str, Any], binary: bytes) -> InferRequest:
         raw = binary
     elif "data" not in spec.model_fields_set:
         raise MalformedRequestError(f"input {spec.name!r} has neither data nor binary_data_size")
-    queries = decode_input(spec.name, spec.datatype, spec.shape, raw, spec.data)
+    queries = decode_input(spec.name, spec.datatype, spec.shape, raw, spec.data, fields, model)
     params = parsed.parameters or _RequestParameters()
     wants_binary = bool(params.binary_data_output)
-    outputs: list[str] = []
+    names: list[str] = []
     for out in parsed.outputs or []:
-        outputs.append(check_output_name(out.name))
+        names.append(check_output_name(out.name, outputs, model))
         if out.parameters is not None and out.parameters.binary_data is not None:
             wants_binary = out.parameters.binary_data
-    return InferRequest(queries, outputs, wants_binary, params.strict, parsed.id)
+    return InferRequest(queries, names, wants_binary, params.strict, parsed.id)
 
 
 def encode_reply(

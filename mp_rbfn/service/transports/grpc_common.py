@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 import grpc
 from google.protobuf.message import DecodeError, Message
 
-from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
+from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS_A0, STATE_ORDER
 from mp_rbfn.kernel.errors import (
     BatchTooLargeError,
     MalformedRequestError,
@@ -36,13 +36,14 @@ from mp_rbfn.service.settings import ServeSettings
 
 log = logging.getLogger(__name__)
 
-_QUERY_BYTES = len(QUERY_FIELDS) * 4
+_QUERY_BYTES = len(QUERY_FIELDS_A0) * 4  # the widest query: the a0 variant's
 
 M = TypeVar("M", bound=Message)
 
 # The largest answer per query [bytes], a grid's: trajectory float32 [31, 5], in_domain uint8, p_feasible and
-# kinematic_violation float32, the query float32 [5] (649; Predict 629, ModelInfer of every output 629).
-ANSWER_BYTES_PER_QUERY = N_NODES * len(STATE_ORDER) * 4 + 1 + 4 + 4 + _QUERY_BYTES
+# kinematic_violation float32, the query float32 [6] (a0 variant) and accelerations float32 [31] (777; without
+# accelerations and with five fields 649, Predict 629).
+ANSWER_BYTES_PER_QUERY = N_NODES * len(STATE_ORDER) * 4 + 1 + 4 + 4 + _QUERY_BYTES + N_NODES * 4
 # Beyond the arrays: names, ids, field keys; a request_id is echoed, so a client's huge one is bounded by this.
 _ANSWER_SLACK_BYTES = 1 << 20
 

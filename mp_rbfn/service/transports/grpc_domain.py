@@ -8,10 +8,8 @@ import time
 import grpc
 import numpy as np
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS
-from mp_rbfn.kernel.errors import (
-    MalformedRequestError,
-)
+from mp_rbfn.kernel.contract import QUERY_FIELDS, QUERY_FIELDS_A0
+from mp_rbfn.kernel.errors import MalformedRequestError, QueryWidthError
 from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore, Prediction
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
@@ -22,8 +20,6 @@ from mp_rbfn.service.transports.grpc_common import (
     stream_handler,
     unary_handler,
 )
-
-_QUERY_BYTES = len(QUERY_FIELDS) * 4
 
 
 # ----------------------------------------------------------------------------------------------
@@ -52,21 +48,25 @@ class MotionPrimitivesServicer:
         return await _encoded(self.core, result, request.request_id, with_queries=True)
 
     async def _predict(self, request: mppb.PredictRequest) -> Prediction:
-        queries = _queries(request)
+        version = _version(request.version)
+        model = request.model or self.core.settings.default_model
+        queries = _queries(request, self.core.query_fields(model, version), model)
         self.limit.check(len(queries))
         return await self.core.predict(
-            queries, model=request.model or None, version=_version(request.version),
-            origin=_origin(request), strict=request.strict if request.HasField("strict") else None, transport="grpc",
+            queries, model=model, version=version, origin=_origin(request),
+            strict=request.strict if request.HasField("strict") else None, accelerations=request.accelerations,
+            transport="grpc",
         )  # fmt: skip
 
     async def _predict_grid(self, request: mppb.GridRequest) -> Prediction:
         spec = GridSpec(
             request.v0, request.delta0, _range(request, "xf"), _range(request, "yf"), _range(request, "thetaf"),
-            not request.include_out_of_domain,
+            not request.include_out_of_domain, request.a0 if request.HasField("a0") else None,
         )  # fmt: skip
         return await self.core.predict_grid(
             spec, model=request.model or None, version=_version(request.version), origin=_origin(request),
             feasible_only=request.feasible_only, transport="grpc", check_size=self.limit.check_grid,
+            accelerations=request.accelerations,
         )  # fmt: skip
 
     async def stream_answer(self, data: bytes) -> mppb.StreamResponse | bytes:
@@ -92,15 +92,23 @@ class MotionPrimitivesServicer:
         return mppb.StreamResponse(error=error, request_id=request_id)
 
 
-def _queries(request: mppb.PredictRequest) -> np.ndarray:
-    """float32 [n, 5] from the raw bytes; ``n`` and the byte count must agree."""
-    n, size = request.n, len(request.queries)
-    if n < 0 or size != n * _QUERY_BYTES:
+def _queries(request: mppb.PredictRequest, fields: tuple[str, ...], model: str) -> np.ndarray:
+    """float32 [n, F] from the raw bytes (F: the ``model``'s query ``fields``); ``n`` and the byte count must agree.
+    Bytes that hold n queries of another width are QueryWidthError, naming the model's fields."""
+    n, size, row = request.n, len(request.queries), 4 * len(fields)
+    if (
+        n > 0
+        and size != n * row
+        and size % (4 * n) == 0
+        and size // (4 * n) in (len(QUERY_FIELDS), len(QUERY_FIELDS_A0))
+    ):
+        raise QueryWidthError(model, fields, size // (4 * n))
+    if n < 0 or size != n * row:
         raise MalformedRequestError(
-            f"n = {n} queries need {max(n, 0) * _QUERY_BYTES} bytes (float32 [n, 5], {_QUERY_BYTES} bytes a query), "
-            f"but queries holds {size} bytes"
+            f"n = {n} queries need {max(n, 0) * row} bytes (float32 [n, {len(fields)}] for model {model}: "
+            f"{', '.join(fields)}; {row} bytes a query), but queries holds {size} bytes"
         )
-    return np.frombuffer(request.queries, dtype="<f4").reshape(n, len(QUERY_FIELDS))
+    return np.frombuffer(request.queries, dtype="<f4").reshape(n, len(fields))
 
 
 def _version(version: int) -> int | None:
@@ -161,6 +169,8 @@ def encode_prediction(
     ]  # fmt: skip
     if with_queries:
         arrays.append((_QUERIES_FIELD, result.queries))
+    if result.accelerations is not None:
+        arrays.append((_ACCELERATIONS_FIELD, result.accelerations))
     parts: list[bytes | memoryview] = [head.SerializeToString()]
     for number, array in arrays:
         data = _le_bytes(array)
@@ -174,9 +184,9 @@ def encode_prediction(
     return b"".join([_key(_STREAM_RESULT_FIELD, size), *parts, tail])
 
 
-_TRAJECTORIES_FIELD, _IN_DOMAIN_FIELD, _QUERIES_FIELD, _P_FEASIBLE_FIELD, _VIOLATION_FIELD = (
+_TRAJECTORIES_FIELD, _IN_DOMAIN_FIELD, _QUERIES_FIELD, _P_FEASIBLE_FIELD, _VIOLATION_FIELD, _ACCELERATIONS_FIELD = (
     mppb.PredictResponse.DESCRIPTOR.fields_by_name[name].number
-    for name in ("trajectories", "in_domain", "queries", "p_feasible", "kinematic_violation")
+    for name in ("trajectories", "in_domain", "queries", "p_feasible", "kinematic_violation", "accelerations")
 )
 _STREAM_RESULT_FIELD: int = mppb.StreamResponse.DESCRIPTOR.fields_by_name["result"].number
 

@@ -8,7 +8,7 @@ from typing import Any
 import grpc
 import numpy as np
 
-from mp_rbfn.kernel.contract import INPUT_NAME
+from mp_rbfn.kernel.contract import ACCELERATIONS_NAME, INPUT_NAME
 from mp_rbfn.kernel.errors import (
     MalformedRequestError,
     ModelNotFoundError,
@@ -19,6 +19,7 @@ from mp_rbfn.service.core.v2 import (
     check_output_name,
     datatype_of,
     decode_input,
+    model_interface,
     model_metadata,
     output_tensors,
     parse_version,
@@ -100,12 +101,14 @@ class InferenceServicer:
     async def model_infer(self, request: v2pb.ModelInferRequest) -> v2pb.ModelInferResponse:
         version = parse_version(request.model_version)
         self.core.resolve(request.model_name, version)  # an unknown model is NOT_FOUND whatever the body
-        queries = _infer_queries(request)
+        fields, model, outputs = model_interface(self.core, request.model_name, version)
+        queries = _infer_queries(request, fields, model)
         self.limit.check(len(queries))
-        names = [check_output_name(output.name) for output in request.outputs]
+        names = [check_output_name(output.name, outputs, model) for output in request.outputs]
         result = await self.core.predict(
-            queries, model=request.model_name, version=version, strict=_strict(request), transport="grpc-v2"
-        )
+            queries, model=request.model_name, version=version, strict=_strict(request),
+            accelerations=ACCELERATIONS_NAME in names, transport="grpc-v2",
+        )  # fmt: skip
         tensors = output_tensors(names, result)
         meta = v2pb.ModelInferResponse.InferOutputTensor
         return v2pb.ModelInferResponse(
@@ -129,8 +132,9 @@ class InferenceServicer:
         )
 
 
-def _infer_queries(request: v2pb.ModelInferRequest) -> np.ndarray:
-    """The one input tensor, from ``raw_input_contents`` or the typed ``contents``, as float32 [N, 5]."""
+def _infer_queries(request: v2pb.ModelInferRequest, fields: tuple[str, ...], model: str) -> np.ndarray:
+    """The one input tensor, from ``raw_input_contents`` or the typed ``contents``, as float32 [N, F] (F: the
+    ``model``'s ``fields``)."""
     if len(request.inputs) != 1:
         raise MalformedRequestError(f"the model takes exactly one input ({INPUT_NAME!r}), got {len(request.inputs)}")
     tensor = request.inputs[0]
@@ -145,7 +149,7 @@ def _infer_queries(request: v2pb.ModelInferRequest) -> np.ndarray:
     else:
         contents = tensor.contents.fp64_contents if tensor.datatype == "FP64" else tensor.contents.fp32_contents
         data = np.asarray(contents, dtype=np.float64)
-    return decode_input(tensor.name, tensor.datatype, list(tensor.shape), raw, data)
+    return decode_input(tensor.name, tensor.datatype, list(tensor.shape), raw, data, fields, model)
 
 
 def _strict(request: v2pb.ModelInferRequest) -> bool | None:

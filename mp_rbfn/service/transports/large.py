@@ -30,6 +30,8 @@ _JSON_PIECE = 1024  # trajectories encoded per step: ~1.7 MB of JSON, a few ms o
 _RAW_PIECE_BYTES = 4 << 20  # raw answers go out 4 MiB at a time (views of the arrays, no copies)
 
 ModelT = TypeVar("ModelT", bound=BaseModel)
+Message = Callable[[Any, Any], str]  # pydantic's errors and the sent rows -> the error's text
+Rows = np.ndarray | list[list[float]]  # queries as float64 [N, W], or rows of different widths
 
 
 def count_queries(chunk: bytes) -> int:
@@ -46,12 +48,12 @@ def refuse_if_too_many(openers: int, max_queries: int) -> None:
         )
 
 
-def parse_queries_json(
-    model: type[ModelT], body: bytes, max_queries: int, message: Callable[[Any], str]
-) -> tuple[ModelT, np.ndarray]:
+def parse_queries_json(model: type[ModelT], body: bytes, max_queries: int, message: Message) -> tuple[ModelT, Rows]:
     """A body of ``model`` (whose ``queries`` field is a list of rows or objects with ``row()``) and its queries as
-    float64 [N, 5]; the envelope is validated by pydantic as usual, the queries piece by piece. ``message`` turns
-    pydantic's errors into the error text (locations as if the body had been validated whole). Blocking.
+    float64 [N, W] (rows of different widths: as a list of rows, for the core to name the one that does not fit the
+    answering model's fields); the envelope is validated by pydantic as usual, the queries piece by piece.
+    ``message`` turns pydantic's errors into the error text (locations as if the body had been validated whole; with
+    the sent rows by query index). Blocking.
 
     The queries array is cut into pieces of ~_JSON_PIECE_BYTES at item ends and each piece parsed, validated and
     converted alone: one ``orjson.loads`` of a 100 000-query body holds the GIL ~250 ms here, most of it in the
@@ -69,7 +71,7 @@ def parse_queries_json(
         return _parse_whole(model, body, max_queries, message)
     envelope = _validate(model, raw, message)
     adapter = _queries_adapter(model)
-    parts: list[np.ndarray] = []
+    parts: list[Rows] = []
     done = 0
     for piece in pieces:
         try:
@@ -81,7 +83,15 @@ def parse_queries_json(
             rest = sum(len(orjson.loads(b"[" + p + b"]")) for p in pieces[len(parts) + 1 :])
             raise BatchTooLargeError(f"{done + rest} queries in one request; the limit is {max_queries}")
         parts.append(_validated_rows(adapter, items, done - len(items), message))
-    return envelope, np.concatenate(parts) if parts else np.empty((0, 5))
+    return envelope, _joined(parts)
+
+
+def _joined(parts: list[Rows]) -> Rows:
+    if not parts:
+        return np.empty((0, 5))
+    if all(isinstance(p, np.ndarray) for p in parts) and len({p.shape[1] for p in parts}) == 1:  # type: ignore[union-attr]
+        return np.concatenate(parts)
+    return [list(row) for part in parts for row in part]
 
 
 _JSON_PIECE_BYTES = 128 * 1024  # ~3 000 queries of JSON: a few ms to parse, validate and convert
@@ -131,24 +141,24 @@ def _skip(body: bytes, pos: int) -> int:
     return pos
 
 
-def _validated_rows(
-    adapter: TypeAdapter[list[Any]], items: list[Any], offset: int, message: Callable[[Any], str]
-) -> np.ndarray:
-    out = np.empty((len(items), 5), dtype=np.float64)
+def _validated_rows(adapter: TypeAdapter[list[Any]], items: list[Any], offset: int, message: Message) -> Rows:
+    rows: list[list[float]] = []
     for start in range(0, len(items), PIECE_QUERIES):
         try:
             piece = adapter.validate_python(items[start : start + PIECE_QUERIES])
         except ValidationError as exc:
             at = offset + start
             errors = [{**e, "loc": ("queries", at + int(e["loc"][0]), *e["loc"][1:])} for e in exc.errors()]
-            raise MalformedRequestError(message(errors)) from None
-        out[start : start + len(piece)] = [q if isinstance(q, list) else q.row() for q in piece]
-    return out
+            sent = {at + i: row for i, row in enumerate(items[start : start + PIECE_QUERIES])}
+            raise MalformedRequestError(message(errors, sent)) from None
+        rows.extend(q if isinstance(q, list) else q.row() for q in piece)
+    widths = {len(row) for row in rows}
+    if len(widths) > 1:
+        return rows
+    return np.asarray(rows, dtype=np.float64).reshape(len(rows), widths.pop() if widths else 5)
 
 
-def _parse_whole(
-    model: type[ModelT], body: bytes, max_queries: int, message: Callable[[Any], str]
-) -> tuple[ModelT, np.ndarray]:
+def _parse_whole(model: type[ModelT], body: bytes, max_queries: int, message: Message) -> tuple[ModelT, Rows]:
     raw = load_json(body)
     rows = raw.get("queries") if isinstance(raw, dict) else None
     if not isinstance(rows, list):  # not the fast shape: pydantic reports what is wrong
@@ -166,11 +176,13 @@ def _queries_adapter(model: type[BaseModel]) -> TypeAdapter[list[Any]]:
     return TypeAdapter(cast(Any, model.model_fields["queries"].annotation))
 
 
-def _validate(model: type[ModelT], raw: Any, message: Callable[[Any], str]) -> ModelT:
+def _validate(model: type[ModelT], raw: Any, message: Message) -> ModelT:
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        raise MalformedRequestError(message(exc.errors())) from None
+        raise MalformedRequestError(
+            message(exc.errors(), raw.get("queries") if isinstance(raw, dict) else None)
+        ) from None
 
 
 def stream_json(head: dict[str, Any], arrays: dict[str, np.ndarray], tail: dict[str, Any]) -> Iterator[bytes]:

@@ -13,6 +13,7 @@ from fastapi import Request, Response
 from fastapi.responses import StreamingResponse
 
 from mp_rbfn.kernel.atomic import npz_bytes
+from mp_rbfn.kernel.contract import QUERY_FIELDS
 from mp_rbfn.kernel.errors import (
     MalformedRequestError,
     NotAcceptableError,
@@ -52,14 +53,20 @@ def negotiate(accept: str | None) -> str:
     raise NotAcceptableError(f"cannot answer in {accept!r}; use one of {', '.join(_RESPONSE_TYPES)}")
 
 
-def decode_queries(body: bytes, content_type: str) -> np.ndarray:
-    """A binary request body: raw little-endian float32 [N, 5] or a .npy array of shape [N, 5]."""
+def decode_queries(
+    body: bytes, content_type: str, fields: tuple[str, ...] = QUERY_FIELDS, model: str | None = None
+) -> np.ndarray:
+    """A binary request body: raw little-endian float32 [N, F] or a .npy array of shape [N, F], F = len(fields), the
+    answering ``model``'s query fields (a raw body has no shape: only its length can tell that it does not fit)."""
     if content_type == RAW:
-        if len(body) == 0 or len(body) % 20:
+        row = 4 * len(fields)
+        if len(body) == 0 or len(body) % row:
+            whose = f"model {model} takes {len(fields)} fields ({', '.join(fields)}): " if model else ""
             raise MalformedRequestError(
-                f"a raw body holds float32 rows of 5 values (20 bytes each); got {len(body)} bytes"
+                f"{whose}a raw body holds float32 rows of {len(fields)} values ({row} bytes each); "
+                f"got {len(body)} bytes"
             )
-        return np.frombuffer(body, dtype="<f4").reshape(-1, 5)
+        return np.frombuffer(body, dtype="<f4").reshape(-1, len(fields))
     return _load_npy(body)
 
 
@@ -96,6 +103,7 @@ def _headers(result: Prediction, with_queries: bool) -> dict[str, str]:
         "X-Model-Version": str(result.version),
         "X-Shape": ",".join(str(d) for d in result.trajectories.shape),
         "X-In-Domain-Count": str(int(result.in_domain.sum())),
+        "X-Query-Fields": ",".join(result.fields),
     }
     if result.feasibility is not None:
         info = result.feasibility
@@ -120,6 +128,8 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
         payload["in_domain"] = result.in_domain
         payload["p_feasible"] = result.p_feasible  # NaN (no classifier) is written as null
         payload["kinematic_violation"] = result.kinematic_violation
+        if result.accelerations is not None:
+            payload["accelerations"] = result.accelerations
         f = result.feasibility
         payload["feasibility"] = (
             None if f is None else {"model": f.model, "version": f.version, "threshold": f.threshold}
@@ -127,18 +137,28 @@ def encode_prediction(result: Prediction, media: str, with_queries: bool) -> Res
         body = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
         return Response(body, media_type=JSON, headers=headers)
     if media == RAW:
-        # [queries f32 N x 5 (grid only)] [trajectories f32 N x 31 x 5] [in_domain u8 N] [p_feasible f32 N]
-        # [kinematic_violation f32 N]: the arrays added later come last, so older readers of the prefix still work
-        parts = [result.trajectories, result.in_domain.view(np.uint8), result.p_feasible, result.kinematic_violation]
-        if with_queries:
-            parts.insert(0, result.queries)
-        headers["X-Layout"] = (
-            "queries," if with_queries else ""
-        ) + "trajectories,in_domain,p_feasible,kinematic_violation"
+        parts, headers["X-Layout"] = raw_parts(result, with_queries)
         return Response(_concat_bytes(parts), media_type=RAW, headers=headers)
     arrays = {"trajectories": result.trajectories, "in_domain": result.in_domain, "queries": result.queries,
               "p_feasible": result.p_feasible, "kinematic_violation": result.kinematic_violation}  # fmt: skip
+    if result.accelerations is not None:
+        arrays["accelerations"] = result.accelerations
     return Response(npz_bytes(arrays), media_type=media, headers=headers)
+
+
+def raw_parts(result: Prediction, with_queries: bool) -> tuple[list[np.ndarray], str]:
+    """The arrays of a raw answer and its X-Layout: [queries f32 N x F (grid only)] [trajectories f32 N x 31 x 5]
+    [in_domain u8 N] [p_feasible f32 N] [kinematic_violation f32 N] [accelerations f32 N x 31 (asked only)]: the
+    arrays added later come last, so older readers of the prefix still work."""
+    parts = [result.trajectories, result.in_domain.view(np.uint8), result.p_feasible, result.kinematic_violation]
+    layout = _LAYOUT
+    if with_queries:
+        parts.insert(0, result.queries)
+        layout = "queries," + layout
+    if result.accelerations is not None:
+        parts.append(result.accelerations)
+        layout += ",accelerations"
+    return parts, layout
 
 
 async def respond(core: InferenceCore, result: Prediction, media: str, with_queries: bool) -> Response:
@@ -150,10 +170,7 @@ async def respond(core: InferenceCore, result: Prediction, media: str, with_quer
         return await core.off_loop(encode_prediction, result, media, with_queries)
     headers = _headers(result, with_queries)
     if media == RAW:
-        parts = [result.trajectories, result.in_domain.view(np.uint8), result.p_feasible, result.kinematic_violation]
-        if with_queries:
-            parts.insert(0, result.queries)
-        headers["X-Layout"] = ("queries," if with_queries else "") + _LAYOUT
+        parts, headers["X-Layout"] = raw_parts(result, with_queries)
         headers["Content-Length"] = str(large.raw_length(parts))
         return StreamingResponse(large.stream_raw(parts), media_type=RAW, headers=headers)
     head: dict[str, Any] = {"model": result.model, "version": result.version, **InferenceCore.contract()}
@@ -163,6 +180,8 @@ async def respond(core: InferenceCore, result: Prediction, media: str, with_quer
         head["empty_reason"] = result.empty_reason
     arrays = {"queries": result.queries} if with_queries else {}
     arrays["trajectories"] = result.trajectories
+    if result.accelerations is not None:
+        arrays["accelerations"] = result.accelerations
     f = result.feasibility
     feasibility = None if f is None else {"model": f.model, "version": f.version, "threshold": f.threshold}
     tail = {"in_domain": result.in_domain, "p_feasible": result.p_feasible,

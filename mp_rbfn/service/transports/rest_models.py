@@ -21,7 +21,7 @@ def register_model_routes(app: FastAPI, core: InferenceCore) -> None:
 
     @app.get("/v1/models", summary="Served models, their versions and defaults", response_model=ModelsResponse)
     async def models() -> dict[str, Any]:
-        return {"models": core.describe_models()}
+        return {"models": core.describe_models(), "default_model": core.settings.default_model}
 
     @app.get(
         "/v1/models/{name}",

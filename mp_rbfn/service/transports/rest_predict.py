@@ -4,6 +4,7 @@ wire format (``rest_validation``, ``rest_encoding``) to ``InferenceCore`` calls 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import FastAPI, Request, Response
@@ -50,33 +51,34 @@ def register_prediction_routes(app: FastAPI, core: InferenceCore) -> None:
         started = time.perf_counter()
         media = negotiate(request.headers.get("accept"))
         content_type = (request.headers.get("content-type") or JSON).split(";")[0].strip().lower()
-        limit = core.settings.max_queries
-        declared = request.headers.get("content-length", "")
-        if content_type == RAW and declared.isdigit() and int(declared) > 20 * limit:  # 20 bytes a query
-            raise BatchTooLargeError(f"{int(declared)} bytes hold {int(declared) // 20} queries; the limit is {limit}")
-        body = await (read_json_body(request, limit) if content_type == JSON else request.body())
-        queries: Any
-        if content_type == JSON and len(body) >= _LARGE_BODY_BYTES:
-            req, queries = await core.off_loop(large.parse_queries_json, TrajectoriesBody, body, limit,
-                                               validation_message)  # fmt: skip
-        elif content_type == JSON:
-            req = parse_body(TrajectoriesBody, body)
-            queries = req.rows()
-        if content_type == JSON:
-            model, version, origin, strict = (
-                req.model,
-                req.version,
-                req.origin.pose() if req.origin else None,
-                req.strict,
-            )
-        elif content_type in (RAW, NPY):
-            queries = decode_queries(body, content_type)
-            model, version, origin, strict = _binary_params(request)
-        else:
+        if content_type not in (JSON, RAW, NPY):
             raise UnsupportedMediaTypeError(f"cannot read a {content_type!r} body; send {JSON}, {RAW} or {NPY}")
+        limit = core.settings.max_queries
+        queries: Any
+        if content_type == JSON:
+            body = await read_json_body(request, limit)
+            if len(body) >= _LARGE_BODY_BYTES:
+                req, queries = await core.off_loop(large.parse_queries_json, TrajectoriesBody, body, limit,
+                                                   validation_message)  # fmt: skip
+            else:
+                req = parse_body(TrajectoriesBody, body)
+                queries = req.rows()
+            params = BinaryParams(req.model, req.version, req.origin.pose() if req.origin else None, req.strict,
+                                  req.accelerations)  # fmt: skip
+        else:
+            params = binary_params(request)
+            fields = core.query_fields(params.model, params.version)  # a raw body's width is the model's
+            declared, row = request.headers.get("content-length", ""), 4 * len(fields)
+            if content_type == RAW and declared.isdigit() and int(declared) > row * limit:
+                raise BatchTooLargeError(
+                    f"{int(declared)} bytes hold {int(declared) // row} queries; the limit is {limit}"
+                )
+            name = params.model or core.settings.default_model
+            queries = decode_queries(await request.body(), content_type, fields, name)
         result = await core.predict(
-            queries, model=model, version=version, origin=origin, strict=strict, transport="rest"
-        )
+            queries, model=params.model, version=params.version, origin=params.origin, strict=params.strict,
+            accelerations=params.accelerations, transport="rest",
+        )  # fmt: skip
         return timed(await respond(core, result, media, with_queries=False), started)
 
     @app.post(
@@ -94,15 +96,26 @@ def register_prediction_routes(app: FastAPI, core: InferenceCore) -> None:
         req = parse_body(GridBody, await request.body())
         result = await core.predict_grid(
             req.spec(), model=req.model, version=req.version, origin=req.origin.pose() if req.origin else None,
-            feasible_only=req.feasible_only, transport="rest",
+            feasible_only=req.feasible_only, accelerations=req.accelerations, transport="rest",
         )  # fmt: skip
         return timed(await respond(core, result, media, with_queries=True), started)
 
 
-def _binary_params(request: Request) -> tuple[str | None, int | None, Pose | None, bool | None]:
-    """model, version, origin ("x,y,theta") and strict from the query string of a binary request."""
+@dataclass(frozen=True)
+class BinaryParams:
+    """The request's parameters beside its queries: from the JSON body, or a binary body's query string."""
+
+    model: str | None
+    version: int | None
+    origin: Pose | None
+    strict: bool | None
+    accelerations: bool = False
+
+
+def binary_params(request: Request) -> BinaryParams:
+    """model, version, origin ("x,y,theta"), strict and accelerations from the query string of a binary request."""
     params = request.query_params
-    usage = "query parameters: version=<int>, origin=<x>,<y>,<theta>, strict=true|false"
+    usage = "query parameters: version=<int>, origin=<x>,<y>,<theta>, strict=true|false, accelerations=true|false"
     try:
         version = int(params["version"]) if "version" in params else None
         xyt = tuple(float(v) for v in params["origin"].split(",")) if "origin" in params else None
@@ -110,16 +123,17 @@ def _binary_params(request: Request) -> tuple[str | None, int | None, Pose | Non
         raise MalformedRequestError(usage) from None
     if xyt is not None and len(xyt) != 3:
         raise MalformedRequestError(usage)
-    strict = None
-    if "strict" in params:
-        flag = params["strict"].lower()
-        if flag not in _TRUE + _FALSE:
-            raise MalformedRequestError(f"strict={params['strict']!r}: {usage}")
-        strict = flag in _TRUE
+    flags: dict[str, bool | None] = {"strict": None, "accelerations": None}
+    for name in flags:
+        if name in params:
+            flag = params[name].lower()
+            if flag not in _TRUE + _FALSE:
+                raise MalformedRequestError(f"{name}={params[name]!r}: {usage}")
+            flags[name] = flag in _TRUE
     if version is not None and version < 1:
         raise MalformedRequestError(f"version must be >= 1, got {version}")
     origin = Pose(*xyt) if xyt is not None else None  # InvalidQueryError naming a non-finite or huge pose
-    return params.get("model"), version, origin, strict
+    return BinaryParams(params.get("model"), version, origin, flags["strict"], bool(flags["accelerations"]))
 
 
 _TRUE, _FALSE = ("1", "true", "yes"), ("0", "false", "no")

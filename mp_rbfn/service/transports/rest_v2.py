@@ -10,12 +10,15 @@ from typing import Any
 
 from fastapi import FastAPI, Request, Response
 
+from mp_rbfn.kernel.contract import ACCELERATIONS_NAME
 from mp_rbfn.service.core.dataplane import OFF_LOOP_ROWS, InferenceCore
 from mp_rbfn.service.core.v2 import (
     HEADER_LENGTH,
     InferRequest,
+    ModelInterface,
     decode_request,
     encode_reply,
+    model_interface,
     model_metadata,
     output_tensors,
     parse_version,
@@ -26,10 +29,11 @@ from mp_rbfn.service.core.v2 import (
 _V2_BODY: dict[str, Any] = {
     "requestBody": {
         "required": True,
-        "description": "An Open Inference Protocol v2 request: one input 'queries' FP32 [N, 5]; outputs "
-        "'trajectories' (default), 'p_feasible', 'kinematic_violation' (FP32 [N]), 'in_domain' (BOOL [N]). With "
-        "the binary tensor extension the JSON header (Inference-Header-Content-Length bytes) is followed by the raw "
-        "tensors.",
+        "description": "An Open Inference Protocol v2 request: one input 'queries' FP32 [N, F] (F: the model's query "
+        "fields, 5 or 6 in the a0 variant; its metadata's input shape); outputs 'trajectories' (default), "
+        "'accelerations' (FP32 [N, 31], models that have it), 'p_feasible', 'kinematic_violation' (FP32 [N]), "
+        "'in_domain' (BOOL [N]). With the binary tensor extension the JSON header (Inference-Header-Content-Length "
+        "bytes) is followed by the raw tensors.",
         "content": {
             "application/json": {
                 "schema": {"type": "object", "required": ["inputs"]},
@@ -56,8 +60,9 @@ _EMPTY_200: dict[int | str, dict[str, Any]] = {200: {"description": "yes (no bod
 _LARGE_BODY_BYTES = 64 * 1024  # from here on (~3 000 binary queries) a body is decoded off the event loop
 
 
-def _decode(body: bytes, header_length: str | None) -> InferRequest:
-    return decode_request(*split_body(body, header_length))
+def _decode(body: bytes, header_length: str | None, interface: ModelInterface) -> InferRequest:
+    header, binary = split_body(body, header_length)
+    return decode_request(header, binary, *interface)
 
 
 def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
@@ -104,13 +109,16 @@ def register_v2_routes(app: FastAPI, core: InferenceCore) -> None:
 
     async def infer(request: Request, name: str, version: int | None) -> Response:
         core.resolve(name, version)  # an unknown model is NOT_FOUND whatever the body
+        interface = model_interface(core, name, version)
         raw = await request.body()
         # Large bodies and answers are decoded and encoded on a codec thread, not on the event loop (issue 13).
         length = request.headers.get(HEADER_LENGTH)
-        decoded = await core.off_loop(_decode, raw, length) if len(raw) >= _LARGE_BODY_BYTES else _decode(raw, length)
+        large = len(raw) >= _LARGE_BODY_BYTES
+        decoded = await core.off_loop(_decode, raw, length, interface) if large else _decode(raw, length, interface)
         result = await core.predict(
-            decoded.queries, model=name, version=version, strict=decoded.strict, transport="rest-v2"
-        )
+            decoded.queries, model=name, version=version, strict=decoded.strict,
+            accelerations=ACCELERATIONS_NAME in decoded.outputs, transport="rest-v2",
+        )  # fmt: skip
         tensors = output_tensors(decoded.outputs, result)
         reply = (decoded.id, result.model, result.version, tensors, decoded.wants_binary)
         large_answer = len(result.trajectories) >= OFF_LOOP_ROWS

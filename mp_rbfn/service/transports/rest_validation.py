@@ -8,10 +8,8 @@ from typing import Any, TypeVar
 import orjson
 from pydantic import BaseModel, ValidationError
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS
-from mp_rbfn.kernel.errors import (
-    MalformedRequestError,
-)
+from mp_rbfn.kernel.contract import QUERY_FIELDS, QUERY_FIELDS_A0
+from mp_rbfn.kernel.errors import MalformedRequestError
 from mp_rbfn.service.core.jsonbody import load_json
 
 BodyT = TypeVar("BodyT", bound=BaseModel)
@@ -22,11 +20,18 @@ def parse_body(model: type[BodyT], body: bytes) -> BodyT:
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        raise MalformedRequestError(validation_message(exc.errors())) from None
+        raise MalformedRequestError(validation_message(exc.errors(), _queries_of(raw))) from None
+
+
+def _queries_of(raw: Any) -> Any:
+    return raw.get("queries") if isinstance(raw, dict) else None
 
 
 _UNION_TAGS = ("list[float]", "QueryObject")  # the members of a query's union (a row or an object)
-_A_QUERY = f"a query is a list of 5 numbers [{', '.join(QUERY_FIELDS)}] or an object with those fields"
+_A_QUERY = (
+    f"a query is a list of 5 numbers [{', '.join(QUERY_FIELDS)}] (6 for a model of the a0 variant: "
+    f"[{', '.join(QUERY_FIELDS_A0)}]) or an object with those fields"
+)
 
 
 def _shown(value: Any) -> str:
@@ -44,19 +49,27 @@ def _is_number(value: Any) -> bool:
 
 def _with_input(error: Any) -> dict[str, Any]:
     """A pydantic error whose message shows what was sent where a value of another type belongs (true, "10"),
-    and a query row's width where a row is too short or too long."""
+    (a row's width is the answering model's to check: the core names its fields)."""
     kind, sent = str(error.get("type", "")), error.get("input")
-    if kind in ("too_short", "too_long") and isinstance(sent, list) and error.get("loc", ())[:1] == ("queries",):
-        return {**error, "msg": f"a query is 5 numbers ({', '.join(QUERY_FIELDS)}), got {len(sent)}"}
     if kind.endswith("_type") and "input" in error:
         return {**error, "msg": f"{error.get('msg')}, got {_shown(sent)}"}
     return dict(error)
 
 
-def _errors_without_union_tags(errors: Any) -> list[dict[str, Any]]:
+def _row_fields(rows: Any, index: Any) -> tuple[str, ...]:
+    """The field names of a sent row by its width (6: the a0 variant's), the paper's when it is not known."""
+    try:
+        row = rows[index]
+    except (TypeError, KeyError, IndexError):
+        return QUERY_FIELDS
+    return QUERY_FIELDS_A0 if isinstance(row, list) and len(row) == len(QUERY_FIELDS_A0) else QUERY_FIELDS
+
+
+def _errors_without_union_tags(errors: Any, rows: Any = None) -> list[dict[str, Any]]:
     """Pydantic reports a bad query once per union member; keep the member's errors that match what was sent
-    (a list or an object), drop the tag from the location, name a row's field (queries.0.v0, not queries.0.0) and
-    say a row's width. A flat list of numbers where the list of queries belongs is one mistake, said once."""
+    (a list or an object), drop the tag from the location and name a row's field (queries.0.v0, not queries.0.0;
+    ``rows``: the sent queries, whose widths tell the a0 variant's rows). A flat list of numbers where the list of
+    queries belongs is one mistake, said once."""
     out: list[dict[str, Any]] = []
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for e in errors:
@@ -67,8 +80,9 @@ def _errors_without_union_tags(errors: Any) -> list[dict[str, Any]]:
             continue
         cut = loc.index(tags[0])
         rest = loc[cut + 1 :]
-        if tags[0] == "list[float]" and len(rest) == 1 and isinstance(rest[0], int) and rest[0] < len(QUERY_FIELDS):
-            rest = (QUERY_FIELDS[rest[0]],)  # the row's column: its field's name
+        names = _row_fields(rows, loc[cut - 1]) if cut else QUERY_FIELDS
+        if tags[0] == "list[float]" and len(rest) == 1 and isinstance(rest[0], int) and rest[0] < len(names):
+            rest = (names[rest[0]],)  # the row's column: its field's name
         groups.setdefault(loc[:cut], []).append({**e, "loc": loc[:cut] + rest})
     numbers: list[dict[str, Any]] = []  # items that are a number where a query belongs
     for where, items in groups.items():
@@ -87,8 +101,10 @@ def _errors_without_union_tags(errors: Any) -> list[dict[str, Any]]:
     return out
 
 
-def validation_message(errors: Any) -> str:
-    errors = _errors_without_union_tags(errors)
+def validation_message(errors: Any, rows: Any = None) -> str:
+    """One message for pydantic's ``errors`` (at most five mistakes named); ``rows``: the sent queries (a list, or a
+    mapping of query index to row), to name a row's fields by its width."""
+    errors = _errors_without_union_tags(errors, rows)
     parts = []
     for e in list(errors)[:5]:
         loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "body"

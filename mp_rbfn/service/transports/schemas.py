@@ -14,7 +14,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS
+from mp_rbfn.kernel.contract import QUERY_FIELDS, QUERY_FIELDS_A0
 from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S
 from mp_rbfn.service.core.geometry import GridSpec, Pose, Range
 from mp_rbfn.service.core.kinematics import KINEMATIC_TOLERANCE
@@ -27,12 +27,16 @@ NPZ = "application/x-npz"
 
 # Strict: a number is a JSON number (an integer is fine); true or "10" where a number belongs is a 400 naming the field
 # (pydantic's lax mode served [true, 0, 30, 2, 0.16] as v0 = 1 m/s). Every model below is strict for the same reason.
+# The width is the answering model's (its query_fields, GET /v1/models/{name}): 5, or 6 in the a0 variant; the core
+# checks it and names the model's fields, so the schema documents both and refuses neither.
 QueryRow = Annotated[
     list[StrictFloat],
     Field(
-        min_length=5, max_length=5,
-        description="[v0 m/s, delta0 rad, xf m, yf m, thetaf rad] in the vehicle frame at the rear axle at t = 0",
-        examples=[[10.0, 0.0, 30.0, 2.0, 0.16]],
+        description="[v0 m/s, delta0 rad, xf m, yf m, thetaf rad] in the vehicle frame at the rear axle at t = 0; "
+        "a model of the a0 variant (query_fields v0, delta0, a0, xf, yf, thetaf) takes [v0, delta0, a0 m/s^2, xf, yf, "
+        "thetaf]",
+        examples=[[10.0, 0.0, 30.0, 2.0, 0.16], [10.0, 0.0, 0.5, 30.0, 2.0, 0.16]],
+        json_schema_extra={"minItems": 5, "maxItems": 6},
     ),
 ]  # fmt: skip
 
@@ -44,7 +48,7 @@ _STEER: dict[str, Any] = {"exclusiveMinimum": -1.5707963, "exclusiveMaximum": 1.
 
 
 class QueryObject(BaseModel):
-    """One query with named fields (the same as the 5-number row, in any order)."""
+    """One query with named fields (the same as the row, in any order; a0 for, and only for, an a0-variant model)."""
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [
         {"v0": 10.0, "delta0": 0.0, "xf": 30.0, "yf": 2.0, "thetaf": 0.16}]})  # fmt: skip
@@ -58,9 +62,15 @@ class QueryObject(BaseModel):
     xf: float = Field(description="final x [m], forward; in the domain inside the annulus r_min(v0) .. r_max(v0)")
     yf: float = Field(description="final y [m], left")
     thetaf: float = Field(description="final heading [rad], counter-clockwise; the domain covers -1.6 .. 1.6")
+    a0: float | None = Field(
+        None,
+        description="initial acceleration [m/s^2]: models of the a0 variant only (inside the g-g ellipse at t = 0)",
+    )
 
     def row(self) -> list[float]:
-        return [getattr(self, name) for name in QUERY_FIELDS]
+        """The query's numbers in field order (with a0: the a0 variant's order, a0 third)."""
+        fields = QUERY_FIELDS if self.a0 is None else QUERY_FIELDS_A0
+        return [getattr(self, name) for name in fields]
 
 
 class OriginBody(BaseModel):
@@ -78,12 +88,18 @@ class OriginBody(BaseModel):
 
 
 _MODEL = Field(None, description="model name (default: the server's default model, mp-rbfn)")
+_ACCELERATIONS = Field(
+    False,
+    description="also answer accelerations [N][31] (m/s^2 at each sample; a(T) = 0) where the model has them "
+    "(outputs in GET /v1/models/{name}); asked of a model without them: 400 naming its outputs",
+)
 _VERSION = Field(None, description="pin a version (default: the model's default: promoted, else newest)")
 
 
 class TrajectoriesBody(BaseModel):
     """A batch of queries. Binary alternative: Content-Type application/octet-stream (little-endian float32
-    [N, 5]) or application/x-npy, with model, version, origin=x,y,theta and strict in the query string."""
+    [N, F], F the model's query fields) or application/x-npy, with model, version, origin=x,y,theta, strict and
+    accelerations in the query string."""
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra={"examples": [
         {"queries": [[10.0, 0.0, 30.0, 2.0, 0.16]]},
@@ -91,7 +107,8 @@ class TrajectoriesBody(BaseModel):
          "origin": {"x": 100.0, "y": -3.5, "theta": 0.1}},
     ]})  # fmt: skip
     queries: list[QueryRow | QueryObject] = Field(
-        description="N >= 1 queries, each a 5-number row or an object with named fields",
+        description="N >= 1 queries, each a row of the model's query fields (5 numbers; 6 for the a0 variant) or an "
+        "object with named fields",
         json_schema_extra={"minItems": 1},
     )
     model: str | None = _MODEL
@@ -100,6 +117,7 @@ class TrajectoriesBody(BaseModel):
     strict: bool | None = Field(
         None, description="reject (400) a batch with any query outside the model's domain (default: --strict, off)"
     )
+    accelerations: bool = _ACCELERATIONS
 
     def rows(self) -> list[list[float]]:
         return [q.row() if isinstance(q, QueryObject) else q for q in self.queries]
@@ -129,6 +147,10 @@ class GridBody(BaseModel):
                       json_schema_extra=_SPEED)  # fmt: skip
     delta0: float = Field(0.0, description="initial steering angle [rad], |delta0| <= the model's vehicle's "
                           "delta_max (paper: 1)", json_schema_extra=_STEER)  # fmt: skip
+    a0: float | None = Field(
+        None, description="initial acceleration [m/s^2]: required by models of the a0 variant (no default: send the "
+        "vehicle's own), refused by the others",
+    )  # fmt: skip
     xf: RangeBody | None = Field(None, description="final x [m] (default: 0 .. r_max(v0), step 3 m)")
     yf: RangeBody | None = Field(None, description="final y [m] (default: -r_max(v0) .. r_max(v0), step 1 m)")
     thetaf: RangeBody | None = Field(None, description="final heading [rad] (default: -1.6 .. 1.6, step 0.16)")
@@ -141,12 +163,15 @@ class GridBody(BaseModel):
     model: str | None = _MODEL
     version: Annotated[int, Field(ge=1)] | None = _VERSION
     origin: OriginBody | None = Field(None, description="return trajectories in the global frame of this pose")
+    accelerations: bool = _ACCELERATIONS
 
     def spec(self) -> GridSpec:
         def rng(r: RangeBody | None) -> Range | None:
             return Range(r.min, r.max, r.step) if r else None
 
-        return GridSpec(self.v0, self.delta0, rng(self.xf), rng(self.yf), rng(self.thetaf), self.in_domain_only)
+        return GridSpec(
+            self.v0, self.delta0, rng(self.xf), rng(self.yf), rng(self.thetaf), self.in_domain_only, self.a0
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -182,12 +207,17 @@ class TrajectoriesResponse(BaseModel):
         "by its bound (|delta|, v range, |v_delta|, |j_long|, braking, g-g ellipse); 0: none"
     )
     feasibility: FeasibilityInfo | None = None
+    accelerations: list[list[float]] | None = Field(
+        None,
+        description="[N][31] a(t) [m/s^2] at each sample, only when the request asked (accelerations: true); raw "
+        "answers append float32 accelerations [N, 31] last (X-Layout names it), npz answers hold it by name",
+    )
 
 
 class GridResponse(TrajectoriesResponse):
-    """Raw: float32 queries [N, 5] first, then as /v1/trajectories."""
+    """Raw: float32 queries [N, F] first, then as /v1/trajectories."""
 
-    queries: list[QueryRow] = Field(description="[N][5] the grid points answered (after the filters)")
+    queries: list[QueryRow] = Field(description="[N][F] the grid points answered (after the filters)")
     dropped: dict[str, int] = Field(
         description="feasible_only: grid points dropped, by reason (p_feasible, kinematic_violation)"
     )
@@ -239,10 +269,19 @@ class ModelSummary(BaseModel):
     newest: int
     default: int
     vehicle: VehicleInfo = Field(description="the default version's vehicle profile")
+    query_fields: list[str] = Field(
+        description="the default version's query fields, in order: v0, delta0, xf, yf, thetaf (the a0 variant: v0, "
+        "delta0, a0, xf, yf, thetaf); a query of another width is a 400 naming them"
+    )
+    ocp_variant: str = Field(description="free-a0 (the paper's OCP: a(0) free) or a0 (a(0) = a0, the third field)")
+    outputs: list[str] = Field(
+        description="the model's outputs: trajectories, and accelerations where it has them (ask with accelerations)"
+    )
 
 
 class ModelsResponse(BaseModel):
     models: list[ModelSummary]
+    default_model: str = Field(description="the model a request that names none gets (--default-model)")
 
 
 class ModelDescription(BaseModel):
@@ -252,6 +291,14 @@ class ModelDescription(BaseModel):
     newest: int
     default: DefaultInfo
     vehicle: VehicleInfo = Field(description="the default version's vehicle profile")
+    query_fields: list[str] = Field(
+        description="the default version's query fields, in order: v0, delta0, xf, yf, thetaf (the a0 variant: v0, "
+        "delta0, a0, xf, yf, thetaf); a query of another width is a 400 naming them"
+    )
+    ocp_variant: str = Field(description="free-a0 (the paper's OCP: a(0) free) or a0 (a(0) = a0, the third field)")
+    outputs: list[str] = Field(
+        description="the model's outputs: trajectories, and accelerations where it has them (ask with accelerations)"
+    )
     manifest: dict[str, Any] = Field(description="the default version's manifest (SPEC 'Model artifacts')")
     feasibility: dict[str, Any] | None = Field(
         None, description="trajectory models: the classifier serving p_feasible (model, version, threshold, metrics)"

@@ -29,7 +29,7 @@ def header(**over: Any) -> dict[str, Any]:
 
 def test_server_metadata() -> None:
     assert v2.server_metadata() == {"name": "mp-rbfn", "version": __version__, "extensions": ["binary_tensor_data"]}
-    assert v2.OUTPUTS == ("trajectories", "p_feasible", "kinematic_violation", "in_domain")
+    assert v2.OUTPUTS == ("trajectories", "accelerations", "p_feasible", "kinematic_violation", "in_domain")
     assert v2.HEADER_LENGTH == "Inference-Header-Content-Length"
 
 
@@ -56,7 +56,8 @@ def test_model_metadata_from_a_real_core(tmp_path: Path) -> None:
                     {"name": "p_feasible", "datatype": "FP32", "shape": [-1]},
                     {"name": "kinematic_violation", "datatype": "FP32", "shape": [-1]},
                     {"name": "in_domain", "datatype": "BOOL", "shape": [-1]}],
-        "parameters": {"vehicle": "paper", **{f"vehicle.{k}": v for k, v in PAPER.numbers().items()}},
+        "parameters": {"vehicle": "paper", **{f"vehicle.{k}": v for k, v in PAPER.numbers().items()},
+                       "query_fields": "v0,delta0,xf,yf,thetaf", "ocp_variant": "free-a0", "outputs": "trajectories"},
     }  # fmt: skip
     assert one["versions"] == ["1"] and one["outputs"] == every["outputs"]
     assert every["parameters"]["vehicle.wheelbase_m"] == 2.6  # a manifest from before profiles is the paper's
@@ -102,8 +103,8 @@ def test_bad_inputs_are_named(args: tuple[Any, ...], message: str) -> None:
 
 def test_output_names() -> None:
     assert [v2.check_output_name(n) for n in v2.OUTPUTS] == list(v2.OUTPUTS)
-    with pytest.raises(MalformedRequestError, match="unknown output 'x'; the outputs are trajectories, p_feasible, "
-                                                    "kinematic_violation"):  # fmt: skip
+    with pytest.raises(MalformedRequestError, match="unknown output 'x'; the outputs are trajectories, accelerations, "
+                                                    "p_feasible, kinematic_violation"):  # fmt: skip
         v2.check_output_name("x")
 
 
