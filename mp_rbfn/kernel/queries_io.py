@@ -1,4 +1,4 @@
-"""Reading query files (.npy or .csv, shape [N, 5] in SPEC order) with clear errors."""
+"""Reading query files (.npy or .csv, shape [N, 5] in SPEC order; [N, 6] in the a0 variant's) with clear errors."""
 
 from __future__ import annotations
 
@@ -7,17 +7,18 @@ from pathlib import Path
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS, validate_queries
+from mp_rbfn.kernel.contract import QUERY_FIELDS, QUERY_FIELDS_A0, validate_queries
 from mp_rbfn.kernel.errors import InvalidQueryError
 from mp_rbfn.kernel.vehicle import VehicleProfile
 
 
 def load_queries(
-    path: Path, vehicle: VehicleProfile | None = None, fields: tuple[str, ...] = QUERY_FIELDS
+    path: Path, vehicle: VehicleProfile | None = None, fields: tuple[str, ...] | None = QUERY_FIELDS
 ) -> np.ndarray:
     """float64 [N, len(fields)]. CSV: values separated by commas or whitespace (``10 0 30 2 0.16`` as
     ``10,0,30,2,0.16``), an optional header line of field names, '#' comments. ``vehicle``: its limits are checked
-    too (None: a client's file, whose limits the answering model checks)."""
+    too (None: a client's file, whose limits the answering model checks). ``fields`` None: a client's file for a
+    model whose fields the server knows: the file's width says which (5: QUERY_FIELDS, 6: QUERY_FIELDS_A0)."""
     path = Path(path)
     if not path.is_file():
         raise InvalidQueryError(f"{path}: no such file")
@@ -28,16 +29,20 @@ def load_queries(
         except ValueError as exc:
             raise InvalidQueryError(f"{path}: not a readable .npy array ({exc})") from None
     elif suffix == ".csv":
-        raw = _load_csv(path)
+        raw = _load_csv(path, None if fields is None else len(fields))
     else:
         raise InvalidQueryError(f"{path}: unsupported file type {suffix!r} (use .npy or .csv)")
+    if fields is None:
+        width = raw.shape[-1] if raw.ndim == 2 else 0
+        fields = QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS
     try:
         return validate_queries(raw, vehicle, fields)
     except InvalidQueryError as exc:
         raise InvalidQueryError(f"{path}: {exc}") from None
 
 
-def _load_csv(path: Path) -> np.ndarray:
+def _load_csv(path: Path, width: int | None = len(QUERY_FIELDS)) -> np.ndarray:
+    """The rows of a CSV file, each of ``width`` values (None: 5 or 6, every row the first row's width)."""
     try:
         text = path.read_text()
     except UnicodeDecodeError:
@@ -55,8 +60,10 @@ def _load_csv(path: Path) -> np.ndarray:
             out.append([float(c) for c in cells])
         except ValueError:
             raise InvalidQueryError(f"{path}: data row {lineno} is not numeric: {row!r}") from None
-        if len(cells) != 5:
-            raise InvalidQueryError(f"{path}: data row {lineno} has {len(cells)} values, expected 5: {row!r}")
+        expected = width or (len(out[0]) if len(out[0]) in (len(QUERY_FIELDS), len(QUERY_FIELDS_A0)) else 5)
+        if len(cells) != expected:
+            what = f"{expected}" if width or lineno > 1 else f"{len(QUERY_FIELDS)} (or {len(QUERY_FIELDS_A0)}: a0)"
+            raise InvalidQueryError(f"{path}: data row {lineno} has {len(cells)} values, expected {what}: {row!r}")
     return np.asarray(out)
 
 

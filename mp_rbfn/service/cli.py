@@ -31,8 +31,9 @@ gRPC:  mprbfn.v1.MotionPrimitives, inference.GRPCInferenceService, grpc.health.v
 
 PREDICT_HELP = """\
 Ask a running server for trajectories: one query on the command line (prints a table), or a file
-of queries (.npy or .csv, [N, 5]) written to an .npz with queries, trajectories, in_domain, p_feasible
-and kinematic_violation.
+of queries (.npy or .csv, [N, 5]; [N, 6] for a model of the a0 variant) written to an .npz with queries,
+trajectories, in_domain, p_feasible and kinematic_violation (and accelerations with --accelerations).
+A model of the a0 variant (e.g. --model mp-rbfn-a0) takes six numbers: V0 DELTA0 A0 XF YF THETAF.
 """
 
 PROMOTE_HELP = """\
@@ -67,8 +68,14 @@ def register(sub: Any) -> None:
         "predict", help="query a running server", description=PREDICT_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
-    predict.add_argument("query", nargs="*", type=float, metavar="Q", help="V0 DELTA0 XF YF THETAF")
-    predict.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5]")
+    predict.add_argument(
+        "query",
+        nargs="*",
+        type=float,
+        metavar="Q",
+        help="V0 DELTA0 XF YF THETAF (a0 variant: V0 DELTA0 A0 XF YF THETAF)",
+    )
+    predict.add_argument("--queries", type=Path, help="a .npy or .csv file of shape [N, 5] (a0 variant: [N, 6])")
     predict.add_argument("--out", type=Path, help="the .npz to write for --queries")
     predict.add_argument("--url", default="http://localhost:8000", help="REST base URL (default: %(default)s)")
     predict.add_argument("--model", default=None, help="model name (default: the server's default)")
@@ -76,6 +83,10 @@ def register(sub: Any) -> None:
         "--version", type=int, default=None, help="pin a version (default: the model's default, promoted or newest)"
     )
     predict.add_argument("--json", action="store_true", help="print the single query's answer as JSON")
+    predict.add_argument(
+        "--accelerations", action="store_true",
+        help="also the model's accelerations a(t) [m/s^2]: a column of the table, a key of --json, an array of --out",
+    )  # fmt: skip
     predict.add_argument(
         "--token-file", type=Path, default=None,
         help="a file holding the server's bearer token (default: the environment's MPRBFN_AUTH_TOKEN, if set)",
@@ -147,15 +158,18 @@ def run_predict(args: argparse.Namespace) -> int:
             raise InvalidQueryError("--queries needs --out FILE.npz")
         from mp_rbfn.kernel.queries_io import load_queries
 
-        queries = load_queries(args.queries)
+        queries = load_queries(args.queries, fields=None)  # the model's fields are the client's to check
     elif not args.query:
-        raise InvalidQueryError("give one query, V0 DELTA0 XF YF THETAF, or --queries FILE --out FILE.npz")
+        raise InvalidQueryError(
+            "give one query, V0 DELTA0 XF YF THETAF (a0 variant: V0 DELTA0 A0 XF YF THETAF), or --queries FILE "
+            "--out FILE.npz"
+        )
     else:  # the clients' own check and messages: the width, finite numbers (nan on the command line)
         queries = checked_queries(args.query)
     logging.getLogger("httpx").setLevel(logging.WARNING)  # no INFO line per request
     try:
         with RestClient(args.url, token=_client_token(args.token_file), root_cert=args.root_cert) as client:
-            result = client.predict(queries, model=args.model, version=args.version)
+            result = client.predict(queries, model=args.model, version=args.version, accelerations=args.accelerations)
     except httpx.TransportError as exc:
         raise ServerUnreachableError(
             f"no answer from {args.url} ({type(exc).__name__}: {exc}); start one with mp-rbfn serve, or pass --url"
@@ -167,10 +181,13 @@ def run_predict(args: argparse.Namespace) -> int:
                   "in_domain": result.in_domain}  # fmt: skip
         if result.p_feasible is not None and result.kinematic_violation is not None:
             arrays |= {"p_feasible": result.p_feasible, "kinematic_violation": result.kinematic_violation}
+        if result.accelerations is not None:
+            arrays["accelerations"] = result.accelerations
         atomic_write_bytes(args.out, npz_bytes(arrays))
         print(f"{len(queries)} trajectories from {result.model} version {result.version}; wrote {args.out}")
         return 0
     traj = result.trajectories[0]
+    acc = result.accelerations[0] if result.accelerations is not None else None
     p = float(result.p_feasible[0]) if result.p_feasible is not None else float("nan")
     violation = float(result.kinematic_violation[0]) if result.kinematic_violation is not None else float("nan")
     if args.json:
@@ -178,7 +195,8 @@ def run_predict(args: argparse.Namespace) -> int:
                           "states": list(STATE_ORDER), "trajectory": traj.tolist(),
                           "in_domain": bool(result.in_domain[0]), "p_feasible": None if p != p else p,
                           "kinematic_violation": None if violation != violation else violation,
-                          "feasibility_threshold": result.feasibility[2] if result.feasibility else None},
+                          "feasibility_threshold": result.feasibility[2] if result.feasibility else None,
+                          **({} if acc is None else {"accelerations": acc.tolist()})},
                          indent=2))  # fmt: skip
         return 0
     verdict = ""
@@ -188,7 +206,9 @@ def run_predict(args: argparse.Namespace) -> int:
         f"{result.model} version {result.version}; in domain: {bool(result.in_domain[0])}; "
         f"p_feasible: {p:.3f}{verdict}; kinematic violation: {violation:.3f}"
     )
-    print(f"{'t':>5} " + " ".join(f"{s:>9}" for s in STATE_ORDER))
-    for t, row in zip(TIME_GRID, traj, strict=True):
-        print(f"{t:5.1f} " + " ".join(f"{v:9.4f}" for v in row))
+    columns = [*STATE_ORDER, "a"] if acc is not None else list(STATE_ORDER)
+    print(f"{'t':>5} " + " ".join(f"{s:>9}" for s in columns))
+    for i, (t, row) in enumerate(zip(TIME_GRID, traj, strict=True)):
+        values = [*row, acc[i]] if acc is not None else list(row)
+        print(f"{t:5.1f} " + " ".join(f"{v:9.4f}" for v in values))
     return 0

@@ -18,13 +18,17 @@ from mp_rbfn.service.clients.rest_client import RestClient, as_queries
 
 NOWHERE_HTTP, NOWHERE_GRPC = "http://127.0.0.1:9", "127.0.0.1:9"
 NAN = float("nan")
+FIVE_OR_SIX = (
+    "a query is 5 numbers (v0, delta0, xf, yf, thetaf), or 6 for a model of the a0 variant (v0, delta0, a0, xf, yf, "
+    "thetaf)"
+)
 
 CASES: list[tuple[str, Any, str]] = [
     ("nan", [NAN, 0, 30, 2, 0.1], "query 0: v0 is nan (must be finite)"),
     ("inf in a batch", [[10, 0, 30, 2, 0.1], [10, 0, 30, np.inf, 0.1]], "query 1: yf is inf (must be finite)"),
     ("beyond float32", [10, 0, 1e39, 2, 0.1], "query 0: xf is 1e+39 (exceeds the float32 range of a query)"),
-    ("4 numbers", [10, 0, 30, 2], "a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"),
-    ("rows of 6", np.zeros((3, 6)), "query 0: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 6"),
+    ("4 numbers", [10, 0, 30, 2], f"{FIVE_OR_SIX}, got 4"),
+    ("rows of 7", np.zeros((3, 7)), f"{FIVE_OR_SIX}, got 7"),
     ("ragged rows", [[10, 0, 30, 2, 0.1], [10, 0, 30]], "query 1: a query is 5 numbers (v0, delta0, xf, yf, thetaf)"),
     ("a bool", [[True, 0, 30, 2, 0.1]], "query 0: v0 = True is not a number"),
     ("a string", [[10, 0, "30", 2, 0.1]], "query 0: xf = '30' is not a number"),
@@ -73,7 +77,7 @@ def test_good_queries_keep_their_values() -> None:
     ("argv", "message"),
     [
         (["nan", "0", "30", "2", "0.1"], "mp-rbfn predict: error: query 0: v0 is nan (must be finite)"),
-        (["10", "0", "30", "2"], "mp-rbfn predict: error: a query is 5 numbers (v0, delta0, xf, yf, thetaf), got 4"),
+        (["10", "0", "30", "2"], f"mp-rbfn predict: error: {FIVE_OR_SIX}, got 4"),
     ],
 )
 def test_predict_cli_says_what_is_wrong_in_one_line(argv: list[str], message: str) -> None:

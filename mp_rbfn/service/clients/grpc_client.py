@@ -8,9 +8,11 @@ planner that replans in a loop, one long-lived bidirectional stream::
             candidates = stream.grid(v0, delta0)
 
 An error answer raises ``ServiceError(code_name, message)`` (e.g. ``"INVALID_ARGUMENT"``); on a stream it
-leaves the stream usable for the next request. Queries take every form ``RestClient`` takes (``[N, 5]``, one
-flat query ``[5]``, mappings with named fields); answers are the same ``Trajectories``, with ``p_feasible``,
-``kinematic_violation`` and, for grids, ``dropped``.
+leaves the stream usable for the next request. Queries take every form ``RestClient`` takes (``[N, F]`` of the
+model's query fields, one flat query ``[F]``, mappings with named fields), checked against the model's fields (read
+once from its ModelConfig; for an unnamed model, the default's, once an answer named it); answers are the same
+``Trajectories``, with ``p_feasible``, ``kinematic_violation``, for grids ``dropped`` and, asked for,
+``accelerations``.
 
 ``predict`` sends a batch of more than ``max_answer_queries`` (the server's ``--grpc-max-answer-queries``, default
 8 192) as several requests of at most that many queries, each pinned to the version that answered the first, and
@@ -33,7 +35,13 @@ import numpy as np
 
 from mp_rbfn.kernel.contract import HORIZON_S, N_NODES, QUERY_FIELDS, STATE_ORDER, SamplingGrid
 from mp_rbfn.kernel.vehicle import DOMAIN_V_MAX_M_S, VehicleProfile, from_dict
-from mp_rbfn.service.clients.rest_client import ServiceError, Trajectories, as_queries, check_finite
+from mp_rbfn.service.clients.rest_client import (
+    ServiceError,
+    Trajectories,
+    as_queries,
+    check_finite,
+    check_model_width,
+)
 from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2 as v2pb
 from mp_rbfn.service.grpc_gen.inference import grpc_service_pb2_grpc as v2grpc
 from mp_rbfn.service.grpc_gen.mprbfn.v1 import motion_primitives_pb2 as mppb
@@ -87,12 +95,13 @@ def predict_request(
     origin: Triple | None = None,
     strict: bool | None = None,
     request_id: str = "",
+    accelerations: bool = False,
 ) -> mppb.PredictRequest:
     q = as_queries(queries)
     check_finite(origin=origin)
     request = mppb.PredictRequest(
         model=model or "", version=version or 0, queries=q.tobytes(), n=q.shape[0] if q.ndim else 0,
-        origin=_pose(origin), request_id=request_id,
+        origin=_pose(origin), request_id=request_id, accelerations=accelerations,
     )  # fmt: skip
     if strict is not None:  # unset: the server's default
         request.strict = strict
@@ -111,12 +120,14 @@ def grid_request(
     origin: Triple | None = None,
     request_id: str = "",
     feasible_only: bool = False,
+    a0: float | None = None,
+    accelerations: bool = False,
 ) -> mppb.GridRequest:
-    check_finite(v0=v0, delta0=delta0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
+    check_finite(v0=v0, delta0=delta0, a0=a0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
     return mppb.GridRequest(
         model=model or "", version=version or 0, v0=v0, delta0=delta0, xf=_range(xf), yf=_range(yf),
         thetaf=_range(thetaf), include_out_of_domain=not in_domain_only, origin=_pose(origin), request_id=request_id,
-        feasible_only=feasible_only,
+        feasible_only=feasible_only, a0=a0, accelerations=accelerations,
     )  # fmt: skip
 
 
@@ -124,7 +135,9 @@ def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Traje
     n = int(response.n)
     trajectories = np.frombuffer(response.trajectories, dtype="<f4").reshape(n, N_NODES, len(STATE_ORDER))
     in_domain = np.frombuffer(response.in_domain, dtype=np.uint8).astype(bool)
-    queries = np.frombuffer(response.queries, dtype="<f4").reshape(n, len(QUERY_FIELDS)) if with_queries else None
+    width = len(response.queries) // (4 * n) if n else len(QUERY_FIELDS)  # the model's query fields
+    queries = np.frombuffer(response.queries, dtype="<f4").reshape(n, width) if with_queries else None
+    accelerations = np.frombuffer(response.accelerations, "<f4").reshape(n, N_NODES) if response.accelerations else None
     # Absent (an older server): NaN p_feasible, no violations; present and empty when n = 0.
     p_feasible = (
         np.frombuffer(response.p_feasible, "<f4") if response.p_feasible or not n else np.full(n, np.nan, "<f4")
@@ -140,7 +153,8 @@ def trajectories_of(response: mppb.PredictResponse, with_queries: bool) -> Traje
             "kinematic_violation": int(response.dropped_kinematic),
         }
     return Trajectories(response.model, int(response.version), trajectories, in_domain, queries, p_feasible,
-                        violation, feasibility, dropped, response.empty_reason or None)  # fmt: skip
+                        violation, feasibility, dropped, response.empty_reason or None,
+                        accelerations=accelerations)  # fmt: skip
 
 
 def _error(exc: grpc.RpcError) -> ServiceError:
@@ -148,12 +162,19 @@ def _error(exc: grpc.RpcError) -> ServiceError:
 
 
 def in_pieces(
-    queries: Any, limit: int, version: int | None, send: Callable[[np.ndarray, int | None], Trajectories]
+    queries: Any,
+    limit: int,
+    version: int | None,
+    send: Callable[[np.ndarray, int | None], Trajectories],
+    known: Callable[[], tuple[str, tuple[str, ...]] | None] | None = None,
 ) -> Trajectories:
     """``send(queries, version)`` of at most ``limit`` queries at a time, answers joined in order. Every piece
     after the first is pinned to the version that answered the first (a promotion meanwhile must not mix
-    versions in one answer). An error names the piece, since the server counts queries within it."""
+    versions in one answer). An error names the piece, since the server counts queries within it. ``known``: the
+    model's (name, query fields) (asked once the checks that need no model passed), checked before anything is sent."""
     q = as_queries(queries)
+    if q.ndim == 2 and known is not None:
+        check_model_width(q, known())
     if q.ndim != 2 or len(q) <= limit:
         return send(q, version)  # one request; other shapes go to the server, which names the problem
     answers: list[Trajectories] = []
@@ -227,7 +248,10 @@ def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
     first = answers[0]
 
     def cat(arrays: list[np.ndarray | None]) -> np.ndarray | None:
-        return None if any(a is None for a in arrays) else np.concatenate([a for a in arrays if a is not None])
+        if any(a is None for a in arrays):
+            return None
+        full = [a for a in arrays if a is not None and len(a)] or [a for a in arrays if a is not None][:1]
+        return np.concatenate(full)  # empty pieces left out: an empty answer does not say its queries' width
 
     trajectories = np.concatenate([a.trajectories for a in answers])
     in_domain = np.concatenate([a.in_domain for a in answers])
@@ -243,7 +267,45 @@ def _joined(answers: list[Trajectories], grid: bool = False) -> Trajectories:
     return Trajectories(first.model, first.version, trajectories, in_domain,
                         cat([a.queries for a in answers]) if grid else None,
                         cat([a.p_feasible for a in answers]), cat([a.kinematic_violation for a in answers]),
-                        first.feasibility, dropped, empty_reason, server_s)  # fmt: skip
+                        first.feasibility, dropped, empty_reason, server_s,
+                        _accelerations(answers))  # fmt: skip
+
+
+def _accelerations(answers: list[Trajectories]) -> np.ndarray | None:
+    """The pieces' accelerations joined, where asked (an empty piece carries none: proto3 leaves empty bytes out)."""
+    if all(a.accelerations is None for a in answers):
+        return None
+    empty = np.zeros((0, N_NODES), "<f4")
+    return np.concatenate([a.accelerations if a.accelerations is not None else empty for a in answers])
+
+
+class ModelFields:
+    """Each model's query fields, read once from its Open Inference Protocol ModelConfig (parameter
+    ``query_fields``); the default model's (a request naming none) once an answer has named it."""
+
+    def __init__(self, config: Callable[[str], dict[str, str]]) -> None:
+        self._config = config
+        self._known: dict[str | None, tuple[str, tuple[str, ...]] | None] = {}
+
+    def get(self, model: str | None) -> tuple[str, tuple[str, ...]] | None:
+        """(name, query fields) of ``model``; None where not known (the server checks the width then)."""
+        if model is None:
+            return self._known.get(None)
+        if model not in self._known:
+            try:
+                fields = self._config(model).get("query_fields")
+            except ServiceError as exc:  # the request itself gets the server's answer (NOT_FOUND naming the models)
+                if exc.status == "UNIMPLEMENTED":  # a server without the inference service: the server checks
+                    self._known[model] = None
+                return None
+            self._known[model] = (model, tuple(fields.split(","))) if fields else None
+        return self._known[model]
+
+    def answered(self, model: str | None, answer: Trajectories) -> Trajectories:
+        """Note the default model's name from an answer to a request that named none."""
+        if model is None and None not in self._known:
+            self._known[None] = self.get(answer.model)
+        return answer
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,20 +345,30 @@ class GrpcClient:
         self.timeout_s = timeout_s
         self.max_answer_queries = max_answer_queries
         self._metadata = auth_metadata(token)
+        self.fields = ModelFields(self._config_parameters)
 
     def __enter__(self) -> GrpcClient:
         return self
 
-    def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
-        """The vehicle profile a model answers for, from its Open Inference Protocol model configuration
-        (``parameters``: ``vehicle`` and ``vehicle.<field>``, Triton's string values)."""
+    def _config_parameters(self, name: str) -> dict[str, str]:
+        """The ``parameters`` of a model's Open Inference Protocol configuration (Triton's string values)."""
         stub = v2grpc.GRPCInferenceServiceStub(self._channel)
         try:
             answer = stub.ModelConfig(v2pb.ModelConfigRequest(name=name), timeout=self.timeout_s,
                                       metadata=self._metadata)  # fmt: skip
         except grpc.RpcError as exc:
             raise _error(exc) from None
-        params = {k: v.string_value for k, v in answer.config.parameters.items()}
+        return {k: v.string_value for k, v in answer.config.parameters.items()}
+
+    def query_fields(self, model: str) -> tuple[str, ...] | None:
+        """The query fields of ``model`` (its ModelConfig's ``query_fields``; None from a server that does not say)."""
+        known = self.fields.get(model)
+        return known[1] if known else None
+
+    def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
+        """The vehicle profile a model answers for, from its Open Inference Protocol model configuration
+        (``parameters``: ``vehicle`` and ``vehicle.<field>``, Triton's string values)."""
+        params = self._config_parameters(name)
         if "vehicle" not in params:
             raise ServiceError("UNKNOWN", f"the configuration of model {name!r} names no vehicle (a server before "
                                "vehicle profiles)")  # fmt: skip
@@ -316,19 +388,21 @@ class GrpcClient:
         version: int | None = None,
         origin: Triple | None = None,
         strict: bool | None = None,
+        accelerations: bool = False,
     ) -> Trajectories:
         """Trajectories for ``queries``; the arguments are ``RestClient.predict``'s. A batch of more than
         ``max_answer_queries`` goes as several calls (``in_pieces``), each within ``timeout_s``."""
 
         def send(q: np.ndarray, pinned: int | None) -> Trajectories:
-            request = predict_request(q, model, pinned, origin, strict)
+            request = predict_request(q, model, pinned, origin, strict, accelerations=accelerations)
             try:
                 answer = self._stub.Predict(request, timeout=self.timeout_s, metadata=self._metadata)
             except grpc.RpcError as exc:
                 raise _error(exc) from None
             return trajectories_of(answer, with_queries=False)
 
-        return in_pieces(queries, self.max_answer_queries, version, send)
+        answer = in_pieces(queries, self.max_answer_queries, version, send, lambda: self.fields.get(model))
+        return self.fields.answered(model, answer)
 
     def grid(
         self,
@@ -342,9 +416,11 @@ class GrpcClient:
         version: int | None = None,
         origin: Triple | None = None,
         feasible_only: bool = False,
+        a0: float | None = None,
+        accelerations: bool = False,
     ) -> Trajectories:
-        """The candidate grid at (v0, delta0); the arguments are ``RestClient.grid``'s. Over the server's answer cap
-        it goes as one call per xf value (``grid_in_pieces``), each within ``timeout_s``."""
+        """The candidate grid at (v0, delta0[, a0]); the arguments are ``RestClient.grid``'s. Over the server's answer
+        cap it goes as one call per xf value (``grid_in_pieces``), each within ``timeout_s``."""
 
         def send(request: mppb.GridRequest) -> Trajectories:
             try:
@@ -353,12 +429,13 @@ class GrpcClient:
                 raise _error(exc) from None
             return trajectories_of(answer, with_queries=True)
 
-        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
+        request = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only,
+                               a0, accelerations)  # fmt: skip
         return grid_in_pieces(request, send)
 
     def stream(self, timeout_s: float | None = None) -> PredictStream:
         """A streaming session (a context manager); ``timeout_s`` bounds the whole stream (default: none)."""
-        return PredictStream(self._stub, timeout_s, self._metadata, self.max_answer_queries)
+        return PredictStream(self._stub, timeout_s, self._metadata, self.max_answer_queries, self.fields)
 
 
 class PredictStream:
@@ -375,8 +452,10 @@ class PredictStream:
         timeout_s: float | None = None,
         metadata: tuple[tuple[str, str], ...] | None = None,
         max_answer_queries: int = DEFAULT_MAX_ANSWER_QUERIES,
+        fields: ModelFields | None = None,
     ) -> None:
         self.max_answer_queries = max_answer_queries
+        self.fields = fields or ModelFields(lambda name: {})  # without a client: the server checks the width
         # grpc reads the request iterator on its own thread; a queue hands it one request at a time and
         # None ends the request stream (the client's half-close).
         self._requests: queue.Queue[mppb.StreamRequest | None] = queue.Queue()
@@ -399,16 +478,18 @@ class PredictStream:
         version: int | None = None,
         origin: Triple | None = None,
         strict: bool | None = None,
+        accelerations: bool = False,
     ) -> Trajectories:
         """One predict request on the stream (several for more than ``max_answer_queries`` queries); the arguments
         are ``RestClient.predict``'s."""
 
         def send(q: np.ndarray, pinned: int | None) -> Trajectories:
             request_id = str(next(self._ids))
-            message = predict_request(q, model, pinned, origin, strict, request_id)
+            message = predict_request(q, model, pinned, origin, strict, request_id, accelerations)
             return self._send(mppb.StreamRequest(predict=message), request_id, with_queries=False)
 
-        return in_pieces(queries, self.max_answer_queries, version, send)
+        answer = in_pieces(queries, self.max_answer_queries, version, send, lambda: self.fields.get(model))
+        return self.fields.answered(model, answer)
 
     def grid(
         self,
@@ -422,6 +503,8 @@ class PredictStream:
         version: int | None = None,
         origin: Triple | None = None,
         feasible_only: bool = False,
+        a0: float | None = None,
+        accelerations: bool = False,
     ) -> Trajectories:
         """One grid request on the stream (over the server's answer cap, one per xf value: ``grid_in_pieces``); the
         arguments are ``RestClient.grid``'s."""
@@ -430,7 +513,8 @@ class PredictStream:
             message.request_id = str(next(self._ids))
             return self._send(mppb.StreamRequest(grid=message), message.request_id, with_queries=True)
 
-        message = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only)
+        message = grid_request(v0, delta0, xf, yf, thetaf, in_domain_only, model, version, origin, "", feasible_only,
+                               a0, accelerations)  # fmt: skip
         return grid_in_pieces(message, send)
 
     def _send(self, request: mppb.StreamRequest, request_id: str, with_queries: bool) -> Trajectories:

@@ -3,8 +3,10 @@
 The REST client sends JSON for small batches and raw float32 above ``binary_threshold`` queries, and
 always asks for raw float32 back (no JSON number formatting on either side for large batches).
 
-Queries, for both clients: an array-like ``[N, 5]`` (v0 [m/s], delta0 [rad], xf [m], yf [m], thetaf [rad],
-vehicle frame), one flat query ``[5]``, a mapping with those named fields, or a list of such mappings.
+Queries, for both clients: an array-like ``[N, F]`` of the model's query fields (v0 [m/s], delta0 [rad], xf [m],
+yf [m], thetaf [rad], vehicle frame; a model of the a0 variant takes (v0, delta0, a0 [m/s^2], xf, yf, thetaf)), one
+flat query ``[F]``, a mapping with those named fields, or a list of such mappings. The clients read a model's
+fields from the server once (``query_fields``) and refuse a query of another width with the server's message.
 Which transport for which batch size: ``docs/planner-guide.md``.
 """
 
@@ -17,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, STATE_ORDER
-from mp_rbfn.kernel.errors import InvalidQueryError, MpRbfnError
+from mp_rbfn.kernel.contract import N_NODES, QUERY_FIELDS, QUERY_FIELDS_A0, STATE_ORDER
+from mp_rbfn.kernel.errors import InvalidQueryError, MpRbfnError, QueryWidthError
 from mp_rbfn.kernel.vehicle import VehicleProfile, from_dict
 
 
@@ -42,7 +44,7 @@ class Trajectories:
     ``dropped`` (feasible_only: grid points left out, by reason) and, when no point is left (N = 0),
     ``empty_reason`` (why: none lies in the model's domain, or feasible_only dropped them all). ``server_s``: the
     server's own time for the answer [s] where it says (REST ``Server-Timing``, gRPC stream ``server_time_s``),
-    else None."""
+    else None. ``accelerations`` float32 [N, 31] (a(t) [m/s^2] at each sample) when asked for, else None."""
 
     model: str
     version: int
@@ -55,6 +57,7 @@ class Trajectories:
     dropped: dict[str, int] | None = None
     empty_reason: str | None = None
     server_s: float | None = None
+    accelerations: np.ndarray | None = None
 
     @property
     def feasible(self) -> np.ndarray:
@@ -64,61 +67,101 @@ class Trajectories:
         return np.asarray(self.p_feasible >= self.feasibility[2])
 
 
-def as_queries(queries: Any) -> np.ndarray:
-    """Any accepted query form (module docstring) as contiguous little-endian float32 [N, 5] (a flat query -> [1, 5]).
+def as_queries(queries: Any, fields: tuple[str, ...] | None = None, model: str | None = None) -> np.ndarray:
+    """Any accepted query form (module docstring) as contiguous little-endian float32 [N, F] (a flat query -> [1, F]).
 
-    Checked before anything is sent, with the messages of ``mp-rbfn predict``: the width (a query is 5 numbers),
-    numbers only (no bools, no strings), finite values within float32 (NaN is not JSON, and a raw body would carry
-    it to the server's 400 anyway). The ranges of the values (speed, steering) are the server's to check: they
-    depend on the model's vehicle.
+    Checked before anything is sent, with the messages of ``mp-rbfn predict`` and the server: the width (``fields``,
+    the answering ``model``'s query fields; None: not known yet, 5 or 6 numbers), numbers only (no bools, no
+    strings), finite values within float32 (NaN is not JSON, and a raw body would carry it to the server's 400
+    anyway). The ranges of the values (speed, steering) are the server's to check: they depend on the model's vehicle.
     """
     if isinstance(queries, Mapping):
         queries = [queries]
     if isinstance(queries, list | tuple) and queries and isinstance(queries[0], Mapping):
-        try:
-            queries = [[q[name] for name in QUERY_FIELDS] for q in queries]
-        except KeyError as exc:
-            raise InvalidQueryError(
-                f"a query object needs the fields {', '.join(QUERY_FIELDS)}; {exc} is missing"
-            ) from None
-    return checked_queries(queries)
+        rows = []
+        for q in queries:
+            names = fields or (QUERY_FIELDS_A0 if "a0" in q else QUERY_FIELDS)
+            try:
+                rows.append([q[name] for name in names])
+            except KeyError as exc:
+                raise InvalidQueryError(
+                    f"a query object needs the fields {', '.join(names)}; {exc} is missing"
+                ) from None
+        queries = rows
+    return checked_queries(queries, fields, model)
 
 
-def checked_queries(queries: Any) -> np.ndarray:
-    """Rows of numbers [N, 5] (or one flat query [5]) as contiguous little-endian float32 [N, 5]; InvalidQueryError
-    naming the query and the field otherwise (the part of the server's checks that needs no model)."""
-    fields = ", ".join(QUERY_FIELDS)
-    numeric = isinstance(queries, np.ndarray) and queries.dtype.kind in "fiu"
-    # Anything else as objects, so that a bool or a string is still itself when checked (np.asarray([True, 0.5])
-    # would make it 1.0) and rows of different lengths do not fail the conversion.
-    q = queries if numeric else np.asarray(queries, dtype=object)
-    if q.size == 0:
-        raise InvalidQueryError("no queries: the batch is empty")
-    if q.ndim == 1 and isinstance(q[0], list | tuple | np.ndarray):  # rows of different lengths
-        for row, values in enumerate(q):
-            width = len(values) if isinstance(values, list | tuple | np.ndarray) else 1
-            if width != len(QUERY_FIELDS):
-                raise InvalidQueryError(f"query {row}: a query is 5 numbers ({fields}), got {width}")
-    if q.ndim == 1 and q.size != len(QUERY_FIELDS):
-        raise InvalidQueryError(f"a query is 5 numbers ({fields}), got {q.size}")
+def checked_queries(queries: Any, fields: tuple[str, ...] | None = None, model: str | None = None) -> np.ndarray:
+    """Rows of numbers [N, F] (or one flat query [F]) as contiguous little-endian float32 [N, F]; InvalidQueryError
+    naming the query and the field otherwise (the part of the server's checks that needs no model but its fields:
+    ``fields``, ``model``'s, or None when not known: 5 numbers, or 6 of the a0 variant)."""
+    q = _rows_of_numbers(queries)
+    width = q.shape[-1] if q.ndim == 2 else q.size
+    names = fields or (QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS)
+    _check_width(q, fields, model)
     if q.ndim == 1:
         q = q[None, :]
-    if q.ndim == 2 and q.shape[1] != len(QUERY_FIELDS):
-        raise InvalidQueryError(f"query 0: a query is 5 numbers ({fields}), got {q.shape[1]}")
     if q.ndim != 2:
-        raise InvalidQueryError(f"queries must have shape [N, 5] ({fields}), got {list(q.shape)}")
+        raise InvalidQueryError(f"queries must have shape [N, {len(names)}] ({', '.join(names)}), got {list(q.shape)}")
+    numeric = q.dtype.kind in "fiu"
     if not numeric and not set(map(type, q.ravel())) <= _NUMBER_TYPES:
         for (row, col), value in np.ndenumerate(q):
             if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
-                raise InvalidQueryError(f"query {row}: {QUERY_FIELDS[col]} = {value!r} is not a number")
+                raise InvalidQueryError(f"query {row}: {names[col]} = {value!r} is not a number")
     wide = q.astype(np.float64)
     bad = ~np.isfinite(wide) | (np.abs(wide) > _F32_MAX)
     if bad.any():
         row, col = map(int, np.argwhere(bad)[0])
         value = wide[row, col]
         why = "must be finite" if not np.isfinite(value) else "exceeds the float32 range of a query"
-        raise InvalidQueryError(f"query {row}: {QUERY_FIELDS[col]} is {value} ({why})")
+        raise InvalidQueryError(f"query {row}: {names[col]} is {value} ({why})")
     return np.ascontiguousarray(wide, dtype="<f4")
+
+
+def _rows_of_numbers(queries: Any) -> np.ndarray:
+    """The queries as an array: numeric arrays as they are, anything else as objects, so that a bool or a string is
+    still itself when checked (np.asarray([True, 0.5]) would make it 1.0) and rows of different lengths do not fail
+    the conversion."""
+    numeric = isinstance(queries, np.ndarray) and queries.dtype.kind in "fiu"
+    q = queries if numeric else np.asarray(queries, dtype=object)
+    if q.size == 0:
+        raise InvalidQueryError("no queries: the batch is empty")
+    return q
+
+
+def _check_width(q: np.ndarray, fields: tuple[str, ...] | None, model: str | None) -> None:
+    """Every query of ``fields``' width (QueryWidthError naming the model's fields, the server's message) or, with
+    no fields known, 5 or 6 numbers."""
+    widths = (len(fields),) if fields else (len(QUERY_FIELDS), len(QUERY_FIELDS_A0))
+
+    def refuse(got: int, row: int | None) -> InvalidQueryError:
+        if fields and model:
+            return QueryWidthError(model, fields, got, row)
+        where = f"query {row}: " if row is not None else ""
+        want = f"{len(fields)} numbers ({', '.join(fields)})" if fields else _FIVE_OR_SIX
+        return InvalidQueryError(f"{where}a query is {want}, got {got}")
+
+    if q.ndim == 1 and isinstance(q[0], list | tuple | np.ndarray):  # rows of different lengths
+        for row, values in enumerate(q):
+            width = len(values) if isinstance(values, list | tuple | np.ndarray) else 1
+            if width not in widths or (not fields and width != len(q[0])):
+                raise refuse(width, row)
+    elif q.ndim == 1 and q.size not in widths:
+        raise refuse(q.size, None)
+    elif q.ndim == 2 and q.shape[1] not in widths:
+        raise refuse(q.shape[1], None)
+
+
+def check_model_width(queries: np.ndarray, known: tuple[str, tuple[str, ...]] | None) -> None:
+    """Checked queries [N, W] against the model's (name, query fields) where known: QueryWidthError, the server's
+    message, naming the model's fields."""
+    if known is not None and queries.shape[1] != len(known[1]):
+        raise QueryWidthError(known[0], known[1], queries.shape[1])
+
+
+_FIVE_OR_SIX = (
+    f"5 numbers ({', '.join(QUERY_FIELDS)}), or 6 for a model of the a0 variant ({', '.join(QUERY_FIELDS_A0)})"
+)
 
 
 _NUMBER_TYPES = {int, float, np.float32, np.float64, np.int32, np.int64}
@@ -180,6 +223,7 @@ class RestClient:
             verify = ssl.create_default_context(cafile=str(root_cert))
         self._http = httpx.Client(base_url=url, timeout=timeout_s, headers=headers, verify=verify)
         self.binary_threshold = binary_threshold
+        self._fields: dict[str | None, tuple[str, tuple[str, ...]] | None] = {}  # model -> (name, query fields)
 
     def __enter__(self) -> RestClient:
         return self
@@ -197,15 +241,19 @@ class RestClient:
         version: int | None = None,
         origin: tuple[float, float, float] | None = None,
         strict: bool | None = None,
+        accelerations: bool = False,
     ) -> Trajectories:
-        """Trajectories for ``queries`` (any form of the module docstring).
+        """Trajectories for ``queries`` (any form of the module docstring, of the model's query fields).
 
         ``model`` / ``version``: default the server's default model and that model's default version (promoted,
         else newest); ``origin`` (x [m], y [m], theta [rad]): return the trajectories in the global frame in
-        which the vehicle is there; ``strict``: reject the batch (400) if any query is outside the domain.
+        which the vehicle is there; ``strict``: reject the batch (400) if any query is outside the domain;
+        ``accelerations``: also the model's accelerations (``Trajectories.accelerations``; a model without them
+        raises ServiceError 400 naming its outputs).
         """
-        q = as_queries(queries)
+        q = as_queries(queries)  # what needs no model first: nothing is asked of the server for a bad query
         check_finite(origin=origin)
+        check_model_width(q, self._model_fields(model))
         headers = {"Accept": "application/octet-stream"}
         if q.ndim == 2 and len(q) >= self.binary_threshold:
             params: dict[str, str] = {}
@@ -217,11 +265,13 @@ class RestClient:
                 params["origin"] = ",".join(str(v) for v in origin)
             if strict is not None:
                 params["strict"] = str(strict).lower()
+            if accelerations:
+                params["accelerations"] = "true"
             headers["Content-Type"] = "application/octet-stream"
             response = self._http.post("/v1/trajectories", content=q.tobytes(), params=params, headers=headers)
         else:
             body = {"queries": q.tolist(), "model": model, "version": version, "origin": origin_dict(origin),
-                    "strict": strict}  # fmt: skip
+                    "strict": strict, "accelerations": accelerations or None}  # fmt: skip
             response = self._http.post(
                 "/v1/trajectories", json={k: v for k, v in body.items() if v is not None}, headers=headers
             )
@@ -239,22 +289,26 @@ class RestClient:
         version: int | None = None,
         origin: tuple[float, float, float] | None = None,
         feasible_only: bool = False,
+        a0: float | None = None,
+        accelerations: bool = False,
     ) -> Trajectories:
-        """The candidate grid at one start state (v0 [m/s], delta0 [rad]).
+        """The candidate grid at one start state (v0 [m/s], delta0 [rad]; ``a0`` [m/s^2] for, and only for, a model
+        of the a0 variant, which needs it).
 
         ``xf``, ``yf``, ``thetaf``: (min, max, step) in the vehicle frame (defaults: the paper's grid);
         ``in_domain_only``: only points in the model's domain; ``feasible_only``: only points the classifier
-        accepts whose trajectory keeps the OCP's constraints (``result.dropped`` counts the rest).
+        accepts whose trajectory keeps the OCP's constraints (``result.dropped`` counts the rest);
+        ``accelerations``: as ``predict``'s.
         """
 
         def rng(r: tuple[float, float, float] | None) -> dict[str, float] | None:
             return None if r is None else {"min": r[0], "max": r[1], "step": r[2]}
 
-        check_finite(v0=v0, delta0=delta0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
+        check_finite(v0=v0, delta0=delta0, a0=a0, xf=xf, yf=yf, thetaf=thetaf, origin=origin)
         body = {
-            "v0": v0, "delta0": delta0, "xf": rng(xf), "yf": rng(yf), "thetaf": rng(thetaf),
+            "v0": v0, "delta0": delta0, "a0": a0, "xf": rng(xf), "yf": rng(yf), "thetaf": rng(thetaf),
             "in_domain_only": in_domain_only, "model": model, "version": version, "origin": origin_dict(origin),
-            "feasible_only": feasible_only or None,
+            "feasible_only": feasible_only or None, "accelerations": accelerations or None,
         }  # fmt: skip
         response = self._http.post(
             "/v1/trajectories/grid", json={k: v for k, v in body.items() if v is not None},
@@ -263,9 +317,28 @@ class RestClient:
         return _decode_raw(response, with_queries=True)
 
     def models(self) -> list[dict[str, Any]]:
-        """Every served model: name, kind, versions, newest, default."""
+        """Every served model: name, kind, versions, newest, default, query_fields, ocp_variant, outputs."""
         models: list[dict[str, Any]] = _json(self._http.get("/v1/models"))["models"]
         return models
+
+    def query_fields(self, model: str | None = None) -> tuple[str, ...] | None:
+        """The query fields of ``model`` (None: the server's default model), read from the server once; None from
+        a server that does not say (before query_fields: then the server alone checks the width)."""
+        known = self._model_fields(model)
+        return known[1] if known else None
+
+    def _model_fields(self, model: str | None) -> tuple[str, tuple[str, ...]] | None:
+        if model not in self._fields:
+            try:
+                listing = _json(self._http.get("/v1/models"))
+            except ServiceError:  # a server without the listing: it checks the width itself
+                return None
+            name = model or listing.get("default_model")
+            entry = next((m for m in listing["models"] if m["name"] == name), None)
+            if entry is None or "query_fields" not in entry:  # unknown model (the server says so) or an old server
+                return None
+            self._fields[model] = (str(name), tuple(entry["query_fields"]))
+        return self._fields[model]
 
     def describe(self, name: str = "mp-rbfn") -> dict[str, Any]:
         """One model: versions, ``default`` (version and why: promoted or newest), manifest, feasibility."""
@@ -298,9 +371,9 @@ def _raise_for_error(response: Any) -> None:
         raise ServiceError(response.status_code, message)
 
 
-_ARRAYS = {  # name -> (dtype, values per query) of the raw layout's arrays (header X-Layout)
+_ARRAYS = {  # name -> (dtype, values per query) of the raw layout's arrays (header X-Layout); queries: X-Query-Fields
     "queries": ("<f4", 5), "trajectories": ("<f4", N_NODES * len(STATE_ORDER)), "in_domain": ("u1", 1),
-    "p_feasible": ("<f4", 1), "kinematic_violation": ("<f4", 1),
+    "p_feasible": ("<f4", 1), "kinematic_violation": ("<f4", 1), "accelerations": ("<f4", N_NODES),
 }  # fmt: skip
 
 
@@ -319,10 +392,11 @@ def _decode_raw(response: Any, with_queries: bool) -> Trajectories:
     body = response.content
     n = int(response.headers["X-Shape"].split(",")[0])
     layout = response.headers.get("X-Layout", ("queries," if with_queries else "") + "trajectories,in_domain")
+    width = len(response.headers.get("X-Query-Fields", ",".join(QUERY_FIELDS)).split(","))
     arrays: dict[str, np.ndarray] = {}
     offset = 0
     for name in layout.split(","):
-        dtype, per = _ARRAYS[name]
+        dtype, per = _ARRAYS[name] if name != "queries" else ("<f4", width)
         arrays[name] = np.frombuffer(body, dtype=dtype, count=n * per, offset=offset)
         offset += arrays[name].nbytes
     dropped = None
@@ -332,10 +406,11 @@ def _decode_raw(response: Any, with_queries: bool) -> Trajectories:
     return Trajectories(
         response.headers["X-Model"], int(response.headers["X-Model-Version"]),
         arrays["trajectories"].reshape(n, N_NODES, len(STATE_ORDER)), arrays["in_domain"].astype(bool),
-        arrays["queries"].reshape(n, 5) if "queries" in arrays else None, arrays.get("p_feasible"),
+        arrays["queries"].reshape(n, width) if "queries" in arrays else None, arrays.get("p_feasible"),
         arrays.get("kinematic_violation"), parse_feasibility(response.headers.get("X-Feasibility")), dropped,
         response.headers.get("X-Empty-Reason") if with_queries else None,
         server_timing_s(response.headers.get("Server-Timing")),
+        arrays["accelerations"].reshape(n, N_NODES) if "accelerations" in arrays else None,
     )  # fmt: skip
 
 
