@@ -145,6 +145,11 @@ def _register_offgrid(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     ts.add_argument("--out", type=Path, required=True, help="the .npz to write")
+    ts.add_argument(
+        "--add-accelerations", action="store_true",
+        help="instead of drawing: solve the feasible queries of the existing --out again and add the OCP's a(t) "
+        "(test sets from before they kept it), checking that the trajectories are the stored ones",
+    )  # fmt: skip
     ts.add_argument("--candidates", type=int, default=6500, help="queries to draw (default: %(default)s)")
     ts.add_argument("--seed", type=int, default=0, help="seed of the draw (default: %(default)s)")
     ts.add_argument("--workers", type=int, default=1, help="solver processes (default: %(default)s)")
@@ -177,6 +182,30 @@ def run_offgrid(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_accelerations(path: Path, workers: int) -> int:
+    from tqdm import tqdm
+
+    from mp_rbfn.training.dataset.offgrid import load_testset, with_accelerations, write_testset
+    from mp_rbfn.training.learning.config import TrainingError
+
+    try:
+        testset = load_testset(path)
+    except OSError as exc:
+        raise TrainingError(f"--add-accelerations: cannot read {path} ({exc})") from None
+    if "accelerations" in testset:
+        print(f"{path} already holds accelerations")
+        return 0
+    with tqdm(total=len(testset["queries"]), unit="query", desc="re-solve", mininterval=5) as bar:
+        try:
+            arrays, gap = with_accelerations(testset, workers=workers, progress=bar.update)
+        except ValueError as exc:
+            raise TrainingError(f"{path}: {exc}") from None
+    write_testset(path, arrays)
+    print(f"{path}: a(t) of {len(arrays['queries'])} feasible queries added; the re-solved trajectories are within "
+          f"{gap:.1e} of the stored ones")  # fmt: skip
+    return 0
+
+
 def run_testset(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -187,6 +216,8 @@ def run_testset(args: argparse.Namespace) -> int:
         from mp_rbfn.training.learning.config import TrainingError  # no torch for a bad flag
 
         raise TrainingError("--candidates and --workers must be >= 1")
+    if args.add_accelerations:
+        return _add_accelerations(args.out, args.workers)
     vehicle = resolve_vehicle(args.vehicle)
     with tqdm(total=args.candidates, unit="query", desc="testset", mininterval=5) as bar:
         arrays = build_testset(

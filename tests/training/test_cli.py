@@ -173,3 +173,20 @@ def test_an_output_path_that_is_a_file_gets_a_clear_error(tmp_path: Path) -> Non
     blocker.write_text("x")
     out = mp_rbfn("generate", "--out", str(blocker), "--v0", "3", "3", "--delta0", "0", "0")
     assert out.returncode == 2 and "error:" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_testset_add_accelerations_re_solves_the_stored_queries(tmp_path: Path) -> None:
+    fixture = dict(np.load(Path(__file__).parents[1] / "fixtures" / "offgrid-ford-escort.npz"))
+    assert "accelerations" in fixture  # the shipped fixtures hold the OCP's a(t)
+    old = {k: v for k, v in fixture.items() if k != "accelerations"}
+    old["queries"], old["trajectories"] = fixture["queries"][:3], fixture["trajectories"][:3]
+    path = tmp_path / "old.npz"
+    np.savez(path, **old)  # a test set made before they kept a(t)
+    done = mp_rbfn("testset", "--out", str(path), "--add-accelerations")
+    assert done.returncode == 0 and "a(t) of 3 feasible queries added" in done.stdout, done.stderr
+    with np.load(path) as got:
+        np.testing.assert_allclose(got["accelerations"], fixture["accelerations"][:3], atol=1e-3)  # the same OCP
+        np.testing.assert_array_equal(got["trajectories"], old["trajectories"])  # nothing else changes
+        assert got["accelerations"].shape == (3, 31) and np.all(np.abs(got["accelerations"][:, -1]) < 1e-6)
+    again = mp_rbfn("testset", "--out", str(path), "--add-accelerations")
+    assert again.returncode == 0 and "already holds accelerations" in again.stdout

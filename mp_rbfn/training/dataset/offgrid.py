@@ -78,6 +78,25 @@ def build_testset(
     }
 
 
+def with_accelerations(
+    testset: dict[str, np.ndarray], workers: int = 1, progress: Callable[[int], None] | None = None
+) -> tuple[dict[str, np.ndarray], float]:
+    """A test set made before test sets kept a(t), with the OCP's a(t) [F, 31] of its feasible queries: each solved
+    cold again exactly as ``build_testset`` did, for the set's own vehicle. Returns (the new arrays, the largest
+    difference of any re-solved trajectory state from the stored one: the check that it is the same solution).
+    Raises ValueError when a stored feasible query no longer solves."""
+    from mp_rbfn.kernel.vehicle import built_in
+    from mp_rbfn.training.dataset.batch import solve_batch
+
+    vehicle = built_in(str(testset.get("vehicle", "paper")))
+    queries = np.asarray(testset["queries"], dtype=np.float64)
+    solved = solve_batch(queries, workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle)
+    if not solved.feasible.all():
+        raise ValueError(f"{int((~solved.feasible).sum())} of the stored feasible queries do not solve again")
+    gap = float(np.abs(solved.trajectories - testset["trajectories"]).max()) if len(queries) else 0.0
+    return {**testset, "accelerations": solved.accelerations.astype(np.float32)}, gap
+
+
 def write_testset(path: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_write_bytes(Path(path), npz_bytes(arrays, compressed=True))
 
