@@ -1,8 +1,8 @@
 """``mp-rbfn drive --model``: the planner and the CommonRoad ego follow the called model's vehicle profile.
 
-The model here is the shipped paper model's graph under a manifest that says ``ford-escort``: what is checked is
-the plumbing (the profile from the service's metadata, the Ford's limits in the planner, a Ford Escort as the KS
-ego, a KS1 solution that CommonRoad's checker accepts), not that model's accuracy for the Ford.
+The model is the shipped ``mp-rbfn-ford-escort`` (trained on the Ford's OCP solutions) with its own classifier,
+beside the paper's: both shared scenarios are driven with it by a Ford Escort (the profile from the service's
+metadata, the Ford's limits in the planner, KS vehicle type 1) to a KS1 solution that CommonRoad's checker accepts.
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR
-from mp_rbfn.kernel.vehicle import built_in
+from mp_rbfn.kernel.vehicle import built_in, of_manifest
 from mp_rbfn.planner.commonroad.bridge import CommonRoadWorker
 from mp_rbfn.planner.commonroad.drive import drive
 from mp_rbfn.service.launch import ServerProcess, start_server
 
-from .test_commonroad_drive import OVERTAKE, assert_solved, pytestmark  # noqa: F401  (the same skips)
+from .test_commonroad_drive import JUNCTION, OVERTAKE, assert_solved, pytestmark  # noqa: F401  (the same skips)
 
 FORD = built_in("ford-escort")
 
@@ -29,19 +29,24 @@ FORD = built_in("ford-escort")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     root = tmp_path_factory.mktemp("ford-registry")
     shutil.copytree(REPO_MODELS_DIR / "mp-rbfn" / "3", root / "mp-rbfn" / "1")
-    ford = root / "mp-rbfn-ford-escort" / "1"
-    shutil.copytree(REPO_MODELS_DIR / "mp-rbfn" / "3", ford)
-    manifest = json.loads((ford / "manifest.json").read_text())
-    manifest["vehicle"] = FORD.as_dict()  # the sha256 is the graph's: a manifest edit keeps the version valid
-    (ford / "manifest.json").write_text(json.dumps(manifest))
+    for name in ("mp-rbfn-ford-escort", "mp-rbfn-ford-escort-feasibility"):
+        shutil.copytree(REPO_MODELS_DIR / name, root / name, ignore=shutil.ignore_patterns(".publish.lock"))
     srv = start_server(root)
     yield srv
     assert srv.stop() == 0
 
 
-def test_a_ford_model_drives_a_ford_escort(server: ServerProcess, tmp_path: Path) -> None:
+def test_the_shipped_ford_model_is_the_fords_with_its_own_classifier() -> None:
+    manifest = json.loads((REPO_MODELS_DIR / "mp-rbfn-ford-escort" / "1" / "manifest.json").read_text())
+    assert built_in("ford-escort").same_vehicle(of_manifest(manifest))
+    assert manifest["feasibility"]["model"] == "mp-rbfn-ford-escort-feasibility"
+    assert manifest["outputs"] == ["trajectories", "accelerations"]
+
+
+@pytest.mark.parametrize("scenario", [OVERTAKE, JUNCTION], ids=["overtake", "junction"])
+def test_a_ford_model_drives_a_ford_escort(server: ServerProcess, tmp_path: Path, scenario: Path) -> None:
     with CommonRoadWorker() as worker:
-        result = drive(OVERTAKE, "grpc", server.grpc_target, tmp_path, worker, model="mp-rbfn-ford-escort")
+        result = drive(scenario, "grpc", server.grpc_target, tmp_path, worker, model="mp-rbfn-ford-escort")
     assert result.model == "mp-rbfn-ford-escort"
     assert result.problem.scenario.vehicle == FORD  # the planner's limits, from the service's metadata
     ks = result.problem.vehicle  # the CommonRoad ego: vehicle type 1

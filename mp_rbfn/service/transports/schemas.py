@@ -262,12 +262,9 @@ class VehicleInfo(BaseModel):
     width_m: float
 
 
-class ModelSummary(BaseModel):
-    name: str
-    kind: str | None = Field(description="trajectories or feasibility")
-    versions: list[int]
-    newest: int
-    default: int
+class ModelInterface(BaseModel):
+    """What a client needs to call a model right: its vehicle, query fields and outputs (its default version's)."""
+
     vehicle: VehicleInfo = Field(description="the default version's vehicle profile")
     query_fields: list[str] = Field(
         description="the default version's query fields, in order: v0, delta0, xf, yf, thetaf (the a0 variant: v0, "
@@ -277,6 +274,14 @@ class ModelSummary(BaseModel):
     outputs: list[str] = Field(
         description="the model's outputs: trajectories, and accelerations where it has them (ask with accelerations)"
     )
+
+
+class ModelSummary(ModelInterface):
+    name: str
+    kind: str | None = Field(description="trajectories or feasibility")
+    versions: list[int]
+    newest: int
+    default: int
 
 
 class ModelsResponse(BaseModel):
@@ -284,21 +289,12 @@ class ModelsResponse(BaseModel):
     default_model: str = Field(description="the model a request that names none gets (--default-model)")
 
 
-class ModelDescription(BaseModel):
+class ModelDescription(ModelInterface):
     name: str
     kind: str
     versions: list[int] = Field(description="the loaded versions")
     newest: int
     default: DefaultInfo
-    vehicle: VehicleInfo = Field(description="the default version's vehicle profile")
-    query_fields: list[str] = Field(
-        description="the default version's query fields, in order: v0, delta0, xf, yf, thetaf (the a0 variant: v0, "
-        "delta0, a0, xf, yf, thetaf); a query of another width is a 400 naming them"
-    )
-    ocp_variant: str = Field(description="free-a0 (the paper's OCP: a(0) free) or a0 (a(0) = a0, the third field)")
-    outputs: list[str] = Field(
-        description="the model's outputs: trajectories, and accelerations where it has them (ask with accelerations)"
-    )
     manifest: dict[str, Any] = Field(description="the default version's manifest (SPEC 'Model artifacts')")
     feasibility: dict[str, Any] | None = Field(
         None, description="trajectory models: the classifier serving p_feasible (model, version, threshold, metrics)"
