@@ -45,7 +45,8 @@ def test_the_low_rank_head_stays_within_the_bound_of_the_fp32_graph(trained_run:
     np.testing.assert_array_equal(got[:, -1, 0], q[:, 2])
     np.testing.assert_array_equal(got[:, -1, 1], q[:, 3])
     # More rank, less error; at full rank the factorisation is W itself (float32 rounding only).
-    errors = [_added_position_m(_run(checked_bytes(fast_graph(model, r, front)), q), fp32) for r in (4, 16, model.n_outputs)]
+    ranks = (4, 16, model.n_outputs)
+    errors = [_added_position_m(_run(checked_bytes(fast_graph(model, r, front)), q), fp32) for r in ranks]
     assert errors[0] >= errors[1] >= errors[2] and errors[2] < 1e-4
 
 
