@@ -523,7 +523,7 @@ def check_output(loaded: LoadedModel, accelerations: bool) -> None:
     if accelerations and not loaded.has_accelerations:
         raise OutputNotAvailableError(
             f"model {loaded.name} version {loaded.version} has no {ACCELERATIONS_NAME} output; its outputs are "
-            f"{', '.join(loaded.outputs)} (models published since the a0 variant have {ACCELERATIONS_NAME})"
+            f"{', '.join(loaded.outputs)} (models published with the accelerations output have them)"
         )
 
 
