@@ -29,6 +29,18 @@ def query_fields(variant: str) -> tuple[str, ...]:
     return QUERY_FIELDS_A0 if variant == "a0" else QUERY_FIELDS
 
 
+def fields_of_width(width: int) -> tuple[str, ...]:
+    """The query fields of queries ``width`` numbers wide: 5, the paper's; 6, the a0 variant's (ValueError else)."""
+    if width not in (len(QUERY_FIELDS), len(QUERY_FIELDS_A0)):
+        raise ValueError(f"queries must have 5 or 6 fields (the a0 variant), got {width}")
+    return QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS
+
+
+def variant_of(fields: tuple[str, ...]) -> str:
+    """The OCP variant whose queries have ``fields``: "a0" where a0 is one of them, else "free-a0"."""
+    return "a0" if "a0" in fields else "free-a0"
+
+
 # Served trajectory sample order (paper eq. 15): [x, y, v, delta, theta].
 STATE_ORDER: tuple[str, ...] = ("x", "y", "v", "delta", "theta")
 # OCP state order (SPEC): [x, y, delta, v, theta, a]; controls [j_long, v_delta].

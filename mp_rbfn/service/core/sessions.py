@@ -31,6 +31,7 @@ from mp_rbfn.kernel.contract import (
     STATE_ORDER,
     VARIANTS,
     query_fields,
+    variant_of,
 )
 from mp_rbfn.kernel.vehicle import VehicleProfile, of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
@@ -180,7 +181,7 @@ def manifest_fields(manifest: dict[str, Any], width: int | None = None) -> tuple
     takes or that contradict ``width``."""
     declared = manifest.get("query_fields")
     if declared is None:
-        fields = QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS
+        fields = QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS  # any other width: refused below
     elif tuple(declared) in (QUERY_FIELDS, QUERY_FIELDS_A0):
         fields = tuple(declared)
     else:
@@ -193,7 +194,7 @@ def manifest_fields(manifest: dict[str, Any], width: int | None = None) -> tuple
 
 def manifest_variant(manifest: dict[str, Any], fields: tuple[str, ...]) -> str:
     """The OCP variant a version answers: manifest ``ocp_variant``, else that of its fields."""
-    variant = manifest.get("ocp_variant", "a0" if "a0" in fields else "free-a0")
+    variant = manifest.get("ocp_variant", variant_of(fields))
     if variant not in VARIANTS or tuple(query_fields(variant)) != fields:
         raise ValueError(f"manifest ocp_variant {variant!r} does not take the query fields {list(fields)}")
     return str(variant)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import QUERY_FIELDS, QUERY_FIELDS_A0
+from mp_rbfn.kernel.contract import fields_of_width, variant_of
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.dataset.format import MANIFEST_FILE, SETTINGS_FILE, dataset_vehicle, load_dataset
 
@@ -31,10 +31,7 @@ _STATE_MIRROR = np.array([1.0, -1.0, 1.0, -1.0, -1.0])
 
 def fields_of(queries: np.ndarray) -> tuple[str, ...]:
     """The query fields of a batch [N, 5] or [N, 6] (the a0 variant)."""
-    width = np.shape(queries)[1]
-    if width not in (len(QUERY_FIELDS), len(QUERY_FIELDS_A0)):
-        raise ValueError(f"queries must have 5 or 6 fields (the a0 variant), got {width}")
-    return QUERY_FIELDS_A0 if width == len(QUERY_FIELDS_A0) else QUERY_FIELDS
+    return fields_of_width(np.shape(queries)[1])
 
 
 def query_mirror(fields: tuple[str, ...]) -> np.ndarray:
@@ -74,7 +71,7 @@ class Dataset:
     @property
     def variant(self) -> str:
         """The OCP variant of the data: "a0" (six query fields) or "free-a0"."""
-        return "a0" if "a0" in self.fields else "free-a0"
+        return variant_of(self.fields)
 
     def subset(self, index: np.ndarray) -> Dataset:
         acc = None if self.accelerations is None else self.accelerations[index]

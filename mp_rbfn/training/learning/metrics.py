@@ -44,6 +44,21 @@ def trajectory_errors(pred: np.ndarray, truth: np.ndarray, queries: np.ndarray) 
     return out
 
 
+def acceleration_errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """|a - a_OCP| [m/s^2] of accelerations [N, 31] over all MPs and samples: mean, p99 and max; p99 over MPs of
+    each MP's mean; and the largest |a(T)| of ``pred`` (0 by construction)."""
+    err = np.abs(np.asarray(pred, np.float64) - np.asarray(truth, np.float64))
+    if not err.size:
+        return {}
+    return {
+        "acceleration_m_s2": float(err.mean()),
+        "acceleration_p99_m_s2": float(np.quantile(err, 0.99)),
+        "acceleration_max_m_s2": float(err.max()),
+        "acceleration_p99_mp_m_s2": float(np.quantile(err.mean(axis=1), 0.99)),
+        "acceleration_end_max_abs_m_s2": float(np.abs(pred[:, -1]).max()),
+    }
+
+
 # Targets of issue 3 (the paper's MP-RBFN figures, Tables II and III).
 PAPER_TARGETS: dict[str, float] = {
     "position_m": 0.23,

@@ -35,7 +35,7 @@ from mp_rbfn.training.learning.config import LossWeights as LossWeights
 from mp_rbfn.training.learning.config import TrainConfig as TrainConfig
 from mp_rbfn.training.learning.config import TrainingError as TrainingError
 from mp_rbfn.training.learning.data import Dataset, extent, mirrored, split
-from mp_rbfn.training.learning.metrics import trajectory_errors
+from mp_rbfn.training.learning.metrics import acceleration_errors, trajectory_errors
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel, head_column_fixed
 from mp_rbfn.training.learning.transfer import is_published_graph, transplant_features
 
@@ -108,19 +108,6 @@ def predict_outputs(model: TrajectoryModel, queries: np.ndarray) -> np.ndarray:
     out = [model.outputs(torch.as_tensor(c, dtype=torch.float32, device=dev)).double().cpu().numpy()
            for c in _chunks(queries)]  # fmt: skip
     return np.concatenate(out) if out else np.zeros((0, 31, model.n_columns))
-
-
-def acceleration_errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """|a - a_OCP| [m/s^2] over all MPs and samples of a(t) [N, 31]: mean, p99 and max, and max |a(T)|."""
-    err = np.abs(np.asarray(pred, np.float64) - np.asarray(truth, np.float64))
-    if not err.size:
-        return {}
-    return {
-        "acceleration_m_s2": float(err.mean()),
-        "acceleration_p99_m_s2": float(np.quantile(err, 0.99)),
-        "acceleration_max_m_s2": float(err.max()),
-        "acceleration_end_max_abs_m_s2": float(np.abs(pred[:, -1]).max()),
-    }
 
 
 def _chunks(a: np.ndarray, size: int = _EVAL_CHUNK) -> list[np.ndarray]:

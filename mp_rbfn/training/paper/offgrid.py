@@ -18,9 +18,10 @@ import numpy as np
 from mp_rbfn.kernel.contract import ACCELERATIONS_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER
 from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
-from mp_rbfn.service.core.sessions import make_session, run_in_slices
+from mp_rbfn.service.core.sessions import make_session, run_outputs_in_slices
 from mp_rbfn.service.registry import Registry
 from mp_rbfn.training.learning.config import TrainingError
+from mp_rbfn.training.learning.metrics import acceleration_errors
 
 V0_BANDS_M_S: tuple[tuple[float, float], ...] = ((0, 5), (5, 11), (11, 16), (16, 21), (21, 28.0001))
 STRAIGHT_START_RAD = 0.01  # |delta0| at most this counts as a straight start
@@ -101,31 +102,20 @@ def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[st
             f"{name}/{version} was trained for vehicle {vehicle.name!r}, the test set was drawn and solved for "
             f"{drawn_for!r}: make one with mp-rbfn testset --vehicle {vehicle.name}"
         )
-    # as the server runs it: one intra-op thread, parallel slices
+    # as the server runs it: one intra-op thread, parallel slices; both outputs of one run where both are scored
     session = make_session(published.onnx_bytes, 1)
     queries = np.ascontiguousarray(testset["queries"], dtype=np.float32)
-    pred = run_in_slices(session, OUTPUT_NAME, queries, (N_NODES, len(STATE_ORDER)), os.cpu_count() or 1)
+    names = [OUTPUT_NAME]
+    if ACCELERATIONS_NAME in {o.name for o in session.get_outputs()} and "accelerations" in testset:
+        names.append(ACCELERATIONS_NAME)
+    shapes = [(N_NODES, len(STATE_ORDER)), (N_NODES,)][: len(names)]
+    pred, *accel = run_outputs_in_slices(session, names, queries, shapes, os.cpu_count() or 1)
     domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), vehicle)
     report = score(queries, testset["trajectories"], pred, domain.contains(queries))
     report["model"] = f"{name}/{version}"
-    outputs = {o.name for o in session.get_outputs()}
-    if ACCELERATIONS_NAME in outputs and "accelerations" in testset:
-        accel = run_in_slices(session, ACCELERATIONS_NAME, queries, (N_NODES,), os.cpu_count() or 1)
-        report["accelerations"] = acceleration_summary(accel, testset["accelerations"])
+    if accel:
+        report["accelerations"] = acceleration_errors(accel[0], testset["accelerations"])
     return report
-
-
-def acceleration_summary(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """|a - a_OCP| [m/s^2] of the accelerations output [N, 31] over all samples: mean, p99 and max; per MP (the
-    mean over its samples): p99; and the largest |a(T)| (0 by construction)."""
-    err = np.abs(np.asarray(pred, np.float64) - np.asarray(truth, np.float64))
-    return {
-        "acceleration_m_s2": float(err.mean()),
-        "p99_acceleration_m_s2": float(np.percentile(err, 99)),
-        "max_acceleration_m_s2": float(err.max()),
-        "p99_mp_acceleration_m_s2": float(np.percentile(err.mean(axis=1), 99)),
-        "end_max_abs_m_s2": float(np.abs(pred[:, -1]).max()),
-    }
 
 
 def to_json(reports: list[dict[str, Any]]) -> str:
@@ -168,8 +158,8 @@ def report_markdown(reports: list[dict[str, Any]], testset: dict[str, np.ndarray
         cells = [f"{r[part][key]:.4f}" if r[part].get("n") else "-" for r in reports]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {goal} |")
     for label, key in (("acceleration output, mean abs error [m/s^2]", "acceleration_m_s2"),
-                       ("acceleration output, p99 abs error per sample [m/s^2]", "p99_acceleration_m_s2"),
-                       ("acceleration output, max abs a(T) [m/s^2]", "end_max_abs_m_s2")):  # fmt: skip
+                       ("acceleration output, p99 abs error per sample [m/s^2]", "acceleration_p99_m_s2"),
+                       ("acceleration output, max abs a(T) [m/s^2]", "acceleration_end_max_abs_m_s2")):  # fmt: skip
         if any("accelerations" in r for r in reports):
             cells = [f"{r['accelerations'][key]:.4f}" if "accelerations" in r else "-" for r in reports]
             lines.append(f"| {label} | " + " | ".join(cells) + " | |")
