@@ -15,10 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import lateral_acceleration
+from mp_rbfn.kernel.contract import OUTPUT_NAME, QUERY_FIELDS
 from mp_rbfn.kernel.vehicle import VehicleProfile
 from mp_rbfn.planner.costs import REJECTIONS, RESIDUAL_LIMIT_RAD, CostWeights
 from mp_rbfn.planner.geometry import Footprint, rectangle_distance
+from mp_rbfn.planner.motion import motion_figures
 from mp_rbfn.planner.planner import STEP_S, CandidateSource, Planner
 from mp_rbfn.planner.scenarios import SCENARIOS, Scenario
 from mp_rbfn.planner.timing import StepTimes, phase_lines
@@ -49,6 +50,7 @@ class DemoResult:
     kept_steps: int  # steps that went on with the plan being executed (no new candidate was better enough)
     dropped: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [K] candidates the server dropped
     step_times: StepTimes = field(default_factory=StepTimes)  # where each step's time went (planner.timing)
+    initial_acceleration: bool = False  # the planner carried the car's acceleration as a0 (an a0-variant model)
     model: str = ""
     version: int = 0
     summary: dict[str, Any] = field(default_factory=dict)
@@ -62,6 +64,7 @@ class DemoResult:
             "min distance to the obstacle (footprint to footprint): "
             + ("n/a (no obstacle)" if s["min_distance_m"] is None else f"{s['min_distance_m']:.2f} m"),
             f"max lateral acceleration: {s['max_lat_acc_m_s2']:.2f} m/s^2",
+            motion_line(s),
             f"candidates per step: median {s['candidates_median']:.0f}, feasible median {s['feasible_median']:.0f}; "
             f"new plan adopted at {s['steps'] - s['kept_steps']} of {s['steps']} steps",
             f"latency p50 / p99 [ms]: service {s['service_ms_p50']:.1f} / {s['service_ms_p99']:.1f}, "
@@ -99,19 +102,40 @@ def open_source(transport: str, address: str) -> Iterator[CandidateSource]:
         raise ValueError(f"unknown transport {transport!r} (grpc or rest)")
 
 
-def model_vehicle(transport: str, address: str, model: str | None) -> VehicleProfile:
-    """The vehicle profile of the model the planner will call (the server's default model when None), from the
-    service's metadata: the planner's limits, costs and ego rectangle follow it."""
+@dataclass(frozen=True)
+class ModelInterface:
+    """What the planner needs to know of the model it calls: its vehicle (the planner's limits, costs and ego
+    rectangle follow it) and whether its queries take a0 (the a0 variant: the planner carries the car's
+    acceleration and asks for the accelerations output)."""
+
+    vehicle: VehicleProfile
+    query_fields: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+    @property
+    def initial_acceleration(self) -> bool:
+        return "a0" in self.query_fields
+
+
+def model_interface(transport: str, address: str, model: str | None) -> ModelInterface:
+    """The interface of the model the planner will call (the server's default model when None), from the
+    service's metadata (REST ``GET /v1/models/{name}``, gRPC ModelConfig parameters)."""
     name = model or DEFAULT_MODEL_NAME
     if transport == "grpc":
         from mp_rbfn.service.clients.grpc_client import GrpcClient
 
         with GrpcClient(address) as client:
-            return client.vehicle(name)
+            params = client.config_parameters(name)
+            fields = tuple(params.get("query_fields", ",".join(QUERY_FIELDS)).split(","))
+            outputs = tuple(params.get("outputs", OUTPUT_NAME).split(","))
+            return ModelInterface(client.vehicle(name), fields, outputs)
     from mp_rbfn.service.clients.rest_client import RestClient
 
     with RestClient(address) as rest:
-        return rest.vehicle(name)
+        described = rest.describe(name)
+        fields = tuple(described.get("query_fields", QUERY_FIELDS))
+        outputs = tuple(described.get("outputs", (OUTPUT_NAME,)))
+        return ModelInterface(rest.vehicle(name), fields, outputs)
 
 
 def for_vehicle(sc: Scenario, vehicle: VehicleProfile) -> Scenario:
@@ -141,7 +165,8 @@ def run(
     ``model``: see ``Planner`` (the scenario is planned for the model's vehicle profile, ``for_vehicle``);
     ``progress(step, steps)`` is called after every step."""
     sc = SCENARIOS[scenario]() if isinstance(scenario, str) else scenario
-    sc = for_vehicle(sc, model_vehicle(client_kind, target, model))
+    interface = model_interface(client_kind, target, model)
+    sc = for_vehicle(sc, interface.vehicle)
     rng = np.random.default_rng(seed)
     state = sc.start
     ego, chosen, fans, fan_ok = [state.as_array()], [], [], []
@@ -154,6 +179,7 @@ def run(
         planner = Planner(
             sc, source, weights, commit_margin=commit_margin, commit_steps=commit_steps,
             residual_limit_rad=residual_limit_rad, feasible_only=feasible_only, version=version, model=model,
+            initial_acceleration=interface.initial_acceleration,
         )  # fmt: skip
         for k in range(steps):
             started = time.perf_counter()
@@ -194,10 +220,21 @@ def run(
         n_feasible=np.array(n_feas), rejections=rejections, service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, fallback_kept_steps=fallback_kept,
         clamped_steps=clamped, kept_steps=kept, dropped=np.array(dropped), model=answered, version=served,
-        step_times=step_times,
+        step_times=step_times, initial_acceleration=interface.initial_acceleration,
     )  # fmt: skip
     result.summary = summarise(result)
     return result
+
+
+def motion_line(s: dict[str, Any]) -> str:
+    """The driven longitudinal motion of a summary (``demo`` and ``drive``), one line."""
+
+    def num(key: str, digits: int) -> str:
+        return "n/a" if s.get(key) is None else f"{s[key]:.{digits}f}"
+
+    carried = "a0 carried from plan to plan" if s.get("initial_acceleration") else "a(0) free (paper variant)"
+    return (f"driven longitudinal jerk: max {num('max_jerk_m_s3', 1)} m/s^3, RMS {num('rms_jerk_m_s3', 2)} m/s^3, "
+            f"largest step in a between 0.1 s steps {num('max_accel_step_m_s2', 2)} m/s^2 ({carried})")  # fmt: skip
 
 
 def _fan_sample(rng: np.random.Generator, feasible: np.ndarray) -> np.ndarray:
@@ -227,7 +264,7 @@ def summarise(result: DemoResult) -> dict[str, Any]:
     dist = min_obstacle_distance(result)
     collided = bool(np.any(dist <= 0.0))
     done, reason = result.scenario.completed(result.ego, result.obstacles, collided)
-    a_lat = np.abs(lateral_acceleration(result.ego[:, 2], result.ego[:, 3], result.scenario.vehicle))
+    motion = motion_figures(result.ego[:, 2], result.ego[:, 3], STEP_S, result.scenario.vehicle.wheelbase_m)
     total = result.service_s + result.scoring_s
 
     def ms(x: np.ndarray, q: float) -> float:
@@ -242,7 +279,12 @@ def summarise(result: DemoResult) -> dict[str, Any]:
         "reason": reason,
         "collision": collided,
         "min_distance_m": None if not result.scenario.obstacles else float(dist.min()),
-        "max_lat_acc_m_s2": float(a_lat.max()),
+        "max_lat_acc_m_s2": motion.max_lat_accel_m_s2,
+        # the driven longitudinal motion (planner.motion): the steps in a where plans switch
+        "max_accel_step_m_s2": motion.max_accel_step_m_s2,
+        "max_jerk_m_s3": motion.max_jerk_m_s3,
+        "rms_jerk_m_s3": motion.rms_jerk_m_s3,
+        "initial_acceleration": result.initial_acceleration,
         "final_state": dict(zip(("x", "y", "v", "delta", "theta"), map(float, result.ego[-1]), strict=True)),
         "candidates_median": float(np.median(result.n_candidates)),
         "feasible_median": float(np.median(result.n_feasible)),

@@ -5,6 +5,11 @@ poses around the current speed, in the model's domain, returned in the global fr
 as ``origin``) -- check and score every candidate (``mp_rbfn.planner.costs``), execute the best one for one step
 (the new state is its sample at t = 0.1 s), and repeat.
 
+With a model of the a0 variant (``initial_acceleration``) the state carries the car's acceleration: each request
+sends it as a0, so every candidate starts at the acceleration the car has (a(0) = a0 exactly), and the answer's
+accelerations give the next state's (the executed plan's a at t = 0.1 s). Without it every new plan starts at
+whatever acceleration its own OCP chose, and each switch of plan is a step in the driven acceleration.
+
 "The best" includes the plan being executed: its remainder (from the current sample on, continued
 straight for the part of the horizon it no longer covers) is checked and scored like the new candidates,
 and kept while it is feasible and no new candidate beats it by more than ``commit_margin`` (hysteresis),
@@ -20,7 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import DT_S, initial_steering_limit
+from mp_rbfn.kernel.contract import DT_S, initial_acceleration_range, initial_steering_limit
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.planner.costs import RESIDUAL_LIMIT_RAD, CostWeights, Evaluation, evaluate
 from mp_rbfn.planner.geometry import wrap_angle
@@ -32,6 +37,9 @@ STEP_S = DT_S  # the replanning period equals the model's sample spacing: execut
 # Planner.road_ranges keeps the grid points whose end point lies within this of the road band [m]: float32 rounding
 # of the served trajectories in the global frame (~1e-5 m), with room to spare.
 END_MARGIN_M = 0.05
+# clamp_state keeps a0 within this share of what the g-g ellipse admits at t = 0 (the domain's own test is exact)
+A0_RANGE_SHARE = 0.99
+SavedPlan = tuple["np.ndarray | None", int, "np.ndarray | None"]  # (plan [31, 5], age, its a(t) [31] or None)
 
 
 class CandidateSource(Protocol):
@@ -49,6 +57,8 @@ class CandidateSource(Protocol):
         version: int | None = None,
         origin: Triple | None = None,
         feasible_only: bool = False,
+        a0: float | None = None,
+        accelerations: bool = False,
     ) -> Trajectories: ...
 
 
@@ -68,6 +78,7 @@ class PlanStep:
     scoring_s: float  # checks, costs and the choice
     server_s: float = float("nan")  # of service_s, the server's own time (as its answer says; NaN: not said)
     collision_s: float = 0.0  # of scoring_s, the collision checks
+    executed_a: np.ndarray | None = None  # [31] a(t) of ``executed`` [m/s^2] (None: the answer had none)
 
 
 def domain_steering_limit(v: float, vehicle: VehicleProfile = PAPER) -> float:
@@ -75,21 +86,31 @@ def domain_steering_limit(v: float, vehicle: VehicleProfile = PAPER) -> float:
     return float(initial_steering_limit(v, vehicle))
 
 
-def clamp_state(state: EgoState, vehicle: VehicleProfile = PAPER) -> tuple[EgoState, bool]:
+def clamp_state(state: EgoState, vehicle: VehicleProfile = PAPER, with_a0: bool = False) -> tuple[EgoState, bool]:
     """Keep the state inside what the model accepts: 0 <= v <= v_max, |delta| within the steering limit and
-    the g-g ellipse at t = 0 (a candidate may end a step up to 5 % over it), of the model's ``vehicle``.
-    Returns (state, clamped?)."""
+    the g-g ellipse at t = 0 (a candidate may end a step up to 5 % over it), of the model's ``vehicle``; with
+    ``with_a0`` (an a0-variant model) also a within what that ellipse leaves it at (v, delta). Returns (state,
+    clamped?)."""
     v = float(np.clip(state.v, 0.0, vehicle.v_max_m_s))
     limit = domain_steering_limit(v, vehicle) * (1 - 1e-4)
     delta = float(np.clip(state.delta, -limit, limit))
-    clamped = v != state.v or delta != state.delta
-    return EgoState(state.x, state.y, float(state.theta), v, delta), clamped
+    a = state.a
+    if with_a0:
+        lo, hi = initial_acceleration_range(v, delta, vehicle)
+        a = float(np.clip(a, A0_RANGE_SHARE * lo, A0_RANGE_SHARE * hi))
+    clamped = v != state.v or delta != state.delta or a != state.a
+    return EgoState(state.x, state.y, float(state.theta), v, delta, a), clamped
 
 
-def state_after_one_step(trajectory: np.ndarray) -> EgoState:
-    """The trajectory's sample at t = 0.1 s (STATE_ORDER [x, y, v, delta, theta])."""
+def state_after_one_step(trajectory: np.ndarray, accelerations: np.ndarray | None = None) -> EgoState:
+    """The trajectory's sample at t = 0.1 s (STATE_ORDER [x, y, v, delta, theta]), with a from ``accelerations``
+    [31] where known, else the central difference of v around it."""
     x, y, v, delta, theta = (float(c) for c in trajectory[1])
-    return EgoState(x, y, theta, v, delta)
+    if accelerations is not None:
+        a = float(accelerations[1])
+    else:
+        a = float(trajectory[2, 2] - trajectory[0, 2]) / (2 * STEP_S)
+    return EgoState(x, y, theta, v, delta, a)
 
 
 def remainder(traj: np.ndarray, j: int) -> np.ndarray:
@@ -103,6 +124,14 @@ def remainder(traj: np.ndarray, j: int) -> np.ndarray:
     out[:, 1] += run * np.sin(last[4])
     out[index >= len(traj) - 1, 3] = 0.0
     return out
+
+
+def remainder_accelerations(a: np.ndarray | None, j: int) -> np.ndarray | None:
+    """a(t) [31] of ``remainder(traj, j)``: the plan's samples j..30, then 0 (the straight run at the final speed)."""
+    if a is None:
+        return None
+    index = j + np.arange(len(a))
+    return np.where(index < len(a), a[np.minimum(index, len(a) - 1)], 0.0)
 
 
 class Planner:
@@ -131,6 +160,7 @@ class Planner:
         version: int | None = None,
         trim_to_road: bool = True,
         model: str | None = None,
+        initial_acceleration: bool = False,
     ) -> None:
         self.trim_to_road = trim_to_road  # ask only for the lattice block whose end points can be on the road
         self.residual_limit_rad = residual_limit_rad
@@ -142,15 +172,18 @@ class Planner:
         self.weights = weights or CostWeights()
         self.commit_margin = commit_margin
         self.commit_steps = commit_steps
+        # the model is of the a0 variant: send the state's a as a0 and ask for the accelerations (module docstring)
+        self.initial_acceleration = initial_acceleration
         self._plan: np.ndarray | None = None  # the plan being executed (global frame) ...
         self._age = 0  # ... and how many steps of it have been executed
+        self._plan_a: np.ndarray | None = None  # [31] its a(t), where the answer had it
 
-    def save(self) -> tuple[np.ndarray | None, int]:
-        """The plan being executed and its age, for ``restore`` (to try a second request at the same step)."""
-        return self._plan, self._age
+    def save(self) -> SavedPlan:
+        """The plan being executed, its age and a(t), for ``restore`` (to try a second request at the same step)."""
+        return self._plan, self._age, self._plan_a
 
-    def restore(self, saved: tuple[np.ndarray | None, int]) -> None:
-        self._plan, self._age = saved
+    def restore(self, saved: SavedPlan) -> None:
+        self._plan, self._age, self._plan_a = saved
 
     def ranges(self, state: EgoState) -> tuple[Triple, Triple, Triple]:
         """The (xf, yf, thetaf) ranges for ``state`` (vehicle frame). With ``GridRanges.align`` the yf and thetaf
@@ -210,6 +243,7 @@ class Planner:
             v0=state.v, delta0=state.delta, xf=xf, yf=yf, thetaf=thetaf, in_domain_only=True,
             origin=(state.x, state.y, state.theta), model=self.model, version=self.version,
             feasible_only=self.feasible_only if feasible_only is None else feasible_only,
+            a0=state.a if self.initial_acceleration else None, accelerations=self.initial_acceleration,
         )  # fmt: skip
 
     def step(self, state: EgoState, t: float) -> tuple[PlanStep, EgoState, bool]:
@@ -239,13 +273,17 @@ class Planner:
             collision_s += evaluation.collision_s
         fallback = not evaluation.feasible.any()
         kept = False
+        executed_a: np.ndarray | None = None
         if len(candidates.trajectories) == 0:
             chosen, best = -1, np.inf
             assert self._plan is not None  # asked for again above
             executed = remainder(self._plan, self._age)
+            executed_a = remainder_accelerations(self._plan_a, self._age)
         else:
             chosen = _least_bad(evaluation) if fallback else int(np.argmin(evaluation.total))
             executed = np.asarray(candidates.trajectories[chosen], dtype=np.float64)
+            if candidates.accelerations is not None:
+                executed_a = np.asarray(candidates.accelerations[chosen], dtype=np.float64)
             best = float(evaluation.total[chosen])
         if self.commit_margin is not None and self._plan is not None and self._age < self.commit_steps:
             current = remainder(self._plan, self._age)
@@ -253,16 +291,18 @@ class Planner:
             collision_s += score.collision_s
             if (score.feasible[0] or chosen < 0) and (fallback or float(score.total[0]) <= best + self.commit_margin):
                 kept, executed = True, current
+                executed_a = remainder_accelerations(self._plan_a, self._age)
         elif chosen < 0:
             kept = True  # the plan being executed is all there is, however old
         if kept:
             self._age += 1
         else:
-            self._plan, self._age = executed, 1
+            self._plan, self._age, self._plan_a = executed, 1, executed_a
         done = time.perf_counter()
         step = PlanStep(t, state, candidates, evaluation, chosen, fallback, kept, executed, service_s,
-                        done - started - service_s, server_s, collision_s)  # fmt: skip
-        nxt, clamped = clamp_state(state_after_one_step(executed), self.scenario.vehicle)
+                        done - started - service_s, server_s, collision_s, executed_a)  # fmt: skip
+        nxt = state_after_one_step(executed, executed_a)
+        nxt, clamped = clamp_state(nxt, self.scenario.vehicle, self.initial_acceleration)
         return step, nxt, clamped
 
 

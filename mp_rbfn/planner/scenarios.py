@@ -20,13 +20,15 @@ LANE_WIDTH_M = 3.5
 
 @dataclass(frozen=True)
 class EgoState:
-    """The ego's rear-axle pose and the two states the model's query takes: speed and steering angle."""
+    """The ego's rear-axle pose and the states the model's query takes: speed, steering angle and (the a0 variant's)
+    longitudinal acceleration, which the planner carries from one plan to the next."""
 
     x: float
     y: float
     theta: float
     v: float
     delta: float
+    a: float = 0.0  # m/s^2: the acceleration the car has now (a0 of an a0-variant model's query)
 
     def as_array(self) -> np.ndarray:  # STATE_ORDER: [x, y, v, delta, theta]
         return np.array([self.x, self.y, self.v, self.delta, self.theta])

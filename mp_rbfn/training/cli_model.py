@@ -123,7 +123,8 @@ Build an off-grid test set: draw --candidates queries over the continuous domain
 (mp_rbfn/training/dataset/offgrid.py says how), skip those that fail a sound necessary condition, solve
 the rest cold with the OCP and write the feasible solutions and the infeasible queries to an .npz.
 The repository's copies are tests/fixtures/offgrid.npz (paper, 6 500 candidates, seed 0) and
-tests/fixtures/offgrid-ford-escort.npz (--vehicle ford-escort, 6 500 candidates, seed 1).
+tests/fixtures/offgrid-ford-escort.npz (--vehicle ford-escort, 6 500 candidates, seed 1) and
+tests/fixtures/offgrid-a0.npz (--variant a0, 6 500 candidates, seed 3).
 """
 
 
@@ -153,6 +154,11 @@ def _register_offgrid(sub: Any) -> None:
     ts.add_argument("--candidates", type=int, default=6500, help="queries to draw (default: %(default)s)")
     ts.add_argument("--seed", type=int, default=0, help="seed of the draw (default: %(default)s)")
     ts.add_argument("--workers", type=int, default=1, help="solver processes (default: %(default)s)")
+    ts.add_argument(
+        "--variant", choices=("free-a0", "a0"), default="free-a0",
+        help="the OCP: free-a0 (the paper's, a(0) free) or a0 (a(0) = a0 fixed; queries (v0, delta0, a0, xf, yf, "
+        "thetaf), a0 drawn over what the g-g ellipse admits at t = 0) (default: %(default)s)",
+    )  # fmt: skip
     from mp_rbfn.training.cli import add_vehicle_arg
 
     add_vehicle_arg(ts)
@@ -221,8 +227,9 @@ def run_testset(args: argparse.Namespace) -> int:
     vehicle = resolve_vehicle(args.vehicle)
     with tqdm(total=args.candidates, unit="query", desc="testset", mininterval=5) as bar:
         arrays = build_testset(
-            args.candidates, seed=args.seed, workers=args.workers, progress=bar.update, vehicle=vehicle
-        )
+            args.candidates, seed=args.seed, workers=args.workers, progress=bar.update, vehicle=vehicle,
+            variant=args.variant,
+        )  # fmt: skip
     write_testset(args.out, arrays)
     print(f"{args.out}: {len(arrays['queries'])} feasible, {len(arrays['infeasible_queries'])} infeasible, "
           f"{len(arrays['screened_queries'])} screened out")  # fmt: skip

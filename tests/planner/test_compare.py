@@ -71,28 +71,6 @@ def short_overtake(tmp_path_factory: pytest.TempPathFactory) -> Path:
 # ------------------------------------------------------------------ the evaluator on known trajectories
 
 
-def test_motion_figures_of_a_constant_jerk_speed_profile() -> None:
-    # v = 20 - 5 t^2 (jerk -10 m/s^3 from a = 0), samples every 0.1 s for 1 s: the speed differences give the
-    # acceleration between samples, -10 (t_k + 0.05), whose differences are -10 exactly
-    t = 0.1 * np.arange(11)
-    figures = compare.motion_figures(20.0 - 5.0 * t**2, np.zeros_like(t), 0.1, 2.6)
-    assert figures.max_jerk_m_s3 == pytest.approx(10.0, rel=1e-9)
-    assert figures.rms_jerk_m_s3 == pytest.approx(10.0, rel=1e-9)
-    assert figures.max_abs_accel_m_s2 == pytest.approx(9.5, rel=1e-9)
-    assert figures.max_lat_accel_m_s2 == 0.0
-
-
-def test_motion_figures_of_a_steady_turn() -> None:
-    # 10 m/s on a circle of curvature 0.05 1/m (tan(delta) = 0.05 l): 5 m/s^2 sideways, nothing longitudinal
-    wheelbase = 2.5789
-    delta = np.full(31, math.atan(0.05 * wheelbase))
-    figures = compare.motion_figures(np.full(31, 10.0), -delta, 0.1, wheelbase)  # a right turn counts the same
-    assert figures.max_lat_accel_m_s2 == pytest.approx(5.0, rel=1e-9)
-    assert figures.max_jerk_m_s3 == figures.rms_jerk_m_s3 == figures.max_abs_accel_m_s2 == 0.0
-    one = compare.motion_figures(np.array([3.0]), np.array([0.0]), 0.1, wheelbase)
-    assert math.isnan(one.max_jerk_m_s3) and math.isnan(one.max_abs_accel_m_s2)
-
-
 def _dense_boundary(centre: np.ndarray, heading: float, length: float, width: float, n: int = 2000) -> np.ndarray:
     """Points every ~3 mm along a rectangle's boundary (an independent distance reference)."""
     u = np.linspace(0.0, 4.0, n, endpoint=False)

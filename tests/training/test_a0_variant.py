@@ -14,7 +14,9 @@ from mp_rbfn.training.dataset.domain import end_pose_admissible, reach_a0, task_
 from mp_rbfn.training.dataset.floodfill import seed_points
 from mp_rbfn.training.dataset.format import load_dataset
 from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+from mp_rbfn.training.dataset.offgrid import build_testset, sample_queries, testset_variant
 from mp_rbfn.training.ocp import IA, JerkOptimalOcp, solve_cold
+from mp_rbfn.training.paper.offgrid import GOALS_A0, score
 
 GRID = SamplingGrid()
 
@@ -91,3 +93,26 @@ def test_an_a0_dataset_is_six_wide_and_starts_at_a0(tmp_path: Path) -> None:
     np.testing.assert_allclose(data["accelerations"][:, 0], data["queries"][:, 2], atol=1e-5)
     np.testing.assert_allclose(data["accelerations"][:, -1], 0.0, atol=1e-6)
     np.testing.assert_allclose(data["trajectories"][:, -1, [0, 1, 4]], data["queries"][:, 3:], atol=1e-4)
+
+
+def test_the_off_grid_a0_draw_keeps_the_paper_draw_and_spreads_a0_over_the_ellipse() -> None:
+    paper, a0 = sample_queries(3000, seed=4), sample_queries(3000, seed=4, variant="a0")
+    assert a0.shape == (3000, 6)
+    np.testing.assert_array_equal(a0[:, [0, 1, 3, 4, 5]], paper)  # the same five fields as the paper's draw
+    lo, hi = initial_acceleration_range(a0[:, 0], a0[:, 1], PAPER)
+    assert np.all(a0[:, 2] >= lo) and np.all(a0[:, 2] <= hi)
+    assert np.all(initial_gg_use(a0[:, 0], a0[:, 1], a0[:, 2], PAPER) <= 1.0)
+    share = (a0[:, 2] - lo) / (hi - lo)  # where in its admissible range each a0 lies: spread over all of it
+    assert np.histogram(share, bins=5, range=(0, 1))[0].min() > 3000 / 5 * 0.8
+
+
+def test_an_a0_test_set_is_solved_with_a0_fixed_and_scored_against_the_a0_goals() -> None:
+    arrays = build_testset(30, seed=8, variant="a0")
+    assert str(arrays["variant"]) == "a0" and arrays["queries"].shape[1] == 6 and len(arrays["queries"]) >= 3
+    np.testing.assert_allclose(arrays["accelerations"][:, 0], arrays["queries"][:, 2], atol=1e-5)
+    assert testset_variant(arrays) == "a0" and testset_variant({"queries": arrays["queries"]}) == "free-a0"
+    truth = arrays["trajectories"]
+    off = truth + np.array([0.11, 0.0, 0.0, 0.0, 0.0], np.float32)  # 0.11 m off in x at every sample
+    report = score(arrays["queries"], truth, off, np.ones(len(truth), bool), "a0")
+    assert report["goals"] == GOALS_A0 and report["goals_met"]["position_m"]  # 0.11 m: inside 0.12, not 0.10
+    assert not score(arrays["queries"], truth, off, np.ones(len(truth), bool))["goals_met"]["position_m"]

@@ -35,6 +35,7 @@ import numpy as np
 from mp_rbfn.planner.commonroad import drive as cr_drive
 from mp_rbfn.planner.commonroad.bridge import CommonRoadError, CommonRoadWorker, commonroad_python
 from mp_rbfn.planner.commonroad.problem import DriveProblem
+from mp_rbfn.planner.motion import motion_figures
 
 REACTIVE_WORKER = Path(__file__).with_name("reactive_worker.py")
 PLANNERS = ("mp-rbfn", "reactive", "reactive-tuned")
@@ -64,33 +65,6 @@ def tuned_config(scenario_id: str) -> tuple[str, dict[str, dict[str, Any]]] | No
     """The repository's tuned reactive-planner configuration for this scenario's map (its file name and the
     sections it sets), or None where the repository ships none."""
     return REACTIVE_TUNED.get(scenario_id.split("-", 1)[0])
-
-
-@dataclass(frozen=True)
-class MotionFigures:
-    """What a driven trajectory does to its occupants, from its states at every time step."""
-
-    max_jerk_m_s3: float  # max |d a / dt|, a = d v / dt (finite differences of the speeds)
-    rms_jerk_m_s3: float
-    max_abs_accel_m_s2: float  # max |a|
-    max_lat_accel_m_s2: float  # max |v^2 tan(delta) / l|
-
-
-def motion_figures(v: np.ndarray, delta: np.ndarray, dt: float, wheelbase_m: float) -> MotionFigures:
-    """``v`` [K+1] speeds [m/s] and ``delta`` [K+1] steering angles [rad] at steps of ``dt`` [s]: the longitudinal
-    acceleration between samples (``diff(v) / dt``, [K]) and its rate (the jerk, [K-1]), and the KS model's lateral
-    acceleration at each sample. Figures of fewer samples than they need are NaN."""
-    v = np.asarray(v, dtype=np.float64)
-    delta = np.asarray(delta, dtype=np.float64)
-    accel = np.diff(v) / dt
-    jerk = np.diff(accel) / dt
-    lat = v**2 * np.tan(delta) / wheelbase_m
-    return MotionFigures(
-        max_jerk_m_s3=float(np.abs(jerk).max()) if len(jerk) else math.nan,
-        rms_jerk_m_s3=float(np.sqrt(np.mean(jerk**2))) if len(jerk) else math.nan,
-        max_abs_accel_m_s2=float(np.abs(accel).max()) if len(accel) else math.nan,
-        max_lat_accel_m_s2=float(np.abs(lat).max()) if len(lat) else math.nan,
-    )
 
 
 @dataclass

@@ -35,9 +35,10 @@ from mp_rbfn.planner.commonroad.problem import (
 )
 from mp_rbfn.planner.commonroad.vehicle import simulate, track
 from mp_rbfn.planner.costs import CostWeights
-from mp_rbfn.planner.demo import FAN_SAMPLE, _fan_sample, model_vehicle, open_source
+from mp_rbfn.planner.demo import FAN_SAMPLE, _fan_sample, model_interface, motion_line, open_source
 from mp_rbfn.planner.geometry import rectangle_distance
-from mp_rbfn.planner.planner import Planner, PlanStep, clamp_state
+from mp_rbfn.planner.motion import MotionFigures, motion_figures
+from mp_rbfn.planner.planner import Planner, PlanStep, clamp_state, state_after_one_step
 from mp_rbfn.planner.scenarios import EgoState
 from mp_rbfn.planner.timing import StepTimes, phase_lines
 
@@ -75,6 +76,7 @@ class DriveResult:
     min_distance_m: float | None = None
     model: str = ""
     version: int = 0
+    initial_acceleration: bool = False  # the planner carried the car's acceleration as a0 (an a0-variant model)
 
     @property
     def steps(self) -> int:
@@ -103,7 +105,14 @@ class DriveResult:
             "steps": self.steps,
             "step_latency_ms": self.latency_ms(),
             "step_phases_ms": self.step_times.summary_ms(),
+            # the driven longitudinal motion of the written states (planner.motion; issue 25)
+            **{k: v for k, v in self.motion().as_json().items() if k != "max_lat_accel_m_s2"},
+            "initial_acceleration": self.initial_acceleration,
         }
+
+    def motion(self) -> MotionFigures:
+        """What the driven states do to the occupants (finite differences of v, as a solution's reader sees it)."""
+        return motion_figures(self.ks[:, 3], self.ks[:, 2], self.problem.dt, self.problem.vehicle.wheelbase_m)
 
     @property
     def ok(self) -> bool:
@@ -145,6 +154,7 @@ class DriveResult:
             f"goal reached: {yes[s['goal_reached']]}; collision-free (drivability checker): "
             f"{yes[s['collision_free']]}; solution valid: {yes[s['solution_valid']]} ({s['solution_check']})",
             f"min distance to the other vehicles (rectangle to rectangle): {dist}",
+            motion_line(s),
             f"step latency p50 / p99: {lat['p50']:.1f} / {lat['p99']:.1f} ms (service p50 {s['service_ms_p50']:.1f} "
             f"ms, scoring p50 {s['scoring_ms_p50']:.1f} ms; median {s['candidates_median']:.0f} candidates)",
             *phase_lines(s["step_phases_ms"]),
@@ -196,7 +206,8 @@ def drive(
     rectangle for the collision checks, its KS model and bounds for the simulation and the solution.
     ``progress(phase, step, steps, v)``: after each step ("step": steps done, the most there can be, the ego's
     speed [m/s]) and before CommonRoad's checks ("check")."""
-    vehicle = model_vehicle(transport, target, model)
+    interface = model_interface(transport, target, model)
+    vehicle = interface.vehicle
     problem = load(path, worker, vehicle, commonroad_vehicle_type(vehicle))
     dt = problem.dt
     if abs(dt - DT_S) > 1e-9:  # a plan's remainder is kept only when a step is one sample of the model
@@ -209,6 +220,7 @@ def drive(
     rng = np.random.default_rng(seed)
     start = problem.start
     x = np.array([start.x, start.y, start.delta, start.v, start.theta])
+    a_now = start.a  # m/s^2: the car's acceleration, carried from plan to plan (the a0 of an a0-variant model)
     ks, plans, fans, fan_ok = [x], [], [], []
     n_cand, n_feas, service_s, scoring_s = [], [], [], []
     fallback, retries, braked, served, version = 0, 0, 0, "", 0
@@ -218,12 +230,13 @@ def drive(
         limit = 0
     with open_source(transport, target) as source:
         planner = Planner(
-            base, source, weights, commit_margin=commit_margin, residual_limit_rad=residual_limit_rad, model=model
-        )
+            base, source, weights, commit_margin=commit_margin, residual_limit_rad=residual_limit_rad, model=model,
+            initial_acceleration=interface.initial_acceleration,
+        )  # fmt: skip
         for k in range(limit):
             started = time.perf_counter()
             t = k * dt
-            state = EgoState(float(x[0]), float(x[1]), float(x[4]), float(x[3]), float(x[2]))
+            state = EgoState(float(x[0]), float(x[1]), float(x[4]), float(x[3]), float(x[2]), a_now)
             s_now = float(base.reference.project(np.array([state.x, state.y])).s)
             local = replace(base, reference=local_reference(base.reference, s_now, state.v))
             # slow down for a sharp turn before it enters the 3 s horizon (APPROACH_DECEL_M_S2, APPROACH_AHEAD_M)
@@ -233,7 +246,7 @@ def drive(
             planner.scenario = replace(
                 local, desired_speed_m_s=approach, ranges=grid_ranges_for(local, state, base.ranges)
             )
-            request, _ = clamp_state(state, vehicle)
+            request, _ = clamp_state(state, vehicle, interface.initial_acceleration)
             saved = planner.save()
             step, _, _ = planner.step(request, t)
             retried = False
@@ -254,12 +267,14 @@ def drive(
                     _add_times(again, step)
                     step = again
             retries += retried
-            plan = step.executed
+            plan, plan_a = step.executed, step.executed_a
             if step.fallback and not step.kept and not np.isfinite(step.evaluation.relaxed).any():
                 # every candidate hits someone or leaves the road: brake along the current path instead
                 plan = braking_plan(x, problem.vehicle.wheelbase_m)
-                planner.restore((plan, 1))  # the plan being executed now: it may be kept while it stays clear
+                plan_a = braking_accelerations(plan)
+                planner.restore((plan, 1, plan_a))  # the plan being executed now: it may be kept while it stays clear
                 braked += 1
+            a_now = state_after_one_step(plan, plan_a).a  # the plan's a at t = 0.1 s: the next request's a0
             x = simulate(x, track(x, plan, TIME_GRID, dt, problem.vehicle), dt, problem.vehicle)
             ks.append(x)
             plans.append(plan)
@@ -297,6 +312,7 @@ def drive(
         n_candidates=np.array(n_cand), n_feasible=np.array(n_feas), service_s=np.array(service_s),
         scoring_s=np.array(scoring_s), fallback_steps=fallback, retry_steps=retries, brake_steps=braked,
         stopped=stopped, model=served, version=version, step_times=step_times,
+        initial_acceleration=interface.initial_acceleration,
     )  # fmt: skip
     result.min_distance_m = min_distance(problem, ks_arr, times)
     if progress is not None:
@@ -328,6 +344,11 @@ def braking_plan(x: np.ndarray, wheelbase_m: float) -> np.ndarray:
     else:
         px, py = x[0] + s * np.cos(theta0), x[1] + s * np.sin(theta0)
     return np.stack([px, py, v, np.full_like(t, delta), theta], axis=1)
+
+
+def braking_accelerations(plan: np.ndarray) -> np.ndarray:
+    """a(t) [31] of a ``braking_plan``: -BRAKE_M_S2 while it still moves, 0 once stopped."""
+    return np.where(plan[:, 2] > 0.0, -BRAKE_M_S2, 0.0)
 
 
 def _add_times(step: PlanStep, other: PlanStep) -> None:

@@ -345,12 +345,12 @@ class GrpcClient:
         self.timeout_s = timeout_s
         self.max_answer_queries = max_answer_queries
         self._metadata = auth_metadata(token)
-        self.fields = ModelFields(self._config_parameters)
+        self.fields = ModelFields(self.config_parameters)
 
     def __enter__(self) -> GrpcClient:
         return self
 
-    def _config_parameters(self, name: str) -> dict[str, str]:
+    def config_parameters(self, name: str) -> dict[str, str]:
         """The ``parameters`` of a model's Open Inference Protocol configuration (Triton's string values)."""
         stub = v2grpc.GRPCInferenceServiceStub(self._channel)
         try:
@@ -368,7 +368,7 @@ class GrpcClient:
     def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
         """The vehicle profile a model answers for, from its Open Inference Protocol model configuration
         (``parameters``: ``vehicle`` and ``vehicle.<field>``, Triton's string values)."""
-        params = self._config_parameters(name)
+        params = self.config_parameters(name)
         if "vehicle" not in params:
             raise ServiceError("UNKNOWN", f"the configuration of model {name!r} names no vehicle (a server before "
                                "vehicle profiles)")  # fmt: skip

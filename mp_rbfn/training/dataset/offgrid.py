@@ -8,7 +8,9 @@ is drawn in path coordinates:
 - delta0 such that the lateral acceleration v0^2 tan(delta0) / l_wb is uniform over +-a_max_lat (capped
   by |delta0| <= delta_max at low speed);
 - thetaf ~ U[-1.6, 1.6] rad, the arc length s ~ U[r_min(v0), r_max(v0)] (paper eqs. 16-17), and a
-  lateral offset e ~ U[-0.15 s, 0.15 s] from the end of the circular arc of length s turning by thetaf.
+  lateral offset e ~ U[-0.15 s, 0.15 s] from the end of the circular arc of length s turning by thetaf;
+- a0 variant only: a0 ~ U over 99.5 % of what the g-g ellipse admits at t = 0 for (v0, delta0)
+  (``initial_acceleration_range``), drawn from its own stream, so the five other fields are the paper draw's.
 
 Queries that fail a sound necessary condition (``mp_rbfn.training.dataset.domain.end_pose_admissible``) are recorded as
 ``screened`` (certainly infeasible) without a solve. The rest are solved with fatrop from its cold
@@ -24,17 +26,19 @@ from pathlib import Path
 import numpy as np
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, npz_bytes
-from mp_rbfn.kernel.contract import initial_steering_limit, r_max, r_min
+from mp_rbfn.kernel.contract import initial_acceleration_range, initial_steering_limit, query_fields, r_max, r_min
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.dataset.domain import end_pose_admissible
 
 THETAF_RANGE_RAD = 1.6
 LATERAL_OFFSET_REL = 0.15  # e ~ U[-0.15 s, 0.15 s]
 TESTSET_MAX_ITER = 100  # cold solves: more iterations than generation's warm-started 35
+A0_RANGE_SHARE = 0.995  # a0 inside the t = 0 ellipse with room for float32 rounding (as the generator's tasks)
 
 
-def sample_queries(n: int, seed: int, vehicle: VehicleProfile = PAPER) -> np.ndarray:
-    """``n`` queries [n, 5] (float64) from the off-grid distribution of the module docstring, for ``vehicle``."""
+def sample_queries(n: int, seed: int, vehicle: VehicleProfile = PAPER, variant: str = "free-a0") -> np.ndarray:
+    """``n`` queries [n, 5] (a0 variant: [n, 6], a0 third) float64 from the off-grid distribution of the module
+    docstring, for ``vehicle``."""
     rng = np.random.default_rng([seed, 2026])
     v0 = rng.uniform(0.0, vehicle.v_max_m_s, n)
     unit = rng.uniform(-1.0, 1.0, n)
@@ -47,7 +51,11 @@ def sample_queries(n: int, seed: int, vehicle: VehicleProfile = PAPER) -> np.nda
     arc_x, arc_y = s * np.sin(th) / th, s * (1.0 - np.cos(th)) / th
     xf = arc_x - offset * np.sin(thetaf)
     yf = arc_y + offset * np.cos(thetaf)
-    return np.stack([v0, delta0, xf, yf, thetaf], axis=1)
+    if query_fields(variant) != query_fields("a0"):
+        return np.stack([v0, delta0, xf, yf, thetaf], axis=1)
+    lo, hi = initial_acceleration_range(v0, delta0, vehicle)  # [n] m/s^2; real: |a_lat0| is within its limit
+    a0 = np.random.default_rng([seed, 2026, 6]).uniform(A0_RANGE_SHARE * lo, A0_RANGE_SHARE * hi)
+    return np.stack([v0, delta0, a0, xf, yf, thetaf], axis=1)
 
 
 def build_testset(
@@ -56,18 +64,21 @@ def build_testset(
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
     vehicle: VehicleProfile = PAPER,
+    variant: str = "free-a0",
 ) -> dict[str, np.ndarray]:
-    """Draw, screen and solve ``n_candidates`` queries for ``vehicle``; returns the arrays of the test-set file."""
+    """Draw, screen and solve ``n_candidates`` queries for ``vehicle`` and the OCP ``variant``; returns the arrays
+    of the test-set file."""
     from mp_rbfn.training.dataset.batch import solve_batch
 
-    queries = sample_queries(n_candidates, seed, vehicle)
+    queries = sample_queries(n_candidates, seed, vehicle, variant)
     admissible = end_pose_admissible(queries, vehicle)
     solved = solve_batch(
-        queries[admissible], workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle
-    )
+        queries[admissible], workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle,
+        variant=variant,
+    )  # fmt: skip
     feasible = solved.feasible
     return {
-        "queries": solved.queries[feasible].astype(np.float32),  # [F, 5]
+        "queries": solved.queries[feasible].astype(np.float32),  # [F, 5] (a0 variant: [F, 6])
         "trajectories": solved.trajectories[feasible].astype(np.float32),  # [F, 31, 5]
         "accelerations": solved.accelerations[feasible].astype(np.float32),  # [F, 31] the OCP's a(t)
         "infeasible_queries": solved.queries[~feasible].astype(np.float32),  # solved, no solution
@@ -75,6 +86,7 @@ def build_testset(
         "seed": np.array(seed),
         "n_candidates": np.array(n_candidates),
         "vehicle": np.array(vehicle.name),  # the profile the queries were drawn and solved for
+        "variant": np.array(variant),  # the OCP they were solved with (sets before it are the paper's)
     }
 
 
@@ -90,7 +102,8 @@ def with_accelerations(
 
     vehicle = built_in(str(testset.get("vehicle", "paper")))
     queries = np.asarray(testset["queries"], dtype=np.float64)
-    solved = solve_batch(queries, workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle)
+    solved = solve_batch(queries, workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle,
+                         variant=testset_variant(testset))  # fmt: skip
     if not solved.feasible.all():
         raise ValueError(f"{int((~solved.feasible).sum())} of the stored feasible queries do not solve again")
     gap = float(np.abs(solved.trajectories - testset["trajectories"]).max()) if len(queries) else 0.0
@@ -104,3 +117,8 @@ def write_testset(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def load_testset(path: Path) -> dict[str, np.ndarray]:
     with np.load(path) as data:
         return {key: data[key] for key in data.files}
+
+
+def testset_variant(testset: dict[str, np.ndarray]) -> str:
+    """The OCP variant a test set was solved with ("free-a0" for sets from before the a0 variant)."""
+    return str(testset.get("variant", "free-a0"))

@@ -5,8 +5,8 @@ publication in the registry as its own model (``mp-rbfn publish-feasibility``, s
 
 It exists apart from the network and its training (``feasibility_net``): this is the form the server loads (the
 exported bytes and their manifest) and how a trained network gets there; ``train_and_write`` is the whole
-``mp-rbfn train-feasibility`` pipeline, labels to files. The ONNX graph: ``queries`` float32 [N, 5] (raw SI) ->
-``p_feasible`` float32 [N].
+``mp-rbfn train-feasibility`` pipeline, labels to files. The ONNX graph: ``queries`` float32 [N, F] (raw SI; F = 5,
+or 6 for a dataset of the a0 variant) -> ``p_feasible`` float32 [N].
 
 The threshold: ``feasibility_net`` calibrates it on the validation tasks; ``recalibrate`` sets it, better, from
 the feasible queries of an off-grid calibration set (``mp-rbfn testset --seed S``, S other than the test set's 0):
@@ -31,8 +31,8 @@ import torch
 from torch import nn
 
 from mp_rbfn.kernel.atomic import atomic_write_bytes, atomic_write_json
-from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS
-from mp_rbfn.kernel.vehicle import PAPER, of_manifest
+from mp_rbfn.kernel.contract import INPUT_NAME, QUERY_FIELDS, variant_of
+from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.registry import ModelVersion, publish
 from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityError
 from mp_rbfn.training.learning.feasibility_labels import labelled_queries
@@ -43,7 +43,12 @@ from mp_rbfn.training.learning.feasibility_net import (
     predict_probability,
     train_classifier,
 )
-from mp_rbfn.training.learning.publish import check_registry_vehicle, library_versions
+from mp_rbfn.training.learning.publish import (
+    check_registry_fields,
+    check_registry_vehicle,
+    library_versions,
+    model_name_for,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +62,7 @@ PARITY_TOLERANCE = 1e-5
 
 
 class _Probability(nn.Module):
-    """The exported graph: queries [N, 5] -> p_feasible [N], the network's logit through a sigmoid."""
+    """The exported graph: queries [N, F] -> p_feasible [N], the network's logit through a sigmoid."""
 
     def __init__(self, net: FeasibilityNet) -> None:
         super().__init__()
@@ -68,7 +73,7 @@ class _Probability(nn.Module):
 
 
 def export_classifier(net: FeasibilityNet, check_queries: np.ndarray) -> bytes:
-    """ONNX (opset 17): ``queries`` float32 [N, 5] -> ``p_feasible`` float32 [N]; checked and parity-tested."""
+    """ONNX (opset 17): ``queries`` float32 [N, F] -> ``p_feasible`` float32 [N]; checked and parity-tested."""
     import onnx
     import onnxruntime as ort
 
@@ -77,7 +82,7 @@ def export_classifier(net: FeasibilityNet, check_queries: np.ndarray) -> bytes:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            _Probability(net), (torch.zeros(2, len(QUERY_FIELDS)),), buf,  # type: ignore[arg-type]
+            _Probability(net), (torch.zeros(2, len(net.fields)),), buf,  # type: ignore[arg-type]
             input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
             dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}}, opset_version=OPSET, dynamo=False,
         )  # fmt: skip
@@ -128,12 +133,13 @@ def classifier_manifest(trained: TrainedClassifier, data_dir: Path, testset: dic
             "parameters": sum(p.numel() for p in trained.net.parameters()),
         },
         "io": {
-            "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(QUERY_FIELDS)]},
+            "input": {"name": INPUT_NAME, "dtype": "float32", "shape": ["N", len(trained.net.fields)]},
             "output": {"name": OUTPUT_NAME, "dtype": "float32", "shape": ["N"]},
             "opset": OPSET,
         },
         "threshold": trained.threshold,
-        "query_fields": list(QUERY_FIELDS),
+        "query_fields": list(trained.net.fields),
+        "ocp_variant": variant_of(trained.net.fields),
         "time_grid_s": [],
         "state_order": [],
         "vehicle": trained.net.vehicle.as_dict(),
@@ -167,13 +173,19 @@ def read_classifier(run_dir: Path) -> tuple[bytes, dict[str, Any]]:
     return onnx_bytes, manifest
 
 
-def load_offgrid(path: Path, vehicle: str | None = None) -> dict[str, np.ndarray]:
-    """An off-grid set (``mp-rbfn testset``); with ``vehicle``, refused unless it was drawn for that profile."""
+def load_offgrid(path: Path, vehicle: str | None = None, variant: str | None = None) -> dict[str, np.ndarray]:
+    """An off-grid set (``mp-rbfn testset``); with ``vehicle`` / ``variant``, refused unless it was drawn for that
+    profile and solved with that OCP variant."""
+    from mp_rbfn.training.dataset.offgrid import testset_variant
+
     with np.load(path) as arrays:
         data = {k: arrays[k] for k in arrays.files}
     drawn_for = str(data.get("vehicle", "paper"))  # sets made before profiles are the paper's
     if vehicle is not None and drawn_for != vehicle:
         raise FeasibilityError(f"{path} was drawn for vehicle {drawn_for!r}, the classifier is for {vehicle!r}")
+    if variant is not None and testset_variant(data) != variant:
+        raise FeasibilityError(f"{path} was solved with the OCP variant {testset_variant(data)!r}, the classifier "
+                               f"is for {variant!r} (mp-rbfn testset --variant {variant})")  # fmt: skip
     return data
 
 
@@ -187,9 +199,10 @@ def recalibrate(
 
     onnx_bytes, manifest = read_classifier(Path(classifier_dir))
     vehicle = str(manifest.get("vehicle", {}).get("name", "paper"))
-    sets = [load_offgrid(path, vehicle) for path in calibration_paths]
+    variant = str(manifest.get("ocp_variant", "free-a0"))
+    sets = [load_offgrid(path, vehicle, variant) for path in calibration_paths]
     seeds = [int(c.get("seed", -1)) for c in sets]
-    if testset_path is not None and int(load_offgrid(testset_path, vehicle).get("seed", -2)) in seeds:
+    if testset_path is not None and int(load_offgrid(testset_path, vehicle, variant).get("seed", -2)) in seeds:
         raise FeasibilityError(f"a calibration set was drawn with the test set's seed ({seeds}): use another draw")
     names = ("queries", "infeasible_queries", "screened_queries")
     calibration = {k: np.concatenate([c[k] for c in sets if k in c]) for k in names}
@@ -204,7 +217,7 @@ def recalibrate(
                               "sets": [str(p) for p in calibration_paths], "seeds": seeds}  # fmt: skip
     metrics.pop("validation_at_threshold", None)
     if testset_path is not None:
-        metrics["test"] = {**evaluate_testset(onnx_bytes, threshold, load_offgrid(testset_path, vehicle)),
+        metrics["test"] = {**evaluate_testset(onnx_bytes, threshold, load_offgrid(testset_path, vehicle, variant)),
                            "testset": str(testset_path)}  # fmt: skip
     manifest.setdefault("training", {})["calibrated_on"] = "off-grid calibration set"
     write_classifier(Path(classifier_dir), onnx_bytes, manifest)
@@ -225,7 +238,7 @@ def train_and_write(
     trained.onnx_bytes = export_classifier(trained.net, data.queries[:: max(1, len(data.queries) // 10_000)])
     test = None
     if testset_path is not None:
-        arrays = load_offgrid(testset_path, data.vehicle.name)
+        arrays = load_offgrid(testset_path, data.vehicle.name, variant_of(data.fields))
         test = evaluate_testset(trained.onnx_bytes, trained.threshold, arrays)
         test["testset"] = str(testset_path)
     manifest = classifier_manifest(trained, data_dir, test)
@@ -237,12 +250,14 @@ def publish_classifier(classifier_dir: Path, models_dir: Path, name: str | None)
     """Publish a trained feasibility classifier (``mp-rbfn train-feasibility --out DIR``) as the next version of
     its own model ``name`` (kind ``feasibility``: model.onnx maps queries to p_feasible; the manifest holds the
     served threshold and the measured rates). Trajectory versions use the classifier model's default. ``name``
-    None: ``mp-rbfn-feasibility`` for paper, ``mp-rbfn-<profile>-feasibility`` for another vehicle."""
+    None: ``mp-rbfn-feasibility`` for paper, ``mp-rbfn-<profile>-feasibility`` for another vehicle, and
+    ``mp-rbfn-a0[-<profile>]-feasibility`` for a classifier of the a0 variant."""
     onnx_bytes, manifest = read_classifier(Path(classifier_dir))
     vehicle = of_manifest(manifest)
-    default_name = "mp-rbfn-feasibility" if vehicle.same_vehicle(PAPER) else f"mp-rbfn-{vehicle.name}-feasibility"
+    default_name = model_name_for(vehicle, str(manifest.get("ocp_variant", "free-a0"))) + "-feasibility"
     name = name or default_name
     check_registry_vehicle(models_dir, name, vehicle, default_name)
+    check_registry_fields(models_dir, name, list(manifest.get("query_fields", QUERY_FIELDS)))
     published = publish(models_dir, name, onnx_bytes, manifest)
     log.info("published feasibility classifier %s version %d at %s", name, published.version, published.path)
     return published

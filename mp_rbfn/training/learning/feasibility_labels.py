@@ -12,8 +12,10 @@ dataset (``mp_rbfn.training.dataset.format``), not about any model: numpy only, 
 - certainly infeasible: queries drawn from the off-grid distribution (``dataset.offgrid.sample_queries``, with
   seeds other than the test set's) that a sound necessary condition rejects (``domain.end_pose_admissible``).
 
-Queries are (v0 m/s, delta0 rad, xf m, yf m, thetaf rad), ``mp_rbfn.kernel.contract.QUERY_FIELDS``; ``mirrored``
-is their image under y -> -y, which training adds for every query.
+Queries are (v0 m/s, delta0 rad, xf m, yf m, thetaf rad), ``mp_rbfn.kernel.contract.QUERY_FIELDS``, or in the a0
+variant (v0, delta0, a0 m/s^2, xf, yf, thetaf): a task is then one (v0, delta0, a0) and its annulus ends at the
+a0-dependent reach (``domain.reach_a0``). The end pose is always the last three fields. ``mirrored`` is their
+image under y -> -y, which training adds for every query (a0 is unchanged by it).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import SamplingGrid, r_max, r_min
+from mp_rbfn.kernel.contract import QUERY_FIELDS, SamplingGrid, fields_of_width, r_max, r_min, variant_of
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.dataset.format import dataset_vehicle, shard_paths
 from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityError
@@ -31,21 +33,22 @@ from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityE
 
 @dataclass
 class LabelledQueries:
-    queries: np.ndarray  # float32 [M, 5]
+    queries: np.ndarray  # float32 [M, F], F = 5 or 6 (``fields``)
     feasible: np.ndarray  # bool [M]
     task: np.ndarray  # int [M]: shard index, -1 for the off-grid screened draws
     source: np.ndarray  # int8 [M]: 0 feasible, 1 boundary, 2 beyond the boundary, 3 screened
     counts: dict[str, int] = field(default_factory=dict)
     vehicle: VehicleProfile = PAPER  # the profile the dataset was generated for
+    fields: tuple[str, ...] = QUERY_FIELDS  # the dataset's query fields (its OCP variant's)
 
 
 def _cells(q: np.ndarray, grid: SamplingGrid) -> np.ndarray:
-    """Lattice cell (ix, iy, itheta) of end poses jittered by at most half a step: [M, 3] int."""
+    """Lattice cell (ix, iy, itheta) of end poses (the last three fields) jittered by at most half a step: [M, 3]."""
     return np.stack(
         [
-            np.rint(q[:, 2] / grid.xf_step),
-            np.rint(q[:, 3] / grid.yf_step),
-            np.rint((q[:, 4] - grid.thetaf_min) / grid.thetaf_step),
+            np.rint(q[:, -3] / grid.xf_step),
+            np.rint(q[:, -2] / grid.yf_step),
+            np.rint((q[:, -1] - grid.thetaf_min) / grid.thetaf_step),
         ],
         axis=1,
     ).astype(np.int64)
@@ -53,16 +56,20 @@ def _cells(q: np.ndarray, grid: SamplingGrid) -> np.ndarray:
 
 def _beyond_boundary(
     feasible: np.ndarray,
-    v0: float,
-    delta0: float,
+    start: np.ndarray,
     n: int,
     rng: np.random.Generator,
     grid: SamplingGrid,
     vehicle: VehicleProfile,
 ) -> np.ndarray:
-    """Up to ``n`` queries of one task (v0, delta0) in lattice cells without a feasible cell in their 3x3x3
-    neighbourhood (see the module docstring), half drawn like the off-grid set, half uniform in the annulus."""
-    lo, hi = float(r_min(v0, vehicle)), float(r_max(v0, vehicle))
+    """Up to ``n`` queries of one task, ``start`` = (v0, delta0) or (v0, delta0, a0), in lattice cells without a
+    feasible cell in their 3x3x3 neighbourhood (see the module docstring), half drawn like the off-grid set, half
+    uniform in the annulus."""
+    from mp_rbfn.training.dataset.domain import reach_a0
+
+    v0 = float(start[0])
+    lo = float(r_min(v0, vehicle))
+    hi = float(r_max(v0, vehicle)) if len(start) == 2 else reach_a0(v0, float(start[2]), vehicle)
     half = n // 2
     s = rng.uniform(lo, hi, half)
     th = rng.uniform(grid.thetaf_min, grid.thetaf_max, half)
@@ -73,8 +80,8 @@ def _beyond_boundary(
     b = rng.uniform(-np.pi, np.pi, n - half)
     uni = np.stack([r * np.cos(b), r * np.sin(b), rng.uniform(grid.thetaf_min, grid.thetaf_max, n - half)], axis=1)
     ends = np.concatenate([arc, uni])
-    q = np.concatenate([np.tile([v0, delta0], (len(ends), 1)), ends], axis=1)
-    radius = np.hypot(q[:, 2], q[:, 3])
+    q = np.concatenate([np.tile(start, (len(ends), 1)), ends], axis=1)
+    radius = np.hypot(q[:, -3], q[:, -2])
     q = q[(radius >= lo) & (radius <= hi)]
     if len(feasible) == 0:
         return q
@@ -94,13 +101,16 @@ def _beyond_boundary(
     return q[~near]
 
 
-def screened_queries(n: int, vehicle: VehicleProfile, seeds: tuple[int, ...] = (11, 12, 13)) -> np.ndarray:
-    """Off-grid draws for ``vehicle`` (never a test set's seeds 0 and 1) that a sound necessary condition rejects."""
+def screened_queries(
+    n: int, vehicle: VehicleProfile, seeds: tuple[int, ...] = (11, 12, 13), variant: str = "free-a0"
+) -> np.ndarray:
+    """Off-grid draws for ``vehicle`` and ``variant`` (never a test set's seeds 0, 1 and 3) that a sound necessary
+    condition rejects."""
     from mp_rbfn.training.dataset.domain import end_pose_admissible
     from mp_rbfn.training.dataset.offgrid import sample_queries
 
     per = max(1, n // len(seeds))
-    q = np.concatenate([sample_queries(per, seed, vehicle) for seed in seeds])
+    q = np.concatenate([sample_queries(per, seed, vehicle, variant) for seed in seeds])
     return q[~end_pose_admissible(q, vehicle)]
 
 
@@ -113,18 +123,20 @@ def labelled_queries(data_dir: Path, config: ClassifierConfig, grid: SamplingGri
     paths = shard_paths(Path(data_dir))
     if not paths:
         raise FeasibilityError(f"{data_dir} holds no shards (mp-rbfn generate --out {data_dir})")
+    fields: tuple[str, ...] | None = None
     for index, path in enumerate(paths):
         with np.load(path) as shard:
             good, bad = shard["queries"].astype(np.float64), shard["infeasible_queries"].astype(np.float64)
         start = good if len(good) else bad
         if len(start) == 0:
             continue
-        v0, delta0 = float(start[0, 0]), float(start[0, 1])
+        fields = fields or fields_of_width(start.shape[1])
         parts += [(good, True, index, 0), (bad, False, index, 1)]
-        beyond = _beyond_boundary(good, v0, delta0, config.synthetic_per_task, rng, grid, vehicle)
+        beyond = _beyond_boundary(good, start[0, :-3], config.synthetic_per_task, rng, grid, vehicle)
         parts.append((beyond, False, index, 2))
+    fields = fields or QUERY_FIELDS
     if config.screened_draws:
-        parts.append((screened_queries(config.screened_draws, vehicle), False, -1, 3))
+        parts.append((screened_queries(config.screened_draws, vehicle, variant=variant_of(fields)), False, -1, 3))
     queries = np.concatenate([p[0] for p in parts]).astype(np.float32)
     feasible = np.concatenate([np.full(len(p[0]), p[1]) for p in parts])
     task = np.concatenate([np.full(len(p[0]), p[2]) for p in parts])
@@ -134,11 +146,11 @@ def labelled_queries(data_dir: Path, config: ClassifierConfig, grid: SamplingGri
     counts["tasks"] = len(paths)
     if not feasible.any() or feasible.all():
         raise FeasibilityError(f"{data_dir}: need both feasible and infeasible queries, got {counts}")
-    return LabelledQueries(queries, feasible, task, source, counts, vehicle)
+    return LabelledQueries(queries, feasible, task, source, counts, vehicle, fields)
 
 
 def mirrored(q: np.ndarray) -> np.ndarray:
-    """(v0, delta0, xf, yf, thetaf) -> (v0, -delta0, xf, -yf, -thetaf): the OCP is symmetric in y."""
+    """(v0, delta0, [a0,] xf, yf, thetaf) -> (v0, -delta0, [a0,] xf, -yf, -thetaf): the OCP is symmetric in y."""
     out = q.copy()
-    out[:, [1, 3, 4]] *= -1
+    out[:, [1, -2, -1]] *= -1
     return out

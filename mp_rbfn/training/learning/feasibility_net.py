@@ -1,4 +1,4 @@
-"""The feasibility classifier's network and its training: ``FeasibilityNet`` (queries float32 [N, 5], raw SI ->
+"""The feasibility classifier's network and its training: ``FeasibilityNet`` (queries float32 [N, F], raw SI ->
 logit [N], its analytic features computed inside it), trained on ``feasibility_labels``' queries, and the served
 threshold calibrated on tasks it never saw.
 
@@ -21,19 +21,26 @@ import numpy as np
 import torch
 from torch import nn
 
+from mp_rbfn.kernel.contract import QUERY_FIELDS
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
 from mp_rbfn.training.learning.feasibility import ClassifierConfig, FeasibilityError
 from mp_rbfn.training.learning.feasibility_labels import LabelledQueries, mirrored
 
-_N_FEATURES = 17
+_N_FEATURES = 17  # the paper variant's; the a0 variant adds _N_A0_FEATURES
+_N_A0_FEATURES = 4
 
 
 class FeasibilityNet(nn.Module):
-    """queries [N, 5] (raw SI) -> logit [N]; the exported ONNX graph computes its sigmoid (``export_classifier``)."""
+    """queries [N, F] (raw SI, ``fields``: the paper's five or the a0 variant's six) -> logit [N]; the exported ONNX
+    graph computes its sigmoid (``export_classifier``)."""
 
-    def __init__(self, hidden: int = 64, layers: int = 3, vehicle: VehicleProfile = PAPER) -> None:
+    def __init__(
+        self, hidden: int = 64, layers: int = 3, vehicle: VehicleProfile = PAPER, fields: tuple[str, ...] = QUERY_FIELDS
+    ) -> None:
         super().__init__()
-        dims = [_N_FEATURES, *([hidden] * layers)]
+        self.fields = tuple(fields)
+        self._column = {name: i for i, name in enumerate(self.fields)}
+        dims = [_N_FEATURES + (_N_A0_FEATURES if "a0" in self._column else 0), *([hidden] * layers)]
         blocks: list[nn.Module] = []
         for a, b in itertools.pairwise(dims):
             blocks += [nn.Linear(a, b), nn.SiLU()]
@@ -43,8 +50,9 @@ class FeasibilityNet(nn.Module):
         self.vehicle = vehicle  # its numbers are constants of the features (and so of the exported graph)
 
     def features(self, q: torch.Tensor) -> torch.Tensor:
-        v = q[:, 0].clamp(min=0.0)
-        d0, xf, yf, th = q[:, 1], q[:, 2], q[:, 3], q[:, 4]
+        col = self._column
+        v = q[:, col["v0"]].clamp(min=0.0)
+        d0, xf, yf, th = q[:, col["delta0"]], q[:, col["xf"]], q[:, col["yf"]], q[:, col["thetaf"]]
         veh = self.vehicle
         a_bar = veh.a_max_long_m_s2 * torch.clamp(veh.v_switch_m_s / v.clamp(min=1e-3), max=1.0)
         t1 = ((veh.v_max_m_s - v) / a_bar).clamp(0.0, 3.0)
@@ -64,6 +72,16 @@ class FeasibilityNet(nn.Module):
             (th - v_avg * tan0 * 3.0 / veh.wheelbase_m) / 1.6,  # heading change the initial steering would give
             v_avg**2 * tan0 / veh.wheelbase_m / veh.a_max_lat_m_s2,
         ]  # fmt: skip
+        if "a0" in col:  # a(0) = a0 fixed: how much of the ellipse it uses at t = 0, and what it does to the reach
+            a0 = q[:, col["a0"]]
+            a_bar0 = torch.where(a0 >= 0, a_bar, torch.full_like(a_bar, veh.a_max_long_m_s2))
+            feats += [
+                a0 / veh.a_max_long_m_s2,
+                (a0 / a_bar0) ** 2 + lat0**2,  # the g-g ellipse's use at t = 0 (<= 1 where admissible)
+                # the chord's mean acceleration beside a0's share of it (a ramp from a0 to 0 gives a0 / 3 over 3 s)
+                (2.0 * (radius - 3.0 * v) / 9.0 - a0 / 3.0) / veh.a_max_long_m_s2,
+                (radius - v * 3.0 - a0 * 1.5) / (reach - stop + 1e-3),  # the distance left once a0's ramp is driven
+            ]
         return torch.stack(feats, dim=1)
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
@@ -115,7 +133,7 @@ def train_classifier(
     val_q, val_y = data.queries[is_val], data.feasible[is_val]
     if not val_y.any() or val_y.all():
         raise FeasibilityError("the validation tasks need feasible and infeasible queries: use more tasks")
-    net = FeasibilityNet(config.hidden, config.layers, data.vehicle)
+    net = FeasibilityNet(config.hidden, config.layers, data.vehicle, data.fields)
     opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = max(1, int(np.ceil(len(train_q) / config.batch_size)))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, config.lr, total_steps=config.epochs * steps_per_epoch)

@@ -207,7 +207,7 @@ class Trainer:
             # a published model's features, the statistics of this data (training.learning.transfer)
             self.model = TrajectoryModel(config.model)
             self.model.fit_statistics(q, y, seed=config.seed)
-            transplant_features(self.model, Path(config.init_from), q)
+            transplant_features(self.model, Path(config.init_from), q, config.seed)
             source = Path(config.init_from)
             onnx_file = source / "model.onnx" if source.is_dir() else source
             self.data_summary["init_from"] = {"path": config.init_from, "sha256": file_hash(onnx_file),

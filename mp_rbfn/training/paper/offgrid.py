@@ -20,6 +20,7 @@ from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.sessions import make_session, run_outputs_in_slices
 from mp_rbfn.service.registry import Registry
+from mp_rbfn.training.dataset.offgrid import testset_variant
 from mp_rbfn.training.learning.config import TrainingError
 from mp_rbfn.training.learning.metrics import acceleration_errors
 
@@ -27,6 +28,15 @@ V0_BANDS_M_S: tuple[tuple[float, float], ...] = ((0, 5), (5, 11), (11, 16), (16,
 STRAIGHT_START_RAD = 0.01  # |delta0| at most this counts as a straight start
 # Goals of the off-grid issue: mean, every band, p99 [m]; velocity [m/s]; heading [rad].
 GOALS = {"position_m": 0.10, "band_position_m": 0.15, "p99_position_m": 0.5, "velocity_m_s": 0.12, "heading_rad": 0.01}
+# The a0 variant's (issue 25): position 0.12 / 0.18 / 0.6 m; velocity and heading scaled alike (x 1.2), as the issue
+# sets none for them.
+GOALS_A0 = {"position_m": 0.12, "band_position_m": 0.18, "p99_position_m": 0.6, "velocity_m_s": 0.144,
+            "heading_rad": 0.012}  # fmt: skip
+
+
+def goals_of(variant: str) -> dict[str, float]:
+    """The off-grid goals of an OCP variant's models."""
+    return GOALS_A0 if variant == "a0" else GOALS
 
 
 @dataclass(frozen=True)
@@ -63,8 +73,11 @@ def _summary(errors: MpErrors, mask: np.ndarray) -> dict[str, float]:
     }
 
 
-def score(queries: np.ndarray, truth: np.ndarray, pred: np.ndarray, in_domain: np.ndarray) -> dict[str, Any]:
-    """The report of one model: overall, per v0 band, straight vs steered start, in-domain share."""
+def score(
+    queries: np.ndarray, truth: np.ndarray, pred: np.ndarray, in_domain: np.ndarray, variant: str = "free-a0"
+) -> dict[str, Any]:
+    """The report of one model: overall, per v0 band, straight vs steered start, in-domain share; judged against
+    the goals of its OCP ``variant``."""
     errors = mp_errors(pred, truth)
     v0, delta0 = queries[:, 0], queries[:, 1]
     everything = np.ones(len(queries), dtype=bool)
@@ -75,20 +88,21 @@ def score(queries: np.ndarray, truth: np.ndarray, pred: np.ndarray, in_domain: n
     out["straight_start"] = _summary(errors, straight)
     out["steered_start"] = _summary(errors, ~straight)
     out["in_domain"] = _summary(errors, in_domain)
-    out["goals_met"] = goals_met(out)
+    out["goals"] = goals_of(variant)
+    out["goals_met"] = goals_met(out, out["goals"])
     out["per_mp_position_m"] = errors.position  # for the plot; dropped from the JSON
     return out
 
 
-def goals_met(report: dict[str, Any]) -> dict[str, bool]:
+def goals_met(report: dict[str, Any], goals: dict[str, float] = GOALS) -> dict[str, bool]:
     overall = report["all"]
     bands = [b["position_m"] for b in report["bands"].values() if b.get("n")]
     return {
-        "position_m": overall["position_m"] <= GOALS["position_m"],
-        "band_position_m": max(bands) <= GOALS["band_position_m"],
-        "p99_position_m": overall["p99_position_m"] <= GOALS["p99_position_m"],
-        "velocity_m_s": overall["velocity_m_s"] <= GOALS["velocity_m_s"],
-        "heading_rad": overall["heading_rad"] <= GOALS["heading_rad"],
+        "position_m": overall["position_m"] <= goals["position_m"],
+        "band_position_m": max(bands) <= goals["band_position_m"],
+        "p99_position_m": overall["p99_position_m"] <= goals["p99_position_m"],
+        "velocity_m_s": overall["velocity_m_s"] <= goals["velocity_m_s"],
+        "heading_rad": overall["heading_rad"] <= goals["heading_rad"],
     }
 
 
@@ -96,6 +110,12 @@ def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[st
     """Run one published version on the test set's feasible queries and score it."""
     published = Registry(models_dir).load(name, version)
     vehicle = of_manifest(published.manifest)
+    variant = str(published.manifest.get("ocp_variant", "free-a0"))
+    if testset_variant(testset) != variant:
+        raise TrainingError(
+            f"{name}/{version} answers the OCP variant {variant!r}, the test set was solved with "
+            f"{testset_variant(testset)!r}: make one with mp-rbfn testset --variant {variant}"
+        )
     drawn_for = str(testset.get("vehicle", "paper"))  # test sets made before profiles are the paper's
     if drawn_for != vehicle.name:
         raise TrainingError(
@@ -111,7 +131,7 @@ def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[st
     shapes = [(N_NODES, len(STATE_ORDER)), (N_NODES,)][: len(names)]
     pred, *accel = run_outputs_in_slices(session, names, queries, shapes, os.cpu_count() or 1)
     domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), vehicle)
-    report = score(queries, testset["trajectories"], pred, domain.contains(queries))
+    report = score(queries, testset["trajectories"], pred, domain.contains(queries), variant)
     report["model"] = f"{name}/{version}"
     if accel:
         report["accelerations"] = acceleration_errors(accel[0], testset["accelerations"])
@@ -126,6 +146,7 @@ def to_json(reports: list[dict[str, Any]]) -> str:
 def report_markdown(reports: list[dict[str, Any]], testset: dict[str, np.ndarray], command: str, date: str) -> str:
     """Tables: by v0 band, straight vs steered, percentiles; one column per model."""
     names = [r["model"] for r in reports]
+    goals = goals_of(testset_variant(testset))  # the models' variant is the test set's (``evaluate_version``)
     n_feasible, n_infeasible = len(testset["queries"]), len(testset["infeasible_queries"])
     lines = [
         f"Off-grid test set: {n_feasible} feasible OCP solutions ({n_infeasible} solved infeasible, "
@@ -139,17 +160,16 @@ def report_markdown(reports: list[dict[str, Any]], testset: dict[str, np.ndarray
     ]
     for r in reports:
         cells = [f"{b['position_m']:.3f}" if b.get("n") else "-" for b in r["bands"].values()]
-        lines.append(
-            f"| {r['model']} | " + " | ".join(cells) + f" | {r['all']['position_m']:.3f} | <= 0.10 (bands <= 0.15) |"
-        )
+        goal = f"<= {goals['position_m']:g} (bands <= {goals['band_position_m']:g})"
+        lines.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['all']['position_m']:.3f} | {goal} |")
     lines += ["", "| metric | " + " | ".join(names) + " | goal |", "|---" * (len(names) + 2) + "|"]
     rows = [
-        ("mean position [m]", "all", "position_m", "0.10"),
+        ("mean position [m]", "all", "position_m", f"{goals['position_m']:g}"),
         ("p95 position [m]", "all", "p95_position_m", ""),
-        ("p99 position [m]", "all", "p99_position_m", "0.5"),
+        ("p99 position [m]", "all", "p99_position_m", f"{goals['p99_position_m']:g}"),
         ("max position [m]", "all", "max_position_m", ""),
-        ("velocity [m/s]", "all", "velocity_m_s", "0.12"),
-        ("heading [rad]", "all", "heading_rad", "0.01"),
+        ("velocity [m/s]", "all", "velocity_m_s", f"{goals['velocity_m_s']:g}"),
+        ("heading [rad]", "all", "heading_rad", f"{goals['heading_rad']:g}"),
         (f"position, straight start (abs delta0 <= {STRAIGHT_START_RAD} rad) [m]", "straight_start", "position_m", ""),
         ("position, steered start [m]", "steered_start", "position_m", ""),
         ("position, queries the model calls in-domain [m]", "in_domain", "position_m", ""),
@@ -187,7 +207,8 @@ def plot_error_vs_speed(reports: list[dict[str, Any]], queries: np.ndarray, out_
         )
         (line,) = ax.plot(centres, mean, marker="o", ms=3, label=f"{r['model']} mean")
         ax.plot(centres, p95, ls=":", color=line.get_color(), label=f"{r['model']} p95")
-    ax.axhline(GOALS["position_m"], color="k", lw=0.8, ls="--", label="goal: mean 0.10 m")
+    goal = reports[0].get("goals", GOALS)["position_m"]
+    ax.axhline(goal, color="k", lw=0.8, ls="--", label=f"goal: mean {goal:.2f} m")
     ax.set_xlabel("v0 [m/s]")
     ax.set_ylabel("position error per MP [m]")
     ax.set_title("Off-grid test set: error against initial speed")
