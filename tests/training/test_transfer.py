@@ -44,3 +44,32 @@ def test_a_graph_of_another_width_is_refused(trained_run: TrainResult, tiny_data
     config = TrainConfig(model=replace(SMALL_MODEL, latent=32), epochs=0, init_from=str(graph))
     with pytest.raises(TrainingError, match="64 latent units"):
         Trainer(tiny_dataset, config, tmp_path / "run")
+
+
+def test_a_paper_graph_starts_an_a0_model_with_an_a0_row(
+    trained_run: TrainResult, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+    data_dir = tmp_path_factory.mktemp("a0-data")
+    generate(data_dir, GeneratorSettings.for_preset("continuous", variant="a0", accel_count=4, v0_range=(7.9, 8.3),
+                                                    thetaf_range=(-0.2, 0.2), fraction=0.04), workers=1)  # fmt: skip
+    a0_data = Dataset.load(data_dir)
+    assert len(np.unique(a0_data.queries[:, 2])) >= 2  # tasks of more than one initial acceleration
+    version = tmp_path / "mp-rbfn" / "1"
+    version.mkdir(parents=True)
+    (version / "model.onnx").write_bytes(export_onnx(trained_run.model))
+    config = TrainConfig(model=replace(SMALL_MODEL, variant="a0"), epochs=0, init_from=str(version), test_fraction=0.3)
+    result = Trainer(a0_data, config, tmp_path / "run").run()
+    assert result.data_summary["init_from"]["a0_row_scale"] == config.a0_row_scale
+    original, moved = trained_run.model, result.model
+    q5 = torch.as_tensor(random_domain_queries(300, seed=4))
+    q6 = torch.cat([q5[:, :2], torch.zeros(len(q5), 1), q5[:, 2:]], dim=1)  # the same queries with a0 = 0
+    with torch.no_grad():
+        raw_original = original.features((q5 - original.q_mean) / original.q_std)
+        at_zero = moved.features((q6 - moved.q_mean) / moved.q_std)
+        q6[:, 2] = 2.0
+        at_two = moved.features((q6 - moved.q_mean) / moved.q_std)
+    torch.testing.assert_close(at_zero, raw_original, atol=2e-4, rtol=1e-3)  # a0 = 0: the paper graph's features
+    assert (at_two - at_zero).abs().max() > 0.05  # and a0 moves them
+    np.testing.assert_allclose(result.model.outputs(torch.as_tensor(a0_data.queries[:5]))[:, 0, 5].detach(),
+                               a0_data.queries[:5, 2], atol=1e-5)  # fmt: skip

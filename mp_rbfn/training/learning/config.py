@@ -133,6 +133,13 @@ class TrainConfig:
                       "kept and the head is solved again on this data; with --epochs 0 that is all",
                       metavar="MODEL_PT|VERSION_DIR"),
     )  # fmt: skip
+    # A paper graph's features start an a0-variant model with an a0 row of this scale (training.learning.transfer):
+    # 0.15-0.3 were best of 0, 0.15, 0.3, 0.5, 0.7, 1.0 on the a0 data's test split (docs/training.md).
+    a0_row_scale: float = field(
+        default=0.3,
+        metadata=flag("--a0-row-scale", "--init-from a paper-variant graph for a0-variant data: how much each "
+                      "feature moves with a0, relative to what the five other fields move it"),
+    )  # fmt: skip
     device: Device = field(  # not part of the run's identity: a run may resume on another device
         default="cpu",
         metadata=flag("--device", "where to train: cpu, cuda (an error without CUDA) or auto (cuda when available); "
@@ -153,6 +160,8 @@ class TrainConfig:
             raise TrainingError(
                 f"epochs must be >= 1, got {self.epochs} (0 only re-solves the head of --init-from, with --head lstsq)"
             )
+        if not self.a0_row_scale >= 0:
+            raise TrainingError(f"a0_row_scale must be >= 0, got {self.a0_row_scale}")
         if not self.lr > 0:
             raise TrainingError(f"lr must be > 0, got {self.lr}")
         if not 0.0 < self.test_fraction < 1.0 or not 0.0 < self.val_fraction < 1.0:

@@ -14,7 +14,6 @@ head instead of hours of Adam epochs (docs/training.md, "A model for your own ve
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +24,8 @@ from mp_rbfn.training.learning.models import _STAT_ROWS, LatentRbfLayer, Traject
 
 FOLDED_INPUTS = ("A", "a")
 A0_FIELD = 2  # a0's column in the a0 variant's queries (v0, delta0, a0, xf, yf, thetaf)
-# The a0 row's scale, relative to the five fields' spread of each unit (``with_a0_row``): measured, see docs/training.md
-A0_ROW_SCALE = float(os.environ.get("MPRBFN_A0_ROW_SCALE", "0.5"))
+# Data of (nearly) one a0 would give the a0 row any size: below this spread [m/s^2] it is taken as this
+A0_STD_FLOOR_M_S2 = 0.1
 
 
 def is_published_graph(path: Path) -> bool:
@@ -51,29 +50,38 @@ def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return constants["A"], constants["a"]
 
 
+def query_fields_of_graph(path: Path) -> tuple[str, ...]:
+    """The query fields a folded graph takes (by the rows of its ``A``)."""
+    from mp_rbfn.kernel.contract import fields_of_width
+
+    return fields_of_width(folded_features(path)[0].shape[0])
+
+
 def with_a0_row(latent_a: np.ndarray, latent_b: np.ndarray, q: np.ndarray, scale: float, seed: int) -> np.ndarray:
     """A paper-variant graph's ``A`` [5, K] widened to the a0 variant's [6, K] (the a0 row third, SPEC field order).
 
     The paper's features know nothing of a0. Each latent unit gets a random a0 weight g_k ~ N(0, 1), scaled so that
     a0's spread over the data moves d_k by ``scale`` times the spread the five other fields give it: every unit then
     varies with a0 as much as ``scale`` says, in a direction of its own, and the least-squares head mixes them
-    (``A0_ROW_SCALE``, measured on the a0 data, docs/training.md). q: this data's queries [N, 6] float64.
+    (``TrainConfig.a0_row_scale``, measured on the a0 data, docs/training.md). q: this data's queries [N, 6] float64.
     """
     five = np.delete(q, A0_FIELD, axis=1)  # [N, 5] in the graph's field order
     spread = (five @ latent_a + latent_b).std(axis=0)  # [K] std of d_k over the data
-    a0_std = max(float(q[:, A0_FIELD].std()), 1e-6)  # m/s^2
+    a0_std = max(float(q[:, A0_FIELD].std()), A0_STD_FLOOR_M_S2)
     g = np.random.default_rng([seed, 25]).standard_normal(latent_a.shape[1])
     return np.insert(latent_a, A0_FIELD, scale * g * spread / a0_std, axis=0)
 
 
-def transplant_features(model: TrajectoryModel, path: Path, q: torch.Tensor, seed: int = 0) -> None:
+def transplant_features(
+    model: TrajectoryModel, path: Path, q: torch.Tensor, seed: int = 0, a0_row_scale: float = 0.3
+) -> None:
     """Write the folded graph's features into ``model`` (statistics already fitted on this data's queries ``q``
     [N, F]) and recompute its feature mean; TrainingError when the widths differ. A paper-variant graph (five
     fields) starts an a0-variant model too: its features get an a0 row (``with_a0_row``)."""
     latent_a, latent_b = folded_features(path)
     if latent_a.shape[0] == len(model.fields) - 1 and model.fields[A0_FIELD] == "a0":
         rows = q[:_STAT_ROWS].double().numpy()
-        latent_a = with_a0_row(latent_a, latent_b, rows, A0_ROW_SCALE, seed)
+        latent_a = with_a0_row(latent_a, latent_b, rows, a0_row_scale, seed)
     if latent_a.shape[0] != len(model.fields):
         raise TrainingError(f"--init-from {path}: a graph of {latent_a.shape[0]} query fields; this data has "
                             f"{len(model.fields)} ({', '.join(model.fields)})")  # fmt: skip
