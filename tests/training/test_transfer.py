@@ -73,3 +73,28 @@ def test_a_paper_graph_starts_an_a0_model_with_an_a0_row(
     assert (at_two - at_zero).abs().max() > 0.05  # and a0 moves them
     np.testing.assert_allclose(result.model.outputs(torch.as_tensor(a0_data.queries[:5]))[:, 0, 5].detach(),
                                a0_data.queries[:5, 2], atol=1e-5)  # fmt: skip
+
+
+def test_keep_head_adds_accelerations_to_a_published_model_and_keeps_its_trajectories(
+    tiny_dataset: Dataset, tmp_path: Path
+) -> None:
+    from tests.service.conftest import small_model_onnx
+
+    graph = tmp_path / "model.onnx"  # a published graph of 16 units without the accelerations output
+    graph.write_bytes(small_model_onnx(seed=7, weight_std=0.3, accelerations=False))
+    model = replace(SMALL_MODEL, latent=16)
+    config = TrainConfig(model=model, epochs=0, init_from=str(graph), keep_head=True, test_fraction=0.3)
+    result = Trainer(tiny_dataset, config, tmp_path / "run").run()
+    assert result.data_summary["init_from"]["kept_head_max_gap"] < 1e-4
+    import onnxruntime as ort
+
+    q = random_domain_queries(400, seed=5).astype(np.float32)
+    theirs = ort.InferenceSession(graph.read_bytes()).run(["trajectories"], {"queries": q})[0]
+    outputs = result.model.outputs(torch.from_numpy(q)).detach().numpy()
+    np.testing.assert_allclose(outputs[..., :5], theirs, atol=1e-4)  # its trajectories are the graph's ...
+    assert np.all(outputs[:, -1, 5] == 0.0) and np.ptp(outputs[..., 5]) > 0.1  # ... with an a(t) of its own
+    learned = result.metrics["acceleration_m_s2"]
+    free = Trainer(tiny_dataset, replace(config, keep_head=False), tmp_path / "free").run().metrics
+    assert learned < 3 * free["acceleration_m_s2"] + 0.1  # the a(t) column is solved as in a free head
+    with pytest.raises(TrainingError, match="--keep-head needs"):
+        TrainConfig(model=model, epochs=2, init_from=str(graph), keep_head=True).validate()

@@ -140,6 +140,13 @@ class TrainConfig:
         metadata=flag("--a0-row-scale", "--init-from a paper-variant graph for a0-variant data: how much each "
                       "feature moves with a0, relative to what the five other fields move it"),
     )  # fmt: skip
+    # Keep the published graph's trajectory head and solve only the accelerations column on this data: a version of
+    # that model "otherwise the same" with the accelerations output (training.learning.transfer.keep_graph_head).
+    keep_head: bool = field(
+        default=False,
+        metadata=flag("--keep-head", "with --init-from a published version without accelerations and --epochs 0: "
+                      "keep its trajectories exactly (its head) and learn only the accelerations output on this data"),
+    )  # fmt: skip
     device: Device = field(  # not part of the run's identity: a run may resume on another device
         default="cpu",
         metadata=flag("--device", "where to train: cpu, cuda (an error without CUDA) or auto (cuda when available); "
@@ -160,6 +167,10 @@ class TrainConfig:
             raise TrainingError(
                 f"epochs must be >= 1, got {self.epochs} (0 only re-solves the head of --init-from, with --head lstsq)"
             )
+        if self.keep_head and not (self.init_from and self.epochs == 0 and self.head == "lstsq"
+                                   and self.model.accelerations):  # fmt: skip
+            raise TrainingError("--keep-head needs --init-from VERSION_DIR, --epochs 0, --head lstsq and the "
+                                "accelerations output (it keeps that version's head and adds a(t))")  # fmt: skip
         if not self.a0_row_scale >= 0:
             raise TrainingError(f"a0_row_scale must be >= 0, got {self.a0_row_scale}")
         if not self.lr > 0:

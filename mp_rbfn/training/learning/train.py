@@ -38,7 +38,9 @@ from mp_rbfn.training.learning.data import Dataset, extent, mirrored, split
 from mp_rbfn.training.learning.metrics import acceleration_errors, trajectory_errors
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel, head_column_fixed
 from mp_rbfn.training.learning.transfer import (
+    graph_gap,
     is_published_graph,
+    keep_graph_head,
     query_fields_of_graph,
     transplant_features,
 )
@@ -52,6 +54,10 @@ METRICS_FILE = "metrics.json"
 CURVE_FILE = "training_curve.png"
 PREDICTIONS_FILE = "predictions.png"
 _EVAL_CHUNK = 65_536
+_KEEP_HEAD_CHECK = 10_000  # validation queries on which a kept head is checked against its graph
+# --keep-head: the float32 weights of the graph, through float32 arithmetic in another order (the ridge-1e-6 head's
+# floor is ~2.6e-4 against float64, docs/training.md): more than this is a head that was not carried over
+KEEP_HEAD_TOLERANCE = 1e-3
 
 
 @dataclass
@@ -335,6 +341,15 @@ class Trainer:
         n = min(self.config.lstsq_rows or len(self.q), len(self.q))
         rows = torch.randperm(len(self.q), generator=self.rng)[:n].to(self.device)
         solve_head(self.model, self.q[rows], self.y[rows], self.config.ridge)
+        if self.config.keep_head:  # the published graph's trajectories, this data's a(t)
+            source = Path(self.config.init_from)
+            keep_graph_head(self.model, source)
+            gap = graph_gap(self.model.cpu(), source, self.val.queries[:_KEEP_HEAD_CHECK])
+            self.model.to(self.device)
+            self.data_summary["init_from"]["kept_head_max_gap"] = gap
+            if not gap <= KEEP_HEAD_TOLERANCE:
+                raise TrainingError(f"--keep-head: the trajectories differ from {source}'s by {gap:.2e} > "
+                                    f"{KEEP_HEAD_TOLERANCE:.0e} (a graph of another layout?)")  # fmt: skip
 
     def _record(self, train_loss: float, seconds: float) -> dict[str, float]:
         pred = predict_outputs(self.model, self.val.queries)

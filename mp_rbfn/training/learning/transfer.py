@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mp_rbfn.kernel.contract import N_NODES
 from mp_rbfn.training.learning.config import TrainingError
-from mp_rbfn.training.learning.models import _STAT_ROWS, LatentRbfLayer, TrajectoryModel
+from mp_rbfn.training.learning.models import _STAT_ROWS, N_STATES, LatentRbfLayer, TrajectoryModel
 
 FOLDED_INPUTS = ("A", "a")
 A0_FIELD = 2  # a0's column in the a0 variant's queries (v0, delta0, a0, xf, yf, thetaf)
@@ -35,6 +36,12 @@ def is_published_graph(path: Path) -> bool:
 
 def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(A [F, K], a [K]) float64 of a folded MP-RBFN graph (a version directory or its model.onnx)."""
+    constants = folded_constants(path)
+    return constants["A"], constants["a"]
+
+
+def folded_constants(path: Path) -> dict[str, np.ndarray]:
+    """Every initializer of a folded MP-RBFN graph as float64 (``export.folded_weights``: A, a, W, G, c, ...)."""
     import onnx
     from onnx import numpy_helper
 
@@ -47,7 +54,7 @@ def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not set(FOLDED_INPUTS) <= set(constants):
         raise TrainingError(f"--init-from {path}: not a folded MP-RBFN graph (no initializers A and a); give a "
                             "model.pt, or a version published with the folded graph")  # fmt: skip
-    return constants["A"], constants["a"]
+    return constants
 
 
 def query_fields_of_graph(path: Path) -> tuple[str, ...]:
@@ -99,3 +106,46 @@ def transplant_features(
         features.log_eps.zero_()
         scaled = (q[:_STAT_ROWS] - model.q_mean) / model.q_std
         model.phi_mean.copy_(features(scaled).mean(0))
+
+
+def keep_graph_head(model: TrajectoryModel, path: Path) -> None:
+    """Overwrite the trajectory columns of ``model``'s head (features transplanted from the same graph) with the
+    folded graph's own head, so that its trajectories are the graph's (float32 rounding aside) and only the columns
+    the graph lacks, a(t), keep the head solved on this data: "a new version that is otherwise v3" (issue 25, item 4).
+
+    The inverse of ``export.folded_weights``: W = H^T (s e), c = (b - H phi_mean) (s e) + m e per column with gain
+    s e != 0; columns a boundary condition fixes (e = 0) have H = 0, b = 0. TrainingError unless the graph has the
+    155 trajectory columns and this model adds the accelerations column."""
+    graph = folded_constants(path)
+    w, c = graph["W"], graph["c"]  # [K, 155], [155] in the graph's order (sample-major, STATE_ORDER)
+    if w.shape != (model.head.in_features, N_NODES * N_STATES) or model.n_columns != N_STATES + 1:
+        raise TrainingError(f"--keep-head: {path} has a head of {w.shape[1]} columns; it keeps a 155-column "
+                            "(trajectories only) head and learns the accelerations beside it")  # fmt: skip
+    with torch.no_grad():
+        gain = (model.out_scale * model.envelope.reshape(-1)).double()  # [31 C] model order
+        mean = (model.out_mean * model.envelope.reshape(-1)).double()
+        cols = np.arange(N_NODES * model.n_columns).reshape(N_NODES, model.n_columns)[:, :N_STATES].reshape(-1)
+        head_w, head_b = model.head.weight.double().clone(), model.head.bias.double().clone()
+        g = gain[cols]
+        live = g != 0
+        w_t = torch.from_numpy(w.T.copy())  # [155, K]
+        head_w[cols] = torch.where(live[:, None], w_t / torch.where(live, g, 1.0)[:, None], 0.0)
+        bias = (torch.from_numpy(c) - mean[cols]) / torch.where(live, g, 1.0) + head_w[cols] @ model.phi_mean.double()
+        head_b[cols] = torch.where(live, bias, 0.0)
+        model.head.weight.copy_(head_w.float())
+        model.head.bias.copy_(head_b.float())
+
+
+def graph_gap(model: TrajectoryModel, path: Path, queries: np.ndarray) -> float:
+    """Largest difference [SI units] of ``model``'s trajectories from the published graph's on ``queries``."""
+    import onnxruntime as ort
+
+    from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME
+
+    file = path / "model.onnx" if path.is_dir() else path
+    session = ort.InferenceSession(file.read_bytes(), providers=["CPUExecutionProvider"])
+    q = np.ascontiguousarray(queries, dtype=np.float32)
+    theirs = session.run([OUTPUT_NAME], {INPUT_NAME: q})[0]
+    with torch.no_grad():
+        mine = model(torch.from_numpy(q)).numpy()
+    return float(np.abs(mine - theirs).max()) if len(q) else 0.0
