@@ -116,3 +116,18 @@ def test_an_a0_test_set_is_solved_with_a0_fixed_and_scored_against_the_a0_goals(
     report = score(arrays["queries"], truth, off, np.ones(len(truth), bool), "a0")
     assert report["goals"] == GOALS_A0 and report["goals_met"]["position_m"]  # 0.11 m: inside 0.12, not 0.10
     assert not score(arrays["queries"], truth, off, np.ones(len(truth), bool))["goals_met"]["position_m"]
+
+
+def test_the_off_grid_report_scores_an_a0_model_on_an_a0_set_only(tmp_path: Path) -> None:
+    from mp_rbfn.training.learning.config import TrainingError
+    from mp_rbfn.training.paper.offgrid import evaluate_version, report_markdown
+    from tests.service.conftest import publish_small
+
+    publish_small(tmp_path, seed=2, name="mp-rbfn-a0", variant="a0", weight_std=0.0)
+    arrays = build_testset(20, seed=9, variant="a0")
+    report = evaluate_version(tmp_path, "mp-rbfn-a0", 1, arrays)
+    assert report["goals"] == GOALS_A0 and "accelerations" in report
+    assert report["accelerations"]["acceleration_end_max_abs_m_s2"] == 0.0  # a(T) = 0 by construction
+    assert "<= 0.12 (bands <= 0.18)" in report_markdown([report], arrays, "mp-rbfn offgrid", "2026-12-20")
+    with pytest.raises(TrainingError, match="testset --variant a0"):
+        evaluate_version(tmp_path, "mp-rbfn-a0", 1, {**arrays, "variant": np.array("free-a0")})

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mp_rbfn.kernel.contract import ACCELERATIONS_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER
+from mp_rbfn.kernel.contract import ACCELERATIONS_NAME, N_NODES, OUTPUT_NAME, STATE_ORDER, query_fields
 from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.sessions import make_session, run_outputs_in_slices
@@ -130,7 +130,8 @@ def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[st
         names.append(ACCELERATIONS_NAME)
     shapes = [(N_NODES, len(STATE_ORDER)), (N_NODES,)][: len(names)]
     pred, *accel = run_outputs_in_slices(session, names, queries, shapes, os.cpu_count() or 1)
-    domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), vehicle)
+    fields = tuple(published.manifest.get("query_fields", query_fields(variant)))
+    domain = InputDomain.from_manifest(published.manifest.get("input_domain", {}), vehicle, fields)
     report = score(queries, testset["trajectories"], pred, domain.contains(queries), variant)
     report["model"] = f"{name}/{version}"
     if accel:
