@@ -50,6 +50,7 @@ def test_a_paper_graph_starts_an_a0_model_with_an_a0_row(
     trained_run: TrainResult, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
     from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
+
     data_dir = tmp_path_factory.mktemp("a0-data")
     generate(data_dir, GeneratorSettings.for_preset("continuous", variant="a0", accel_count=4, v0_range=(7.9, 8.3),
                                                     thetaf_range=(-0.2, 0.2), fraction=0.04), workers=1)  # fmt: skip
