@@ -7,6 +7,7 @@ import it and none of them depends on another for these facts.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -255,6 +256,9 @@ def validate_queries(
         raise InvalidQueryError(
             f"queries must have shape [N, {len(fields)}] ({', '.join(fields)}), got {list(arr.shape)}"
         )
+    lo, hi = _query_box(vehicle, fields)
+    if ((arr >= lo) & (arr <= hi)).all():  # the common case: every check below passes (4 numpy calls, not ~12)
+        return arr
     bad = ~np.isfinite(arr)
     if bad.any():
         row, col = map(int, np.argwhere(bad)[0])
@@ -268,6 +272,24 @@ def validate_queries(
         if "a0" in fields:
             _check_acceleration(arr[:, fields.index("a0")], vehicle)
     return arr
+
+
+@functools.lru_cache(maxsize=64)
+def _query_box(vehicle: VehicleProfile | None, fields: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Per query field, the lowest and highest value ``validate_queries`` lets pass: v0 in [0, v_max], delta0 in
+    [-delta_max, delta_max], a0 in [a_min, a_max_long] of ``vehicle`` (None: v0 >= 0 only), the others finite. NaN and
+    +-inf fail a comparison with these finite bounds, so a batch inside the box passes every one of its checks (a
+    query outside it gets the detailed checks and their message)."""
+    big = float(np.finfo(np.float64).max)
+    lo, hi = np.full(len(fields), -big), np.full(len(fields), big)
+    lo[0] = 0.0  # v0 (the first field of every variant)
+    if vehicle is not None:
+        hi[0] = vehicle.v_max_m_s
+        lo[1], hi[1] = -vehicle.delta_max_rad, vehicle.delta_max_rad  # |delta0| <= delta_max, exactly
+        if "a0" in fields:
+            lo[fields.index("a0")], hi[fields.index("a0")] = vehicle.a_min_m_s2, vehicle.a_max_long_m_s2
+    lo.flags.writeable = hi.flags.writeable = False  # shared by every call
+    return lo, hi
 
 
 def _check_acceleration(a0: np.ndarray, vehicle: VehicleProfile) -> None:

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from mp_rbfn.kernel.contract import (
+    QUERY_FIELDS,
+    QUERY_FIELDS_A0,
     SamplingGrid,
     initial_state_admissible,
     initial_steering_limit,
@@ -202,3 +204,20 @@ def test_steering_support_at_the_ends_of_the_speed_range() -> None:
 def test_the_empty_batch_message_is_exact() -> None:
     with pytest.raises(InvalidQueryError, match=r"^no queries: the batch is empty$"):
         validate_queries(np.zeros((0, 5)), vehicle=PAPER)
+
+
+@pytest.mark.parametrize("fields", [QUERY_FIELDS, QUERY_FIELDS_A0])
+def test_validate_queries_at_the_bounds_passes_and_one_ulp_past_fails(fields: tuple[str, ...]) -> None:
+    # The one-comparison fast path of validate_queries must let exactly what its detailed checks let pass.
+    edge = [PAPER.v_max_m_s, -PAPER.delta_max_rad] + ([PAPER.a_min_m_s2] if "a0" in fields else []) + [1e308, -1e308, 0]
+    assert validate_queries([edge], PAPER, fields).tolist() == [edge]
+    assert validate_queries([[0.0, PAPER.delta_max_rad, *edge[2:]]], PAPER, fields)[0, 0] == 0.0
+    last = len(fields) - 1
+    past = [(0, np.nextafter(PAPER.v_max_m_s, 99)), (0, -1e-300), (1, np.nextafter(-1.0, -9)), (last, float("inf")),
+            (last - 1, float("-inf")), (2, float("nan"))]  # fmt: skip
+    for column, value in past:
+        bad = list(edge)
+        bad[column] = value
+        with pytest.raises(InvalidQueryError, match="query 0"):
+            validate_queries([bad], PAPER, fields)
+    assert validate_queries([[1e300, 5.0, *edge[2:]]], None, fields)[0, 0] == 1e300  # no vehicle: v0 >= 0, finite

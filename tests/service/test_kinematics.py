@@ -64,3 +64,18 @@ def test_jerk_and_braking() -> None:
     assert terms["braking"][0] == pytest.approx(20 / 11.5 - 1, rel=1e-3)
     assert terms["jerk"][0] > 10  # a jump of 20 m/s^2 in 0.1 s: 200 m/s^3
     assert np.isinf(kinematic_violation(np.full((1, 31, 5), np.nan, np.float32), vehicle=PAPER)[0])
+
+
+def test_a_batch_scores_each_trajectory_as_alone(ocp: np.ndarray) -> None:
+    # Small batches take their maxima in one reduceat, large ones series by series: the same bits either way, and
+    # for non-finite values (inf) too.
+    rng = np.random.default_rng(7)
+    t = np.concatenate([ocp, ocp + rng.normal(0, 0.3, ocp.shape).astype(np.float32)])[:200].copy()
+    t[5, 3, 2], t[70, 9, 3], t[150, 0, 1] = np.nan, np.inf, -np.inf
+    whole = kinematic_violation(t, vehicle=PAPER)
+    alone = np.concatenate([kinematic_violation(t[i : i + 1], vehicle=PAPER) for i in range(len(t))])
+    assert whole.tobytes() == alone.tobytes()
+    assert np.isinf(whole[[5, 70]]).all()
+    for name, values in violation_terms(t, vehicle=PAPER).items():
+        parts = [violation_terms(t[i : i + 64], vehicle=PAPER)[name] for i in range(0, len(t), 64)]
+        assert values.tobytes() == np.concatenate(parts).tobytes(), name

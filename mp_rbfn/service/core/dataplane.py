@@ -270,6 +270,7 @@ class InferenceCore:
             return scope.answered(result)
 
     def _check(self, queries: Any, loaded: LoadedModel) -> np.ndarray:
+        queries = _as_rows_array(queries)
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
             self._check_size(len(queries))  # before any copy of a huge batch
         check_width(queries, loaded.name, loaded.fields)
@@ -561,6 +562,19 @@ def check_width(queries: Any, model: str, fields: tuple[str, ...]) -> None:
                 raise QueryWidthError(model, fields, len(values), row)
     elif not any(isinstance(row, list | tuple | np.ndarray) for row in queries) and len(queries) != width:
         raise QueryWidthError(model, fields, len(queries))
+
+
+def _as_rows_array(queries: Any) -> Any:
+    """A JSON body's rows (lists of numbers) as one float64 array [N, W] when they make one, else as they came:
+    ``check_width`` then reads W off the array instead of looking at every row (~1 us a row), and
+    ``validate_queries`` converts nothing again. Ragged or empty rows stay lists (``check_width`` names the row)."""
+    if not (isinstance(queries, list) and queries and isinstance(queries[0], list)):
+        return queries
+    try:
+        rows = np.asarray(queries, dtype=np.float64)  # the conversion validate_queries would make
+    except (TypeError, ValueError):
+        return queries
+    return rows if rows.ndim == 2 and rows.size else queries
 
 
 def _columns(queries: np.ndarray, fields: tuple[str, ...], wanted: tuple[str, ...]) -> np.ndarray:
