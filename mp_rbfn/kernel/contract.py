@@ -181,7 +181,8 @@ def steering_bounds(support: dict[str, object], margin_rad: float = STEERING_SUP
 def within_steering_bounds(v0: np.ndarray, delta0: np.ndarray, bounds: SteeringBounds) -> np.ndarray:
     """[N] bool: delta0 within the ``steering_bounds`` of its v0 bin (speeds beyond the bins: the end bins)."""
     width, lo, hi = bounds
-    index = np.clip((np.asarray(v0, dtype=np.float64) / width).astype(np.int64), 0, lo.size - 1)
+    index = (np.asarray(v0, dtype=np.float64) / width).astype(np.int64)
+    index = np.minimum(np.maximum(index, 0), lo.size - 1)  # np.clip of integers costs ~10 us a call (np.iinfo)
     d = np.asarray(delta0, dtype=np.float64)
     return (d >= lo[index]) & (d <= hi[index])
 
@@ -228,7 +229,9 @@ def r_max(v0: np.ndarray | float, vehicle: VehicleProfile, horizon_s: float = HO
     """
     v = np.asarray(v0, dtype=np.float64)
     a_bar = vehicle.a_max_long_m_s2 * np.minimum(1.0, vehicle.v_switch_m_s / np.maximum(v, 1e-9))
-    t1 = np.clip((vehicle.v_max_m_s - v) / a_bar, 0.0, horizon_s)
+    # clip to [0, T] (maximum then minimum: np.clip's wrapper costs ~5 us a call; the same values, v_max - v is never
+    # -0.0)
+    t1 = np.minimum(np.maximum((vehicle.v_max_m_s - v) / a_bar, 0.0), horizon_s)
     return v * t1 + 0.5 * a_bar * t1**2 + vehicle.v_max_m_s * (horizon_s - t1)
 
 

@@ -359,8 +359,8 @@ class InferenceCore:
         if origin is not None:
             out = await self._maybe_off_loop(len(out), to_global, out if out.flags.writeable else out.copy(), origin)
         labels = (loaded.name, str(loaded.version))
-        self.metrics.trajectories.labels(*labels).inc(len(batch))
-        self.metrics.request_size.labels(*labels).observe(len(batch))
+        self.metrics.child(self.metrics.trajectories, *labels).inc(len(batch))
+        self.metrics.child(self.metrics.request_size, *labels).observe(len(batch))
         for reason, count in dropped.items():
             self.metrics.dropped.labels(*labels, reason).inc(count)
         return Prediction(loaded.name, loaded.version, batch, out, in_domain, p_feasible, violation, info, dropped,
@@ -377,8 +377,9 @@ class InferenceCore:
         else:
             loop = asyncio.get_running_loop()
             out = await loop.run_in_executor(self.executor, loaded.run_outputs, batch, accelerations)
-        self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
-        self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
+        labels = (loaded.name, str(loaded.version))
+        self.metrics.child(self.metrics.batch_size, *labels).observe(len(batch))
+        self.metrics.child(self.metrics.inference_latency, *labels).observe(time.perf_counter() - start)
         return out
 
     @staticmethod
@@ -743,8 +744,9 @@ class _RequestScope:
     def answered(self, result: Prediction) -> Prediction:
         self.rows = len(result.queries)
         labels = (result.model, str(result.version), self.transport)
-        self.core.metrics.requests.labels(*labels).inc()
-        self.core.metrics.latency.labels(*labels).observe(time.perf_counter() - self.start)
+        metrics = self.core.metrics
+        metrics.child(metrics.requests, *labels).inc()
+        metrics.child(metrics.latency, *labels).observe(time.perf_counter() - self.start)
         return result
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -18,6 +19,7 @@ class Metrics:
 
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
+        self._children: dict[tuple[int, tuple[str, ...]], Any] = {}
         labels = ("model", "version", "transport")
         self.requests = Counter("mprbfn_requests_total", "Prediction requests answered", labels, registry=self.registry)
         self.failures = Counter(
@@ -61,6 +63,15 @@ class Metrics:
             "mprbfn_grid_dropped_total", "Grid queries dropped by feasible_only, by reason",
             ("model", "version", "reason"), registry=self.registry,
         )  # fmt: skip
+
+    def child(self, metric: Counter | Histogram, *labels: str) -> Any:
+        """``metric.labels(*labels)``, looked up once: prometheus_client's ``labels`` checks and joins the labels on
+        every call (~3 us; a request made six). The children of these metrics are never removed."""
+        key = (id(metric), labels)
+        found = self._children.get(key)
+        if found is None:
+            found = self._children[key] = metric.labels(*labels)
+        return found
 
     def forget(self, model: str) -> None:
         """Drop a vanished model's newest and default version gauges (a stale value would still be scraped)."""

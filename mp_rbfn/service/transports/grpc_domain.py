@@ -3,6 +3,7 @@ bidirectional PredictStream, converted to ``InferenceCore`` calls; answers writt
 
 from __future__ import annotations
 
+import functools
 import time
 
 import grpc
@@ -191,8 +192,10 @@ _TRAJECTORIES_FIELD, _IN_DOMAIN_FIELD, _QUERIES_FIELD, _P_FEASIBLE_FIELD, _VIOLA
 _STREAM_RESULT_FIELD: int = mppb.StreamResponse.DESCRIPTOR.fields_by_name["result"].number
 
 
+@functools.lru_cache(maxsize=4096)
 def _key(number: int, size: int) -> bytes:
-    """The key (field number, wire type 2) and the length of a length-delimited field."""
+    """The key (field number, wire type 2) and the length of a length-delimited field (remembered: an answer has four
+    to six, of the few sizes a client's batches have)."""
     return _varint(number << 3 | 2) + _varint(size)
 
 
