@@ -8,6 +8,7 @@ All poses are of the rear axle (the frame of the served trajectories); the footp
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,25 +74,20 @@ class Polyline:
         shape = p.shape[:-1]
         flat = p.reshape(-1, 2)
         px, py = np.ascontiguousarray(flat[:, 0]), np.ascontiguousarray(flat[:, 1])
-        a = self.vertices[:-1]  # [S, 2]
-        ab = np.diff(self.vertices, axis=0)
-        seg_len = np.diff(self.s)
-        u = ab / seg_len[:, None]
+        a, u, seg_len, scalars = self._segments
         m = len(flat)
         best = np.full(m, np.inf)  # squared distance to the nearest segment so far [m^2]
         best_seg = np.zeros(m, dtype=np.int64)
-        best_t = np.zeros(m)  # where along it [m]
         rx, ry, t, ex, ey = (np.empty(m) for _ in range(5))
         better = np.empty(m, dtype=bool)
-        for j in range(len(a)):
-            ux, uy = u[j, 0], u[j, 1]
-            np.subtract(px, a[j, 0], out=rx)
-            np.subtract(py, a[j, 1], out=ry)
+        for j, (ax, ay, ux, uy, length) in enumerate(scalars):  # Python floats: the same doubles, cheaper to pass
+            np.subtract(px, ax, out=rx)
+            np.subtract(py, ay, out=ry)
             np.multiply(rx, ux, out=t)
             np.multiply(ry, uy, out=ex)
             t += ex
             np.maximum(t, 0.0, out=t)
-            np.minimum(t, seg_len[j], out=t)  # along the segment [m]
+            np.minimum(t, length, out=t)  # along the segment [m]
             np.multiply(t, ux, out=ex)
             np.subtract(rx, ex, out=ex)
             np.multiply(t, uy, out=ey)
@@ -99,18 +95,40 @@ class Polyline:
             ex *= ex
             ey *= ey
             ex += ey  # squared distance to segment j
-            np.less(ex, best, out=better)
-            np.copyto(best, ex, where=better)
-            np.copyto(best_seg, j, where=better)
-            np.copyto(best_t, t, where=better)
-        ax, ay = a[best_seg, 0], a[best_seg, 1]
-        ux, uy = u[best_seg, 0], u[best_seg, 1]
+            if j:  # (segment 0: best_seg is 0 already)
+                np.less(ex, best, out=better)
+                np.copyto(best_seg, j, where=better)
+            np.fmin(best, ex, out=best)  # = ex where ex < best (fmin: a NaN distance leaves best, as that test does)
+        if len(scalars) > 1:
+            # where along its nearest segment each point's foot lies [m]: the loop's operations, once, on that segment
+            ax, ay = a[best_seg, 0], a[best_seg, 1]
+            ux, uy = u[best_seg, 0], u[best_seg, 1]
+            np.subtract(px, ax, out=rx)
+            np.subtract(py, ay, out=ry)
+            np.multiply(rx, ux, out=t)
+            np.multiply(ry, uy, out=ex)
+            t += ex
+            np.maximum(t, 0.0, out=t)
+            np.minimum(t, seg_len[best_seg], out=t)
+        best_t = t  # one segment: the loop's own
+        best_t[best == np.inf] = 0.0  # no segment was nearer than inf (non-finite points): as the loop left them
         cross = ux * (flat[:, 1] - ay) - uy * (flat[:, 0] - ax)  # left of the segment: positive
         d = np.sqrt(best) * np.where(cross < 0, -1.0, 1.0)
         s = self.s[best_seg] + best_t
         return Projection(
             s.reshape(shape), d.reshape(shape), self.headings[best_seg].reshape(shape), best_seg.reshape(shape)
         )
+
+    @functools.cached_property
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[float, float, float, float, float]]]:
+        """Per segment: its start [S, 2], unit direction [S, 2], length [S] and these as Python floats (ax, ay, ux, uy,
+        length), computed once per polyline rather than per projection."""
+        a = self.vertices[:-1]
+        ab = np.diff(self.vertices, axis=0)
+        seg_len = np.diff(self.s)
+        u = ab / seg_len[:, None]
+        scalars = [tuple(row) for row in np.column_stack([a, u, seg_len]).tolist()]
+        return a, u, seg_len, scalars
 
     def speed_limit(self, s: np.ndarray, v_max: float, a_lat_m_s2: float) -> np.ndarray:
         """min(v_max, sqrt(a_lat / curvature)) at arc lengths ``s``, linear between vertices."""

@@ -169,9 +169,9 @@ def test_grid_alignment_and_plan_remainder() -> None:
     np.testing.assert_allclose(remainder(plan, 40)[:, 0], 10.0 * (TIME_GRID + 4.0))
 
 
-def _every_segment_at_once(path: Polyline, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The nearest segment and squared distance of points [M, 2], by one broadcast over every segment (the reference
-    the per-segment pass of Polyline.project must equal, ties to the first segment)."""
+def _every_segment_at_once(path: Polyline, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nearest segment, squared distance and arc length of the foot point of points [M, 2], by one broadcast over
+    every segment (the reference the per-segment pass of Polyline.project must equal, ties to the first segment)."""
     a, ab = path.vertices[:-1], np.diff(path.vertices, axis=0)
     length = np.diff(path.s)
     u = ab / length[:, None]
@@ -180,7 +180,8 @@ def _every_segment_at_once(path: Polyline, points: np.ndarray) -> tuple[np.ndarr
     ex, ey = rx - t * u[None, :, 0], ry - t * u[None, :, 1]
     dist2 = ex * ex + ey * ey
     best = np.argmin(dist2, axis=1)
-    return best, dist2[np.arange(len(points)), best]
+    rows = np.arange(len(points))
+    return best, dist2[rows, best], path.s[best] + t[rows, best]
 
 
 def test_projection_is_the_nearest_of_every_segment_bit_for_bit() -> None:
@@ -188,10 +189,15 @@ def test_projection_is_the_nearest_of_every_segment_bit_for_bit() -> None:
     path = Polyline(np.cumsum(rng.uniform(-1.0, 3.0, size=(40, 2)), axis=0))  # a wiggly path of 39 segments
     points = rng.uniform(path.vertices.min(0) - 10, path.vertices.max(0) + 10, size=(5000, 2))
     points = np.vstack([points, path.vertices, 0.5 * (path.vertices[1:] + path.vertices[:-1])])  # on it, at vertices
-    p = path.project(points)
-    segment, dist2 = _every_segment_at_once(path, points)
-    np.testing.assert_array_equal(p.segment, segment)
-    np.testing.assert_array_equal(np.abs(p.d), np.sqrt(dist2))
+    for line in (path, Polyline(path.vertices[:2])):  # 39 segments, and one (its own shortcut)
+        p = line.project(points)
+        segment, dist2, s = _every_segment_at_once(line, points)
+        np.testing.assert_array_equal(p.segment, segment)
+        np.testing.assert_array_equal(np.abs(p.d), np.sqrt(dist2))
+        np.testing.assert_array_equal(p.s, s)
+    with np.errstate(over="ignore", invalid="ignore"):
+        odd = path.project(np.array([[np.nan, 0.0], [np.inf, 1.0], [1e300, -1e300]]))
+    assert odd.segment.tolist() == [0, 0, 0] and odd.s.tolist() == [0.0, 0.0, 0.0]  # no segment is nearer than inf
 
 
 def test_footprint_clearance_is_the_smallest_disc_pair_gap() -> None:
