@@ -47,6 +47,8 @@ EXPECTED: dict[str, list[str]] = {
                    "| peak above idle (VmHWM) |", "| gRPC health p99, idle / during |"],
     "bench_floor": ["| rest-json | 1 |", "| grpc-stream | 50 |", "server / floor p50", "floor's answers equal the "
                     "server's byte for byte: yes", "Target: every route <= 1.25x its floor"],
+    "bench_request_cpu": ["| rest-json | 1 |", "| grpc-stream | 1 |", "before / after (lowest)",
+                          "| v3 (onnxruntime) | 1 |", "| kinematic check | 1 |"],
     "bench_checks": ["| demo overtake | whole grid |", "| demo junction | grid cut to the road |",
                      "before / after (median per step)", "| same |"],
     "bench_step": ["| overtake (shipped) | this checkout |", "| demo junction | this checkout |", "p99 / 50 ms",
