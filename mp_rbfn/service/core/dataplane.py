@@ -270,9 +270,9 @@ class InferenceCore:
             return scope.answered(result)
 
     def _check(self, queries: Any, loaded: LoadedModel) -> np.ndarray:
-        queries = _as_rows_array(queries)
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
             self._check_size(len(queries))  # before any copy of a huge batch
+        queries = _as_rows_array(queries)  # (after: rows keep their errors' order, the width before the size)
         check_width(queries, loaded.name, loaded.fields)
         checked = validate_queries(queries, loaded.vehicle, loaded.fields)
         self._check_size(len(checked))
