@@ -272,6 +272,7 @@ class InferenceCore:
     def _check(self, queries: Any, loaded: LoadedModel) -> np.ndarray:
         if isinstance(queries, np.ndarray) and queries.ndim == 2:
             self._check_size(len(queries))  # before any copy of a huge batch
+        queries = _as_rows_array(queries)  # (after: rows keep their errors' order, the width before the size)
         check_width(queries, loaded.name, loaded.fields)
         checked = validate_queries(queries, loaded.vehicle, loaded.fields)
         self._check_size(len(checked))
@@ -358,8 +359,8 @@ class InferenceCore:
         if origin is not None:
             out = await self._maybe_off_loop(len(out), to_global, out if out.flags.writeable else out.copy(), origin)
         labels = (loaded.name, str(loaded.version))
-        self.metrics.trajectories.labels(*labels).inc(len(batch))
-        self.metrics.request_size.labels(*labels).observe(len(batch))
+        self.metrics.child(self.metrics.trajectories, *labels).inc(len(batch))
+        self.metrics.child(self.metrics.request_size, *labels).observe(len(batch))
         for reason, count in dropped.items():
             self.metrics.dropped.labels(*labels, reason).inc(count)
         return Prediction(loaded.name, loaded.version, batch, out, in_domain, p_feasible, violation, info, dropped,
@@ -376,8 +377,9 @@ class InferenceCore:
         else:
             loop = asyncio.get_running_loop()
             out = await loop.run_in_executor(self.executor, loaded.run_outputs, batch, accelerations)
-        self.metrics.batch_size.labels(loaded.name, str(loaded.version)).observe(len(batch))
-        self.metrics.inference_latency.labels(loaded.name, str(loaded.version)).observe(time.perf_counter() - start)
+        labels = (loaded.name, str(loaded.version))
+        self.metrics.child(self.metrics.batch_size, *labels).observe(len(batch))
+        self.metrics.child(self.metrics.inference_latency, *labels).observe(time.perf_counter() - start)
         return out
 
     @staticmethod
@@ -563,6 +565,19 @@ def check_width(queries: Any, model: str, fields: tuple[str, ...]) -> None:
         raise QueryWidthError(model, fields, len(queries))
 
 
+def _as_rows_array(queries: Any) -> Any:
+    """A JSON body's rows (lists of numbers) as one float64 array [N, W] when they make one, else as they came:
+    ``check_width`` then reads W off the array instead of looking at every row (~1 us a row), and
+    ``validate_queries`` converts nothing again. Ragged or empty rows stay lists (``check_width`` names the row)."""
+    if not (isinstance(queries, list) and queries and isinstance(queries[0], list)):
+        return queries
+    try:
+        rows = np.asarray(queries, dtype=np.float64)  # the conversion validate_queries would make
+    except (TypeError, ValueError):
+        return queries
+    return rows if rows.ndim == 2 and rows.size else queries
+
+
 def _columns(queries: np.ndarray, fields: tuple[str, ...], wanted: tuple[str, ...]) -> np.ndarray:
     """The ``wanted`` columns of queries [N, len(fields)] (the queries themselves when they are all)."""
     if wanted == fields:
@@ -729,8 +744,9 @@ class _RequestScope:
     def answered(self, result: Prediction) -> Prediction:
         self.rows = len(result.queries)
         labels = (result.model, str(result.version), self.transport)
-        self.core.metrics.requests.labels(*labels).inc()
-        self.core.metrics.latency.labels(*labels).observe(time.perf_counter() - self.start)
+        metrics = self.core.metrics
+        metrics.child(metrics.requests, *labels).inc()
+        metrics.child(metrics.latency, *labels).observe(time.perf_counter() - self.start)
         return result
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
