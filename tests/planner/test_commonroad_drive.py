@@ -29,7 +29,10 @@ OVERTAKE = SCENARIOS / "ZAM_Over-1_1_dynamic_1vehicle_10m-s.xml"
 JUNCTION = SCENARIOS / "ZAM_Tjunction-1_23_T-1.xml"
 VARIANTS = Path(bridge.__file__).with_name("variants.py")
 SPEC_KEYS = {"scenario", "goal_reached", "collision_free", "solution_valid", "min_distance_m", "steps",
-             "step_latency_ms", "step_phases_ms"}  # fmt: skip
+             "step_latency_ms", "step_phases_ms",
+             # the driven longitudinal motion (issue 25): steps in a between 0.1 s steps, jerk, whether a0 was carried
+             "max_accel_step_m_s2", "max_jerk_m_s3", "rms_jerk_m_s3", "max_abs_accel_m_s2",
+             "initial_acceleration"}  # fmt: skip
 
 
 def _python() -> Path | None:
@@ -87,6 +90,9 @@ def test_drive_overtake_cli_json_solution_and_figures(server: ServerProcess, tmp
     assert any("CommonRoad checks" in line for line in progress) and "drawing the figures" in progress[-1]
     assert set(summary) == SPEC_KEYS and set(summary["step_latency_ms"]) == {"p50", "p99"}
     assert summary["scenario"] == "ZAM_Over-1_1"
+    assert summary["initial_acceleration"] is False  # the paper's model: a(0) free, nothing to carry
+    assert summary["max_jerk_m_s3"] >= summary["rms_jerk_m_s3"] > 0.0
+    assert summary["max_accel_step_m_s2"] == pytest.approx(summary["max_jerk_m_s3"] * 0.1)  # one step of 0.1 s
     assert summary["goal_reached"] and summary["collision_free"] and summary["solution_valid"], summary
     assert code == 0
     assert 30 <= summary["steps"] <= 80  # ~155 m at ~20 m/s within the goal's 8 s

@@ -14,7 +14,7 @@ from mp_rbfn.training.dataset.domain import end_pose_admissible, reach_a0, task_
 from mp_rbfn.training.dataset.floodfill import seed_points
 from mp_rbfn.training.dataset.format import load_dataset
 from mp_rbfn.training.dataset.generate import GeneratorSettings, generate
-from mp_rbfn.training.dataset.offgrid import build_testset, sample_queries, testset_variant
+from mp_rbfn.training.dataset.offgrid import build_testset, offgrid_variant, sample_queries
 from mp_rbfn.training.ocp import IA, JerkOptimalOcp, solve_cold
 from mp_rbfn.training.paper.offgrid import GOALS_A0, score
 
@@ -110,7 +110,7 @@ def test_an_a0_test_set_is_solved_with_a0_fixed_and_scored_against_the_a0_goals(
     arrays = build_testset(30, seed=8, variant="a0")
     assert str(arrays["variant"]) == "a0" and arrays["queries"].shape[1] == 6 and len(arrays["queries"]) >= 3
     np.testing.assert_allclose(arrays["accelerations"][:, 0], arrays["queries"][:, 2], atol=1e-5)
-    assert testset_variant(arrays) == "a0" and testset_variant({"queries": arrays["queries"]}) == "free-a0"
+    assert offgrid_variant(arrays) == "a0" and offgrid_variant({"queries": arrays["queries"]}) == "free-a0"
     truth = arrays["trajectories"]
     off = truth + np.array([0.11, 0.0, 0.0, 0.0, 0.0], np.float32)  # 0.11 m off in x at every sample
     report = score(arrays["queries"], truth, off, np.ones(len(truth), bool), "a0")

@@ -103,7 +103,7 @@ def with_accelerations(
     vehicle = built_in(str(testset.get("vehicle", "paper")))
     queries = np.asarray(testset["queries"], dtype=np.float64)
     solved = solve_batch(queries, workers=workers, max_iter=TESTSET_MAX_ITER, progress=progress, vehicle=vehicle,
-                         variant=testset_variant(testset))  # fmt: skip
+                         variant=offgrid_variant(testset))  # fmt: skip
     if not solved.feasible.all():
         raise ValueError(f"{int((~solved.feasible).sum())} of the stored feasible queries do not solve again")
     gap = float(np.abs(solved.trajectories - testset["trajectories"]).max()) if len(queries) else 0.0
@@ -119,6 +119,6 @@ def load_testset(path: Path) -> dict[str, np.ndarray]:
         return {key: data[key] for key in data.files}
 
 
-def testset_variant(testset: dict[str, np.ndarray]) -> str:
+def offgrid_variant(testset: dict[str, np.ndarray]) -> str:
     """The OCP variant a test set was solved with ("free-a0" for sets from before the a0 variant)."""
     return str(testset.get("variant", "free-a0"))

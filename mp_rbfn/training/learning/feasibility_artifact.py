@@ -176,15 +176,15 @@ def read_classifier(run_dir: Path) -> tuple[bytes, dict[str, Any]]:
 def load_offgrid(path: Path, vehicle: str | None = None, variant: str | None = None) -> dict[str, np.ndarray]:
     """An off-grid set (``mp-rbfn testset``); with ``vehicle`` / ``variant``, refused unless it was drawn for that
     profile and solved with that OCP variant."""
-    from mp_rbfn.training.dataset.offgrid import testset_variant
+    from mp_rbfn.training.dataset.offgrid import offgrid_variant
 
     with np.load(path) as arrays:
         data = {k: arrays[k] for k in arrays.files}
     drawn_for = str(data.get("vehicle", "paper"))  # sets made before profiles are the paper's
     if vehicle is not None and drawn_for != vehicle:
         raise FeasibilityError(f"{path} was drawn for vehicle {drawn_for!r}, the classifier is for {vehicle!r}")
-    if variant is not None and testset_variant(data) != variant:
-        raise FeasibilityError(f"{path} was solved with the OCP variant {testset_variant(data)!r}, the classifier "
+    if variant is not None and offgrid_variant(data) != variant:
+        raise FeasibilityError(f"{path} was solved with the OCP variant {offgrid_variant(data)!r}, the classifier "
                                f"is for {variant!r} (mp-rbfn testset --variant {variant})")  # fmt: skip
     return data
 

@@ -20,7 +20,7 @@ from mp_rbfn.kernel.vehicle import of_manifest
 from mp_rbfn.service.core.geometry import InputDomain
 from mp_rbfn.service.core.sessions import make_session, run_outputs_in_slices
 from mp_rbfn.service.registry import Registry
-from mp_rbfn.training.dataset.offgrid import testset_variant
+from mp_rbfn.training.dataset.offgrid import offgrid_variant
 from mp_rbfn.training.learning.config import TrainingError
 from mp_rbfn.training.learning.metrics import acceleration_errors
 
@@ -111,10 +111,10 @@ def evaluate_version(models_dir: Path, name: str, version: int, testset: dict[st
     published = Registry(models_dir).load(name, version)
     vehicle = of_manifest(published.manifest)
     variant = str(published.manifest.get("ocp_variant", "free-a0"))
-    if testset_variant(testset) != variant:
+    if offgrid_variant(testset) != variant:
         raise TrainingError(
             f"{name}/{version} answers the OCP variant {variant!r}, the test set was solved with "
-            f"{testset_variant(testset)!r}: make one with mp-rbfn testset --variant {variant}"
+            f"{offgrid_variant(testset)!r}: make one with mp-rbfn testset --variant {variant}"
         )
     drawn_for = str(testset.get("vehicle", "paper"))  # test sets made before profiles are the paper's
     if drawn_for != vehicle.name:
@@ -147,7 +147,7 @@ def to_json(reports: list[dict[str, Any]]) -> str:
 def report_markdown(reports: list[dict[str, Any]], testset: dict[str, np.ndarray], command: str, date: str) -> str:
     """Tables: by v0 band, straight vs steered, percentiles; one column per model."""
     names = [r["model"] for r in reports]
-    goals = goals_of(testset_variant(testset))  # the models' variant is the test set's (``evaluate_version``)
+    goals = goals_of(offgrid_variant(testset))  # the models' variant is the test set's (``evaluate_version``)
     n_feasible, n_infeasible = len(testset["queries"]), len(testset["infeasible_queries"])
     lines = [
         f"Off-grid test set: {n_feasible} feasible OCP solutions ({n_infeasible} solved infeasible, "
