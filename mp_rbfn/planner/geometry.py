@@ -19,6 +19,25 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+Scalar = np.ndarray | float  # one segment's number (Python float) or each point's segment's [M]
+
+
+def _foot_along(
+    px: np.ndarray, py: np.ndarray, ax: Scalar, ay: Scalar, ux: Scalar, uy: Scalar, length: Scalar,
+    rx: np.ndarray, ry: np.ndarray, t: np.ndarray, scratch: np.ndarray,
+) -> None:  # fmt: skip
+    """Where the feet of points (px, py) [M] lie along segments from (ax, ay) with unit direction (ux, uy) [m],
+    clipped to [0, length]: into ``t``, with the offsets from the segment's start in ``rx``, ``ry`` (all [M], in
+    place; ``scratch`` is overwritten). ``Polyline.project``'s per-segment pass and its nearest-segment pass."""
+    np.subtract(px, ax, out=rx)
+    np.subtract(py, ay, out=ry)
+    np.multiply(rx, ux, out=t)
+    np.multiply(ry, uy, out=scratch)
+    t += scratch
+    np.maximum(t, 0.0, out=t)
+    np.minimum(t, length, out=t)
+
+
 @dataclass(frozen=True)
 class Projection:
     """Of points ``[...]`` onto a polyline: arc length ``s`` [m] of the foot point, signed lateral offset ``d``
@@ -81,13 +100,7 @@ class Polyline:
         rx, ry, t, ex, ey = (np.empty(m) for _ in range(5))
         better = np.empty(m, dtype=bool)
         for j, (ax, ay, ux, uy, length) in enumerate(scalars):  # Python floats: the same doubles, cheaper to pass
-            np.subtract(px, ax, out=rx)
-            np.subtract(py, ay, out=ry)
-            np.multiply(rx, ux, out=t)
-            np.multiply(ry, uy, out=ex)
-            t += ex
-            np.maximum(t, 0.0, out=t)
-            np.minimum(t, length, out=t)  # along the segment [m]
+            _foot_along(px, py, ax, ay, ux, uy, length, rx, ry, t, ex)  # t: along the segment [m]
             np.multiply(t, ux, out=ex)
             np.subtract(rx, ex, out=ex)
             np.multiply(t, uy, out=ey)
@@ -103,13 +116,7 @@ class Polyline:
             # where along its nearest segment each point's foot lies [m]: the loop's operations, once, on that segment
             ax, ay = a[best_seg, 0], a[best_seg, 1]
             ux, uy = u[best_seg, 0], u[best_seg, 1]
-            np.subtract(px, ax, out=rx)
-            np.subtract(py, ay, out=ry)
-            np.multiply(rx, ux, out=t)
-            np.multiply(ry, uy, out=ex)
-            t += ex
-            np.maximum(t, 0.0, out=t)
-            np.minimum(t, seg_len[best_seg], out=t)
+            _foot_along(px, py, ax, ay, ux, uy, seg_len[best_seg], rx, ry, t, ex)
         best_t = t  # one segment: the loop's own
         best_t[best == np.inf] = 0.0  # no segment was nearer than inf (non-finite points): as the loop left them
         cross = ux * (flat[:, 1] - ay) - uy * (flat[:, 0] - ax)  # left of the segment: positive
