@@ -31,6 +31,9 @@ GG_START_SLACK = 1e-6
 REACH_MARGIN_REL = 0.02
 REACH_MARGIN_ABS_M = 0.5
 _FINE_STEPS = 600  # time steps for integrating the heading bound over the 3 s horizon
+# a0 of the a0 variant's tasks and off-grid draws: within this share of each side of what the g-g ellipse admits at
+# t = 0 (``initial_acceleration_range``), room for float32 rounding of a query that must stay inside it
+A0_RANGE_SHARE = 0.995
 
 
 @dataclass(frozen=True)

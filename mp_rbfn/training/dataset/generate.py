@@ -45,7 +45,7 @@ from mp_rbfn.kernel.contract import (
     query_fields,
 )
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict
-from mp_rbfn.training.dataset.domain import steering_edge, task_grid
+from mp_rbfn.training.dataset.domain import A0_RANGE_SHARE, steering_edge, task_grid
 from mp_rbfn.training.dataset.format import (
     FORMAT_VERSION,
     SETTINGS_FILE,
@@ -218,11 +218,11 @@ class GeneratorSettings:
 
     def _accelerations(self, task: Task, rng: np.random.Generator) -> list[Task]:
         """The a0 variant: ``accel_count`` tasks of (v0, delta0), a0 stratified over what the g-g ellipse admits
-        at t = 0 (``initial_acceleration_range``, to 0.995 of each side), one jittered value per stratum. The free
-        variant: the task itself."""
+        at t = 0 (``initial_acceleration_range``, to ``A0_RANGE_SHARE`` of each side), one jittered value per stratum.
+        The free variant: the task itself."""
         if self.variant == "free-a0":
             return [task]
-        lo, hi = (float(x) * 0.995 for x in initial_acceleration_range(task.v0, task.delta0, self.vehicle))
+        lo, hi = (float(x) * A0_RANGE_SHARE for x in initial_acceleration_range(task.v0, task.delta0, self.vehicle))
         if not (np.isfinite(lo) and np.isfinite(hi)):
             return []  # even a0 = 0 breaks the ellipse at t = 0: no start state to learn from
         unit = (np.arange(self.accel_count) + rng.uniform(0.0, 1.0, self.accel_count)) / self.accel_count

@@ -28,12 +28,11 @@ import numpy as np
 from mp_rbfn.kernel.atomic import atomic_write_bytes, npz_bytes
 from mp_rbfn.kernel.contract import initial_acceleration_range, initial_steering_limit, query_fields, r_max, r_min
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile
-from mp_rbfn.training.dataset.domain import end_pose_admissible
+from mp_rbfn.training.dataset.domain import A0_RANGE_SHARE, end_pose_admissible
 
 THETAF_RANGE_RAD = 1.6
 LATERAL_OFFSET_REL = 0.15  # e ~ U[-0.15 s, 0.15 s]
 TESTSET_MAX_ITER = 100  # cold solves: more iterations than generation's warm-started 35
-A0_RANGE_SHARE = 0.995  # a0 inside the t = 0 ellipse with room for float32 rounding (as the generator's tasks)
 
 
 def sample_queries(n: int, seed: int, vehicle: VehicleProfile = PAPER, variant: str = "free-a0") -> np.ndarray:
@@ -51,7 +50,7 @@ def sample_queries(n: int, seed: int, vehicle: VehicleProfile = PAPER, variant: 
     arc_x, arc_y = s * np.sin(th) / th, s * (1.0 - np.cos(th)) / th
     xf = arc_x - offset * np.sin(thetaf)
     yf = arc_y + offset * np.cos(thetaf)
-    if query_fields(variant) != query_fields("a0"):
+    if "a0" not in query_fields(variant):  # (an unknown variant: query_fields' ValueError)
         return np.stack([v0, delta0, xf, yf, thetaf], axis=1)
     lo, hi = initial_acceleration_range(v0, delta0, vehicle)  # [n] m/s^2; real: |a_lat0| is within its limit
     a0 = np.random.default_rng([seed, 2026, 6]).uniform(A0_RANGE_SHARE * lo, A0_RANGE_SHARE * hi)

@@ -41,7 +41,6 @@ from mp_rbfn.training.learning.transfer import (
     graph_gap,
     is_published_graph,
     keep_graph_head,
-    query_fields_of_graph,
     transplant_features,
 )
 
@@ -217,12 +216,12 @@ class Trainer:
             # a published model's features, the statistics of this data (training.learning.transfer)
             self.model = TrajectoryModel(config.model)
             self.model.fit_statistics(q, y, seed=config.seed)
-            transplant_features(self.model, Path(config.init_from), q, config.seed, config.a0_row_scale)
+            a0_row = transplant_features(self.model, Path(config.init_from), q, config.seed, config.a0_row_scale)
             source = Path(config.init_from)
             onnx_file = source / "model.onnx" if source.is_dir() else source
             self.data_summary["init_from"] = {"path": config.init_from, "sha256": file_hash(onnx_file),
                                               "features": "folded graph"}  # fmt: skip
-            if self.model.fields != query_fields_of_graph(source):  # a paper graph: its features got an a0 row
+            if a0_row:  # a paper graph: its features got an a0 row
                 self.data_summary["init_from"]["a0_row_scale"] = config.a0_row_scale
         elif config.init_from:
             self.model = initial_model(Path(config.init_from), config.model)

@@ -57,13 +57,6 @@ def folded_constants(path: Path) -> dict[str, np.ndarray]:
     return constants
 
 
-def query_fields_of_graph(path: Path) -> tuple[str, ...]:
-    """The query fields a folded graph takes (by the rows of its ``A``)."""
-    from mp_rbfn.kernel.contract import fields_of_width
-
-    return fields_of_width(folded_features(path)[0].shape[0])
-
-
 def with_a0_row(latent_a: np.ndarray, latent_b: np.ndarray, q: np.ndarray, scale: float, seed: int) -> np.ndarray:
     """A paper-variant graph's ``A`` [5, K] widened to the a0 variant's [6, K] (the a0 row third, SPEC field order).
 
@@ -81,12 +74,13 @@ def with_a0_row(latent_a: np.ndarray, latent_b: np.ndarray, q: np.ndarray, scale
 
 def transplant_features(
     model: TrajectoryModel, path: Path, q: torch.Tensor, seed: int = 0, a0_row_scale: float = 0.3
-) -> None:
+) -> bool:
     """Write the folded graph's features into ``model`` (statistics already fitted on this data's queries ``q``
     [N, F]) and recompute its feature mean; TrainingError when the widths differ. A paper-variant graph (five
-    fields) starts an a0-variant model too: its features get an a0 row (``with_a0_row``)."""
+    fields) starts an a0-variant model too: its features get an a0 row (``with_a0_row``). Returns whether they did."""
     latent_a, latent_b = folded_features(path)
-    if latent_a.shape[0] == len(model.fields) - 1 and model.fields[A0_FIELD] == "a0":
+    a0_row = latent_a.shape[0] == len(model.fields) - 1 and model.fields[A0_FIELD] == "a0"
+    if a0_row:
         rows = q[:_STAT_ROWS].double().numpy()
         latent_a = with_a0_row(latent_a, latent_b, rows, a0_row_scale, seed)
     if latent_a.shape[0] != len(model.fields):
@@ -106,6 +100,7 @@ def transplant_features(
         features.log_eps.zero_()
         scaled = (q[:_STAT_ROWS] - model.q_mean) / model.q_std
         model.phi_mean.copy_(features(scaled).mean(0))
+    return a0_row
 
 
 def keep_graph_head(model: TrajectoryModel, path: Path) -> None:
