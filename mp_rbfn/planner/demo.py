@@ -121,21 +121,21 @@ def model_interface(transport: str, address: str, model: str | None) -> ModelInt
     """The interface of the model the planner will call (the server's default model when None), from the
     service's metadata (REST ``GET /v1/models/{name}``, gRPC ModelConfig parameters)."""
     name = model or DEFAULT_MODEL_NAME
-    if transport == "grpc":
-        from mp_rbfn.service.clients.grpc_client import GrpcClient
+    if transport == "grpc":  # one ModelConfig call: the vehicle, fields and outputs are all its parameters
+        from mp_rbfn.service.clients.grpc_client import GrpcClient, vehicle_of_parameters
 
         with GrpcClient(address) as client:
             params = client.config_parameters(name)
-            fields = tuple(params.get("query_fields", ",".join(QUERY_FIELDS)).split(","))
-            outputs = tuple(params.get("outputs", OUTPUT_NAME).split(","))
-            return ModelInterface(client.vehicle(name), fields, outputs)
-    from mp_rbfn.service.clients.rest_client import RestClient
+        fields = tuple(params.get("query_fields", ",".join(QUERY_FIELDS)).split(","))
+        outputs = tuple(params.get("outputs", OUTPUT_NAME).split(","))
+        return ModelInterface(vehicle_of_parameters(params, name), fields, outputs)
+    from mp_rbfn.service.clients.rest_client import RestClient, vehicle_of_description
 
-    with RestClient(address) as rest:
+    with RestClient(address) as rest:  # one GET /v1/models/{name}
         described = rest.describe(name)
-        fields = tuple(described.get("query_fields", QUERY_FIELDS))
-        outputs = tuple(described.get("outputs", (OUTPUT_NAME,)))
-        return ModelInterface(rest.vehicle(name), fields, outputs)
+    fields = tuple(described.get("query_fields", QUERY_FIELDS))
+    outputs = tuple(described.get("outputs", (OUTPUT_NAME,)))
+    return ModelInterface(vehicle_of_description(described, name), fields, outputs)
 
 
 def for_vehicle(sc: Scenario, vehicle: VehicleProfile) -> Scenario:

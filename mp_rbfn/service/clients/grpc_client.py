@@ -311,6 +311,16 @@ class ModelFields:
 # ----------------------------------------------------------------------------------------------
 # The client
 # ----------------------------------------------------------------------------------------------
+def vehicle_of_parameters(params: dict[str, str], name: str) -> VehicleProfile:
+    """The vehicle profile in a model's configuration ``parameters`` (``GrpcClient.config_parameters``):
+    ``vehicle`` and ``vehicle.<field>``, Triton's string values."""
+    if "vehicle" not in params:
+        raise ServiceError("UNKNOWN", f"the configuration of model {name!r} names no vehicle (a server before "
+                           "vehicle profiles)")  # fmt: skip
+    numbers = {k.removeprefix("vehicle."): float(v) for k, v in params.items() if k.startswith("vehicle.")}
+    return from_dict({"name": params["vehicle"], **numbers}, f"ModelConfig {name}")
+
+
 class GrpcClient:
     """The domain API (``mprbfn.v1.MotionPrimitives``) over one channel, numpy in and out.
 
@@ -368,12 +378,7 @@ class GrpcClient:
     def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
         """The vehicle profile a model answers for, from its Open Inference Protocol model configuration
         (``parameters``: ``vehicle`` and ``vehicle.<field>``, Triton's string values)."""
-        params = self.config_parameters(name)
-        if "vehicle" not in params:
-            raise ServiceError("UNKNOWN", f"the configuration of model {name!r} names no vehicle (a server before "
-                               "vehicle profiles)")  # fmt: skip
-        numbers = {k.removeprefix("vehicle."): float(v) for k, v in params.items() if k.startswith("vehicle.")}
-        return from_dict({"name": params["vehicle"], **numbers}, f"ModelConfig {name}")
+        return vehicle_of_parameters(self.config_parameters(name), name)
 
     def __exit__(self, *exc: object) -> None:
         self.close()

@@ -189,6 +189,11 @@ def origin_dict(origin: tuple[float, float, float] | None) -> dict[str, float] |
     return None if origin is None else {"x": origin[0], "y": origin[1], "theta": origin[2]}
 
 
+def vehicle_of_description(described: Mapping[str, Any], name: str) -> VehicleProfile:
+    """The vehicle profile in a model's description (``RestClient.describe``, ``GET /v1/models/{name}``)."""
+    return from_dict(described["vehicle"], f"GET /v1/models/{name}")
+
+
 class RestClient:
     """The REST API (``/v1``) with numpy in and out.
 
@@ -346,7 +351,7 @@ class RestClient:
 
     def vehicle(self, name: str = "mp-rbfn") -> VehicleProfile:
         """The vehicle profile a model answers for (SPEC "Vehicle profiles"): its limits and its rectangle."""
-        return from_dict(self.describe(name)["vehicle"], f"GET /v1/models/{name}")
+        return vehicle_of_description(self.describe(name), name)
 
     def manifest(self, name: str, version: int | None = None) -> dict[str, Any]:
         """A version's manifest (the default version's when ``version`` is None)."""
