@@ -248,9 +248,25 @@ def test_compare_a_short_scenario_json(server: ServerProcess, short_overtake: Pa
     assert theirs["config"].endswith("configurations/ZAM_Over-1_1.yaml")
 
 
+@needs_commonroad
+@pytest.mark.skipif(not (REPO_MODELS_DIR / "mp-rbfn-a0").is_dir(), reason="no a0 model")
+def test_compare_drives_the_a0_model_carrying_the_cars_acceleration(  # type: ignore[no-untyped-def]
+    server: ServerProcess, short_overtake: Path, tmp_path: Path, capsys
+) -> None:
+    code = main(["compare", str(short_overtake), "--grpc", server.grpc_target, "--out", str(tmp_path), "--json",
+                 "--planners", "mp-rbfn-a0"])  # fmt: skip
+    assert code == 0
+    (found,) = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
+    assert found["planner"] == "mp-rbfn-a0" and found["extra"]["model"] == "mp-rbfn-a0"
+    assert found["extra"]["initial_acceleration"]  # the planner learned from the service that the model takes a0
+    assert found["goal_reached"] and found["collision_free"] and found["solution_valid"], found
+    assert found["max_jerk_m_s3"] <= 10.0  # the OCP's own bound, now that every plan starts at the car's a
+    assert Path(found["solution"]).parent == tmp_path / "ZAM_Over-1_101" / "mp-rbfn-a0"
+
+
 def test_bad_arguments_exit_2(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["compare", str(OVERTAKE), "--planners", "mp-rbfn,frenet"]) == 2
-    assert "--planners takes some of mp-rbfn, reactive, reactive-tuned" in capsys.readouterr().err
+    assert "--planners takes some of mp-rbfn, mp-rbfn-a0, reactive, reactive-tuned" in capsys.readouterr().err
     assert main(["compare", str(tmp_path / "nope.xml")]) == 2
     assert "no such scenario file" in capsys.readouterr().err
     assert main(["compare", str(OVERTAKE), "--commonroad-python", str(tmp_path / "no-python")]) == 2

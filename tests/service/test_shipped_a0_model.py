@@ -64,7 +64,7 @@ def test_the_manifest_declares_the_a0_variant_its_fields_outputs_and_classifier(
 def test_the_boundary_conditions_hold_exactly_a0_and_the_final_acceleration_included() -> None:
     rng = np.random.default_rng(0)
     queries = fixture()["queries"].copy()
-    queries[:, 2] = rng.uniform(*initial_acceleration_range(queries[:, 0], queries[:, 1], PAPER))  # any a0 of the ellipse
+    queries[:, 2] = rng.uniform(*initial_acceleration_range(queries[:, 0], queries[:, 1], PAPER))  # any admissible a0
     trajectories, accelerations = answer(queries)
     v0, delta0, a0, xf, yf, thetaf = queries.T
     zero = np.zeros_like(v0)

@@ -38,7 +38,10 @@ from mp_rbfn.planner.commonroad.problem import DriveProblem
 from mp_rbfn.planner.motion import motion_figures
 
 REACTIVE_WORKER = Path(__file__).with_name("reactive_worker.py")
-PLANNERS = ("mp-rbfn", "reactive", "reactive-tuned")
+# Ours over the service, each named by the model it asks (mp-rbfn-a0: the a0 variant, the planner carrying the car's
+# acceleration), and CommonRoad's reactive planner with its defaults and its repository's tuned configuration.
+OUR_PLANNERS = ("mp-rbfn", "mp-rbfn-a0")
+PLANNERS = (*OUR_PLANNERS, "reactive", "reactive-tuned")
 REACTIVE_TIMEOUT_S = 1800.0  # one reactive drive; the defaults take ~0.5-7 s a call on 2 loaded cores
 PER_S = 0.1  # planning time is also given per this much driving [s]
 
@@ -216,13 +219,14 @@ def compare(
     problem = cr_drive.load(path, worker)
     out: list[Evaluation] = []
     for name in planners:
-        if name == "mp-rbfn":
-            result = cr_drive.drive(path, transport, target, out_dir / name, worker, max_steps=max_steps)
+        if name in OUR_PLANNERS:
+            result = cr_drive.drive(path, transport, target, out_dir / name, worker, max_steps=max_steps, model=name)
             out.append(
                 evaluate(
                     problem, result.ks, result.check, list(result.service_s + result.scoring_s), planner=name,
                     config=f"mp-rbfn drive defaults, model {result.model} v{result.version} over {transport}",
-                    stopped=result.stopped, extra={"model": result.model, "version": result.version},
+                    stopped=result.stopped, extra={"model": result.model, "version": result.version,
+                                                   "initial_acceleration": result.initial_acceleration},
                 )
             )  # fmt: skip
             continue

@@ -8,7 +8,8 @@ from pathlib import Path
 from typing import Any
 
 COMPARE_HELP = """\
-Drive each CommonRoad scenario with MP-RBFN's sampling planner (mp-rbfn drive, over the service) and with
+Drive each CommonRoad scenario with MP-RBFN's sampling planner (mp-rbfn drive, over the service: mp-rbfn with the
+paper's model, mp-rbfn-a0 with the a0 variant's, carrying the car's acceleration from plan to plan) and with
 CommonRoad's reactive planner (commonroad-reactive-planner: quintic / quartic Frenet polynomials sampled from
 the current state), with its defaults and with the tuned configuration its repository ships for the scenario's
 map (ZAM_Over, ZAM_Tjunction), and evaluate every drive the same way: the planning problem's goal test,
@@ -22,7 +23,7 @@ worker process; nothing of it enters the project's environment. With neither --g
 started on free loopback ports with --models-dir.
 
 Prints a markdown table (with --json: one JSON object per scenario and planner, with a "planner" field:
-mp-rbfn, reactive, reactive-tuned) and writes <out>/compare.json and each drive's CommonRoad solution under
+mp-rbfn, mp-rbfn-a0, reactive, reactive-tuned) and writes <out>/compare.json and each drive's CommonRoad solution under
 <out>/<scenario id>/<planner>/ (default out: runs/compare/). Exit 0 when every drive was evaluated (whatever
 its verdict); 2 for a missing or unreadable scenario, a missing CommonRoad environment or reactive planner.
 """
@@ -74,7 +75,7 @@ def run_compare(args: argparse.Namespace) -> int:
     with CommonRoadWorker(args.commonroad_python) as worker:
         server = None
         address = args.grpc or args.rest
-        if address is None and "mp-rbfn" in planners:
+        if address is None and set(planners) & set(compare.OUR_PLANNERS):
             from mp_rbfn.service.launch import start_server
 
             server = start_server(args.models_dir)
