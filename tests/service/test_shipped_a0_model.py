@@ -23,6 +23,8 @@ FIXTURE = Path(__file__).parents[1] / "fixtures" / "offgrid-a0.npz"
 V0_BANDS_M_S = ((0, 5), (5, 11), (11, 16), (16, 21), (21, 28.0001))
 # issue 25's goals off the grid [m] (mean, every v0 band, p99) and for the classifier (accepted, rejected)
 GOALS_M = (0.12, 0.18, 0.6)
+# what docs/offgrid-a0.md and docs/training.md say of it: mean position off the grid [m], held-out split [m]
+DOCUMENTED_OFFGRID_M, DOCUMENTED_TEST_SPLIT_M = 0.0805, 0.0789
 CLASSIFIER_GOALS = (0.99, 0.95)
 
 pytestmark = pytest.mark.skipif(not (REPO_MODELS_DIR / NAME / "1" / "model.onnx").exists(), reason="no a0 model")
@@ -56,6 +58,8 @@ def test_the_manifest_declares_the_a0_variant_its_fields_outputs_and_classifier(
     assert [i.shape for i in session.get_inputs()] == [["N", 6]]
     data = manifest["training_data"]
     assert isinstance(data, dict) and data["generator"]["settings"]["variant"] == "a0"
+    assert data["size"] >= 1_000_000  # issue 25: at least 1 M feasible MPs of the a0 variant
+    assert round(manifest["metrics"]["test"]["position_m"], 4) == DOCUMENTED_TEST_SPLIT_M  # type: ignore[index]
     assert Registry(REPO_MODELS_DIR).default(NAME).why == "promoted"
     classifier = shipped(CLASSIFIER)[0]
     assert classifier["ocp_variant"] == "a0" and classifier["query_fields"] == manifest["query_fields"]
@@ -84,6 +88,7 @@ def test_accuracy_against_the_ocps_a0_solutions_off_the_grid_meets_the_goals() -
     mean_goal, band_goal, p99_goal = GOALS_M
     assert position.mean() <= mean_goal and max(bands) <= band_goal, bands
     assert np.percentile(position, 99) <= p99_goal
+    assert position.mean() == pytest.approx(DOCUMENTED_OFFGRID_M, abs=0.002)
     assert np.abs(trajectories[..., 2] - truth[..., 2]).mean() < 0.144  # velocity, the paper's goal x1.2
     assert np.abs(trajectories[..., 4] - truth[..., 4]).mean() < 0.012  # heading
     assert np.abs(accelerations - data["accelerations"]).mean() < 0.3  # a(t) [m/s^2]
