@@ -3,6 +3,7 @@ reproduce the original's for every query, whatever statistics the new data has, 
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import torch
 from mp_rbfn.training.learning.config import TrainingError
 from mp_rbfn.training.learning.data import Dataset
 from mp_rbfn.training.learning.export import export_onnx, random_domain_queries
+from mp_rbfn.training.learning.publish import manifest_input_domain
 from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainResult
 
 from .conftest import SMALL_MODEL
@@ -81,12 +83,20 @@ def test_keep_head_adds_accelerations_to_a_published_model_and_keeps_its_traject
 ) -> None:
     from tests.service.conftest import small_model_onnx
 
-    graph = tmp_path / "model.onnx"  # a published graph of 16 units without the accelerations output
+    version = tmp_path / "m" / "3"  # a published version of 16 units without the accelerations output
+    version.mkdir(parents=True)
+    graph = version / "model.onnx"
     graph.write_bytes(small_model_onnx(seed=7, weight_std=0.3, accelerations=False))
+    domain = {"rule": "data-support-v1", "steering_support": {"v0_bin_m_s": 0.5}, "v0_m_s": [0.0, 28.0]}
+    (version / "manifest.json").write_text(json.dumps({"input_domain": domain}))
     model = replace(SMALL_MODEL, latent=16)
     config = TrainConfig(model=model, epochs=0, init_from=str(graph), keep_head=True, test_fraction=0.3)
     result = Trainer(tiny_dataset, config, tmp_path / "run").run()
     assert result.data_summary["init_from"]["kept_head_max_gap"] < 1e-4
+    # its trajectories are the version's, so is their domain (not the support of this small a(t) dataset)
+    assert result.data_summary["init_from"]["input_domain"] == domain
+    run = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert manifest_input_domain(run) == domain
     import onnxruntime as ort
 
     q = random_domain_queries(400, seed=5).astype(np.float32)

@@ -41,6 +41,7 @@ from mp_rbfn.training.learning.transfer import (
     graph_gap,
     is_published_graph,
     keep_graph_head,
+    published_input_domain,
     transplant_features,
 )
 
@@ -346,6 +347,9 @@ class Trainer:
             gap = graph_gap(self.model.cpu(), source, self.val.queries[:_KEEP_HEAD_CHECK])
             self.model.to(self.device)
             self.data_summary["init_from"]["kept_head_max_gap"] = gap
+            # The trajectories are the source's, so where they are trusted is too: its domain, not this data's
+            # support (a small a(t) dataset's per-speed steering range would call most of its domain outside).
+            self.data_summary["init_from"]["input_domain"] = published_input_domain(source)
             if not gap <= KEEP_HEAD_TOLERANCE:
                 raise TrainingError(f"--keep-head: the trajectories differ from {source}'s by {gap:.2e} > "
                                     f"{KEEP_HEAD_TOLERANCE:.0e} (a graph of another layout?)")  # fmt: skip

@@ -14,7 +14,9 @@ head instead of hours of Adam epochs (docs/training.md, "A model for your own ve
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,6 +34,16 @@ A0_STD_FLOOR_M_S2 = 0.1
 def is_published_graph(path: Path) -> bool:
     """A published version directory (model.onnx + manifest.json) or an .onnx file, rather than a model.pt."""
     return path.suffix == ".onnx" or (path.is_dir() and (path / "model.onnx").is_file())
+
+
+def published_input_domain(path: Path) -> dict[str, Any] | None:
+    """The ``input_domain`` of the published version at ``path`` (a version directory, or the .onnx file in one);
+    None where there is no manifest beside the graph."""
+    manifest = (path if path.is_dir() else path.parent) / "manifest.json"
+    if not manifest.is_file():
+        return None
+    domain = json.loads(manifest.read_text()).get("input_domain")
+    return domain if isinstance(domain, dict) else None
 
 
 def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
