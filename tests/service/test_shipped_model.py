@@ -1,6 +1,8 @@
-"""The shipped models as the server loads them: ``models/mp-rbfn/3`` (v2's features, its head solved again on 1 M
-continuous-domain MPs; the promoted default in ``models/mp-rbfn/default.json``), ``models/mp-rbfn/2`` (continuous-domain
-data, the previous default) and ``models/mp-rbfn/1`` (paper grid), both kept for rollback:
+"""The shipped models as the server loads them: ``models/mp-rbfn/4`` (v3's trajectories exactly, its head kept, with
+the accelerations output solved on continuous-domain MPs with a(t); the promoted default in
+``models/mp-rbfn/default.json``), ``models/mp-rbfn/3`` (v2's features, its head solved again on 1 M continuous-domain
+MPs; the previous default), ``models/mp-rbfn/2`` (continuous-domain data) and ``models/mp-rbfn/1`` (paper grid), kept
+for rollback:
 checksum, manifest content (SPEC "Model artifacts"), exact boundary conditions through onnxruntime, accuracy against
 real OCP solutions (``tests/fixtures/offgrid.npz``) and the mirror symmetry y -> -y the OCP has."""
 
@@ -31,7 +33,7 @@ from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from tests.service.test_kinematics import FIXTURE
 
 MIRROR = np.array([1, -1, 1, -1, -1], np.float32)  # queries (v0, delta0, xf, yf, thetaf); trajectories x, y, v, d, th
-DEFAULT = 3
+DEFAULT = 4
 
 
 @dataclass(frozen=True)
@@ -46,12 +48,14 @@ class Shipped:
     offgrid_position_m: float
     offgrid_above_21_m: float
     graph: str
+    kept_head_of: int | None = None  # --keep-head: the version whose trajectories (and domain) it has exactly
 
 
 SHIPPED = {
     1: Shipped(0.091, 0.110, 0.007, "paper", 0.205, 0.425, "traced"),
     2: Shipped(0.104, 0.123, 0.006, "continuous", 0.100, 0.126, "folded"),
     3: Shipped(0.096, 0.114, 0.005, "continuous", 0.092, 0.109, "folded"),
+    4: Shipped(0.094, 0.111, 0.005, "continuous", 0.092, 0.109, "traced", kept_head_of=3),
 }
 VERSIONS = pytest.mark.parametrize("version", sorted(SHIPPED))
 
@@ -77,7 +81,7 @@ def ocp_solutions() -> tuple[np.ndarray, np.ndarray]:
 def test_the_default_is_version_3_promoted_with_version_2_to_roll_back_to() -> None:
     default = Registry(REPO_MODELS_DIR).default("mp-rbfn")
     # not forced: its held-out split is better than v2's on every metric `promote` compares (docs/training.md)
-    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", False, 2)
+    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", False, 3)
     assert shipped()[0]["version"] == DEFAULT
     assert Registry(REPO_MODELS_DIR).default("mp-rbfn-feasibility").why == "promoted"
 
@@ -106,6 +110,10 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     assert settings_.get("preset", "paper") == claims.preset and settings_["solver"] == "fatrop"
     if claims.preset == "paper":
         assert settings_["grid"] == SamplingGrid().as_dict()
+    elif claims.kept_head_of is not None:  # its trajectories are the other version's, so is their domain
+        source = shipped(claims.kept_head_of)[0]
+        assert domain == source["input_domain"] and data["init_from"]["path"].endswith(f"/{claims.kept_head_of}")
+        assert data["init_from"]["kept_head_max_gap"] <= 1e-3 and data["extent"]["v0"][1] > 27.5
     else:  # the data's extent per dimension is recorded, and in_domain follows the data's support
         extent = data["extent"]
         assert extent["v0"][1] > 27.5 and extent["delta0"][1] > 0.99 and domain["rule"].startswith("data-support")
@@ -122,7 +130,8 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     # the recorded ONNX/PyTorch parity is inside the export's limit (PARITY_TOLERANCE = 1e-4, or 1.5x PyTorch's own
     # float32 difference where that is larger: v3's ridge 1e-6 head, 1.5e-4; the weights are not shipped, so it
     # cannot be re-measured here: tests/training/test_export.py checks the check itself)
-    assert 0 < metrics["onnx_parity_max_abs"] <= (1e-4 if version < 3 else 2e-4)
+    # (v4, the kept ridge-1e-6 head exported as a traced graph: 2.5e-4, inside its 1.5x rule too)
+    assert 0 < metrics["onnx_parity_max_abs"] <= (1e-4 if version < 3 else 2e-4 if version == 3 else 3e-4)
     libraries = manifest["library_versions"]
     assert isinstance(libraries, dict) and set(libraries) >= {"casadi", "numpy", "onnx", "onnxruntime", "torch"}
     io = manifest["io"]
@@ -134,9 +143,25 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
 @VERSIONS
 def test_the_onnx_graph_has_the_spec_io(version: int) -> None:
     session = shipped(version)[1]
-    (inp,), (out,) = session.get_inputs(), session.get_outputs()
+    (inp,), (out, *more) = session.get_inputs(), session.get_outputs()
     assert (inp.name, inp.type, inp.shape[1]) == ("queries", "tensor(float)", 5)
     assert (out.name, out.type, out.shape[1:]) == ("trajectories", "tensor(float)", [31, 5])
+    # the accelerations output (issue 25, item 4) from v4 on; the manifest lists the graph's outputs
+    assert [(o.name, o.shape[1:]) for o in more] == ([("accelerations", [31])] if version >= 4 else [])
+    assert shipped(version)[0].get("outputs", ["trajectories"]) == [o.name for o in (out, *more)]
+
+
+def test_version_4_is_version_3_with_the_ocps_accelerations() -> None:
+    """v4 kept v3's head (``mp-rbfn train --keep-head``): the same trajectories within the export's float32 rounding;
+    its a(t) against the OCP's on the off-grid solutions (docs/offgrid.md: 0.228 m/s^2 mean), a(T) = 0 exactly."""
+    queries, _ = ocp_solutions()
+    session = shipped(4)[1]
+    trajectories, accelerations = session.run(["trajectories", "accelerations"], {"queries": queries})
+    assert np.abs(trajectories - predict(queries, 3)).max() < 1e-3
+    with np.load(FIXTURE) as data:
+        truth = data["accelerations"]
+    assert np.abs(accelerations - truth).mean() == pytest.approx(0.228, abs=0.005)
+    np.testing.assert_array_equal(accelerations[:, -1], 0.0)
 
 
 @st.composite
