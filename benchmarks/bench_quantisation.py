@@ -93,6 +93,20 @@ class GraphBuilder:
         return bytes(model.SerializeToString())
 
 
+def folded_model_path() -> Path:
+    """The served default's graph, or where it is traced (mp-rbfn/4: its folded graph missed the export's parity
+    rule, 3.8e-4 against 3.4e-4) the newest version of the model published folded, whose variants these are."""
+    served = common.model_dir() / "model.onnx"
+    if folded_arrays(served.read_bytes()) is not None:
+        return served
+    for version in sorted((int(d.name) for d in (common.MODELS_DIR / common.MODEL_NAME).iterdir() if d.name.isdigit()),
+                          reverse=True):  # fmt: skip
+        path = common.MODELS_DIR / common.MODEL_NAME / str(version) / "model.onnx"
+        if path.is_file() and folded_arrays(path.read_bytes()) is not None:
+            return path
+    return served
+
+
 def folded_arrays(onnx_bytes: bytes) -> dict[str, np.ndarray] | None:
     """The folded graph's constants in float64 (None for a traced graph)."""
     import onnx
@@ -241,7 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     queries = np.load(FIXTURE)["queries"].astype(np.float32)
     sizes = (50, 500) if args.quick else (50, 13000)
-    served = common.onnx_bytes()
+    model_path = folded_model_path()
+    served = model_path.read_bytes()
     with tempfile.TemporaryDirectory() as tmp:
         fp32_path = Path(tmp) / "fp32.onnx"
         fp32_path.write_bytes(served)
@@ -290,7 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             verdicts.append(name)
     lines = common.header(argv, args.quick, ["onnxruntime"])
     lines += [
-        f"Model `{common.model_dir().relative_to(common.REPO)}/model.onnx`; {len(queries):,} off-grid queries for the "
+        f"Model `{model_path.relative_to(common.REPO)}`; {len(queries):,} off-grid queries for the "
         f"errors; ms per call (medians of calls timed round-robin over the variants, {common.SERVER_THREADS} threads); "
         f"*slices*: {sizes[-1]:,} queries in calls of {CACHE_SLICE_ROWS} rows, as the server runs them.",
         "",
