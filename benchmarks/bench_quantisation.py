@@ -96,11 +96,12 @@ class GraphBuilder:
 def folded_model_path() -> Path:
     """The served default's graph, or where it is traced (mp-rbfn/4: its folded graph missed the export's parity
     rule, 3.8e-4 against 3.4e-4) the newest version of the model published folded, whose variants these are."""
+    from mp_rbfn.service.registry import Registry
+
     served = common.model_dir() / "model.onnx"
     if folded_arrays(served.read_bytes()) is not None:
         return served
-    for version in sorted((int(d.name) for d in (common.MODELS_DIR / common.MODEL_NAME).iterdir() if d.name.isdigit()),
-                          reverse=True):  # fmt: skip
+    for version in reversed(Registry(common.MODELS_DIR).versions(common.MODEL_NAME)):  # newest first
         path = common.MODELS_DIR / common.MODEL_NAME / str(version) / "model.onnx"
         if path.is_file() and folded_arrays(path.read_bytes()) is not None:
             return path

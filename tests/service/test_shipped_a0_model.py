@@ -17,10 +17,10 @@ import pytest
 from mp_rbfn.kernel.contract import REPO_MODELS_DIR, STATE_ORDER, initial_acceleration_range, query_fields
 from mp_rbfn.kernel.vehicle import PAPER, of_manifest
 from mp_rbfn.service.registry import Registry
+from mp_rbfn.training.paper.offgrid import V0_BANDS_M_S  # the bands docs/offgrid-a0.md reports
 
 NAME, CLASSIFIER = "mp-rbfn-a0", "mp-rbfn-a0-feasibility"
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "offgrid-a0.npz"
-V0_BANDS_M_S = ((0, 5), (5, 11), (11, 16), (16, 21), (21, 28.0001))
 # issue 25's goals off the grid [m] (mean, every v0 band, p99) and for the classifier (accepted, rejected)
 GOALS_M = (0.12, 0.18, 0.6)
 # what docs/offgrid-a0.md and docs/training.md say of it: mean position off the grid [m], held-out split [m]

@@ -14,7 +14,7 @@ import torch
 from mp_rbfn.training.learning.config import TrainingError
 from mp_rbfn.training.learning.data import Dataset
 from mp_rbfn.training.learning.export import export_onnx, random_domain_queries
-from mp_rbfn.training.learning.publish import manifest_input_domain
+from mp_rbfn.training.learning.publish import manifest_input_domain, run_vehicle
 from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainResult
 
 from .conftest import SMALL_MODEL
@@ -96,7 +96,7 @@ def test_keep_head_adds_accelerations_to_a_published_model_and_keeps_its_traject
     # its trajectories are the version's, so is their domain (not the support of this small a(t) dataset)
     assert result.data_summary["init_from"]["input_domain"] == domain
     run = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert manifest_input_domain(run) == domain
+    assert manifest_input_domain(run, run_vehicle(run)) == domain
     import onnxruntime as ort
 
     q = random_domain_queries(400, seed=5).astype(np.float32)

@@ -54,11 +54,11 @@ def input_domain(data: dict[str, Any], vehicle: VehicleProfile) -> dict[str, Any
     }
 
 
-def manifest_input_domain(run: dict[str, Any]) -> dict[str, Any]:
+def manifest_input_domain(run: dict[str, Any], vehicle: VehicleProfile) -> dict[str, Any]:
     """The domain a run's manifest declares: the source version's for a run that kept its trajectory head
     (``--keep-head``: the same trajectories, so the same domain), else the run's own data support."""
     kept = run["data"].get("init_from", {}).get("input_domain")
-    return kept if isinstance(kept, dict) else input_domain(run["data"], run_vehicle(run))
+    return kept if isinstance(kept, dict) else input_domain(run["data"], vehicle)
 
 
 def library_versions() -> dict[str, str]:
@@ -173,7 +173,7 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
             "j_long_normalisation_m_s3": JERK_NORMALISATION_M_S3,
             "j_lat_normalisation_m_s3": JERK_NORMALISATION_M_S3,
         },
-        "input_domain": manifest_input_domain(run),
+        "input_domain": manifest_input_domain(run, vehicle),
         "training_data": run["data"],
         "metrics": {
             "test": metrics,
