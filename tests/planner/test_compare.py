@@ -25,6 +25,7 @@ from mp_rbfn.kernel.contract import REPO_MODELS_DIR
 from mp_rbfn.planner.commonroad import bridge, compare
 from mp_rbfn.planner.commonroad.bridge import CommonRoadWorker
 from mp_rbfn.planner.commonroad.drive import load
+from mp_rbfn.planner.commonroad.plots import margin_summary, plot_comparison
 from mp_rbfn.service.launch import ServerProcess, start_server
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "fixtures" / "scenarios"
@@ -214,9 +215,13 @@ def server() -> Iterator[ServerProcess]:
 @needs_model
 def test_compare_a_short_scenario_json(server: ServerProcess, short_overtake: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     code = main(["compare", str(short_overtake), "--grpc", server.grpc_target, "--out", str(tmp_path), "--json",
-                 "--planners", "mp-rbfn,reactive-tuned"])  # fmt: skip
-    lines = capsys.readouterr().out.strip().splitlines()
+                 "--planners", "mp-rbfn,reactive-tuned", "--plot", str(tmp_path / "margins.png")])  # fmt: skip
+    printed = capsys.readouterr()
+    lines = printed.out.strip().splitlines()
     assert code == 0
+    # --plot: the figure, and the margins compared (on stderr beside --json's objects)
+    assert (tmp_path / "margins.png").stat().st_size > 10_000
+    assert "reactive-tuned against mp-rbfn: margin at least as large in" in printed.err
     found = [json.loads(line) for line in lines]
     assert [f["planner"] for f in found] == ["mp-rbfn", "reactive-tuned"]
     assert json.loads((tmp_path / "compare.json").read_text()) == found
@@ -280,3 +285,21 @@ def test_help_explains(capsys) -> None:  # type: ignore[no-untyped-def]
     out = capsys.readouterr().out
     for words in ("reactive planner", "--json", "reactive-tuned", "valid_solution", "setup-commonroad.sh"):
         assert words in out
+
+
+def test_margin_summary_counts_scenarios_with_traffic() -> None:
+    margins = {("a", "p"): 1.0, ("a", "q"): 1.25, ("b", "p"): 2.0, ("b", "q"): 1.5, ("c", "p"): None, ("c", "q"): None}
+    rows = [{"scenario": s, "planner": p, "min_distance_m": m} for (s, p), m in margins.items()]
+    (line,) = margin_summary(rows)
+    assert line == ("q against p: margin at least as large in 1 of 2 scenarios with other vehicles; "
+                    "difference mean -0.125 m, smallest -0.500 m")  # fmt: skip
+    assert margin_summary(rows[:1]) == []  # one planner: nothing to compare
+
+
+def test_plot_comparison_draws_a_figure(tmp_path: Path) -> None:
+    keys = ("min_distance_m", "max_jerk_m_s3", "rms_jerk_m_s3")
+    rows = [{"scenario": s, "planner": p, **dict(zip(keys, (m, 12.0 * m, 3.0 * m), strict=True))}
+            for s, p, m in (("a", "p", 1.0), ("a", "q", 1.5), ("b", "p", 0.5))]  # fmt: skip
+    rows.append({"scenario": "b", "planner": "q", "min_distance_m": None, "max_jerk_m_s3": 2.0, "rms_jerk_m_s3": 1.0})
+    out = plot_comparison(rows, tmp_path / "sub" / "margins.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -24,8 +25,11 @@ started on free loopback ports with --models-dir.
 
 Prints a markdown table (with --json: one JSON object per scenario and planner, with a "planner" field:
 mp-rbfn, mp-rbfn-a0, reactive, reactive-tuned) and writes <out>/compare.json and each drive's CommonRoad solution under
-<out>/<scenario id>/<planner>/ (default out: runs/compare/). Exit 0 when every drive was evaluated (whatever
-its verdict); 2 for a missing or unreadable scenario, a missing CommonRoad environment or reactive planner.
+<out>/<scenario id>/<planner>/ (default out: runs/compare/). With --plot PNG also draws each drive's margin and
+max / RMS jerk side by side and prints, per planner after the first, in how many scenarios its margin is at least
+the first's (scripts/drive-variants.sh: eleven scenarios, docs/commonroad.md "The margin"). Exit 0 when every
+drive was evaluated (whatever its verdict); 2 for a missing or unreadable scenario, a missing CommonRoad
+environment or reactive planner.
 """
 
 
@@ -48,6 +52,9 @@ def register(sub: Any) -> None:
                    help="registry of the server started when no address is given (default: models/)")  # fmt: skip
     p.add_argument("--max-steps", type=int, default=None,
                    help="stop every drive after this many steps (default: the goal's time window)")  # fmt: skip
+    p.add_argument("--plot", type=Path, metavar="PNG", default=None,
+                   help="also draw each drive's margin and max / RMS jerk per scenario and planner, and print how "
+                   "each planner's margins compare with the first's")  # fmt: skip
     p.add_argument("--commonroad-python", metavar="PYTHON", default=None,
                    help="the CommonRoad environment's interpreter (default: $MPRBFN_COMMONROAD_PYTHON, "
                    "else .venv/commonroad/bin/python)")  # fmt: skip
@@ -102,4 +109,12 @@ def run_compare(args: argparse.Namespace) -> int:
         for e in evaluations:
             print(compare.table_row(e))
         print(f"wrote {args.out / 'compare.json'}")
+    if args.plot is not None:
+        from mp_rbfn.planner.commonroad.plots import margin_summary, plot_comparison
+
+        rows = [e.as_json() for e in evaluations]
+        plot_comparison(rows, args.plot)
+        for line in margin_summary(rows):
+            print(line, file=sys.stderr if args.json else sys.stdout)
+        print(f"wrote {args.plot}", file=sys.stderr if args.json else sys.stdout)
     return 0

@@ -217,3 +217,58 @@ def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int =
     anim.save(str(path), writer=PillowWriter(fps=max(1, round(1.0 / (dt * stride)))))
     plt.close(fig)
     return path
+
+
+J_LONG_MAX_M_S3 = 10.0  # the OCP's bound on |jerk| [m/s^3], drawn on the comparison's jerk panel
+
+
+def margin_summary(rows: list[dict[str, Any]]) -> list[str]:
+    """Per planner after the first of ``rows`` (``compare.json``'s objects): in how many scenarios with other
+    vehicles its margin (``min_distance_m``) is at least the first planner's, and the mean and smallest difference."""
+    planners = list(dict.fromkeys(r["planner"] for r in rows))
+    margin = {(r["scenario"], r["planner"]): r["min_distance_m"] for r in rows}
+    lines = []
+    for p in planners[1:]:
+        diff = np.array([m - margin[s, planners[0]] for (s, q), m in margin.items()
+                         if q == p and m is not None and margin.get((s, planners[0])) is not None])  # fmt: skip
+        if diff.size:
+            lines.append(f"{p} against {planners[0]}: margin at least as large in {int(np.sum(diff >= 0))} of "
+                         f"{diff.size} scenarios with other vehicles; difference mean {diff.mean():+.3f} m, "
+                         f"smallest {diff.min():+.3f} m")  # fmt: skip
+    return lines
+
+
+def plot_comparison(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Bars per scenario and planner of ``rows`` (``compare.json``'s objects): the margin to the other vehicles [m],
+    the driven max and RMS longitudinal jerk [m/s^3] (the OCP's bound dashed)."""
+    plt = _pyplot()
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    planners = list(dict.fromkeys(r["planner"] for r in rows))
+    by = {(r["scenario"], r["planner"]): r for r in rows}
+
+    def figure(key: str) -> np.ndarray:  # [scenarios, planners]; NaN: not driven, or no other vehicle (no margin)
+        values = [[by[s, p][key] if (s, p) in by and by[s, p][key] is not None else np.nan for p in planners]
+                  for s in scenarios]  # fmt: skip
+        return np.array(values, dtype=np.float64)
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 0.45 * len(scenarios) + 1.8), sharey=True)
+    y = np.arange(len(scenarios))
+    h = 0.8 / len(planners)
+    panels = (("min_distance_m", "margin [m]"), ("max_jerk_m_s3", "max |jerk| [m/s^3]"),
+              ("rms_jerk_m_s3", "RMS jerk [m/s^3]"))  # fmt: skip
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        values = figure(key)
+        for i, p in enumerate(planners):
+            ax.barh(y + (i - (len(planners) - 1) / 2) * h, values[:, i], height=h, label=p)
+        ax.set_title(title)
+        ax.grid(axis="x", alpha=0.3)
+    axes[1].axvline(J_LONG_MAX_M_S3, color="k", lw=0.8, ls="--", label="OCP bound")
+    axes[0].set_yticks(y, [s.replace("ZAM_", "").replace("_T-1", "") for s in scenarios])
+    axes[0].invert_yaxis()
+    axes[1].legend(loc="lower right", fontsize=8)
+    fig.suptitle("mp-rbfn compare: each drive's margin to the other vehicles and its driven jerk")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
