@@ -94,18 +94,25 @@ class GraphBuilder:
 
 
 def folded_model_path() -> Path:
-    """The served default's graph, or where it is traced (mp-rbfn/4: its folded graph missed the export's parity
-    rule, 3.8e-4 against 3.4e-4) the newest version of the model published folded, whose variants these are."""
+    """The served default's graph where it is a folded graph of the trajectories alone, else the newest version of
+    the model published so, whose variants these are (v3): the variants are of the 155-column head, and the default
+    (v5) also has a(t)'s 31 columns (v4 was traced: its folded graph missed the export's parity rule)."""
     from mp_rbfn.service.registry import Registry
 
     served = common.model_dir() / "model.onnx"
-    if folded_arrays(served.read_bytes()) is not None:
+    if trajectories_only_folded(served):
         return served
     for version in reversed(Registry(common.MODELS_DIR).versions(common.MODEL_NAME)):  # newest first
         path = common.MODELS_DIR / common.MODEL_NAME / str(version) / "model.onnx"
-        if path.is_file() and folded_arrays(path.read_bytes()) is not None:
+        if path.is_file() and trajectories_only_folded(path):
             return path
     return served
+
+
+def trajectories_only_folded(path: Path) -> bool:
+    """Is the graph at ``path`` folded, with the trajectories' 155 head columns and no more?"""
+    arrays = folded_arrays(path.read_bytes())
+    return arrays is not None and arrays["W"].shape[1] == N_NODES * len(STATE_ORDER)
 
 
 def folded_arrays(onnx_bytes: bytes) -> dict[str, np.ndarray] | None:

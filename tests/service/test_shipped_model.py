@@ -1,8 +1,9 @@
-"""The shipped models as the server loads them: ``models/mp-rbfn/4`` (v3's trajectories exactly, its head kept, with
-the accelerations output solved on continuous-domain MPs with a(t); the promoted default in
-``models/mp-rbfn/default.json``), ``models/mp-rbfn/3`` (v2's features, its head solved again on 1 M continuous-domain
-MPs; the previous default), ``models/mp-rbfn/2`` (continuous-domain data) and ``models/mp-rbfn/1`` (paper grid), kept
-for rollback:
+"""The shipped models as the server loads them: ``models/mp-rbfn/5`` (the promoted default in
+``models/mp-rbfn/default.json``: v4's model exported as the folded graph, v3's trajectories bit for bit with v4's a(t)
+beside them), ``models/mp-rbfn/4`` (v3's trajectories, its head kept, with the accelerations output solved on
+continuous-domain MPs with a(t); traced; the previous default), ``models/mp-rbfn/3`` (v2's features, its head solved
+again on 1 M continuous-domain MPs), ``models/mp-rbfn/2`` (continuous-domain data) and ``models/mp-rbfn/1`` (paper
+grid), kept for rollback:
 checksum, manifest content (SPEC "Model artifacts"), exact boundary conditions through onnxruntime, accuracy against
 real OCP solutions (``tests/fixtures/offgrid.npz``) and the mirror symmetry y -> -y the OCP has."""
 
@@ -33,7 +34,7 @@ from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from tests.service.test_kinematics import FIXTURE
 
 MIRROR = np.array([1, -1, 1, -1, -1], np.float32)  # queries (v0, delta0, xf, yf, thetaf); trajectories x, y, v, d, th
-DEFAULT = 4
+DEFAULT = 5
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ SHIPPED = {
     2: Shipped(0.104, 0.123, 0.006, "continuous", 0.100, 0.126, "folded"),
     3: Shipped(0.096, 0.114, 0.005, "continuous", 0.092, 0.109, "folded"),
     4: Shipped(0.094, 0.111, 0.005, "continuous", 0.092, 0.109, "traced", kept_head_of=3),
+    5: Shipped(0.094, 0.111, 0.005, "continuous", 0.092, 0.109, "folded", kept_head_of=3),
 }
 VERSIONS = pytest.mark.parametrize("version", sorted(SHIPPED))
 
@@ -78,10 +80,10 @@ def ocp_solutions() -> tuple[np.ndarray, np.ndarray]:
         return data["queries"].astype(np.float32), data["trajectories"]
 
 
-def test_the_default_is_version_3_promoted_with_version_2_to_roll_back_to() -> None:
+def test_the_default_is_version_5_promoted_with_version_4_to_roll_back_to() -> None:
     default = Registry(REPO_MODELS_DIR).default("mp-rbfn")
-    # not forced: its held-out split is better than v2's on every metric `promote` compares (docs/training.md)
-    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", False, 3)
+    # not forced: its held-out split is v4's, no worse on any metric `promote` compares (docs/training.md)
+    assert (default.version, default.why, default.forced, default.previous) == (DEFAULT, "promoted", False, 4)
     assert shipped()[0]["version"] == DEFAULT
     assert Registry(REPO_MODELS_DIR).default("mp-rbfn-feasibility").why == "promoted"
 
@@ -130,8 +132,10 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     # the recorded ONNX/PyTorch parity is inside the export's limit (PARITY_TOLERANCE = 1e-4, or 1.5x PyTorch's own
     # float32 difference where that is larger: v3's ridge 1e-6 head, 1.5e-4; the weights are not shipped, so it
     # cannot be re-measured here: tests/training/test_export.py checks the check itself)
-    # (v4, the kept ridge-1e-6 head exported as a traced graph: 2.5e-4, inside its 1.5x rule too)
-    assert 0 < metrics["onnx_parity_max_abs"] <= (1e-4 if version < 3 else 2e-4 if version == 3 else 3e-4)
+    # (v4, the kept ridge-1e-6 head exported as a traced graph: 2.5e-4, inside its 1.5x rule too; v5, the same model
+    # folded beside v3's graph: its a(t) 4.1e-4 m/s^2 from the model, inside the 1e-3 m/s^2 of a(t)'s rule)
+    limit = {1: 1e-4, 2: 1e-4, 3: 2e-4, 4: 3e-4}.get(version, 5e-4)
+    assert 0 < metrics["onnx_parity_max_abs"] <= limit
     libraries = manifest["library_versions"]
     assert isinstance(libraries, dict) and set(libraries) >= {"casadi", "numpy", "onnx", "onnxruntime", "torch"}
     io = manifest["io"]
@@ -162,6 +166,17 @@ def test_version_4_is_version_3_with_the_ocps_accelerations() -> None:
         truth = data["accelerations"]
     assert np.abs(accelerations - truth).mean() == pytest.approx(0.228, abs=0.005)
     np.testing.assert_array_equal(accelerations[:, -1], 0.0)
+
+
+def test_version_5_is_version_3s_graph_with_version_4s_accelerations() -> None:
+    """v5 is v4's run published again (``export.kept_head_graph``): the trajectories of v3's folded graph bit for bit,
+    v4's a(t) within the a(t) parity rule, one folded graph (docs/training.md, "Model v5")."""
+    queries, _ = ocp_solutions()
+    trajectories, accelerations = shipped(5)[1].run(["trajectories", "accelerations"], {"queries": queries})
+    np.testing.assert_array_equal(trajectories, predict(queries, 3))
+    theirs = shipped(4)[1].run(["accelerations"], {"queries": queries})[0]
+    assert np.abs(accelerations - theirs).max() < 1e-3 and np.ptp(accelerations) > 1.0
+    assert shipped(5)[0]["training_data"] == shipped(4)[0]["training_data"]  # the same run
 
 
 @st.composite

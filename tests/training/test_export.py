@@ -182,3 +182,20 @@ def test_parity_is_held_to_the_float32_floor_where_that_is_above_the_tolerance(
     monkeypatch.setattr(export, "PARITY_FLOAT32_MARGIN", 1e-3)
     with pytest.raises(ExportError, match="own float32 difference"):
         check_parity(trained_run.model, onnx_bytes, n=2000)
+
+
+def test_the_accelerations_are_held_to_their_own_rule() -> None:
+    """a(t) [m/s^2] is not a state: max(1e-3 m/s^2, 1.5x PyTorch's float32 difference), whatever the states do."""
+    from mp_rbfn.training.learning.export import ACCELERATION_PARITY_TOLERANCE_M_S2, acceleration_parity
+
+    rng = np.random.default_rng(0)
+    want = rng.normal(size=(20, 31, 6))
+    near, off = want.copy(), want.copy()
+    near[..., 5] += 0.5 * ACCELERATION_PARITY_TOLERANCE_M_S2
+    near[..., :5] += 1.0  # the states are check_parity's, not this rule's
+    off[..., 5] += 2.0 * ACCELERATION_PARITY_TOLERANCE_M_S2
+    assert acceleration_parity(near, want, want) == pytest.approx(0.5 * ACCELERATION_PARITY_TOLERANCE_M_S2)
+    with pytest.raises(ExportError, match="a\\(t\\) differs from the model's"):
+        acceleration_parity(off, want, want)
+    # where PyTorch's own float32 a(t) is further off, the bar is 1.5x that
+    assert acceleration_parity(off, want, want + 1.5 * ACCELERATION_PARITY_TOLERANCE_M_S2) > 0

@@ -13,8 +13,8 @@ import torch
 
 from mp_rbfn.training.learning.config import TrainingError
 from mp_rbfn.training.learning.data import Dataset
-from mp_rbfn.training.learning.export import export_onnx, random_domain_queries
-from mp_rbfn.training.learning.publish import manifest_input_domain, run_vehicle
+from mp_rbfn.training.learning.export import ACCELERATION_PARITY_TOLERANCE_M_S2, export_onnx, random_domain_queries
+from mp_rbfn.training.learning.publish import manifest_input_domain, publish_run, run_vehicle
 from mp_rbfn.training.learning.train import TrainConfig, Trainer, TrainResult
 
 from .conftest import SMALL_MODEL
@@ -109,3 +109,17 @@ def test_keep_head_adds_accelerations_to_a_published_model_and_keeps_its_traject
     assert learned < 3 * free["acceleration_m_s2"] + 0.1  # the a(t) column is solved as in a free head
     with pytest.raises(TrainingError, match="--keep-head needs"):
         TrainConfig(model=model, epochs=2, init_from=str(graph), keep_head=True).validate()
+    # published, it is the version's folded graph with this model's a(t) beside it (export.kept_head_graph): the
+    # trajectories bit for bit, a(t) within its parity rule
+    published = publish_run(tmp_path / "run", tmp_path / "registry", "m")
+    assert published.manifest["io"]["graph"] == "folded" and published.manifest["outputs"] == [
+        "trajectories",
+        "accelerations",
+    ]
+    session = ort.InferenceSession(published.onnx_bytes)
+    mine, mine_a = session.run(["trajectories", "accelerations"], {"queries": q})
+    np.testing.assert_array_equal(mine, theirs)
+    np.testing.assert_allclose(mine_a, outputs[..., 5], atol=ACCELERATION_PARITY_TOLERANCE_M_S2)
+    graph.write_bytes(small_model_onnx(seed=8, weight_std=0.3, accelerations=False))  # not the graph it kept
+    with pytest.raises(TrainingError, match=r"kept the head of .* not there as it was"):
+        publish_run(tmp_path / "run", tmp_path / "registry", "m")

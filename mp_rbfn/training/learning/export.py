@@ -27,6 +27,7 @@ import io
 import logging
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -57,6 +58,9 @@ PARITY_TOLERANCE = 1e-4  # max abs difference in every state, SI units
 # A head with small ridge amplifies float32 rounding: PyTorch's own float32 evaluation then strays past 1e-4 too.
 # The export is held to that float32 floor with this margin rather than refusing a model float32 cannot do better.
 PARITY_FLOAT32_MARGIN = 1.5
+# a(t) [m/s^2] is an output beside the states, not one of them: the model learns it to ~0.2 m/s^2 off the grid, so
+# its parity is held to 1e-3 m/s^2 (0.5 % of that; a wrong export, a column or offset astray, is off by >= 0.1).
+ACCELERATION_PARITY_TOLERANCE_M_S2 = 1e-3
 
 
 class ExportError(MpRbfnError):
@@ -188,16 +192,39 @@ def output_nodes(flat: str, n_columns: int) -> list[Any]:
 
 def folded_graph(model: TrajectoryModel) -> Any:
     """MP-RBFN as the five-kernel graph of the module docstring (an ``onnx.ModelProto``)."""
+    return folded_graph_of(folded_weights(model), model.config.kernel, model.n_columns)
+
+
+def folded_graph_of(constants: dict[str, np.ndarray], kernel: str, n_columns: int) -> Any:
+    """The five-kernel graph of folded ``constants`` (A, a, W, G, c), of ``kernel``, with C = ``n_columns``."""
     from onnx import helper
 
     nodes = [helper.make_node("Gemm", [INPUT_NAME, "A", "a"], ["d"]), helper.make_node("Mul", ["d", "d"], ["r2"])]
-    nodes += kernel_tail_nodes(_KERNEL_TAIL[model.config.kernel], "r2")
+    nodes += kernel_tail_nodes(_KERNEL_TAIL[kernel], "r2")
     nodes += [
         helper.make_node("Gemm", [INPUT_NAME, "G", "c"], ["g"]),
         helper.make_node("Gemm", ["phi", "W", "g"], ["flat"]),
-        *output_nodes("flat", model.n_columns),
+        *output_nodes("flat", n_columns),
     ]
-    return graph_model(nodes, folded_weights(model), "mp-rbfn-folded")
+    return graph_model(nodes, constants, "mp-rbfn-folded")
+
+
+def kept_head_graph(model: TrajectoryModel, source: Path) -> Any:
+    """``--keep-head``'s graph: the folded graph of the published version at ``source`` (its features and its 155
+    trajectory columns, float32 as published) with ``model``'s a(t) columns folded beside them. Its trajectories are
+    then the source's bit for bit, and only a(t) is this model's; re-folding the whole model instead (its head
+    unfolded from the source's float32 constants) strays ~1.6e-4 from them, past the parity rule, and left
+    ``mp-rbfn/4`` with the traced graph: 1.3-1.7x v3's time (docs/training.md, "Model v5")."""
+    from mp_rbfn.training.learning.transfer import folded_constants
+
+    src, mine = folded_constants(source), folded_weights(model)
+    n = N_NODES * N_STATES
+    if src["W"].shape != (mine["W"].shape[0], n) or model.n_columns != N_STATES + 1:
+        raise ExportError(f"{source}: a head of {src['W'].shape[1]} columns over {src['W'].shape[0]} units; the kept "
+                          f"head is a 155-column head over the model's {mine['W'].shape[0]}, beside a(t)")  # fmt: skip
+    constants = {"A": src["A"], "a": src["a"], "c": np.concatenate([src["c"], mine["c"][n:]])}
+    constants |= {k: np.concatenate([src[k], mine[k][:, n:]], axis=1) for k in ("W", "G")}  # [K | F, 186]
+    return folded_graph_of({k: v.astype(np.float32) for k, v in constants.items()}, model.config.kernel, N_STATES + 1)
 
 
 def kernel_tail_nodes(tail: Sequence[tuple[str, list[str]]], previous: str) -> list[Any]:
@@ -257,6 +284,30 @@ def verified_export(model: TrajectoryModel) -> tuple[bytes, float, str]:
     return traced, check_parity(model, traced), "traced"
 
 
+def verified_kept_head_export(model: TrajectoryModel, source: Path) -> tuple[bytes, float]:
+    """(ONNX bytes, parity) of ``kept_head_graph``, checked: its trajectories equal the source graph's exactly on the
+    parity queries, and its a(t) is the model's within max(ACCELERATION_PARITY_TOLERANCE_M_S2, PARITY_FLOAT32_MARGIN x
+    PyTorch's own float32 difference). The parity returned is the largest difference of all its columns from the
+    model in float64 (the trajectories' part of it is the kept head's own gap). ExportError where either fails."""
+    import onnxruntime as ort
+
+    from mp_rbfn.training.learning.transfer import source_graph
+
+    onnx_bytes = checked_bytes(kept_head_graph(model, source))
+    queries = random_domain_queries(PARITY_QUERIES, 0, variant=model.config.variant)
+    got, want = onnx_outputs(onnx_bytes, queries), float64_outputs(model, queries)
+    session = ort.InferenceSession(source_graph(source).read_bytes(), providers=["CPUExecutionProvider"])
+    theirs = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
+    if not np.array_equal(got[..., :N_STATES].astype(np.float32), theirs):
+        gap = float(np.abs(got[..., :N_STATES] - theirs).max())
+        raise ExportError(f"the kept head's trajectories differ from {source}'s by {gap:.2e}: not the same graph")
+    with torch.no_grad():
+        torch_float32 = model.eval().outputs(torch.from_numpy(queries)).double().numpy()
+    diff = acceleration_parity(got, want, torch_float32)
+    log.info("kept head: the trajectories of %s exactly, a(t) within %.2e m/s^2", source, diff)
+    return onnx_bytes, float(np.abs(got - want).max())
+
+
 def random_domain_queries(
     n: int, seed: int = 0, vehicle: VehicleProfile = PAPER, variant: str = "free-a0"
 ) -> np.ndarray:
@@ -294,14 +345,31 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
         torch_float32 = model.eval().outputs(torch.from_numpy(queries)).double().numpy()
     if got.shape != want.shape:
         raise ExportError(f"ONNX output shape {list(got.shape)} differs from PyTorch's {list(want.shape)}")
-    diff = float(np.abs(got - want).max())
-    tolerance = max(PARITY_TOLERANCE, PARITY_FLOAT32_MARGIN * float(np.abs(torch_float32 - want).max()))
+    states = np.s_[..., :N_STATES]
+    diff = float(np.abs(got[states] - want[states]).max())
+    tolerance = max(PARITY_TOLERANCE, PARITY_FLOAT32_MARGIN * float(np.abs(torch_float32[states] - want[states]).max()))
     if not diff <= tolerance:
         raise ExportError(
             f"ONNX and PyTorch differ by {diff:.2e} > {tolerance:.2e} on {n} queries (tolerance: "
             f"{PARITY_TOLERANCE:.0e} or {PARITY_FLOAT32_MARGIN}x PyTorch's own float32 difference)"
         )
+    if got.shape[-1] > N_STATES:
+        acceleration_parity(got, want, torch_float32)
+    diff = float(np.abs(got - want).max())
     log.info("ONNX parity: max abs difference %.2e on %d queries", diff, n)
+    return diff
+
+
+def acceleration_parity(got: np.ndarray, want: np.ndarray, torch_float32: np.ndarray) -> float:
+    """The a(t) column's max abs difference [m/s^2] of the graph's outputs ``got`` from the float64 model's ``want``
+    (both [N, 31, 6]); ExportError above max(ACCELERATION_PARITY_TOLERANCE_M_S2, PARITY_FLOAT32_MARGIN x PyTorch's own
+    float32 difference ``torch_float32``)."""
+    acc = np.s_[..., N_STATES:]
+    diff = float(np.abs(got[acc] - want[acc]).max())
+    own = float(np.abs(torch_float32[acc] - want[acc]).max())
+    tolerance = max(ACCELERATION_PARITY_TOLERANCE_M_S2, PARITY_FLOAT32_MARGIN * own)
+    if not diff <= tolerance:
+        raise ExportError(f"the graph's a(t) differs from the model's by {diff:.2e} > {tolerance:.2e} m/s^2")
     return diff
 
 

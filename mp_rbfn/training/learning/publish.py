@@ -22,9 +22,10 @@ from mp_rbfn.kernel.contract import (
 )
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict, of_manifest
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME, ModelVersion, Registry, publish, read_manifest
-from mp_rbfn.training.learning.export import OPSET, verified_export
+from mp_rbfn.training.learning.export import OPSET, verified_export, verified_kept_head_export
 from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
-from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, load_model
+from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, file_hash, load_model
+from mp_rbfn.training.learning.transfer import source_graph
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +187,21 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
     }
 
 
+def kept_head_source(run: dict[str, Any]) -> Path | None:
+    """The published graph whose trajectories a ``--keep-head`` run kept (``export.kept_head_graph`` extends it with
+    the run's a(t)): its ``--init-from``, if it is still the file the run read (same sha256). None for other runs;
+    TrainingError where the graph moved or changed (its trajectories would not be the ones the run kept)."""
+    if not run.get("config", {}).get("keep_head"):
+        return None
+    origin = run.get("data", {}).get("init_from", {})
+    source = Path(str(origin.get("path", "")))
+    graph = source_graph(source)
+    if not graph.is_file() or file_hash(graph) != origin.get("sha256"):
+        raise TrainingError(f"the run kept the head of {source} (sha256 {str(origin.get('sha256'))[:12]}...), not "
+                            "there as it was: publish where the run was trained, with that graph in place")  # fmt: skip
+    return source
+
+
 def publish_run(
     run_dir: Path,
     models_dir: Path,
@@ -213,7 +229,11 @@ def publish_run(
     check_vehicle(run, models_dir, name)
     model = load_model(run_dir / MODEL_FILE)
     variant = None
-    if head_rank is None:
+    kept = kept_head_source(run)
+    if head_rank is None and kept is not None:
+        onnx_bytes, parity = verified_kept_head_export(model, kept)
+        graph = "folded"
+    elif head_rank is None:
         onnx_bytes, parity, graph = verified_export(model)
     else:
         from mp_rbfn.training.learning.fast_export import verified_fast_export

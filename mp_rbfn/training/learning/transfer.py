@@ -52,14 +52,18 @@ def folded_features(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return constants["A"], constants["a"]
 
 
+def source_graph(path: Path) -> Path:
+    """The graph file of ``--init-from``'s ``path``: a version directory's model.onnx, or the file itself."""
+    return path / "model.onnx" if path.is_dir() else path
+
+
 def folded_constants(path: Path) -> dict[str, np.ndarray]:
     """Every initializer of a folded MP-RBFN graph as float64 (``export.folded_weights``: A, a, W, G, c, ...)."""
     import onnx
     from onnx import numpy_helper
 
-    file = path / "model.onnx" if path.is_dir() else path
     try:
-        graph = onnx.load_model_from_string(file.read_bytes()).graph
+        graph = onnx.load_model_from_string(source_graph(path).read_bytes()).graph
     except Exception as exc:  # onnx raises DecodeError and its own errors, unexported: any means unreadable
         raise TrainingError(f"--init-from {path}: not a readable ONNX graph ({exc})") from None
     constants = {t.name: numpy_helper.to_array(t).astype(np.float64) for t in graph.initializer}
@@ -149,8 +153,7 @@ def graph_gap(model: TrajectoryModel, path: Path, queries: np.ndarray) -> float:
 
     from mp_rbfn.kernel.contract import INPUT_NAME, OUTPUT_NAME
 
-    file = path / "model.onnx" if path.is_dir() else path
-    session = ort.InferenceSession(file.read_bytes(), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(source_graph(path).read_bytes(), providers=["CPUExecutionProvider"])
     q = np.ascontiguousarray(queries, dtype=np.float32)
     theirs = session.run([OUTPUT_NAME], {INPUT_NAME: q})[0]
     with torch.no_grad():
