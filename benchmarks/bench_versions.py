@@ -27,11 +27,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--versions", type=int, nargs="+", default=[1], help="versions of --name to compare")
     p.add_argument("--name", default=common.MODEL_NAME, help="model name")
     p.add_argument("--models-dir", default=str(common.MODELS_DIR), help="the registry")
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = p.parse_args(argv)
     sizes = (50, 500) if args.quick else SIZES
     budget = 0.3 if args.quick else 3.0
     registry = Registry(args.models_dir)
-    lines = [*common.header(sys.argv, args.quick, ["onnxruntime"])]
+    lines = [*common.header(argv, args.quick, ["onnxruntime"])]
     rows = []
     versions = list(dict.fromkeys(args.versions))
     for threads in (1, 2):

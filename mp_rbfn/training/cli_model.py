@@ -33,13 +33,14 @@ examples:
 """
 
 PUBLISH_HELP = """\
-Export a trained run to ONNX, check it against PyTorch on 10 000 random in-domain queries
-(max abs difference <= 1e-4, or 1.5x PyTorch's own float32 difference where that is larger; the
-accelerations output: 1e-3 m/s^2), and publish it as the next version MODELS_DIR/NAME/<n>/ with
-model.onnx and manifest.json. A --keep-head run is published as the graph it kept (same path and
-sha256 as at training) with its a(t) beside it: the trajectories that version's bit for bit.
-Publishing is atomic and never overwrites a version, and never changes the model's default:
-mp-rbfn promote NAME VERSION does (docs/spec.md, "Version policy").
+Export a trained run to ONNX, check it against PyTorch on 10 000 random in-domain queries (the
+states: max abs difference <= 1e-4, or 1.5x PyTorch's own float32 difference where that is larger;
+the accelerations output: the same with 1e-3 m/s^2), and publish it as the next version
+MODELS_DIR/NAME/<n>/ with model.onnx and manifest.json. A --keep-head run is published as the graph
+it kept (found by its path and sha256) with its a(t) beside it: that version's trajectories bit for
+bit (where that graph is gone or changed, the run's own model, with a warning). Publishing is atomic
+and never overwrites a version, and never changes the model's default: mp-rbfn promote NAME VERSION
+does (docs/spec.md, "Version policy").
 """
 
 

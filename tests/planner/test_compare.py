@@ -294,6 +294,12 @@ def test_margin_summary_counts_scenarios_with_traffic() -> None:
     assert line == ("q against p: margin at least as large in 1 of 2 scenarios with other vehicles; "
                     "difference mean -0.125 m, smallest -0.500 m")  # fmt: skip
     assert margin_summary(rows[:1]) == []  # one planner: nothing to compare
+    # a drive short of its goal does not count (it keeps its distance by stopping); with none left, the line says so
+    short = [r | {"goal_reached": not (r["scenario"] == "b" and r["planner"] == "q")} for r in rows]
+    (line,) = margin_summary(short)
+    assert "at least as large in 1 of 1 " in line and "+0.250 m" in line and "(1 left out" in line
+    (line,) = margin_summary([r for r in short if r["scenario"] == "b"])
+    assert line.startswith("q against p: no scenario where both drove among other vehicles (1 left out")
 
 
 def test_plot_comparison_draws_a_figure(tmp_path: Path) -> None:

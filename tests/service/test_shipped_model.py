@@ -134,7 +134,7 @@ def test_the_manifest_holds_the_spec_content(version: int) -> None:
     # cannot be re-measured here: tests/training/test_export.py checks the check itself)
     # (v4, the kept ridge-1e-6 head exported as a traced graph: 2.5e-4, inside its 1.5x rule too; v5, the same model
     # folded beside v3's graph: its a(t) 4.1e-4 m/s^2 from the model, inside the 1e-3 m/s^2 of a(t)'s rule)
-    limit = {1: 1e-4, 2: 1e-4, 3: 2e-4, 4: 3e-4}.get(version, 5e-4)
+    limit = {1: 1e-4, 2: 1e-4, 3: 2e-4, 4: 3e-4, 5: 5e-4}[version]
     assert 0 < metrics["onnx_parity_max_abs"] <= limit
     libraries = manifest["library_versions"]
     assert isinstance(libraries, dict) and set(libraries) >= {"casadi", "numpy", "onnx", "onnxruntime", "torch"}

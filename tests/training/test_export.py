@@ -13,6 +13,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from mp_rbfn.kernel.contract import N_NODES
 from mp_rbfn.service.registry import REQUIRED_MANIFEST_FIELDS, Registry
 from mp_rbfn.training.learning.export import ExportError, check_parity, export_onnx, random_domain_queries
 from mp_rbfn.training.learning.models import ModelConfig, TrajectoryModel
@@ -199,3 +200,17 @@ def test_the_accelerations_are_held_to_their_own_rule() -> None:
         acceleration_parity(off, want, want)
     # where PyTorch's own float32 a(t) is further off, the bar is 1.5x that
     assert acceleration_parity(off, want, want + 1.5 * ACCELERATION_PARITY_TOLERANCE_M_S2) > 0
+
+
+def test_check_parity_refuses_a_graph_whose_accelerations_alone_are_off(trained_run: TrainResult) -> None:
+    from onnx import numpy_helper
+
+    from mp_rbfn.training.learning.export import ACCELERATION_PARITY_TOLERANCE_M_S2
+
+    proto = onnx.load_from_string(export_onnx(trained_run.model))
+    (c,) = [t for t in proto.graph.initializer if t.name == "c"]
+    offset = numpy_helper.to_array(c).copy()
+    offset[N_NODES * 5 : -1] += 10 * ACCELERATION_PARITY_TOLERANCE_M_S2  # a(t) inside the horizon, the states intact
+    c.CopyFrom(numpy_helper.from_array(offset, "c"))
+    with pytest.raises(ExportError, match="a\\(t\\) differs from the model's"):
+        check_parity(trained_run.model, proto.SerializeToString(), n=500)

@@ -4,6 +4,7 @@ reproduce the original's for every query, whatever statistics the new data has, 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import replace
 from pathlib import Path
 
@@ -79,7 +80,7 @@ def test_a_paper_graph_starts_an_a0_model_with_an_a0_row(
 
 
 def test_keep_head_adds_accelerations_to_a_published_model_and_keeps_its_trajectories(
-    tiny_dataset: Dataset, tmp_path: Path
+    tiny_dataset: Dataset, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     from tests.service.conftest import small_model_onnx
 
@@ -120,6 +121,25 @@ def test_keep_head_adds_accelerations_to_a_published_model_and_keeps_its_traject
     mine, mine_a = session.run(["trajectories", "accelerations"], {"queries": q})
     np.testing.assert_array_equal(mine, theirs)
     np.testing.assert_allclose(mine_a, outputs[..., 5], atol=ACCELERATION_PARITY_TOLERANCE_M_S2)
-    graph.write_bytes(small_model_onnx(seed=8, weight_std=0.3, accelerations=False))  # not the graph it kept
-    with pytest.raises(TrainingError, match=r"kept the head of .* not there as it was"):
-        publish_run(tmp_path / "run", tmp_path / "registry", "m")
+    # the graph it kept is gone (another one in its place): the run's own model is published, and the log says so
+    graph.write_bytes(small_model_onnx(seed=8, weight_std=0.3, accelerations=False))
+    with caplog.at_level(logging.WARNING):
+        fallback = publish_run(tmp_path / "run", tmp_path / "registry", "m")
+    assert fallback.version == published.version + 1 and "not there as it was" in caplog.text
+    own = ort.InferenceSession(fallback.onnx_bytes).run(["trajectories"], {"queries": q})[0]
+    np.testing.assert_allclose(own, outputs[..., :5], atol=1e-3)  # the run's model: the kept head within its gap
+
+
+def test_the_kept_graph_is_found_by_its_path_and_checksum(tmp_path: Path) -> None:
+    from mp_rbfn.training.learning.publish import kept_head_source
+    from mp_rbfn.training.learning.train import file_hash
+    from tests.service.conftest import small_model_onnx
+
+    graph = tmp_path / "models" / "m" / "3" / "model.onnx"  # a registry, and a run that named its version relatively
+    graph.parent.mkdir(parents=True)
+    graph.write_bytes(small_model_onnx(seed=7, weight_std=0.3, accelerations=False))
+    origin = {"path": "models/m/3", "sha256": file_hash(graph)}
+    assert kept_head_source(origin, tmp_path / "models") == tmp_path / "models" / "m" / "3"
+    moved = {**origin, "resolved_path": str(graph.parent)}  # recorded where it was: found from anywhere
+    assert kept_head_source(moved, tmp_path / "elsewhere" / "models") == graph.parent
+    assert kept_head_source({**origin, "sha256": "0" * 64}, tmp_path / "models") is None  # another graph there

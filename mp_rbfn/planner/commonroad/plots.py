@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from mp_rbfn.kernel.vehicle import PAPER_J_LONG_MAX_M_S3
 from mp_rbfn.planner.commonroad.drive import DriveResult
 from mp_rbfn.planner.commonroad.problem import FAR_AWAY_M, rectangle_of
 from mp_rbfn.planner.geometry import Footprint
@@ -219,28 +220,36 @@ def plot_animation(result: DriveResult, path: Path, frames: int = 40, dpi: int =
     return path
 
 
-J_LONG_MAX_M_S3 = 10.0  # the OCP's bound on |jerk| [m/s^3], drawn on the comparison's jerk panel
-
-
 def margin_summary(rows: list[dict[str, Any]]) -> list[str]:
     """Per planner after the first of ``rows`` (``compare.json``'s objects): in how many scenarios with other
-    vehicles its margin (``min_distance_m``) is at least the first planner's, and the mean and smallest difference."""
+    vehicles its margin (``min_distance_m``) is at least the first planner's, and the mean and smallest difference.
+    Only drives that reached the goal collision-free count (a drive that stops short keeps its distance); the line
+    says how many others there were."""
     planners = list(dict.fromkeys(r["planner"] for r in rows))
+    solved = {(r["scenario"], r["planner"]): r.get("goal_reached", True) and r.get("collision_free", True)
+              for r in rows}  # fmt: skip
     margin = {(r["scenario"], r["planner"]): r["min_distance_m"] for r in rows}
     lines = []
     for p in planners[1:]:
-        diff = np.array([m - margin[s, planners[0]] for (s, q), m in margin.items()
-                         if q == p and m is not None and margin.get((s, planners[0])) is not None])  # fmt: skip
-        if diff.size:
-            lines.append(f"{p} against {planners[0]}: margin at least as large in {int(np.sum(diff >= 0))} of "
-                         f"{diff.size} scenarios with other vehicles; difference mean {diff.mean():+.3f} m, "
-                         f"smallest {diff.min():+.3f} m")  # fmt: skip
+        pairs = [(s, m, margin[s, planners[0]]) for (s, q), m in margin.items()
+                 if q == p and m is not None and margin.get((s, planners[0])) is not None]  # fmt: skip
+        kept = [(m, base) for s, m, base in pairs if solved[s, p] and solved[s, planners[0]]]
+        left_out = len(pairs) - len(kept)
+        unsolved = f" ({left_out} left out: a drive short of its goal or colliding)" if left_out else ""
+        if not kept:
+            lines.append(f"{p} against {planners[0]}: no scenario where both drove among other vehicles{unsolved}")
+            continue
+        diff = np.array([m - base for m, base in kept])
+        lines.append(f"{p} against {planners[0]}: margin at least as large in {int(np.sum(diff >= 0))} of "
+                     f"{diff.size} scenarios with other vehicles; difference mean {diff.mean():+.3f} m, "
+                     f"smallest {diff.min():+.3f} m{unsolved}")  # fmt: skip
     return lines
 
 
-def plot_comparison(rows: list[dict[str, Any]], path: Path) -> Path:
+def plot_comparison(rows: list[dict[str, Any]], path: Path, j_long_max_m_s3: float = PAPER_J_LONG_MAX_M_S3) -> Path:
     """Bars per scenario and planner of ``rows`` (``compare.json``'s objects): the margin to the other vehicles [m],
-    the driven max and RMS longitudinal jerk [m/s^3] (the OCP's bound dashed)."""
+    the driven max and RMS longitudinal jerk [m/s^3] (dashed: the OCP's bound ``j_long_max_m_s3``, the paper's
+    vehicle's by default; compare drives the BMW 320i)."""
     plt = _pyplot()
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     planners = list(dict.fromkeys(r["planner"] for r in rows))
@@ -262,7 +271,7 @@ def plot_comparison(rows: list[dict[str, Any]], path: Path) -> Path:
             ax.barh(y + (i - (len(planners) - 1) / 2) * h, values[:, i], height=h, label=p)
         ax.set_title(title)
         ax.grid(axis="x", alpha=0.3)
-    axes[1].axvline(J_LONG_MAX_M_S3, color="k", lw=0.8, ls="--", label="OCP bound")
+    axes[1].axvline(j_long_max_m_s3, color="k", lw=0.8, ls="--", label="OCP bound")
     axes[0].set_yticks(y, [s.replace("ZAM_", "").replace("_T-1", "") for s in scenarios])
     axes[0].invert_yaxis()
     axes[1].legend(loc="lower right", fontsize=8)

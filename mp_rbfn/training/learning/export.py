@@ -212,16 +212,20 @@ def folded_graph_of(constants: dict[str, np.ndarray], kernel: str, n_columns: in
 def kept_head_graph(model: TrajectoryModel, source: Path) -> Any:
     """``--keep-head``'s graph: the folded graph of the published version at ``source`` (its features and its 155
     trajectory columns, float32 as published) with ``model``'s a(t) columns folded beside them. Its trajectories are
-    then the source's bit for bit, and only a(t) is this model's; re-folding the whole model instead (its head
-    unfolded from the source's float32 constants) strays ~1.6e-4 from them, past the parity rule, and left
-    ``mp-rbfn/4`` with the traced graph: 1.3-1.7x v3's time (docs/training.md, "Model v5")."""
+    then the source's bit for bit, and only a(t) is this model's. Re-folding the whole model instead (its head
+    unfolded from the source's float32 constants) puts its states 1.6e-4 from the float64 model, past the parity
+    rule: ``mp-rbfn/4`` went out traced, at 1.14-1.67x v3's time (docs/training.md, "Model v5")."""
     from mp_rbfn.training.learning.transfer import folded_constants
 
     src, mine = folded_constants(source), folded_weights(model)
     n = N_NODES * N_STATES
-    if src["W"].shape != (mine["W"].shape[0], n) or model.n_columns != N_STATES + 1:
-        raise ExportError(f"{source}: a head of {src['W'].shape[1]} columns over {src['W'].shape[0]} units; the kept "
-                          f"head is a 155-column head over the model's {mine['W'].shape[0]}, beside a(t)")  # fmt: skip
+    if model.n_columns != N_STATES + 1:
+        raise ExportError(f"a kept head needs a model with the accelerations output; this one has {model.n_columns} "
+                          "columns a sample")  # fmt: skip
+    if src["W"].shape != (mine["W"].shape[0], n) or src["A"].shape != mine["A"].shape:
+        raise ExportError(f"{source}: {src['A'].shape[0]} query fields, a head of {src['W'].shape[1]} columns over "
+                          f"{src['W'].shape[0]} units; the model has {mine['A'].shape[0]} fields and "
+                          f"{mine['W'].shape[0]} units, and a kept head is the trajectories' 155 columns")  # fmt: skip
     constants = {"A": src["A"], "a": src["a"], "c": np.concatenate([src["c"], mine["c"][n:]])}
     constants |= {k: np.concatenate([src[k], mine[k][:, n:]], axis=1) for k in ("W", "G")}  # [K | F, 186]
     return folded_graph_of({k: v.astype(np.float32) for k, v in constants.items()}, model.config.kernel, N_STATES + 1)
@@ -294,15 +298,13 @@ def verified_kept_head_export(model: TrajectoryModel, source: Path) -> tuple[byt
     from mp_rbfn.training.learning.transfer import source_graph
 
     onnx_bytes = checked_bytes(kept_head_graph(model, source))
-    queries = random_domain_queries(PARITY_QUERIES, 0, variant=model.config.variant)
-    got, want = onnx_outputs(onnx_bytes, queries), float64_outputs(model, queries)
+    queries, got, want, torch_float32 = parity_outputs(model, onnx_bytes, PARITY_QUERIES, 0)
     session = ort.InferenceSession(source_graph(source).read_bytes(), providers=["CPUExecutionProvider"])
     theirs = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
     if not np.array_equal(got[..., :N_STATES].astype(np.float32), theirs):
         gap = float(np.abs(got[..., :N_STATES] - theirs).max())
-        raise ExportError(f"the kept head's trajectories differ from {source}'s by {gap:.2e}: not the same graph")
-    with torch.no_grad():
-        torch_float32 = model.eval().outputs(torch.from_numpy(queries)).double().numpy()
+        raise ExportError(f"the kept head's trajectories differ from {source}'s by {gap:.2e}: not the same graph "
+                          "(another kernel?)")  # fmt: skip
     diff = acceleration_parity(got, want, torch_float32)
     log.info("kept head: the trajectories of %s exactly, a(t) within %.2e m/s^2", source, diff)
     return onnx_bytes, float(np.abs(got - want).max())
@@ -339,10 +341,7 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
     The tolerance is PARITY_TOLERANCE, or PARITY_FLOAT32_MARGIN x PyTorch's own float32 difference where
     that is larger (float32 cannot do better than its own rounding of the function).
     """
-    queries = random_domain_queries(n, seed, variant=model.config.variant)
-    got, want = onnx_outputs(onnx_bytes, queries), float64_outputs(model, queries)
-    with torch.no_grad():
-        torch_float32 = model.eval().outputs(torch.from_numpy(queries)).double().numpy()
+    _, got, want, torch_float32 = parity_outputs(model, onnx_bytes, n, seed)
     if got.shape != want.shape:
         raise ExportError(f"ONNX output shape {list(got.shape)} differs from PyTorch's {list(want.shape)}")
     states = np.s_[..., :N_STATES]
@@ -358,6 +357,18 @@ def check_parity(model: TrajectoryModel, onnx_bytes: bytes, n: int = PARITY_QUER
     diff = float(np.abs(got - want).max())
     log.info("ONNX parity: max abs difference %.2e on %d queries", diff, n)
     return diff
+
+
+def parity_outputs(
+    model: TrajectoryModel, onnx_bytes: bytes, n: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The parity check's inputs: n random in-domain queries [n, F] (float32), the graph's outputs, the float64 model's
+    and PyTorch's own float32 ones (each [n, 31, C], float64)."""
+    queries = random_domain_queries(n, seed, variant=model.config.variant)
+    got, want = onnx_outputs(onnx_bytes, queries), float64_outputs(model, queries)
+    with torch.no_grad():
+        torch_float32 = model.eval().outputs(torch.from_numpy(queries)).double().numpy()
+    return queries, got, want, torch_float32
 
 
 def acceleration_parity(got: np.ndarray, want: np.ndarray, torch_float32: np.ndarray) -> float:

@@ -15,6 +15,7 @@ from mp_rbfn.kernel.contract import (
     INPUT_NAME,
     JERK_NORMALISATION_M_S3,
     OUTPUT_NAME,
+    REPO_MODELS_DIR,
     STATE_ORDER,
     THETAF_RANGE_RAD,
     TIME_GRID,
@@ -22,7 +23,7 @@ from mp_rbfn.kernel.contract import (
 )
 from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict, of_manifest
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME, ModelVersion, Registry, publish, read_manifest
-from mp_rbfn.training.learning.export import OPSET, verified_export, verified_kept_head_export
+from mp_rbfn.training.learning.export import OPSET, ExportError, verified_export, verified_kept_head_export
 from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
 from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, file_hash, load_model
 from mp_rbfn.training.learning.transfer import source_graph
@@ -187,19 +188,39 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
     }
 
 
-def kept_head_source(run: dict[str, Any]) -> Path | None:
-    """The published graph whose trajectories a ``--keep-head`` run kept (``export.kept_head_graph`` extends it with
-    the run's a(t)): its ``--init-from``, if it is still the file the run read (same sha256). None for other runs;
-    TrainingError where the graph moved or changed (its trajectories would not be the ones the run kept)."""
+def kept_or_verified_export(model: Any, run: dict[str, Any], models_dir: Path) -> tuple[bytes, float, str]:
+    """(ONNX bytes, parity, graph kind): for a ``--keep-head`` run whose source graph is found as it was, that graph
+    with the run's a(t) beside it (``export.verified_kept_head_export``: the trajectories bit for bit); else, and
+    where that export fails its checks, ``verified_export`` (folded or traced), with a warning that says why."""
     if not run.get("config", {}).get("keep_head"):
-        return None
+        return verified_export(model)
     origin = run.get("data", {}).get("init_from", {})
-    source = Path(str(origin.get("path", "")))
-    graph = source_graph(source)
-    if not graph.is_file() or file_hash(graph) != origin.get("sha256"):
-        raise TrainingError(f"the run kept the head of {source} (sha256 {str(origin.get('sha256'))[:12]}...), not "
-                            "there as it was: publish where the run was trained, with that graph in place")  # fmt: skip
-    return source
+    source = kept_head_source(origin, models_dir)
+    if source is None:
+        log.warning("the run kept the head of %s (sha256 %s...), which is not there as it was: exporting the run's "
+                    "own model, its trajectories within the kept head's gap of that graph's, not bit for bit",
+                    origin.get("path"), str(origin.get("sha256"))[:12])  # fmt: skip
+        return verified_export(model)
+    try:
+        onnx_bytes, parity = verified_kept_head_export(model, source)
+    except ExportError as exc:
+        log.warning("the kept head's graph fails its checks (%s): exporting the run's own model", exc)
+        return verified_export(model)
+    return onnx_bytes, parity, "folded"
+
+
+def kept_head_source(origin: dict[str, Any], models_dir: Path) -> Path | None:
+    """The graph a ``--keep-head`` run kept (its data summary's ``init_from``): the path as recorded at training,
+    as given then (relative to here, to the registry's parent, to the repository), the first whose graph has the
+    sha256 the run read. None where none has."""
+    given = Path(str(origin.get("path", "")))
+    candidates = [Path(str(origin["resolved_path"]))] if origin.get("resolved_path") else []
+    candidates += [given] if given.is_absolute() else [given, models_dir.parent / given, REPO_MODELS_DIR.parent / given]
+    for source in candidates:
+        graph = source_graph(source)
+        if graph.is_file() and file_hash(graph) == origin.get("sha256"):
+            return source
+    return None
 
 
 def publish_run(
@@ -229,12 +250,8 @@ def publish_run(
     check_vehicle(run, models_dir, name)
     model = load_model(run_dir / MODEL_FILE)
     variant = None
-    kept = kept_head_source(run)
-    if head_rank is None and kept is not None:
-        onnx_bytes, parity = verified_kept_head_export(model, kept)
-        graph = "folded"
-    elif head_rank is None:
-        onnx_bytes, parity, graph = verified_export(model)
+    if head_rank is None:
+        onnx_bytes, parity, graph = kept_or_verified_export(model, run, models_dir)
     else:
         from mp_rbfn.training.learning.fast_export import verified_fast_export
 

@@ -42,6 +42,7 @@ from mp_rbfn.training.learning.transfer import (
     is_published_graph,
     keep_graph_head,
     published_input_domain,
+    source_graph,
     transplant_features,
 )
 
@@ -218,9 +219,10 @@ class Trainer:
             self.model = TrajectoryModel(config.model)
             self.model.fit_statistics(q, y, seed=config.seed)
             a0_row = transplant_features(self.model, Path(config.init_from), q, config.seed, config.a0_row_scale)
-            source = Path(config.init_from)
-            onnx_file = source / "model.onnx" if source.is_dir() else source
-            self.data_summary["init_from"] = {"path": config.init_from, "sha256": file_hash(onnx_file),
+            # the path as given and where it was then: publish finds the graph a --keep-head run kept by either
+            self.data_summary["init_from"] = {"path": config.init_from,
+                                              "resolved_path": str(Path(config.init_from).resolve()),
+                                              "sha256": file_hash(source_graph(Path(config.init_from))),
                                               "features": "folded graph"}  # fmt: skip
             if a0_row:  # a paper graph: its features got an a0 row
                 self.data_summary["init_from"]["a0_row_scale"] = config.a0_row_scale
