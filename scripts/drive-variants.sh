@@ -13,11 +13,11 @@ out=$(realpath -m "${1:-runs/variants}")  # before the cd: a relative OUT_DIR is
 planners=${2:-mp-rbfn,mp-rbfn-a0}
 # the CommonRoad interpreter as mp-rbfn compare finds it, made absolute before the cd and handed on to it
 if [[ -n ${MPRBFN_COMMONROAD_PYTHON:-} ]]; then
-    py=$(realpath -m "$MPRBFN_COMMONROAD_PYTHON")
+    py=$(realpath -ms "$MPRBFN_COMMONROAD_PYTHON")
 elif [[ -n ${MPRBFN_COMMONROAD_ENV:-} ]]; then
-    py=$(realpath -m "$MPRBFN_COMMONROAD_ENV/bin/python")
+    py=$(realpath -ms "$MPRBFN_COMMONROAD_ENV/bin/python")
 else
-    py=$(realpath -m "$(dirname "$0")/../.venv/commonroad/bin/python")
+    py=$(realpath -ms "$(dirname "$0")/../.venv/commonroad/bin/python")
 fi
 export MPRBFN_COMMONROAD_PYTHON=$py
 cd "$(dirname "$0")/.."
