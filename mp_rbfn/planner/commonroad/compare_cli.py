@@ -103,7 +103,8 @@ def run_compare(args: argparse.Namespace) -> int:
             if server is not None:
                 server.stop()
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "compare.json").write_text(json.dumps([e.as_json() for e in evaluations], indent=2) + "\n")
+    rows = [e.as_json() for e in evaluations]
+    (args.out / "compare.json").write_text(json.dumps(rows, indent=2) + "\n")
     if not args.json:
         print(compare.TABLE_HEAD)
         for e in evaluations:
@@ -112,9 +113,8 @@ def run_compare(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from mp_rbfn.planner.commonroad.plots import margin_summary, plot_comparison
 
-        rows = [e.as_json() for e in evaluations]
         plot_comparison(rows, args.plot)
-        for line in margin_summary(rows):
-            print(line, file=sys.stderr if args.json else sys.stdout)
-        print(f"wrote {args.plot}", file=sys.stderr if args.json else sys.stdout)
+        report = sys.stderr if args.json else sys.stdout  # --json keeps stdout to its objects
+        for line in [*margin_summary(rows), f"wrote {args.plot}"]:
+            print(line, file=report)
     return 0

@@ -293,15 +293,12 @@ def verified_kept_head_export(model: TrajectoryModel, source: Path) -> tuple[byt
     parity queries, and its a(t) is the model's within max(ACCELERATION_PARITY_TOLERANCE_M_S2, PARITY_FLOAT32_MARGIN x
     PyTorch's own float32 difference). The parity returned is the largest difference of all its columns from the
     model in float64 (the trajectories' part of it is the kept head's own gap). ExportError where either fails."""
-    import onnxruntime as ort
-
     from mp_rbfn.training.learning.transfer import source_graph
 
     onnx_bytes = checked_bytes(kept_head_graph(model, source))
     queries, got, want, torch_float32 = parity_outputs(model, onnx_bytes, PARITY_QUERIES, 0)
-    session = ort.InferenceSession(source_graph(source).read_bytes(), providers=["CPUExecutionProvider"])
-    theirs = session.run([OUTPUT_NAME], {INPUT_NAME: queries})[0]
-    if not np.array_equal(got[..., :N_STATES].astype(np.float32), theirs):
+    theirs = onnx_answers(source_graph(source).read_bytes(), queries)  # float64 of float32, as ``got``
+    if not np.array_equal(got[..., :N_STATES], theirs):
         gap = float(np.abs(got[..., :N_STATES] - theirs).max())
         raise ExportError(f"the kept head's trajectories differ from {source}'s by {gap:.2e}: not the same graph "
                           "(another kernel?)")  # fmt: skip

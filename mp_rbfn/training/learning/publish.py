@@ -25,6 +25,7 @@ from mp_rbfn.kernel.vehicle import PAPER, VehicleProfile, from_dict, of_manifest
 from mp_rbfn.service.registry import DEFAULT_MODEL_NAME, ModelVersion, Registry, publish, read_manifest
 from mp_rbfn.training.learning.export import OPSET, ExportError, verified_export, verified_kept_head_export
 from mp_rbfn.training.learning.metrics import PAPER_TARGETS, targets_met
+from mp_rbfn.training.learning.models import TrajectoryModel
 from mp_rbfn.training.learning.train import METRICS_FILE, MODEL_FILE, TrainingError, file_hash, load_model
 from mp_rbfn.training.learning.transfer import source_graph
 
@@ -188,7 +189,7 @@ def build_manifest(run: dict[str, Any], parity: float, n_parameters: int, graph:
     }
 
 
-def kept_or_verified_export(model: Any, run: dict[str, Any], models_dir: Path) -> tuple[bytes, float, str]:
+def kept_or_verified_export(model: TrajectoryModel, run: dict[str, Any], models_dir: Path) -> tuple[bytes, float, str]:
     """(ONNX bytes, parity, graph kind): for a ``--keep-head`` run whose source graph is found as it was, that graph
     with the run's a(t) beside it (``export.verified_kept_head_export``: the trajectories bit for bit); else, and
     where that export fails its checks, ``verified_export`` (folded or traced), with a warning that says why."""
