@@ -274,6 +274,10 @@ def test_bad_arguments_exit_2(tmp_path: Path, capsys) -> None:  # type: ignore[n
     assert "--planners takes some of mp-rbfn, mp-rbfn-a0, reactive, reactive-tuned" in capsys.readouterr().err
     assert main(["compare", str(tmp_path / "nope.xml")]) == 2
     assert "no such scenario file" in capsys.readouterr().err
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    assert main(["compare", str(OVERTAKE), "--plot", str(blocked / "margins.png")]) == 2  # before any drive
+    assert "--plot" in capsys.readouterr().err
     assert main(["compare", str(OVERTAKE), "--commonroad-python", str(tmp_path / "no-python")]) == 2
     assert "setup-commonroad.sh" in capsys.readouterr().err
 

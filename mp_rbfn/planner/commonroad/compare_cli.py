@@ -77,6 +77,11 @@ def run_compare(args: argparse.Namespace) -> int:
         raise SettingsError(f"--planners takes some of {', '.join(compare.PLANNERS)}; got {args.planners!r}")
     for path in args.scenarios:
         _check_file(path)
+    if args.plot is not None:  # before the drives, not after: a figure that cannot be written says so at once
+        try:
+            args.plot.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SettingsError(f"--plot {args.plot}: cannot write there ({exc.strerror})") from None
     transport = "rest" if args.rest else "grpc"
     evaluations: list[compare.Evaluation] = []
     with CommonRoadWorker(args.commonroad_python) as worker:
